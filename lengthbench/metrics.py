@@ -1,0 +1,169 @@
+"""Forecasting metrics, batched and vectorised, equal to the official Argoverse definitions.
+
+Official convention (Argoverse 1 ``get_displacement_errors_and_miss_rate`` and the av2 per-actor
+functions): among the K most probable modes, the *best* mode is the one with the smallest
+endpoint error; minADE_K is that mode's ADE, minFDE_K its FDE, MR_K whether its FDE exceeds the
+miss threshold, brier-minFDE_K its FDE plus (1 - p)^2, with p renormalised over the K modes.
+K = 1 takes the most probable mode.
+
+The TaPD/DeMo papers' torchmetrics instead take the minimum ADE over modes independently of the
+FDE; that variant is reported under ``minADE_K_indep`` so the two are never confused.
+
+All functions take torch tensors:
+    traj [B, K, T, 2]  predicted positions,
+    prob [B, K]        mode probabilities (normalised over the modes used),
+    gt   [B, T, 2]     ground-truth positions,
+and return per-sample tensors [B]. ``MetricAccumulator`` keeps running sums and counts so means
+over several processes are exact.
+"""
+
+from __future__ import annotations
+
+from typing import Iterable, Mapping, Sequence
+
+import torch
+
+__all__ = ["MISS_THRESHOLD_M", "metric_keys", "forecast_metrics", "MetricAccumulator"]
+
+MISS_THRESHOLD_M = 2.0
+
+
+def metric_keys(ks: Sequence[int] = (1, 6)) -> list[str]:
+    """The keys ``forecast_metrics`` returns for these K (in output order)."""
+    keys: list[str] = []
+    for k in ks:
+        keys += [f"minADE_{k}", f"minFDE_{k}", f"MR_{k}"]
+    keys.append(f"brier_minFDE_{max(ks)}")
+    keys += [f"minADE_{k}_indep" for k in ks]
+    return keys
+
+
+def _check_inputs(traj: torch.Tensor, prob: torch.Tensor, gt: torch.Tensor, ks: Sequence[int]) -> None:
+    shapes = f"traj {tuple(traj.shape)}, prob {tuple(prob.shape)}, gt {tuple(gt.shape)}"
+    if traj.dim() != 4 or traj.shape[-1] != 2:
+        raise ValueError(f"forecast_metrics: traj must be [B, K, T, 2]; got {shapes}")
+    batch, modes, steps, _ = traj.shape
+    if prob.shape != (batch, modes):
+        raise ValueError(f"forecast_metrics: prob must be [B, K] = [{batch}, {modes}]; got {shapes}")
+    if gt.shape != (batch, steps, 2):
+        raise ValueError(f"forecast_metrics: gt must be [B, T, 2] = [{batch}, {steps}, 2]; got {shapes}")
+    if not ks:
+        raise ValueError("forecast_metrics: ks must name at least one K")
+    for k in ks:
+        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= modes:
+            raise ValueError(f"forecast_metrics: K={k!r} is impossible with {modes} predicted modes ({shapes})")
+
+
+def forecast_metrics(
+    traj: torch.Tensor,
+    prob: torch.Tensor,
+    gt: torch.Tensor,
+    ks: Sequence[int] = (1, 6),
+    miss_threshold_m: float = MISS_THRESHOLD_M,
+) -> dict[str, torch.Tensor]:
+    """Per-sample metrics for each K in ``ks`` (see module docstring for the definitions).
+
+    Args:
+        traj: ``[B, K, T, 2]`` predicted trajectories.
+        prob: ``[B, K]`` mode probabilities.
+        gt: ``[B, T, 2]`` ground truth.
+        ks: the K values; each must be in ``1..K``.
+        miss_threshold_m: an endpoint error above this is a miss.
+    Returns:
+        ``{key: [B] float tensor}`` with keys ``metric_keys(ks)``: minADE_k, minFDE_k, MR_k for each
+        k, brier_minFDE_{max k}, and minADE_k_indep (min ADE over modes taken independently).
+    """
+    _check_inputs(traj, prob, gt, ks)
+    traj = traj.double() if traj.dtype == torch.float64 else traj.float()
+    gt = gt.to(traj.dtype)
+    prob = prob.to(traj.dtype)
+    # Modes sorted by probability, most probable first (stable, so ties keep the given order).
+    order = torch.sort(prob, dim=1, descending=True, stable=True).indices  # [B, K]
+    dist = torch.linalg.vector_norm(traj - gt[:, None], dim=-1)  # [B, K, T]
+    ade = dist.mean(dim=-1).gather(1, order)  # [B, K] in probability order
+    fde = dist[..., -1].gather(1, order)
+    sorted_prob = prob.gather(1, order)
+    out: dict[str, torch.Tensor] = {}
+    for k in ks:
+        best_fde, best = fde[:, :k].min(dim=1)  # first minimum: official tie-breaking by order
+        out[f"minADE_{k}"] = ade[:, :k].gather(1, best[:, None]).squeeze(1)
+        out[f"minFDE_{k}"] = best_fde
+        out[f"MR_{k}"] = (best_fde > miss_threshold_m).to(traj.dtype)
+    k_max = max(ks)
+    fde_top, best_top = fde[:, :k_max].min(dim=1)
+    p_top = sorted_prob[:, :k_max]
+    p_best = (p_top / p_top.sum(dim=1, keepdim=True).clamp_min(1e-12)).gather(1, best_top[:, None]).squeeze(1)
+    out[f"brier_minFDE_{k_max}"] = fde_top + (1.0 - p_best) ** 2
+    for k in ks:
+        out[f"minADE_{k}_indep"] = ade[:, :k].min(dim=1).values
+    return {key: out[key] for key in metric_keys(ks)}
+
+
+class MetricAccumulator:
+    """Running sums and counts per metric key; exact means, mergeable across processes.
+
+    ``update`` takes per-sample tensors ``[B]`` (optionally a bool ``[B]`` mask of the samples
+    that count). ``state``/``merge`` exchange plain floats; ``reduce_distributed`` all-reduces
+    the sums and counts under ``torch.distributed`` so every rank gets the global mean.
+    """
+
+    def __init__(self) -> None:
+        self.sums: dict[str, float] = {}
+        self.counts: dict[str, int] = {}
+
+    def update(self, values: Mapping[str, torch.Tensor], mask: torch.Tensor | None = None) -> None:
+        for key, value in values.items():
+            value = value.detach().double().reshape(-1)
+            if mask is not None:
+                value = value[mask.reshape(-1)]
+            self.sums[key] = self.sums.get(key, 0.0) + float(value.sum())
+            self.counts[key] = self.counts.get(key, 0) + int(value.numel())
+
+    def merge(self, other: "MetricAccumulator") -> "MetricAccumulator":
+        for key in other.sums:
+            self.sums[key] = self.sums.get(key, 0.0) + other.sums[key]
+            self.counts[key] = self.counts.get(key, 0) + other.counts[key]
+        return self
+
+    def state(self) -> dict[str, dict[str, float]]:
+        return {"sums": dict(self.sums), "counts": dict(self.counts)}
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, Mapping[str, float]]) -> "MetricAccumulator":
+        acc = cls()
+        acc.sums = {k: float(v) for k, v in state["sums"].items()}
+        acc.counts = {k: int(v) for k, v in state["counts"].items()}
+        return acc
+
+    def reduce_distributed(self) -> "MetricAccumulator":
+        """Sum the sums and counts over all ranks (no-op outside ``torch.distributed``)."""
+        import torch.distributed as dist
+
+        if not (dist.is_available() and dist.is_initialized()):
+            return self
+        keys = sorted(self.sums)
+        # One float64 vector of sums and counts; exact for counts far below 2**53.
+        packed = torch.tensor([self.sums[k] for k in keys] + [float(self.counts[k]) for k in keys],
+                              dtype=torch.float64)
+        if dist.get_backend() == "nccl":
+            packed = packed.cuda()
+        dist.all_reduce(packed)
+        packed = packed.cpu()
+        self.sums = {k: float(packed[i]) for i, k in enumerate(keys)}
+        self.counts = {k: int(round(float(packed[len(keys) + i]))) for i, k in enumerate(keys)}
+        return self
+
+    def means(self) -> dict[str, float]:
+        return {k: self.sums[k] / self.counts[k] for k in self.sums if self.counts[k] > 0}
+
+    @property
+    def count(self) -> int:
+        return max(self.counts.values(), default=0)
+
+
+def mean_metrics(chunks: Iterable[Mapping[str, torch.Tensor]]) -> dict[str, float]:
+    """Convenience: exact means of several per-sample metric dicts."""
+    acc = MetricAccumulator()
+    for chunk in chunks:
+        acc.update(chunk)
+    return acc.means()

@@ -1,0 +1,106 @@
+"""Training presets: every value that shapes a run, recorded in its run record.
+
+- ``smoke``: seconds; tiny data, tiny model, one epoch. For tests only: numbers mean nothing.
+- ``quick``: the CPU demo on the built-in procedural data: a small DeMo, enough data and epochs
+  that learned methods clearly beat constant velocity, a few minutes per model on 2 cores.
+- ``paper``: the TaPD paper's settings (60 epochs, AdamW lr 6e-4, weight decay 0.01, batch 16,
+  150 m radius, ``paper``-size DeMo). Warm-up (10 epochs), cosine floor (1e-5) and gradient
+  clipping (5.0) are not given by the TaPD paper and follow DeMo's code.
+
+The default preset is ``quick`` on built-in datasets and ``paper`` on real data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any, Mapping, Optional
+
+from lengthbench.errors import UserError
+
+__all__ = ["Preset", "PRESETS", "get_preset", "default_preset_name"]
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Training and data settings shared by every method.
+
+    Attributes:
+        name: preset name.
+        backbone_size: the backbone's size config (``tiny``, ``small``, ``paper``).
+        epochs: training epochs per model (per stage for multi-stage methods, unless a method says otherwise).
+        batch_size: samples per optimiser step (per process under DDP).
+        lr, weight_decay: AdamW settings.
+        warmup_epochs: linear warm-up length; then cosine decay to ``min_lr`` at ``epochs``.
+        grad_clip: gradient-norm clip (0 disables).
+        train_size, val_size: scenes per split for built-in datasets (None: the whole split).
+        eval_batch_size: batch size for evaluation.
+        checkpoint_every_steps: also checkpoint every N optimiser steps (0: only per epoch).
+        amp: mixed precision on GPU.
+    """
+
+    name: str
+    backbone_size: str
+    epochs: int
+    batch_size: int
+    lr: float
+    weight_decay: float
+    warmup_epochs: int
+    min_lr: float
+    grad_clip: float
+    train_size: Optional[int]
+    val_size: Optional[int]
+    eval_batch_size: int = 64
+    checkpoint_every_steps: int = 0
+    amp: bool = False
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1:
+            raise UserError(f"preset {self.name}: epochs and batch_size must be at least 1")
+        if not 0 <= self.warmup_epochs <= self.epochs:
+            raise UserError(f"preset {self.name}: warmup_epochs must be in 0..epochs")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def with_overrides(self, overrides: Mapping[str, str]) -> "Preset":
+        """Apply ``--set preset.key=value`` overrides (keys without the ``preset.`` prefix)."""
+        types = {f.name: f.type for f in fields(self)}
+        values: dict[str, Any] = {}
+        for key, raw in overrides.items():
+            if key not in types or key == "name":
+                raise UserError(f"--set preset.{key}: no such preset setting; settings: "
+                                f"{', '.join(sorted(k for k in types if k != 'name'))}")
+            current = getattr(self, key)
+            try:
+                if isinstance(current, bool):
+                    values[key] = raw.lower() in ("1", "true", "yes", "on")
+                elif isinstance(current, int) or (current is None and key.endswith("_size")):
+                    values[key] = None if raw.lower() == "none" else int(raw)
+                elif isinstance(current, float):
+                    values[key] = float(raw)
+                else:
+                    values[key] = raw
+            except ValueError:
+                raise UserError(f"--set preset.{key}={raw}: expected a {type(current).__name__}") from None
+        return replace(self, **values)
+
+
+PRESETS: dict[str, Preset] = {
+    "smoke": Preset(name="smoke", backbone_size="small", epochs=1, batch_size=8, lr=1e-3, weight_decay=0.01,
+                    warmup_epochs=0, min_lr=1e-5, grad_clip=5.0, train_size=24, val_size=16, eval_batch_size=16),
+    "quick": Preset(name="quick", backbone_size="small", epochs=8, batch_size=32, lr=2e-3, weight_decay=0.01,
+                    warmup_epochs=1, min_lr=1e-5, grad_clip=5.0, train_size=1600, val_size=400, eval_batch_size=64),
+    "paper": Preset(name="paper", backbone_size="paper", epochs=60, batch_size=16, lr=6e-4, weight_decay=0.01,
+                    warmup_epochs=10, min_lr=1e-5, grad_clip=5.0, train_size=None, val_size=None,
+                    eval_batch_size=32, checkpoint_every_steps=2000, amp=False),
+}
+
+
+def default_preset_name(dataset_kind: str) -> str:
+    return "quick" if dataset_kind == "sim" else "paper"
+
+
+def get_preset(name: str) -> Preset:
+    if name not in PRESETS:
+        raise UserError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return PRESETS[name]

@@ -1,0 +1,244 @@
+"""Run records: one JSON per trained method × dataset × config × seed, and the store that finds them.
+
+Layout: ``<runs>/<dataset>/<method>/<config_hash>-s<seed>/record.json`` where ``<runs>`` is
+``--runs-dir``, else ``$LENGTHBENCH_RUNS``, else ``./runs``. Records are written atomically
+(temporary file in the same folder, fsync, rename), so a reader sees the old record or the new
+one, never half of one. Records are validated against their schema when read; ``compare`` and
+``tables`` read records and never retrain what a record with the same config hash holds.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import subprocess
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Mapping, Optional
+
+from lengthbench.errors import DataError
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "RunRecord",
+    "ResultStore",
+    "config_hash",
+    "runs_root",
+    "atomic_write_text",
+    "git_revision",
+    "package_versions",
+]
+
+SCHEMA_VERSION = 1
+
+
+def _canonical(value: Any) -> Any:
+    """JSON-ready, order-independent form of a config (tuples → lists, keys sorted on dump)."""
+    if isinstance(value, Mapping):
+        return {str(k): _canonical(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_canonical(v) for v in value]
+    if isinstance(value, float) and value.is_integer():
+        return value  # keep floats as floats: 1.0 and 1 hash differently on purpose
+    return value
+
+
+def config_hash(config: Mapping[str, Any]) -> str:
+    """12-hex-digit SHA-256 of the canonical JSON of ``config`` (the seed is not part of it)."""
+    text = json.dumps(_canonical(config), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def runs_root(runs_dir: str | os.PathLike | None = None) -> Path:
+    return Path(runs_dir or os.environ.get("LENGTHBENCH_RUNS") or "runs")
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` to ``path`` so that readers never see a partial file.
+
+    On any failure (a full disk, say) the temporary file is removed and the previous file at
+    ``path``, if any, is left untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
+            handle.write(text)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def git_revision(cwd: str | os.PathLike | None = None) -> str:
+    """The current commit (with ``-dirty`` when the tree has changes), or ``"unknown"``."""
+    where = Path(cwd) if cwd else Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True,
+                             timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=where,
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return rev + ("-dirty" if dirty else "")
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of the packages that can change a number."""
+    from importlib import metadata
+    import platform
+
+    versions = {"python": platform.python_version()}
+    for name in ("lengthbench", "torch", "numpy", "av2", "pandas", "scipy"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+@dataclass
+class RunRecord:
+    """Everything one run produced and everything needed to trust or redo it.
+
+    ``metrics`` maps an observation length (as a string key in JSON, an int here) to
+    ``{metric: mean}``, plus ``"count"`` samples; ``backfill_metrics`` likewise for methods
+    that reconstruct the past.
+    """
+
+    method: str
+    dataset: str
+    protocol: dict[str, Any]
+    config: dict[str, Any]
+    seed: int
+    metrics: dict[int, dict[str, float]] = field(default_factory=dict)
+    backfill_metrics: dict[int, dict[str, float]] = field(default_factory=dict)
+    config_hash: str = ""
+    git_revision: str = field(default_factory=git_revision)
+    versions: dict[str, str] = field(default_factory=package_versions)
+    timings: dict[str, float] = field(default_factory=dict)
+    checkpoint: Optional[str] = None
+    notes: dict[str, Any] = field(default_factory=dict)
+    status: str = "complete"
+    created_at: str = field(default_factory=_now)
+    schema_version: int = SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        if not self.config_hash:
+            self.config_hash = config_hash(self.config)
+        self.metrics = {int(k): dict(v) for k, v in self.metrics.items()}
+        self.backfill_metrics = {int(k): dict(v) for k, v in self.backfill_metrics.items()}
+
+    @property
+    def run_id(self) -> str:
+        return f"{self.config_hash}-s{self.seed}"
+
+    def to_json(self) -> str:
+        data = asdict(self)
+        data["metrics"] = {str(k): v for k, v in sorted(self.metrics.items())}
+        data["backfill_metrics"] = {str(k): v for k, v in sorted(self.backfill_metrics.items())}
+        return json.dumps(data, indent=2, sort_keys=True) + "\n"
+
+    @classmethod
+    def from_json(cls, text: str, source: str = "<record>") -> "RunRecord":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise DataError(source, f"not valid JSON ({error.msg} at line {error.lineno}); delete it and rerun") from None
+        return cls.from_dict(data, source)
+
+    @classmethod
+    def from_dict(cls, data: Any, source: str = "<record>") -> "RunRecord":
+        _validate(data, source)
+        return cls(**{k: data[k] for k in _FIELD_TYPES if k in data})
+
+
+# Schema: field → accepted JSON types. Validation rejects anything else before use.
+_FIELD_TYPES: dict[str, tuple[type, ...]] = {
+    "method": (str,), "dataset": (str,), "protocol": (dict,), "config": (dict,), "seed": (int,),
+    "metrics": (dict,), "backfill_metrics": (dict,), "config_hash": (str,), "git_revision": (str,),
+    "versions": (dict,), "timings": (dict,), "checkpoint": (str, type(None)), "notes": (dict,),
+    "status": (str,), "created_at": (str,), "schema_version": (int,),
+}
+_REQUIRED = ("method", "dataset", "protocol", "config", "seed", "metrics", "config_hash", "schema_version")
+
+
+def _validate(data: Any, source: str) -> None:
+    def fail(reason: str) -> None:
+        raise DataError(source, f"{reason}; the record is invalid, delete it and rerun")
+
+    if not isinstance(data, dict):
+        fail("top level is not an object")
+    for key in _REQUIRED:
+        if key not in data:
+            fail(f"missing field {key!r}")
+    for key, types in _FIELD_TYPES.items():
+        if key in data and (not isinstance(data[key], types) or isinstance(data[key], bool) and bool not in types):
+            fail(f"field {key!r} has type {type(data[key]).__name__}")
+    if data["schema_version"] > SCHEMA_VERSION:
+        fail(f"schema version {data['schema_version']} is newer than this lengthbench ({SCHEMA_VERSION})")
+    for table in ("metrics", "backfill_metrics"):
+        for length, values in data.get(table, {}).items():
+            if not str(length).isdigit() or not isinstance(values, dict):
+                fail(f"{table} key {length!r} is not an observation length with a metric table")
+            for name, value in values.items():
+                if not isinstance(value, (int, float)) or isinstance(value, bool):
+                    fail(f"{table}[{length}][{name}] is not a number")
+
+
+class ResultStore:
+    """Finds and writes run records under one runs root."""
+
+    def __init__(self, root: str | os.PathLike | None = None) -> None:
+        self.root = runs_root(root)
+
+    def run_dir(self, dataset: str, method: str, hash_: str, seed: int) -> Path:
+        return self.root / dataset / method / f"{hash_}-s{seed}"
+
+    def record_path(self, dataset: str, method: str, hash_: str, seed: int) -> Path:
+        return self.run_dir(dataset, method, hash_, seed) / "record.json"
+
+    def save(self, record: RunRecord) -> Path:
+        path = self.record_path(record.dataset, record.method, record.config_hash, record.seed)
+        return atomic_write_text(path, record.to_json())
+
+    def load(self, path: str | os.PathLike) -> RunRecord:
+        path = Path(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as error:
+            raise DataError(path, f"cannot be read ({error.strerror})") from None
+        return RunRecord.from_json(text, str(path))
+
+    def find(self, method: str | None = None, dataset: str | None = None, hash_: str | None = None,
+             seed: int | None = None, complete_only: bool = True) -> list[RunRecord]:
+        """Records matching every given field, sorted by dataset, method, hash, seed."""
+        pattern = f"{dataset or '*'}/{method or '*'}/{hash_ or '*'}-s{'*' if seed is None else seed}/record.json"
+        records = []
+        for path in sorted(self.root.glob(pattern)):
+            record = self.load(path)
+            if complete_only and record.status != "complete":
+                continue
+            records.append(record)
+        return records
+
+    def get(self, method: str, dataset: str, hash_: str, seed: int) -> Optional[RunRecord]:
+        path = self.record_path(dataset, method, hash_, seed)
+        return self.load(path) if path.exists() else None
+
+    def __iter__(self) -> Iterator[RunRecord]:
+        return iter(self.find())

@@ -1,0 +1,1 @@
+"""TaPD: Observation-Adaptive Forecaster + Temporal Backfilling Module."""
