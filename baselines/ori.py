@@ -1,0 +1,37 @@
+"""Ori: the backbone trained on the full standard history only, evaluated at every length.
+
+This is the reference every length-adaptive method is compared against: the "observation
+length shift" is Ori's error growth when the history it sees is shorter than the one it was
+trained on (TaPD paper, Sec. 1; specs/baselines.md §0). Shorter inputs at evaluation are made
+by truncating the oldest steps (``protocol.truncate``), exactly as for every other method.
+"""
+
+from __future__ import annotations
+
+from lengthbench.methods import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
+from lengthbench.registry import register_method
+from lengthbench.train import TrainTask
+
+
+@register_method("ori")
+class Ori(Method):
+    name = "ori"
+
+    def __init__(self, context) -> None:
+        super().__init__(context)
+        self.backbone = build_backbone(context)
+
+    def modules(self):
+        return {"backbone": self.backbone}
+
+    def fit(self, data, trainer) -> None:
+        full = self.protocol.t_obs
+        task = TrainTask(modules=self.modules(),
+                         loss=lambda batch, epoch, step: truncated_loss(self.backbone, batch, full, self.protocol))
+        trainer.fit(task, data.train, stage="main")
+
+    def predict(self, batch: dict, obs_len: int) -> Prediction:
+        return backbone_prediction(self.backbone, batch, obs_len)
+
+    def record_notes(self):
+        return {"trained_lengths": [self.protocol.t_obs]}

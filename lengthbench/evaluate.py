@@ -1,0 +1,126 @@
+"""Evaluate a method at every observation length.
+
+For each length, every validation batch is truncated with ``protocol.truncate_batch`` (the one
+truncation function), the method predicts from the truncated batch only, and per-sample
+``forecast_metrics`` of the focal agent are accumulated (exact sums and counts; reduced across
+ranks under ``torch.distributed``). Methods that return a backfilled past are also scored on it
+against the hidden true past (``backfill_metrics``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Iterable, Optional, Sequence
+
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from lengthbench.data.sample import collate, to_device
+from lengthbench.methods import Method, Prediction
+from lengthbench.metrics import MetricAccumulator, forecast_metrics
+from lengthbench.protocol import TruncationProtocol, truncate_batch
+
+__all__ = ["EvalResult", "evaluate", "pad_modes", "backfill_metrics"]
+
+EVAL_KS = (1, 6)
+
+
+@dataclass
+class EvalResult:
+    """Per-length means (``{obs_len: {metric: mean, "count": n}}``) and timing."""
+
+    metrics: dict[int, dict[str, float]] = field(default_factory=dict)
+    backfill: dict[int, dict[str, float]] = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+def pad_modes(prediction: Prediction, k: int) -> Prediction:
+    """Give a prediction with fewer than ``k`` modes ``k`` modes by repeating its least probable
+    mode with probability 0.
+
+    The added copies never change a metric: among equal endpoint errors the first (more
+    probable) mode wins, and brier-minFDE uses that mode's renormalised probability. This lets
+    single-mode methods (cv) report K=6 columns, which then equal their K=1 columns.
+    """
+    modes = prediction.traj.shape[1]
+    if modes >= k:
+        return prediction
+    order = torch.argsort(prediction.prob, dim=1, descending=True, stable=True)
+    last = order[:, -1:]
+    extra = k - modes
+    gather_idx = last[:, :, None, None].expand(-1, extra, *prediction.traj.shape[2:])
+    traj = torch.cat([prediction.traj, prediction.traj.gather(1, gather_idx)], dim=1)
+    prob = torch.cat([prediction.prob, torch.zeros_like(prediction.prob[:, :1]).expand(-1, extra)], dim=1)
+    return Prediction(traj=traj, prob=prob, backfill=prediction.backfill, backfill_prob=prediction.backfill_prob)
+
+
+def backfill_metrics(backfill: torch.Tensor, prob: Optional[torch.Tensor], true_history: torch.Tensor,
+                     true_valid: torch.Tensor, obs_len: int) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Error of the reconstructed hidden prefix against the true past.
+
+    Args:
+        backfill: ``[B, K, T_h, 2]`` reconstructed focal histories over the whole window.
+        prob: ``[B, K]`` or None (uniform).
+        true_history: ``[B, T_h, 2]`` the untruncated focal history.
+        true_valid: ``[B, T_h]`` its validity.
+        obs_len: the observed length; the hidden prefix is the first ``T_h - obs_len`` steps.
+    Returns:
+        per-sample ``minADE_k``/``minFDE_k`` (K = 1 and 6 where available) with FDE taken at the
+        **oldest** reconstructed step (the far end from the observation), and the ``[B]`` mask of
+        samples whose hidden past is fully observed (only those are scored).
+    """
+    hidden = true_history.shape[1] - obs_len
+    # Reverse time so that the "final" step of forecast_metrics is the oldest hidden step.
+    pred = backfill[:, :, :hidden].flip(2)
+    gt = true_history[:, :hidden].flip(1)
+    if prob is None:
+        prob = torch.full(pred.shape[:2], 1.0 / pred.shape[1], device=pred.device)
+    ks = tuple(k for k in EVAL_KS if k <= pred.shape[1])
+    values = forecast_metrics(pred, prob, gt, ks=ks)
+    keep = {k: v for k, v in values.items() if k.startswith(("minADE", "minFDE")) and not k.endswith("indep")}
+    return keep, true_valid[:, :hidden].all(dim=1)
+
+
+@torch.inference_mode()
+def evaluate(method: Method, data: Dataset | Iterable[dict], protocol: TruncationProtocol,
+             lengths: Sequence[int], batch_size: int = 64, device: torch.device | str = "cpu",
+             rank: int = 0, world: int = 1) -> EvalResult:
+    """Per-length metrics of ``method`` on ``data``.
+
+    Args:
+        data: a Dataset of Samples (rank ``r`` of ``world`` takes samples ``r, r+world, …``).
+        lengths: observation lengths, each in ``1..protocol.t_obs``.
+    Returns:
+        ``EvalResult`` with one metric table per length (means over focal agents whose future is
+        fully observed) and backfill tables for lengths where the method backfills.
+    """
+    for length in lengths:
+        protocol.check_length(int(length))
+    device = torch.device(device)
+    method.train_mode(False)
+    indices = list(range(rank, len(data), world))
+    batches = [indices[i:i + batch_size] for i in range(0, len(indices), batch_size)]
+    forecast = {length: MetricAccumulator() for length in lengths}
+    backfill = {length: MetricAccumulator() for length in lengths}
+    started = time.perf_counter()
+    for batch in DataLoader(data, batch_sampler=batches, collate_fn=collate, num_workers=0):
+        batch = to_device(batch, device)
+        gt = batch["agent_fut_pos"][:, 0]
+        scored = batch["agent_fut_valid"][:, 0].all(dim=1)
+        for length in lengths:
+            prediction = method.predict(truncate_batch(batch, int(length), protocol), int(length))
+            padded = pad_modes(prediction, max(EVAL_KS))
+            forecast[length].update(forecast_metrics(padded.traj, padded.prob, gt, ks=EVAL_KS), mask=scored)
+            if prediction.backfill is not None and length < protocol.t_obs:
+                values, mask = backfill_metrics(prediction.backfill, prediction.backfill_prob,
+                                                batch["agent_hist_pos"][:, 0], batch["agent_hist_valid"][:, 0], int(length))
+                backfill[length].update(values, mask=mask)
+    result = EvalResult(seconds=time.perf_counter() - started)
+    for length in lengths:
+        acc = forecast[length].reduce_distributed() if world > 1 else forecast[length]
+        result.metrics[int(length)] = {**acc.means(), "count": float(acc.count)}
+        bacc = backfill[length].reduce_distributed() if world > 1 else backfill[length]
+        if bacc.count:
+            result.backfill[int(length)] = {**bacc.means(), "count": float(bacc.count)}
+    return result

@@ -1,0 +1,244 @@
+"""``lengthbench run`` / ``eval``: resolve names, prepare data, train, evaluate, write the record.
+
+``run_method`` is the single path from a (method, dataset, preset, seed, options) choice to a run
+record; ``compare`` calls it for each method × seed. A complete record with the same config hash
+and seed is reused, never retrained.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import torch
+from tabulate import tabulate
+
+from lengthbench.errors import UserError
+from lengthbench.evaluate import evaluate
+from lengthbench.methods import Method, MethodContext, parse_set_options
+from lengthbench.presets import Preset, default_preset_name, get_preset
+from lengthbench.protocol import TruncationProtocol, parse_lengths
+from lengthbench.registry import BACKBONES, DATASETS, METHODS
+from lengthbench.results import ResultStore, RunRecord, config_hash
+from lengthbench.train import CHECKPOINT_VERSION, Trainer, atomic_torch_save, dist_info, load_checkpoint
+
+__all__ = ["RunSpec", "TrainData", "run_method", "run_from_args", "eval_from_args", "format_record", "build_method"]
+
+
+@dataclass
+class TrainData:
+    """The datasets a method's ``fit`` receives (Datasets of Samples)."""
+
+    train: Any
+    val: Any
+
+
+@dataclass
+class RunSpec:
+    """One run's choices, as the user gave them."""
+
+    method: str
+    dataset: str
+    seed: int = 0
+    preset: Optional[str] = None
+    backbone: str = "demo"
+    data_root: Optional[str] = None
+    cache_dir: Optional[str] = None
+    runs_dir: Optional[str] = None
+    lengths: Optional[str] = None
+    train_lengths: Optional[str] = None
+    windows: str = "end"
+    set_options: Sequence[str] = ()
+    device: Optional[str] = None
+    workers: Optional[int] = None
+    resume: bool = False
+
+
+def _parse_lengths(text: Optional[str], protocol: TruncationProtocol, flag: str) -> Optional[tuple[int, ...]]:
+    if text is None:
+        return None
+    try:
+        return parse_lengths(text, protocol)
+    except ValueError as error:
+        raise UserError(str(error).replace("--lengths", flag)) from None
+
+
+def _split_overrides(pairs: Sequence[str]) -> tuple[dict[str, str], dict[str, str]]:
+    """``--set`` pairs → (preset overrides, method options); ``preset.x=…`` go to the preset."""
+    options = parse_set_options(list(pairs))
+    preset = {k.removeprefix("preset."): v for k, v in options.items() if k.startswith("preset.")}
+    method = {k: v for k, v in options.items() if not k.startswith("preset.")}
+    return preset, method
+
+
+def resolve_device(name: Optional[str]) -> torch.device:
+    if name is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise UserError("--device cuda: no CUDA device is available here; use --device cpu")
+    if name not in ("cpu", "cuda") and not name.startswith("cuda:"):
+        raise UserError(f"--device {name}: choose cpu or cuda")
+    return torch.device(name)
+
+
+def build_method(spec: RunSpec) -> tuple[Method, Any, Preset, dict[str, Any]]:
+    """Resolve names and options into (method, dataset spec, preset, config dict)."""
+    method_cls = METHODS.get(spec.method)
+    dataset = DATASETS.get(spec.dataset)
+    BACKBONES.get(spec.backbone)
+    protocol = dataset.protocol
+    preset_over, method_over = _split_overrides(spec.set_options)
+    preset = get_preset(spec.preset or default_preset_name(dataset.kind)).with_overrides(preset_over)
+    train_lengths = _parse_lengths(spec.train_lengths, protocol, "--train-lengths") or protocol.lengths
+    context = MethodContext(protocol=protocol, dataset=spec.dataset, backbone=spec.backbone,
+                            backbone_size=preset.backbone_size, options=method_over,
+                            train_lengths=tuple(train_lengths), seed=spec.seed)
+    method = method_cls(context)
+    config = {
+        "method": spec.method,
+        "dataset": spec.dataset,
+        "backbone": spec.backbone,
+        "backbone_size": preset.backbone_size,
+        "preset": preset.to_dict(),
+        "options": dict(method.options),
+        "train_lengths": list(context.train_lengths),
+        "windows": spec.windows,
+    }
+    if not method.needs_training:  # nothing is trained: only the options shape the result
+        config = {k: config[k] for k in ("method", "dataset", "options")}
+    return method, dataset, preset, config
+
+
+def run_method(spec: RunSpec, log=print) -> RunRecord:
+    """Train (unless a record exists), evaluate at every length, save and return the record."""
+    method, dataset, preset, config = build_method(spec)
+    protocol = dataset.protocol
+    lengths = _parse_lengths(spec.lengths, protocol, "--lengths") or protocol.lengths
+    device = resolve_device(spec.device)
+    store = ResultStore(spec.runs_dir)
+    hash_ = config_hash(config)
+    existing = store.get(spec.method, spec.dataset, hash_, spec.seed)
+    if existing is not None and existing.status == "complete" and set(lengths) <= set(existing.metrics):
+        log(f"reusing {store.record_path(spec.dataset, spec.method, hash_, spec.seed)} (same config hash {hash_})")
+        return existing
+
+    from lengthbench.data.cache import load_split
+
+    timings: dict[str, float] = {}
+    started = time.perf_counter()
+    workers = spec.workers or 1
+    val = load_split(spec.dataset, "val", data_root=spec.data_root, cache_dir=spec.cache_dir, windows="end",
+                     size=preset.val_size, workers=workers)
+    run_dir = store.run_dir(spec.dataset, spec.method, hash_, spec.seed)
+    trainer = Trainer(preset, run_dir, device, seed=spec.seed, resume=spec.resume, protocol_name=protocol.name,
+                      identity={"method": spec.method, "config_hash": hash_}, log=log)
+    checkpoint: Optional[Path] = None
+    if method.needs_training:
+        train = load_split(spec.dataset, "train", data_root=spec.data_root, cache_dir=spec.cache_dir,
+                           windows=spec.windows, size=preset.train_size, workers=workers)
+        timings["data_s"] = time.perf_counter() - started
+        method.to(device)
+        method.fit(TrainData(train=train, val=val), trainer)
+        checkpoint = run_dir / "model.pt"
+        if trainer.rank == 0:
+            atomic_torch_save({"checkpoint_version": CHECKPOINT_VERSION, "method": spec.method,
+                               "config_hash": hash_, "modules": method.state_dict()}, checkpoint)
+    method.to(device)
+    rank, world = dist_info()
+    result = evaluate(method, val, protocol, lengths, batch_size=preset.eval_batch_size, device=device,
+                      rank=rank, world=world)
+    timings.update(trainer.timings)
+    timings["eval_s"] = result.seconds
+    timings["total_s"] = time.perf_counter() - started
+    record = RunRecord(method=spec.method, dataset=spec.dataset, protocol=_protocol_dict(protocol),
+                       config=config, seed=spec.seed, metrics=result.metrics, backfill_metrics=result.backfill,
+                       config_hash=hash_, timings=timings,
+                       checkpoint=str(checkpoint) if checkpoint else None,
+                       notes={**method.record_notes(), "world_size": world, "device": str(device),
+                              "eval_split": "val", "lengths_evaluated": list(lengths)})
+    if rank == 0:
+        path = store.save(record)
+        log(f"wrote {path}")
+    return record
+
+
+def _protocol_dict(protocol: TruncationProtocol) -> dict[str, Any]:
+    return {"name": protocol.name, "hz": protocol.hz, "step": protocol.step, "t_obs": protocol.t_obs,
+            "t_fut": protocol.t_fut, "lengths": list(protocol.lengths)}
+
+
+def format_record(record: RunRecord) -> str:
+    """A per-length table: minADE_6 / minFDE_6 / MR_6 and the K=1 columns."""
+    columns = ["minADE_6", "minFDE_6", "MR_6", "brier_minFDE_6", "minADE_1", "minFDE_1", "MR_1"]
+    rows = [[length] + [record.metrics[length].get(c, float("nan")) for c in columns]
+            + [int(record.metrics[length].get("count", 0))] for length in sorted(record.metrics)]
+    title = f"{record.method} on {record.dataset} (seed {record.seed}, config {record.config_hash})"
+    table = tabulate(rows, headers=["obs_len"] + columns + ["n"], floatfmt=".3f")
+    text = f"{title}\n{table}"
+    if record.backfill_metrics:
+        bcols = sorted({k for v in record.backfill_metrics.values() for k in v if k != "count"})
+        brows = [[length] + [record.backfill_metrics[length].get(c, float("nan")) for c in bcols]
+                 for length in sorted(record.backfill_metrics)]
+        text += "\nbackfill (hidden past; FDE at the oldest step)\n" + tabulate(brows, headers=["obs_len"] + bcols, floatfmt=".3f")
+    return text
+
+
+def _spec_from_args(args: argparse.Namespace) -> RunSpec:
+    return RunSpec(method=args.method, dataset=args.dataset, seed=args.seed, preset=args.preset,
+                   backbone=args.backbone, data_root=args.data_root, cache_dir=args.cache_dir,
+                   runs_dir=args.runs_dir, lengths=args.lengths, train_lengths=args.train_lengths,
+                   windows=args.windows, set_options=args.set, device=args.device, workers=args.workers,
+                   resume=args.resume)
+
+
+def run_from_args(args: argparse.Namespace) -> None:
+    record = run_method(_spec_from_args(args))
+    if dist_info()[0] == 0:
+        print(format_record(record))
+
+
+def eval_from_args(args: argparse.Namespace) -> None:
+    """Re-evaluate a trained run at any lengths from its record (or a checkpoint beside one)."""
+    if not args.record and not args.checkpoint:
+        raise UserError("eval: give --record PATH or --checkpoint PATH")
+    store = ResultStore()
+    record_path = Path(args.record) if args.record else Path(args.checkpoint).parent / "record.json"
+    record = store.load(record_path)
+    cfg = record.config
+    preset = cfg.get("preset", {})
+    spec = RunSpec(method=record.method, dataset=record.dataset, seed=record.seed,
+                   preset=preset.get("name"), backbone=cfg.get("backbone", "demo"),
+                   set_options=[f"{k}={v}" for k, v in cfg.get("options", {}).items()]
+                   + [f"preset.{k}={v}" for k, v in preset.items() if k != "name"],
+                   train_lengths=",".join(map(str, cfg["train_lengths"])) if "train_lengths" in cfg else None,
+                   windows=cfg.get("windows", "end"), data_root=args.data_root, cache_dir=args.cache_dir)
+    method, dataset, built_preset, config = build_method(spec)
+    if config_hash(config) != record.config_hash:
+        raise UserError(f"{record_path}: its config does not rebuild to hash {record.config_hash}; "
+                        "it was written by another lengthbench version")
+    checkpoint = Path(args.checkpoint) if args.checkpoint else (Path(record.checkpoint) if record.checkpoint else None)
+    if method.needs_training:
+        if checkpoint is None:
+            raise UserError(f"{record_path}: the record names no checkpoint; rerun `lengthbench run`")
+        state = load_checkpoint(checkpoint)
+        if state.get("method") != record.method or state.get("config_hash") != record.config_hash:
+            raise UserError(f"{checkpoint}: checkpoint of {state.get('method')} / {state.get('config_hash')}, "
+                            f"not of this record ({record.method} / {record.config_hash})")
+        method.load_state_dict(state["modules"])
+    from lengthbench.data.cache import load_split
+
+    protocol = dataset.protocol
+    lengths = _parse_lengths(args.lengths, protocol, "--lengths") or protocol.lengths
+    device = resolve_device(args.device)
+    method.to(device)
+    data = load_split(record.dataset, args.split, data_root=args.data_root, cache_dir=args.cache_dir,
+                      windows="end", size=built_preset.val_size if args.split == "val" else None)
+    result = evaluate(method, data, protocol, lengths, batch_size=built_preset.eval_batch_size, device=device)
+    shown = RunRecord(method=record.method, dataset=record.dataset, protocol=record.protocol, config=record.config,
+                      seed=record.seed, metrics=result.metrics, backfill_metrics=result.backfill,
+                      config_hash=record.config_hash)
+    print(format_record(shown))

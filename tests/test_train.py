@@ -1,0 +1,117 @@
+"""The trainer on a toy task: determinism, exact resume, NaN stop, weight-decay grouping, schedule."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from lengthbench.presets import PRESETS
+from lengthbench.train import (TrainTask, Trainer, TrainingDivergedError, load_checkpoint, param_groups,
+                               warmup_cosine_lr)
+from fake_samples import FakeSamples
+
+PRESET = PRESETS["smoke"].with_overrides({"epochs": "3", "batch_size": "4", "warmup_epochs": "1"})
+
+
+class Toy(nn.Module):
+    """Predicts the focal future endpoint from the last two history steps (with dropout, so RNG matters)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(4, 16), nn.Dropout(0.3), nn.ReLU(), nn.Linear(16, 2))
+        self.norm = nn.LayerNorm(4)
+
+    def loss(self, batch, epoch, step):
+        hist = batch["agent_hist_pos"][:, 0, -2:].reshape(-1, 4)
+        target = batch["agent_fut_pos"][:, 0, -1]
+        return {"total": nn.functional.smooth_l1_loss(self.net(self.norm(hist)), target)}
+
+
+def _train(tmp_path, resume=False, epochs=None, data=None):
+    torch.manual_seed(123)  # identical initial weights for every call
+    model = Toy()
+    trainer = Trainer(PRESET, tmp_path, torch.device("cpu"), seed=5, resume=resume, protocol_name="av2",
+                      identity={"method": "toy"}, log=lambda s: None)
+    trainer.fit(TrainTask(modules={"toy": model}, loss=model.loss), data or FakeSamples(24), stage="main", epochs=epochs)
+    return model
+
+
+def _weights(model):
+    return torch.cat([p.detach().reshape(-1) for p in model.parameters()])
+
+
+def test_same_seed_same_weights(tmp_path) -> None:
+    first = _train(tmp_path / "a")
+    second = _train(tmp_path / "b")
+    assert torch.equal(_weights(first), _weights(second))
+
+
+def test_killed_run_resumes_to_identical_weights(tmp_path) -> None:
+    uninterrupted = _train(tmp_path / "full")
+    # "Kill" after one epoch: train 1 of 3 epochs, delete the final marker as a dead run would lack it.
+    _train(tmp_path / "killed", epochs=1)
+    (tmp_path / "killed" / "checkpoints" / "main" / "final.pt").unlink()
+    state = load_checkpoint(tmp_path / "killed" / "checkpoints" / "main" / "latest.pt")
+    assert state["epoch"] == 1
+    resumed = _train(tmp_path / "killed", resume=True)
+    assert torch.equal(_weights(uninterrupted), _weights(resumed))
+
+
+def test_finished_stage_is_loaded_not_retrained(tmp_path) -> None:
+    trained = _train(tmp_path)
+    logs = (tmp_path / "logs" / "main.csv").read_text()
+    again = _train(tmp_path, resume=True)
+    assert torch.equal(_weights(trained), _weights(again))
+    assert (tmp_path / "logs" / "main.csv").read_text() == logs
+
+
+def test_nan_loss_stops_with_step_and_keeps_checkpoint(tmp_path) -> None:
+    model = Toy()
+    calls = {"n": 0}
+
+    def loss(batch, epoch, step):
+        calls["n"] += 1
+        value = model.loss(batch, epoch, step)["total"]
+        return {"total": value * float("nan") if calls["n"] > 7 else value}
+
+    trainer = Trainer(PRESET, tmp_path, torch.device("cpu"), seed=0, log=lambda s: None)
+    with pytest.raises(TrainingDivergedError, match="at step 7"):
+        trainer.fit(TrainTask(modules={"toy": model}, loss=loss), FakeSamples(24), stage="main")
+    assert (tmp_path / "checkpoints" / "main" / "latest.pt").exists()
+    assert not (tmp_path / "checkpoints" / "main" / "final.pt").exists()
+
+
+def test_checkpoint_of_another_run_is_refused(tmp_path) -> None:
+    _train(tmp_path, epochs=1)
+    (tmp_path / "checkpoints" / "main" / "final.pt").unlink()
+    other = Trainer(PRESET, tmp_path, torch.device("cpu"), resume=True, protocol_name="av2",
+                    identity={"method": "other"}, log=lambda s: None)
+    model = Toy()
+    with pytest.raises(ValueError, match="belongs to"):
+        other.fit(TrainTask(modules={"toy": model}, loss=model.loss), FakeSamples(24))
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path) -> None:
+    path = tmp_path / "bad.pt"
+    path.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(ValueError, match="not a readable lengthbench checkpoint"):
+        load_checkpoint(path)
+
+
+def test_weight_decay_grouping_follows_demo() -> None:
+    model = Toy()
+    extra = nn.Parameter(torch.zeros(3))
+    model.register_parameter("raw", extra)
+    decay, no_decay = param_groups({"m": model}, 0.01)
+    decay_ids = {id(p) for p in decay["params"]}
+    assert decay_ids == {id(model.net[0].weight), id(model.net[3].weight)}
+    assert id(extra) in {id(p) for p in no_decay["params"]} and id(model.norm.weight) not in decay_ids
+
+
+def test_warmup_cosine_schedule() -> None:
+    preset = PRESETS["paper"]
+    assert warmup_cosine_lr(5.0, preset) == pytest.approx(preset.lr * 5.001 / 10)
+    assert warmup_cosine_lr(10.0, preset) == pytest.approx(preset.lr)
+    assert warmup_cosine_lr(60.0, preset) == pytest.approx(preset.min_lr)
+    assert warmup_cosine_lr(35.0, preset) == pytest.approx((preset.lr + preset.min_lr) / 2)
