@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Iterable, Optional, Sequence
 
+import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
@@ -33,6 +34,9 @@ class EvalResult:
     metrics: dict[int, dict[str, float]] = field(default_factory=dict)
     backfill: dict[int, dict[str, float]] = field(default_factory=dict)
     seconds: float = 0.0
+    # Per-sample forecasting values of the scored samples: {"<obs_len>/<metric>": [n]} plus the
+    # scenario ids in the same order (this process's samples only under torch.distributed).
+    per_sample: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def pad_modes(prediction: Prediction, k: int) -> Prediction:
@@ -103,20 +107,27 @@ def evaluate(method: Method, data: Dataset | Iterable[dict], protocol: Truncatio
     batches = [indices[i:i + batch_size] for i in range(0, len(indices), batch_size)]
     forecast = {length: MetricAccumulator() for length in lengths}
     backfill = {length: MetricAccumulator() for length in lengths}
+    per_sample: dict[str, list[np.ndarray]] = {"scenario_id": []}
     started = time.perf_counter()
     for batch in DataLoader(data, batch_sampler=batches, collate_fn=collate, num_workers=0):
         batch = to_device(batch, device)
         gt = batch["agent_fut_pos"][:, 0]
         scored = batch["agent_fut_valid"][:, 0].all(dim=1)
+        ids = batch.get("scenario_id") or [""] * len(scored)
+        per_sample["scenario_id"].append(np.asarray([i for i, keep in zip(ids, scored.tolist()) if keep], dtype=str))
         for length in lengths:
             prediction = method.predict(truncate_batch(batch, int(length), protocol), int(length))
             padded = pad_modes(prediction, max(EVAL_KS))
-            forecast[length].update(forecast_metrics(padded.traj, padded.prob, gt, ks=EVAL_KS), mask=scored)
+            values = forecast_metrics(padded.traj, padded.prob, gt, ks=EVAL_KS)
+            forecast[length].update(values, mask=scored)
+            for key, value in values.items():
+                per_sample.setdefault(f"{int(length)}/{key}", []).append(value[scored].double().cpu().numpy())
             if prediction.backfill is not None and length < protocol.t_obs:
                 values, mask = backfill_metrics(prediction.backfill, prediction.backfill_prob,
                                                 batch["agent_hist_pos"][:, 0], batch["agent_hist_valid"][:, 0], int(length))
                 backfill[length].update(values, mask=mask)
-    result = EvalResult(seconds=time.perf_counter() - started)
+    result = EvalResult(seconds=time.perf_counter() - started,
+                        per_sample={k: np.concatenate(v) if v else np.zeros(0) for k, v in per_sample.items()})
     for length in lengths:
         acc = forecast[length].reduce_distributed() if world > 1 else forecast[length]
         result.metrics[int(length)] = {**acc.means(), "count": float(acc.count)}

@@ -14,17 +14,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
+import numpy as np
 import torch
 from tabulate import tabulate
 
 from lengthbench.errors import UserError
+from lengthbench.locks import run_lock
 from lengthbench.evaluate import evaluate
 from lengthbench.methods import Method, MethodContext, parse_set_options
 from lengthbench.presets import Preset, default_preset_name, get_preset
 from lengthbench.protocol import TruncationProtocol, parse_lengths
 from lengthbench.registry import BACKBONES, DATASETS, METHODS
 from lengthbench.results import ResultStore, RunRecord, config_hash
-from lengthbench.train import CHECKPOINT_VERSION, Trainer, atomic_torch_save, dist_info, load_checkpoint
+from lengthbench.train import (CHECKPOINT_VERSION, Trainer, atomic_torch_save, dist_info, init_distributed_from_env,
+                               load_checkpoint)
 
 __all__ = ["RunSpec", "TrainData", "run_method", "run_from_args", "eval_from_args", "format_record", "build_method"]
 
@@ -114,20 +117,70 @@ def build_method(spec: RunSpec) -> tuple[Method, Any, Preset, dict[str, Any]]:
 
 
 def run_method(spec: RunSpec, log=print) -> RunRecord:
-    """Train (unless a record exists), evaluate at every length, save and return the record."""
+    """Train (unless a record exists), evaluate at every length, save and return the record.
+
+    A complete record with the same config hash and seed is reused; lengths it lacks are
+    evaluated from its checkpoint and added to it, without retraining.
+    """
     method, dataset, preset, config = build_method(spec)
     protocol = dataset.protocol
     lengths = _parse_lengths(spec.lengths, protocol, "--lengths") or protocol.lengths
     device = resolve_device(spec.device)
+    init_distributed_from_env(device)  # before the lock: only rank 0 takes it
     store = ResultStore(spec.runs_dir)
     hash_ = config_hash(config)
-    existing = store.get(spec.method, spec.dataset, hash_, spec.seed)
-    if existing is not None and existing.status == "complete" and set(lengths) <= set(existing.metrics):
-        log(f"reusing {store.record_path(spec.dataset, spec.method, hash_, spec.seed)} (same config hash {hash_})")
-        return existing
+    run_dir = store.run_dir(spec.dataset, spec.method, hash_, spec.seed)
+    rank, _ = dist_info()
+    if rank != 0:  # every rank works on the same run; rank 0 holds its lock
+        return _train_and_evaluate(spec, method, dataset, preset, config, hash_, lengths, device, store, log)
+    with run_lock(run_dir, log=log):
+        existing = store.get(spec.method, spec.dataset, hash_, spec.seed)
+        if existing is not None and existing.status == "complete":
+            missing = [n for n in lengths if n not in existing.metrics]
+            log(f"reusing {store.record_path(spec.dataset, spec.method, hash_, spec.seed)} (same config hash {hash_})")
+            return _extend_record(existing, method, spec, preset, missing, device, store, log) if missing else existing
+        return _train_and_evaluate(spec, method, dataset, preset, config, hash_, lengths, device, store, log)
 
+
+def _load_trained(method: Method, record: RunRecord) -> None:
+    """Load a record's checkpoint into ``method`` (checked to be this method and config)."""
+    if not method.needs_training:
+        return
+    if not record.checkpoint:
+        raise UserError(f"record {record.method}/{record.run_id} names no checkpoint; rerun `lengthbench run`")
+    state = load_checkpoint(Path(record.checkpoint))
+    if state.get("method") != record.method or state.get("config_hash") != record.config_hash:
+        raise UserError(f"{record.checkpoint}: checkpoint of {state.get('method')} / {state.get('config_hash')}, "
+                        f"not of this run ({record.method} / {record.config_hash})")
+    method.load_state_dict(state["modules"])
+
+
+def _extend_record(record: RunRecord, method: Method, spec: RunSpec, preset: Preset, missing: Sequence[int],
+                   device: torch.device, store: ResultStore, log) -> RunRecord:
     from lengthbench.data.cache import load_split
 
+    _load_trained(method, record)
+    method.to(device)
+    val = load_split(spec.dataset, "val", data_root=spec.data_root, cache_dir=spec.cache_dir, windows="end",
+                     size=preset.val_size, workers=spec.workers or 1)
+    result = evaluate(method, val, method.protocol, missing, batch_size=preset.eval_batch_size, device=device)
+    record.metrics.update(result.metrics)
+    record.backfill_metrics.update(result.backfill)
+    record.notes["lengths_evaluated"] = sorted(record.metrics)
+    per_sample_path = store.run_dir(record.dataset, record.method, record.config_hash, record.seed) / "per_sample.npz"
+    merged = dict(np.load(per_sample_path)) if per_sample_path.exists() else {}
+    merged.update(result.per_sample)
+    save_per_sample(per_sample_path, merged)
+    path = store.save(record)
+    log(f"added lengths {list(missing)} to {path}")
+    return record
+
+
+def _train_and_evaluate(spec: RunSpec, method: Method, dataset, preset: Preset, config: dict, hash_: str,
+                        lengths: Sequence[int], device: torch.device, store: ResultStore, log) -> RunRecord:
+    from lengthbench.data.cache import load_split
+
+    protocol = dataset.protocol
     timings: dict[str, float] = {}
     started = time.perf_counter()
     workers = spec.workers or 1
@@ -161,9 +214,23 @@ def run_method(spec: RunSpec, log=print) -> RunRecord:
                        notes={**method.record_notes(), "world_size": world, "device": str(device),
                               "eval_split": "val", "lengths_evaluated": list(lengths)})
     if rank == 0:
+        save_per_sample(run_dir / "per_sample.npz", result.per_sample)
         path = store.save(record)
         log(f"wrote {path}")
     return record
+
+
+def save_per_sample(path: Path, values: dict) -> None:
+    """Per-sample metric values beside the record (``"<obs_len>/<metric>"`` arrays and
+    ``scenario_id``), for paired significance tests; written atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
+    try:
+        np.savez_compressed(tmp, **values)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
 
 
 def _protocol_dict(protocol: TruncationProtocol) -> dict[str, Any]:
@@ -220,15 +287,9 @@ def eval_from_args(args: argparse.Namespace) -> None:
     if config_hash(config) != record.config_hash:
         raise UserError(f"{record_path}: its config does not rebuild to hash {record.config_hash}; "
                         "it was written by another lengthbench version")
-    checkpoint = Path(args.checkpoint) if args.checkpoint else (Path(record.checkpoint) if record.checkpoint else None)
-    if method.needs_training:
-        if checkpoint is None:
-            raise UserError(f"{record_path}: the record names no checkpoint; rerun `lengthbench run`")
-        state = load_checkpoint(checkpoint)
-        if state.get("method") != record.method or state.get("config_hash") != record.config_hash:
-            raise UserError(f"{checkpoint}: checkpoint of {state.get('method')} / {state.get('config_hash')}, "
-                            f"not of this record ({record.method} / {record.config_hash})")
-        method.load_state_dict(state["modules"])
+    if args.checkpoint:
+        record.checkpoint = args.checkpoint
+    _load_trained(method, record)
     from lengthbench.data.cache import load_split
 
     protocol = dataset.protocol
