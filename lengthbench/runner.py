@@ -29,7 +29,8 @@ from lengthbench.results import ResultStore, RunRecord, config_hash
 from lengthbench.train import (CHECKPOINT_VERSION, Trainer, atomic_torch_save, dist_info, init_distributed_from_env,
                                load_checkpoint)
 
-__all__ = ["RunSpec", "TrainData", "run_method", "run_from_args", "eval_from_args", "format_record", "build_method"]
+__all__ = ["RunSpec", "TrainData", "run_method", "run_from_args", "eval_from_args", "format_record", "build_method",
+           "spec_from_record", "load_trained_method"]
 
 
 @dataclass
@@ -268,28 +269,43 @@ def run_from_args(args: argparse.Namespace) -> None:
         print(format_record(record))
 
 
+def spec_from_record(record: RunRecord, data_root: Optional[str] = None, cache_dir: Optional[str] = None) -> RunSpec:
+    """The RunSpec that rebuilds a record's method and config."""
+    cfg = record.config
+    preset = cfg.get("preset", {})
+    return RunSpec(method=record.method, dataset=record.dataset, seed=record.seed,
+                   preset=preset.get("name"), backbone=cfg.get("backbone", "demo"),
+                   set_options=[f"{k}={_option_text(v)}" for k, v in cfg.get("options", {}).items()]
+                   + [f"preset.{k}={v}" for k, v in preset.items() if k != "name"],
+                   train_lengths=",".join(map(str, cfg["train_lengths"])) if "train_lengths" in cfg else None,
+                   windows=cfg.get("windows", "end"), data_root=data_root, cache_dir=cache_dir)
+
+
+def _option_text(value: Any) -> str:
+    return ",".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
+
+
+def load_trained_method(record: RunRecord, record_path: str | os.PathLike = "<record>",
+                        checkpoint: Optional[str] = None, data_root: Optional[str] = None,
+                        cache_dir: Optional[str] = None) -> tuple[Method, Any, Preset]:
+    """``(method, dataset spec, preset)`` rebuilt from a record, weights loaded from its checkpoint."""
+    method, dataset, preset, config = build_method(spec_from_record(record, data_root, cache_dir))
+    if config_hash(config) != record.config_hash:
+        raise UserError(f"{record_path}: its config does not rebuild to hash {record.config_hash}; "
+                        "it was written by another lengthbench version")
+    if checkpoint:
+        record.checkpoint = checkpoint
+    _load_trained(method, record)
+    return method, dataset, preset
+
+
 def eval_from_args(args: argparse.Namespace) -> None:
     """Re-evaluate a trained run at any lengths from its record (or a checkpoint beside one)."""
     if not args.record and not args.checkpoint:
         raise UserError("eval: give --record PATH or --checkpoint PATH")
-    store = ResultStore()
     record_path = Path(args.record) if args.record else Path(args.checkpoint).parent / "record.json"
-    record = store.load(record_path)
-    cfg = record.config
-    preset = cfg.get("preset", {})
-    spec = RunSpec(method=record.method, dataset=record.dataset, seed=record.seed,
-                   preset=preset.get("name"), backbone=cfg.get("backbone", "demo"),
-                   set_options=[f"{k}={v}" for k, v in cfg.get("options", {}).items()]
-                   + [f"preset.{k}={v}" for k, v in preset.items() if k != "name"],
-                   train_lengths=",".join(map(str, cfg["train_lengths"])) if "train_lengths" in cfg else None,
-                   windows=cfg.get("windows", "end"), data_root=args.data_root, cache_dir=args.cache_dir)
-    method, dataset, built_preset, config = build_method(spec)
-    if config_hash(config) != record.config_hash:
-        raise UserError(f"{record_path}: its config does not rebuild to hash {record.config_hash}; "
-                        "it was written by another lengthbench version")
-    if args.checkpoint:
-        record.checkpoint = args.checkpoint
-    _load_trained(method, record)
+    record = ResultStore().load(record_path)
+    method, dataset, preset = load_trained_method(record, record_path, args.checkpoint, args.data_root, args.cache_dir)
     from lengthbench.data.cache import load_split
 
     protocol = dataset.protocol
@@ -297,8 +313,8 @@ def eval_from_args(args: argparse.Namespace) -> None:
     device = resolve_device(args.device)
     method.to(device)
     data = load_split(record.dataset, args.split, data_root=args.data_root, cache_dir=args.cache_dir,
-                      windows="end", size=built_preset.val_size if args.split == "val" else None)
-    result = evaluate(method, data, protocol, lengths, batch_size=built_preset.eval_batch_size, device=device)
+                      windows="end", size=preset.val_size if args.split == "val" else None)
+    result = evaluate(method, data, protocol, lengths, batch_size=preset.eval_batch_size, device=device)
     shown = RunRecord(method=record.method, dataset=record.dataset, protocol=record.protocol, config=record.config,
                       seed=record.seed, metrics=result.metrics, backfill_metrics=result.backfill,
                       config_hash=record.config_hash)

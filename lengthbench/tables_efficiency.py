@@ -1,0 +1,86 @@
+"""Efficiency records: parameters, FLOPs and latency per method and observation length.
+
+Written by ``lengthbench efficiency`` to ``<runs>/<dataset>/efficiency/*.json``; each file is a
+JSON list of rows (or an object ``{"rows": [...]}``)::
+
+    {"method": "tapd", "obs_len": 10, "params": 6831000, "flops": 1.213e9,
+     "latency_ms_median": 88.6, "latency_ms_p90": 91.0, "device": "cuda"}
+
+``params``: parameter count; ``flops``: floating-point operations of one forward pass (the
+batch size the probe used); latencies in milliseconds. ``latency_ms_p90`` and ``device`` are
+optional. When several files hold the same (method, obs_len, device), the file that sorts last
+by name wins (name files by time stamp to make that the newest).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final, Optional
+
+from lengthbench.errors import DataError
+
+__all__ = ["EfficiencyRow", "efficiency_dir", "load_efficiency"]
+
+_REQUIRED: Final = ("method", "obs_len", "params", "flops", "latency_ms_median")
+
+
+@dataclass(frozen=True)
+class EfficiencyRow:
+    method: str
+    obs_len: int
+    params: float
+    flops: float
+    latency_ms_median: float
+    latency_ms_p90: Optional[float] = None
+    device: str = ""
+
+
+def efficiency_dir(runs_root: str | Path, dataset: str) -> Path:
+    return Path(runs_root) / dataset / "efficiency"
+
+
+def _number(row: dict, key: str, path: Path, index: int) -> Optional[float]:
+    value = row.get(key)
+    if value is None and key not in _REQUIRED:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise DataError(path, f"row {index}: {key!r} is {value!r}, not a number; rerun `lengthbench efficiency`")
+    return float(value)
+
+
+def _parse_row(row: Any, path: Path, index: int) -> EfficiencyRow:
+    if not isinstance(row, dict):
+        raise DataError(path, f"row {index} is not an object; rerun `lengthbench efficiency`")
+    missing = [key for key in _REQUIRED if key not in row]
+    if missing:
+        raise DataError(path, f"row {index} lacks {missing}; rerun `lengthbench efficiency`")
+    if not isinstance(row["method"], str) or isinstance(row["obs_len"], bool) or not isinstance(row["obs_len"], int):
+        raise DataError(path, f"row {index}: method must be a string and obs_len an integer")
+    return EfficiencyRow(method=row["method"], obs_len=row["obs_len"],
+                         **{key: _number(row, key, path, index)
+                            for key in ("params", "flops", "latency_ms_median", "latency_ms_p90")},
+                         device=str(row.get("device", "")))
+
+
+def _read_file(path: Path) -> list[EfficiencyRow]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as error:
+        raise DataError(path, f"not valid JSON ({error.msg} at line {error.lineno}); delete it and rerun `lengthbench efficiency`") from None
+    except OSError as error:
+        raise DataError(path, f"cannot be read ({error.strerror})") from None
+    rows = data.get("rows") if isinstance(data, dict) else data
+    if not isinstance(rows, list):
+        raise DataError(path, "holds neither a list of rows nor {\"rows\": [...]}")
+    return [_parse_row(row, path, n) for n, row in enumerate(rows)]
+
+
+def load_efficiency(runs_root: str | Path, dataset: str) -> list[EfficiencyRow]:
+    """All efficiency rows of a dataset (empty when none were written), one per (method, obs_len, device)."""
+    latest: dict[tuple[str, int, str], EfficiencyRow] = {}
+    for path in sorted(efficiency_dir(runs_root, dataset).glob("*.json")):
+        for row in _read_file(path):
+            latest[(row.method, row.obs_len, row.device)] = row
+    return sorted(latest.values(), key=lambda r: (r.method, r.device, r.obs_len))

@@ -1,0 +1,146 @@
+"""The format-independent table that every ``lengthbench tables`` kind is built into.
+
+A ``Table`` has stub columns (method, setting, check marks …), value ``Column``s (a dataset and
+an observation length, or a metric), and ``Row``s grouped into sections. Each cell holds one
+``Entry`` per metric (``0.617/1.203`` is two entries), each a seed ``Stat`` (mean, std, n).
+``rank_table`` marks the best (rank 1) and second best (rank 2) per column, metric and
+section, lower being better; ``tables_render`` turns a Table into Markdown, LaTeX or CSV.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from lengthbench.stats_tests import PairedResult
+
+__all__ = ["Stat", "Entry", "Column", "Row", "Table", "rank_table", "rank_cells"]
+
+
+@dataclass(frozen=True)
+class Stat:
+    """A metric over seeds: ``mean``, sample ``std`` (ddof 1; NaN with one seed) and ``n`` seeds."""
+
+    mean: float
+    std: float
+    n: int
+
+    @classmethod
+    def of(cls, values: Sequence[float]) -> Optional["Stat"]:
+        """The statistic of the finite values, or None when there are none."""
+        finite = [float(v) for v in values if v is not None and math.isfinite(float(v))]
+        if not finite:
+            return None
+        std = float(np.std(finite, ddof=1)) if len(finite) > 1 else float("nan")
+        return cls(mean=float(np.mean(finite)), std=std, n=len(finite))
+
+
+@dataclass
+class Entry:
+    """One number of a cell.
+
+    Attributes:
+        metric: the metric key (``minADE_6`` …).
+        stat: its seed statistic, None when the row has no value there.
+        rank: 1 best, 2 second best, 0 not ranked.
+        test: for a rank-1 entry whose lead was tested on per-sample data, the paired result.
+        published: a number from the paper (``leaderboards/reference``), not one of our runs.
+    """
+
+    metric: str
+    stat: Optional[Stat] = None
+    rank: int = 0
+    test: Optional[PairedResult] = None
+    published: bool = False
+
+    @property
+    def lead_not_significant(self) -> bool:
+        return self.rank == 1 and self.test is not None and not self.test.significant
+
+
+@dataclass(frozen=True)
+class Column:
+    """A value column: ``label`` under an optional ``group`` (a dataset or a method)."""
+
+    label: str
+    metrics: tuple[str, ...]
+    group: str = ""
+    dataset: str = ""
+    obs_len: Optional[int] = None
+
+
+@dataclass
+class Row:
+    """One table row.
+
+    Attributes:
+        stub: the label cells (one per ``Table.stub_headers``).
+        cells: ``[column][metric]`` entries, aligned with ``Table.columns`` and each column's metrics.
+        section: rows with the same section are ranked among themselves and printed together.
+        method: registry name of the method (CSV), ``setting``: e.g. the training lengths.
+        config_hashes: ``{dataset: config hash}`` of the runs behind the row (CSV).
+        run_dirs: ``{dataset: [run folder per seed]}`` for per-sample files.
+        rankable: whether the row takes part in best/second marking.
+        source: ``"ours"`` or the paper table label of a published row.
+    """
+
+    stub: list[str]
+    cells: list[list[Entry]]
+    section: str = ""
+    method: str = ""
+    setting: str = ""
+    config_hashes: dict[str, str] = field(default_factory=dict)
+    run_dirs: dict[str, list[Path]] = field(default_factory=dict)
+    rankable: bool = True
+    source: str = "ours"
+
+
+@dataclass
+class Table:
+    """A rendered-format-independent table (see module docstring)."""
+
+    kind: str
+    caption: str
+    stub_headers: list[str]
+    columns: list[Column]
+    rows: list[Row] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    digits: int = 3
+    ranked: bool = True
+
+    @property
+    def sections(self) -> list[str]:
+        seen: list[str] = []
+        for row in self.rows:
+            if row.section not in seen:
+                seen.append(row.section)
+        return seen
+
+    def rows_in(self, section: str) -> list[Row]:
+        return [row for row in self.rows if row.section == section]
+
+
+def rank_cells(entries: Sequence[Entry], digits: int) -> None:
+    """Set rank 1 on the lowest displayed mean(s) and rank 2 on the next distinct one(s)."""
+    valued = [e for e in entries if e.stat is not None and math.isfinite(e.stat.mean)]
+    levels = sorted({round(e.stat.mean, digits) for e in valued})
+    for entry in valued:
+        level = round(entry.stat.mean, digits)
+        entry.rank = 1 if level == levels[0] else 2 if len(levels) > 1 and level == levels[1] else 0
+
+
+def rank_table(table: Table) -> None:
+    """Rank every column × metric within each section, among the rankable rows (lower is better)."""
+    if not table.ranked:
+        return
+    for section in table.sections:
+        rows = [row for row in table.rows_in(section) if row.rankable]
+        if len(rows) < 2:
+            continue
+        for c, column in enumerate(table.columns):
+            for m in range(len(column.metrics)):
+                rank_cells([row.cells[c][m] for row in rows], table.digits)

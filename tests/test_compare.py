@@ -1,0 +1,90 @@
+"""``lengthbench compare``: specs pass through, records are reused by config hash, the table is of exactly those records."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+import lengthbench.compare as compare_module
+from lengthbench.cli import build_parser, main
+from lengthbench.registry import UnknownNameError
+from lengthbench.results import ResultStore, RunRecord
+from tests.fake_samples import FakeSamples
+
+
+def _args(tmp_path, *extra: str) -> argparse.Namespace:
+    return build_parser().parse_args(["compare", "--methods", "cv", "--dataset", "sim-av2", "--runs-dir",
+                                      str(tmp_path / "runs"), "--cache-dir", str(tmp_path / "cache"), *extra])
+
+
+def test_specs_cover_dataset_method_seed_and_pass_options(tmp_path) -> None:
+    args = build_parser().parse_args(["compare", "--methods", "cv,ori", "--dataset", "sim-av2,sim-av1", "--seeds", "0,3",
+                                      "--preset", "smoke", "--lengths", "10", "--set", "window_steps=5",
+                                      "--device", "cpu", "--workers", "2", "--runs-dir", str(tmp_path)])
+    specs = compare_module.compare_specs(args)
+    assert [(s.dataset, s.method, s.seed) for s in specs] == [
+        (d, m, s) for d in ("sim-av2", "sim-av1") for m in ("cv", "ori") for s in (0, 3)]
+    first = specs[0]
+    assert (first.preset, first.lengths, list(first.set_options), first.device, first.workers, first.runs_dir) == (
+        "smoke", "10", ["window_steps=5"], "cpu", 2, str(tmp_path))
+
+
+def test_unknown_method_is_the_registry_error(tmp_path, capsys) -> None:
+    with pytest.raises(UnknownNameError, match="did you mean 'cv'"):
+        compare_module.compare_specs(argparse.Namespace(**{**vars(_args(tmp_path)), "methods": "ori,cvv"}))
+    assert main(["compare", "--methods", "nope", "--runs-dir", str(tmp_path)]) == 2
+    assert "unknown method 'nope'" in capsys.readouterr().err
+
+
+def test_rerun_reuses_records_and_prints_their_table(tmp_path, monkeypatch, capsys) -> None:
+    """cv trains nothing; the real run_method runs on fake validation samples instead of the sim data."""
+    import lengthbench.data.cache as cache
+
+    loads = []
+
+    def fake_split(dataset, split, **kwargs):
+        loads.append(split)
+        return FakeSamples(8, seed=1)
+
+    monkeypatch.setattr(cache, "load_split", fake_split)
+    assert main(["compare", "--methods", "cv", "--dataset", "sim-av2", "--seeds", "0,1", "--lengths", "10,50",
+                 "--runs-dir", str(tmp_path / "runs"), "--device", "cpu"]) == 0
+    first = capsys.readouterr()
+    records = ResultStore(tmp_path / "runs").find(method="cv")
+    assert len(records) == 2 and loads, "two seeds, two records"
+    stamps = [r.created_at for r in records]
+    loads.clear()
+    assert main(["compare", "--methods", "cv", "--dataset", "sim-av2", "--seeds", "0,1", "--lengths", "10,50",
+                 "--runs-dir", str(tmp_path / "runs"), "--device", "cpu"]) == 0
+    second = capsys.readouterr()
+    assert "reusing" in second.err and not loads, "a reused record needs no data"
+    assert [r.created_at for r in ResultStore(tmp_path / "runs").find(method="cv")] == stamps
+    assert second.out == first.out
+    assert "10Ts" in second.out and "50Ts" in second.out and "20Ts" not in second.out
+
+
+def test_table_is_of_exactly_the_records_run(tmp_path, monkeypatch, capsys) -> None:
+    """Other records in the store (another method) do not appear; the format flag is honoured."""
+    store = ResultStore(tmp_path / "runs")
+    protocol = {"name": "av2", "t_obs": 50, "lengths": [10, 20, 30, 40, 50]}
+    store.save(RunRecord(method="ori", dataset="sim-av2", protocol=protocol, config={"method": "ori"}, seed=0,
+                         metrics={10: {"minADE_6": 0.1, "minFDE_6": 0.2}}))
+    calls = []
+
+    def fake_run(spec, log=print):
+        calls.append(spec)
+        record = RunRecord(method=spec.method, dataset=spec.dataset, protocol=protocol,
+                           config={"method": spec.method, "seed_independent": True}, seed=spec.seed,
+                           metrics={n: {"minADE_6": 1.0 + spec.seed, "minFDE_6": 2.0} for n in protocol["lengths"]})
+        store.save(record)
+        return record
+
+    monkeypatch.setattr(compare_module, "run_method", fake_run)
+    assert main(["compare", "--methods", "cv", "--seeds", "0,1", "--format", "csv", "--runs-dir", str(store.root)]) == 0
+    out = capsys.readouterr().out
+    assert len(calls) == 2
+    lines = out.strip().splitlines()
+    assert lines[0].startswith("kind,") and len(lines) == 1 + 5 * 2
+    assert all(",cv," in line for line in lines[1:]) and ",ori," not in out
+    assert all(",2," in line for line in lines[1:]), "both seeds pooled into n_seeds = 2"
