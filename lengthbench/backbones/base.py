@@ -1,0 +1,151 @@
+"""The backbone contract: ``encode_lanes`` → ``encode`` → ``decode``, plus the training ``loss``.
+
+A backbone maps a Batch (see ``lengthbench.data.sample``) and an observation length to
+multi-modal trajectories of the focal agent. ``obs_len`` is an int or a LongTensor ``[B]`` (one
+length per sample, so several lengths share one forward pass). **Masking equals truncation:** the
+output on the full history with ``obs_len`` equals the output on the history physically cut to its
+newest ``obs_len`` steps.
+
+The lane encoding does not depend on ``obs_len``; a method that evaluates several lengths on one
+batch computes it once with ``encode_lanes`` and passes it to every ``encode``.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Union
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["ObsLen", "LaneEncoding", "SceneEncoding", "DecoderOutput", "Backbone", "obs_len_tensor"]
+
+ObsLen = Union[int, Tensor]
+
+
+def obs_len_tensor(obs_len: ObsLen, batch_size: int, num_steps: int, device: torch.device) -> Tensor:
+    """``obs_len`` as a LongTensor ``[B]``, checked to lie in ``1..num_steps``."""
+    if isinstance(obs_len, Tensor):
+        lengths = obs_len.to(device=device, dtype=torch.long).reshape(-1)
+        if lengths.numel() != batch_size:
+            raise ValueError(f"obs_len has {lengths.numel()} entries for a batch of {batch_size}; give one per sample")
+    elif isinstance(obs_len, bool) or not isinstance(obs_len, int):
+        raise ValueError(f"obs_len must be an int or a LongTensor [B], got {type(obs_len).__name__}")
+    else:
+        lengths = torch.full((batch_size,), obs_len, dtype=torch.long, device=device)
+    if lengths.numel() and (int(lengths.min()) < 1 or int(lengths.max()) > num_steps):
+        raise ValueError(f"observation lengths {sorted(set(lengths.tolist()))} are impossible for a history of "
+                         f"{num_steps} steps: each must be in 1..{num_steps}")
+    return lengths
+
+
+@dataclass
+class LaneEncoding:
+    """Lane tokens, independent of the observation length.
+
+    Attributes:
+        tokens: ``[B, M, D]`` lane features with type and position embeddings added.
+        mask: ``[B, M]`` bool, True for a real lane with at least one valid point.
+    """
+
+    tokens: Tensor
+    mask: Tensor
+
+
+@dataclass
+class SceneEncoding:
+    """The scene after the encoder, for one observation length per sample.
+
+    Attributes:
+        agent_tokens: ``[B, N, D]`` all agents after the scene encoder (focal at 0).
+        lane_tokens: ``[B, M, D]`` lanes after the scene encoder.
+        agent_mask: ``[B, N]`` bool, real agents with at least one valid kept step (attention keys).
+        lane_mask: ``[B, M]`` bool, real lanes with a valid point.
+        obs_len: ``[B]`` long, the observation length of each sample.
+        agent_history: ``[B, N, D]`` per-agent history features before the scene encoder
+            (the agent encoder's last-step token, zero for masked agents), for feature distillation.
+    """
+
+    agent_tokens: Tensor
+    lane_tokens: Tensor
+    agent_mask: Tensor
+    lane_mask: Tensor
+    obs_len: Tensor
+    agent_history: Tensor | None = None
+
+    @property
+    def focal(self) -> Tensor:
+        """``[B, D]`` the focal agent's token."""
+        return self.agent_tokens[:, 0]
+
+    @property
+    def tokens(self) -> Tensor:
+        """``[B, N + M, D]`` agents then lanes."""
+        return torch.cat([self.agent_tokens, self.lane_tokens], dim=1)
+
+    @property
+    def key_mask(self) -> Tensor:
+        """``[B, N + M]`` bool, True for tokens that may be attended to."""
+        return torch.cat([self.agent_mask, self.lane_mask], dim=1)
+
+
+@dataclass
+class DecoderOutput:
+    """Everything the decoder predicts. K modes, T_f future steps, N agents.
+
+    Attributes:
+        traj: ``[B, K, T_f, 2]`` final (hybrid-head) trajectories of the focal agent.
+        logits: ``[B, K]`` final mode logits (softmax gives probabilities).
+        scale: ``[B, K, T_f, 2]`` final Laplace scales.
+        mode_traj, mode_logits, mode_scale: the mode-query head's outputs (same shapes).
+        dense_traj: ``[B, T_f, 2]`` the state-query head's single trajectory.
+        others_traj: ``[B, N-1, T_f, 2]`` other agents' trajectories, relative to their own position
+            at the last observed step.
+        mode_tokens: ``[B, K, D]`` mode queries before the mode head.
+        attention: when asked, the decoder's cross-attention weights, each ``[B, heads, Q, S]``
+            with S = N + M scene tokens; order: state-query blocks, mode-query blocks, hybrid blocks.
+    """
+
+    traj: Tensor
+    logits: Tensor
+    scale: Tensor
+    mode_traj: Tensor
+    mode_logits: Tensor
+    mode_scale: Tensor
+    dense_traj: Tensor
+    others_traj: Tensor
+    mode_tokens: Tensor | None = None
+    attention: list[Tensor] | None = field(default=None)
+
+    @property
+    def prob(self) -> Tensor:
+        """``[B, K]`` final mode probabilities."""
+        return self.logits.softmax(dim=-1)
+
+
+class Backbone(nn.Module, ABC):
+    """Base class of every backbone. Subclasses set ``hidden_dim``, ``num_modes`` and ``t_fut``."""
+
+    hidden_dim: int
+    num_modes: int
+    t_fut: int
+
+    @abstractmethod
+    def encode_lanes(self, batch: dict) -> LaneEncoding:
+        """Lane tokens ``[B, M, D]`` and mask; independent of the observation length."""
+
+    @abstractmethod
+    def encode(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None) -> SceneEncoding:
+        """Encode the scene seeing only the newest ``obs_len`` history steps (int or ``[B]``)."""
+
+    @abstractmethod
+    def decode(self, encoding: SceneEncoding, return_attention: bool = False) -> DecoderOutput:
+        """Decode trajectories from a scene encoding."""
+
+    @abstractmethod
+    def loss(self, batch: dict, output: DecoderOutput) -> dict[str, Tensor]:
+        """Training loss terms, with their sum under ``"total"``."""
+
+    def forward(self, batch: dict, obs_len: ObsLen, return_attention: bool = False) -> DecoderOutput:
+        return self.decode(self.encode(batch, obs_len), return_attention=return_attention)

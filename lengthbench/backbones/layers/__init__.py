@@ -1,0 +1,1 @@
+"""Building blocks of the backbones: norms, Mamba, attention blocks, MLPs, the lane encoder."""

@@ -1,0 +1,295 @@
+"""DeMo backbone: sizes, DeMo checkpoint names, outputs, loss, and masking equals truncation."""
+
+from __future__ import annotations
+
+from dataclasses import replace as dataclasses_replace
+
+import pytest
+import torch
+
+from helpers_batch import random_batch, select_samples, slice_history
+from lengthbench.backbones import CONFIGS, DeMo, build_demo, load_demo_state_dict
+from lengthbench.backbones.base import DecoderOutput
+
+LENGTHS = (10, 20, 30, 40, 50)
+OUTPUT_FIELDS = ("traj", "logits", "scale", "mode_traj", "mode_logits", "mode_scale", "dense_traj", "others_traj")
+
+
+# ---------------------------------------------------------------- DeMo's official state-dict layout
+def _linear(prefix, out_dim, in_dim, bias=True):
+    keys = {f"{prefix}.weight": (out_dim, in_dim)}
+    if bias:
+        keys[f"{prefix}.bias"] = (out_dim,)
+    return keys
+
+
+def _mlp(prefix, dims):
+    return {**_linear(f"{prefix}.0", dims[1], dims[0]), **_linear(f"{prefix}.2", dims[2], dims[1])}
+
+
+def _attention_block(prefix, d=128):
+    return {
+        f"{prefix}.norm1.weight": (d,), f"{prefix}.norm1.bias": (d,),
+        f"{prefix}.attn.in_proj_weight": (3 * d, d), f"{prefix}.attn.in_proj_bias": (3 * d,),
+        **_linear(f"{prefix}.attn.out_proj", d, d),
+        f"{prefix}.norm2.weight": (d,), f"{prefix}.norm2.bias": (d,),
+        **_linear(f"{prefix}.mlp.fc1", 4 * d, d), **_linear(f"{prefix}.mlp.fc2", d, 4 * d),
+    }
+
+
+def _mamba_block(prefix, bimamba, d=128):
+    e, keys = 2 * d, {}
+    for sfx in ("", "_b") if bimamba else ("",):
+        keys.update({
+            f"{prefix}.mixer.conv1d{sfx}.weight": (e, 1, 4), f"{prefix}.mixer.conv1d{sfx}.bias": (e,),
+            f"{prefix}.mixer.x_proj{sfx}.weight": (8 + 32, e), **_linear(f"{prefix}.mixer.dt_proj{sfx}", e, 8),
+            f"{prefix}.mixer.{'A_log' if not sfx else 'A_b_log'}": (e, 16), f"{prefix}.mixer.D{sfx}": (e,),
+        })
+    keys.update({f"{prefix}.mixer.in_proj.weight": (2 * e, d), f"{prefix}.mixer.out_proj.weight": (d, e),
+                 f"{prefix}.norm.weight": (d,)})
+    return keys
+
+
+def _batch_norm(prefix, c):
+    return {f"{prefix}.weight": (c,), f"{prefix}.bias": (c,), f"{prefix}.running_mean": (c,),
+            f"{prefix}.running_var": (c,), f"{prefix}.num_batches_tracked": ()}
+
+
+def demo_official_shapes() -> dict[str, tuple[int, ...]]:
+    """Key → shape of fudan-zvg/DeMo ``ModelForecast`` (main, embed_dim 128, 60 future steps),
+    written out from DeMo's module definitions (model_forecast.py, time_decoder.py,
+    transformer_blocks.py, lane_embedding.py, vim_mamba.py)."""
+    keys: dict[str, tuple[int, ...]] = {}
+    keys.update(_mlp("hist_embed_mlp", (4, 64, 128)))
+    for i in range(4):
+        keys.update(_mamba_block(f"hist_embed_mamba.{i}", bimamba=False))
+    keys["norm_f.weight"] = (128,)
+    keys.update({"lane_embed.first_conv.0.weight": (128, 3, 1), "lane_embed.first_conv.0.bias": (128,),
+                 **_batch_norm("lane_embed.first_conv.1", 128),
+                 "lane_embed.first_conv.3.weight": (256, 128, 1), "lane_embed.first_conv.3.bias": (256,),
+                 "lane_embed.second_conv.0.weight": (256, 512, 1), "lane_embed.second_conv.0.bias": (256,),
+                 **_batch_norm("lane_embed.second_conv.1", 256),
+                 "lane_embed.second_conv.3.weight": (128, 256, 1), "lane_embed.second_conv.3.bias": (128,)})
+    keys.update(_mlp("pos_embed", (4, 128, 128)))
+    for i in range(5):
+        keys.update(_attention_block(f"blocks.{i}"))
+    keys.update({"norm.weight": (128,), "norm.bias": (128,), "actor_type_embed": (4, 128), "lane_type_embed": (3, 128)})
+    keys.update(_mlp("dense_predictor", (128, 256, 120)))
+    keys.update(_mlp("time_embedding_mlp", (1, 64, 128)))
+    td = "time_decoder"
+    for name, count in (("cross_block_time", 2), ("self_block_mode", 3), ("cross_block_mode", 3),
+                        ("self_block_dense", 3), ("cross_block_dense", 3), ("self_block_different_mode", 3)):
+        for i in range(count):
+            keys.update(_attention_block(f"{td}.{name}.{i}"))
+    for name in ("timequery_embed_mamba", "dense_embed_mamba"):
+        for i in range(2):
+            keys.update(_mamba_block(f"{td}.{name}.{i}", bimamba=True))
+    keys.update({f"{td}.timequery_norm_f.weight": (128,), f"{td}.dense_norm_f.weight": (128,)})
+    keys.update({**_linear(f"{td}.dense_predict.0", 256, 128), f"{td}.dense_predict.2.weight": (256,),
+                 f"{td}.dense_predict.2.bias": (256,), **_linear(f"{td}.dense_predict.3", 128, 256),
+                 **_linear(f"{td}.dense_predict.5", 64, 128), **_linear(f"{td}.dense_predict.7", 2, 64)})
+    keys.update({f"{td}.multi_modal_query_embedding.weight": (6, 128), f"{td}.modal": (6,)})
+    keys.update({**_mlp(f"{td}.predictor.gaussian", (128, 256, 120)), **_mlp(f"{td}.predictor.score", (128, 64, 1)),
+                 **_mlp(f"{td}.predictor.scale", (128, 256, 120))})
+    keys.update({**_mlp(f"{td}.predictor_dense.gaussian", (128, 64, 2)),
+                 **_mlp(f"{td}.predictor_dense.score", (128, 64, 1)),
+                 **_mlp(f"{td}.predictor_dense.scale", (128, 64, 2))})
+    return keys
+
+
+def fake_demo_checkpoint(seed: int = 0) -> dict[str, torch.Tensor]:
+    """A Lightning-style state dict (``net.`` prefix) with DeMo's keys and random values."""
+    g = torch.Generator().manual_seed(seed)
+    state = {}
+    for key, shape in demo_official_shapes().items():
+        if key.endswith("num_batches_tracked"):
+            state[f"net.{key}"] = torch.tensor(7)
+        elif key.endswith("modal"):
+            state[f"net.{key}"] = torch.arange(6)
+        elif key.endswith("running_var"):
+            state[f"net.{key}"] = torch.rand(shape, generator=g) + 0.5
+        else:
+            state[f"net.{key}"] = 0.05 * torch.randn(shape, generator=g)
+    state["optimizer_junk"] = torch.zeros(1)  # non-``net.`` entries of a Lightning checkpoint are ignored
+    return state
+
+
+@pytest.fixture(scope="module")
+def paper_model() -> DeMo:
+    torch.manual_seed(0)
+    return build_demo("paper").eval()
+
+
+def test_paper_size_matches_demo(paper_model):
+    assert sum(p.numel() for p in paper_model.parameters()) == 5_902_448
+    assert sum(p.numel() for p in paper_model.time_decoder.parameters()) == 4_146_744
+    assert sum(p.numel() for p in paper_model.lane_embed.parameters()) == 198_528
+
+
+def test_state_dict_keys_and_shapes_equal_demo(paper_model):
+    ours = {k: tuple(v.shape) for k, v in paper_model.state_dict().items()}
+    assert ours == demo_official_shapes()
+
+
+def test_official_checkpoint_loads_strictly(paper_model):
+    state = fake_demo_checkpoint()
+    bare = {k[len("net."):]: v for k, v in state.items() if k.startswith("net.")}
+    model = build_demo("paper")
+    model.load_state_dict(bare, strict=True)
+    result = load_demo_state_dict(model, state)
+    assert not result.missing_keys and not result.unexpected_keys
+    torch.testing.assert_close(model.blocks[0].norm1.weight, bare["blocks.0.norm1.weight"])
+
+
+def test_checkpoint_spreads_over_length_norms_and_matches_shared_model():
+    state = fake_demo_checkpoint(seed=1)
+    shared, specific = build_demo("paper").eval(), build_demo("paper", norm_lengths=LENGTHS).eval()
+    load_demo_state_dict(shared, state)
+    load_demo_state_dict(specific, state)
+    assert specific.norm_f.weight.shape == (5, 128)
+    batch = random_batch(batch_size=2, seed=3)
+    lengths = torch.tensor([50, 13])
+    with torch.no_grad():
+        a, b = shared(batch, lengths), specific(batch, lengths)
+    torch.testing.assert_close(a.traj, b.traj, atol=1e-5, rtol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def small_model() -> DeMo:
+    torch.manual_seed(0)
+    return build_demo("small", norm_lengths=LENGTHS).eval()
+
+
+def test_output_shapes_and_attention(small_model):
+    batch = random_batch()
+    with torch.no_grad():
+        out = small_model(batch, 30, return_attention=True)
+    assert isinstance(out, DecoderOutput)
+    assert out.traj.shape == out.mode_traj.shape == out.scale.shape == out.mode_scale.shape == (3, 6, 60, 2)
+    assert out.logits.shape == out.mode_logits.shape == (3, 6)
+    assert out.dense_traj.shape == (3, 60, 2) and out.others_traj.shape == (3, 7, 60, 2)
+    assert (out.scale > 0).all() and torch.allclose(out.prob.sum(-1), torch.ones(3))
+    cfg, scene = small_model.config, 8 + 12
+    queries = [60] * cfg.state_cross + [6] * cfg.mode_cross + [360] * cfg.hybrid_cross
+    assert [tuple(a.shape) for a in out.attention] == [(3, cfg.num_heads, q, scene) for q in queries]
+    assert small_model(batch, 30).attention is None
+
+
+def test_encoding_fields(small_model):
+    batch = random_batch()
+    with torch.no_grad():
+        enc = small_model.encode(batch, torch.tensor([50, 5, 1]))
+    assert enc.agent_tokens.shape == (3, 8, 64) and enc.lane_tokens.shape == (3, 12, 64)
+    assert enc.focal.shape == (3, 64) and enc.obs_len.tolist() == [50, 5, 1]
+    assert enc.agent_mask[:, 0].all() and not enc.agent_mask[:, -1].any()  # focal real, last slot padding
+    assert not enc.lane_mask[:, -2:].any()
+
+
+def test_loss_terms_and_backward():
+    torch.manual_seed(0)
+    model = build_demo("small", t_fut=60).train()
+    batch = random_batch()
+    terms = model.loss(batch, model(batch, torch.tensor([50, 20, 10])))
+    assert set(terms) == {"dense_reg", "mode_reg", "mode_cls", "final_reg", "final_cls", "others_reg",
+                          "mode_laplace", "final_laplace", "total"}
+    assert all(torch.isfinite(v) for v in terms.values())
+    torch.testing.assert_close(terms["total"], sum(v for k, v in terms.items() if k != "total"))
+    terms["total"].backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None]
+    assert not missing
+
+
+def test_other_agents_without_targets_do_not_count():
+    torch.manual_seed(0)
+    model = build_demo("small").eval()
+    batch = random_batch()
+    with torch.no_grad():
+        out = model(batch, 50)
+        base = model.loss(batch, out)["others_reg"]
+        out.others_traj[:, -1] += 1e3  # padding slot: no target
+        assert model.loss(batch, out)["others_reg"] == base
+
+
+def test_lane_encoding_can_be_reused(small_model):
+    batch = random_batch()
+    with torch.no_grad():
+        lanes = small_model.encode_lanes(batch)
+        for length in (50, 7):
+            a = small_model.encode(batch, length, lanes=lanes).agent_tokens
+            torch.testing.assert_close(a, small_model.encode(batch, length).agent_tokens)
+
+
+def _assert_outputs_close(a: DecoderOutput, b: DecoderOutput, atol: float = 1e-5) -> None:
+    for name in OUTPUT_FIELDS:
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), atol=atol, rtol=1e-5, msg=name)
+
+
+@pytest.mark.parametrize("obs_len", [1, 2, 3, 7, 10, 24, 49, 50])
+def test_masking_equals_truncation(small_model, obs_len):
+    batch = random_batch(seed=obs_len)
+    with torch.no_grad():
+        masked_enc = small_model.encode(batch, obs_len)
+        cut_enc = small_model.encode(slice_history(batch, obs_len), obs_len)
+        torch.testing.assert_close(masked_enc.agent_tokens, cut_enc.agent_tokens, atol=1e-5, rtol=1e-5)
+        assert torch.equal(masked_enc.agent_mask, cut_enc.agent_mask)
+        _assert_outputs_close(small_model.decode(masked_enc), small_model.decode(cut_enc))
+
+
+def test_mixed_length_batch_equals_separate_forwards(small_model):
+    batch = random_batch(seed=11)
+    lengths = torch.tensor([3, 50, 18])
+    with torch.no_grad():
+        mixed = small_model(batch, lengths)
+        for i, length in enumerate(lengths.tolist()):
+            alone = small_model(slice_history(select_samples(batch, [i]), length), length)
+            for name in OUTPUT_FIELDS:
+                torch.testing.assert_close(getattr(mixed, name)[i:i + 1], getattr(alone, name), atol=1e-5,
+                                           rtol=1e-5, msg=name)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("obs_len", [1, 5, 10, 17, 30, 41, 50])
+def test_masking_equals_truncation_paper_size(paper_model, obs_len):
+    batch = random_batch(seed=100 + obs_len)
+    with torch.no_grad():
+        _assert_outputs_close(paper_model(batch, obs_len), paper_model(slice_history(batch, obs_len), obs_len))
+        lengths = torch.tensor([obs_len, 50, max(1, obs_len // 2)])
+        mixed = paper_model(batch, lengths)
+        for i, length in enumerate(lengths.tolist()):
+            alone = paper_model(slice_history(select_samples(batch, [i]), length), length)
+            torch.testing.assert_close(mixed.traj[i:i + 1], alone.traj, atol=1e-5, rtol=1e-5)
+
+
+def test_paper_size_mixed_lengths_quick(paper_model):
+    batch = random_batch(seed=5)
+    lengths = torch.tensor([2, 50, 31])
+    with torch.no_grad():
+        mixed = paper_model(batch, lengths)
+        alone = paper_model(slice_history(select_samples(batch, [0]), 2), 2)
+    torch.testing.assert_close(mixed.traj[:1], alone.traj, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(mixed.logits[:1], alone.logits, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("bad", [0, 51, torch.tensor([1, 2]), 2.5], ids=["zero", "too-long", "wrong-size", "float"])
+def test_impossible_lengths_are_refused(small_model, bad):
+    with pytest.raises(ValueError):
+        small_model.encode(random_batch(), bad)
+
+
+def test_registered_as_demo():
+    from lengthbench.registry import BACKBONES
+
+    factory = BACKBONES.get("demo")
+    assert factory is build_demo
+    model = factory(CONFIGS["small"], t_fut=30, norm_lengths=(5, 10, 15, 20))
+    assert model.t_fut == 30 and model.config.norm_lengths == (5, 10, 15, 20)
+    with pytest.raises(ValueError, match="unknown DeMo size"):
+        build_demo("huge")
+
+
+def test_demo_exact_init_keeps_demos_blanket_linear_init():
+    exact = build_demo(dataclasses_replace(CONFIGS["small"], demo_exact_init=True))
+    assert torch.count_nonzero(exact.hist_embed_mamba[0].mixer.dt_proj.bias) == 0  # DeMo's Xavier pass zeroes it
+    default = build_demo("small")
+    dt = torch.nn.functional.softplus(default.hist_embed_mamba[0].mixer.dt_proj.bias)
+    assert 1e-4 - 1e-7 <= dt.min() and dt.max() <= 0.1 + 1e-6
