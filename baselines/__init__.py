@@ -1,3 +1,3 @@
 """Baseline methods; importing this package registers each of them by name."""
 
-from baselines import cv, it, ori  # noqa: F401
+from baselines import clls, cv, dto, fln, it, lakd, ori  # noqa: F401

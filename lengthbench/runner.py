@@ -27,7 +27,7 @@ from lengthbench.protocol import TruncationProtocol, parse_lengths
 from lengthbench.registry import BACKBONES, DATASETS, METHODS
 from lengthbench.results import ResultStore, RunRecord, config_hash
 from lengthbench.train import (CHECKPOINT_VERSION, Trainer, atomic_torch_save, dist_info, init_distributed_from_env,
-                               load_checkpoint)
+                               load_checkpoint, seed_everything)
 
 __all__ = ["RunSpec", "TrainData", "run_method", "run_from_args", "eval_from_args", "format_record", "build_method",
            "spec_from_record", "load_trained_method"]
@@ -101,6 +101,7 @@ def build_method(spec: RunSpec) -> tuple[Method, Any, Preset, dict[str, Any]]:
     context = MethodContext(protocol=protocol, dataset=spec.dataset, backbone=spec.backbone,
                             backbone_size=preset.backbone_size, options=method_over,
                             train_lengths=tuple(train_lengths), seed=spec.seed)
+    seed_everything(spec.seed)  # model initialisation is part of the seeded run
     method = method_cls(context)
     config = {
         "method": spec.method,

@@ -157,7 +157,7 @@ def test_keys_shapes_and_dtypes():
     assert set(sample) == set(TENSOR_KEYS) | {"scenario_id", "city"}
     for key, (shape, dtype) in expected.items():
         assert tuple(sample[key].shape) == shape and sample[key].dtype == dtype, key
-    batch = collate([sample, sample])
+    batch = collate([sample, sample], crop=False)
     assert batch["agent_hist_pos"].shape == (2, n, 50, 2) and batch["scenario_id"] == ["scene-5"] * 2
     assert FEATURE_VERSION >= 1
 
@@ -358,3 +358,22 @@ def test_real_av2_sample_invariant_and_focal_frame():
     assert int(sample["agent_mask"].sum()) > 1 and int(sample["lane_mask"].sum()) > 10
     moved = transform_scene(scene, 0.7, (-2500.0, 1800.0))
     assert_same_frame(sample, extract_sample(moved, AV2, config))
+
+
+def test_collate_crops_padding_without_changing_real_slots() -> None:
+    import torch
+
+    from lengthbench.data.sample import collate
+    from fake_samples import random_sample
+
+    generator = torch.Generator().manual_seed(0)
+    first, second = random_sample(generator, agents=6, lanes=8), random_sample(generator, agents=6, lanes=8)
+    first["agent_mask"][4:] = False
+    second["agent_mask"][3:] = False
+    first["lane_mask"][5:] = False
+    second["lane_mask"][2:] = False
+    batch = collate([first, second])
+    assert batch["agent_hist_pos"].shape[1] == 4 and batch["lane_points"].shape[1] == 5
+    assert torch.equal(batch["agent_hist_pos"][0], first["agent_hist_pos"][:4])
+    full = collate([first, second], crop=False)
+    assert full["agent_hist_pos"].shape[1] == 6

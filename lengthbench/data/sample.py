@@ -58,13 +58,27 @@ LANE_TYPE_IDS: Final = {"VEHICLE": 0, "BIKE": 1, "BUS": 2}
 Batch = dict
 
 
-def collate(samples: Sequence[dict]) -> dict:
-    """Stack Samples into a Batch (tensors gain a leading ``B``; metadata becomes lists)."""
+def collate(samples: Sequence[dict], crop: bool = True) -> dict:
+    """Stack Samples into a Batch (tensors gain a leading ``B``; metadata becomes lists).
+
+    With ``crop`` (the default) the agent and lane dimensions are cut to the largest number of
+    real agents / lanes in the batch, as DeMo's per-batch padding does. Samples keep real slots
+    first, so only padding is removed; every backbone masks padding, so results do not change,
+    only the cost (the built-in scenes use about a third of their slots).
+    """
     if not samples:
         raise ValueError("collate: no samples")
     batch: dict = {}
     for key in TENSOR_KEYS:
         batch[key] = torch.stack([s[key] for s in samples])
+    if crop:
+        agents = max(int(batch["agent_mask"].sum(dim=1).max()), 1)
+        lanes = max(int(batch["lane_mask"].sum(dim=1).max()), 1)
+        for key in TENSOR_KEYS:
+            if key.startswith("agent_"):
+                batch[key] = batch[key][:, :agents]
+            elif key.startswith("lane_"):
+                batch[key] = batch[key][:, :lanes]
     for key in META_KEYS:
         batch[key] = [s.get(key, "") for s in samples]
     return batch

@@ -1,0 +1,219 @@
+"""FLN: one network for all observation lengths (Xu & Fu, "Adapting to Length Shift: FlexiLength Network
+for Trajectory Prediction", CVPR 2024), on the shared backbone.
+
+What follows the paper: one network is trained on every training length at once; each length has
+its own normalisation layers (FLA, length-specific norms) and its own "positional" parameters; a
+temporal distillation (FLC) transfers knowledge from the longest input to the shorter ones, long →
+short only; at inference the sub-network of the nearest trained length serves (specs/baselines.md §2).
+
+Choices where the paper is silent or does not apply ([P] in the spec):
+
+* Lengths: the run's training lengths (the protocol's by default: 10…50 on AV2, 5…20 on AV1),
+  not the paper's three (S/M/L). Every copy of a sample ends at the same time (same agents, same
+  frame), batched in one forward pass with a per-sample ``obs_len`` (masking equals truncation).
+* Length-specific norms: ``build_backbone(context, norm_lengths=train_lengths)`` (DeMo's encoder
+  norms become ``LengthNorm``: ``norm_f``, the scene blocks' ``norm1``/``norm2`` and the final
+  ``norm``; the decoder stays shared).
+* Independent PE: DeMo has no positional encoding, so a learned per-length embedding
+  (``nn.Embedding`` over length indices, init N(0, 0.02) like DeMo's type embeddings) is the
+  stand-in. The backbone contract has no hook before the scene transformer, so the embedding is
+  added to the real agents' tokens **after** the scene encoder, before the decoder (the mode
+  queries start from the focal token, so it reaches every head).
+* Distillation: MSE between the scene-encoder agent tokens (before the length embedding) of each
+  shorter copy and the stop-gradient tokens of the longest copy, over agents real in both, plus
+  KL(sg p_long ‖ p_short) on the final mode probabilities; weight λ = 1 (option ``lambda_distill``).
+* Supervised loss: the backbone's own loss averaged over all copies (so its scale equals Ori's).
+* Routing: ``LengthNorm`` picks the nearest trained length (ties go to the longer one); the
+  embedding uses the same rule (``nearest_length_index``).
+
+This module also holds the small multi-view helpers DTO and CLLS share (``stack_views``,
+``lengths_grid``, ``masked_token_mse``, ``prob_kl``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from lengthbench.backbones.base import DecoderOutput, LaneEncoding, ObsLen, SceneEncoding, obs_len_tensor
+from lengthbench.backbones.layers.norms import nearest_length_index
+from lengthbench.methods import Method, Prediction, backbone_prediction, build_backbone
+from lengthbench.protocol import truncate_batch
+from lengthbench.registry import register_method
+from lengthbench.train import TrainTask
+
+__all__ = ["FLN", "LengthEmbeddedBackbone", "stack_views", "lengths_grid", "masked_token_mse", "prob_kl"]
+
+
+# ----------------------------------------------------------------------------- shared helpers
+def lengths_grid(lengths: Sequence[int], batch_size: int, device: torch.device | None = None) -> Tensor:
+    """``[V, B]`` long: view ``v`` gives every sample the length ``lengths[v]``."""
+    values = torch.tensor([int(v) for v in lengths], dtype=torch.long, device=device)
+    return values.view(-1, 1).expand(-1, batch_size).contiguous()
+
+
+def stack_views(batch: dict, view_lengths: Tensor) -> tuple[dict, Tensor]:
+    """Stack ``V`` copies of a Batch for one forward pass with per-sample observation lengths.
+
+    Args:
+        batch: a Batch with ``B`` samples (full history).
+        view_lengths: ``[V, B]`` long, the observation length of each copy of each sample.
+    Returns:
+        ``(stacked, obs_len)``: a Batch of ``V·B`` samples (copy ``v`` of sample ``b`` at row
+        ``v·B + b``; tensors concatenated, metadata lists repeated) and ``obs_len`` ``[V·B]``.
+        The history is *not* truncated here: pass both to ``truncate_batch``.
+    """
+    views, size = view_lengths.shape
+    stacked: dict = {}
+    for key, value in batch.items():
+        if isinstance(value, Tensor):
+            stacked[key] = value.repeat(views, *([1] * (value.dim() - 1)))
+        elif isinstance(value, list):
+            stacked[key] = value * views
+        else:
+            stacked[key] = value
+    return stacked, view_lengths.reshape(views * size)
+
+
+def masked_token_mse(student: Tensor, teacher: Tensor, mask: Tensor) -> Tensor:
+    """Mean squared error over the masked tokens' channels, teacher detached.
+
+    Args:
+        student: ``[..., N, D]`` tokens that receive the gradient.
+        teacher: broadcastable to ``student``; detached here (stop-gradient).
+        mask: ``[..., N]`` bool (broadcastable), True for tokens that count.
+    Returns:
+        a scalar; 0 (keeping the graph) when no token counts.
+    """
+    diff = (student.float() - teacher.detach().float()).pow(2)  # [..., N, D]
+    weight = mask.to(diff.dtype).unsqueeze(-1).expand_as(diff)
+    return (diff * weight).sum() / weight.sum().clamp(min=1.0)
+
+
+def prob_kl(teacher_logits: Tensor, student_logits: Tensor) -> Tensor:
+    """``KL(softmax(sg t) ‖ softmax(s))`` over the last dim, averaged over the other dims.
+
+    Shapes: ``[..., K]`` each (teacher broadcastable to student).
+    """
+    student_log = F.log_softmax(student_logits.float(), dim=-1)
+    teacher_log = F.log_softmax(teacher_logits.detach().float(), dim=-1).expand_as(student_log)
+    kl = (teacher_log.exp() * (teacher_log - student_log)).sum(-1)
+    return kl.mean()
+
+
+# ----------------------------------------------------------------------------- the network
+class LengthEmbeddedBackbone(nn.Module):
+    """A backbone with length-specific norms plus a learned per-length embedding on agent tokens.
+
+    Same ``encode``/``decode``/``loss``/``forward`` interface as the wrapped backbone. ``encode``
+    adds ``embedding[nearest length of each sample]`` to the real agents' tokens ``[B, N, D]``
+    after the backbone's scene encoder; ``encode_raw`` returns the backbone's encoding untouched.
+    """
+
+    def __init__(self, backbone: nn.Module, lengths: Sequence[int], use_embedding: bool = True) -> None:
+        super().__init__()
+        self.backbone = backbone
+        self.lengths = tuple(sorted(set(int(v) for v in lengths)))
+        self.register_buffer("_lengths", torch.tensor(self.lengths, dtype=torch.long), persistent=False)
+        self.embedding = nn.Embedding(len(self.lengths), backbone.hidden_dim) if use_embedding else None
+        if self.embedding is not None:
+            nn.init.normal_(self.embedding.weight, std=0.02)
+
+    def length_index(self, obs_len: Tensor) -> Tensor:
+        """``[B]`` index into ``lengths`` of the trained length nearest each ``obs_len`` ``[B]`` (ties: longer)."""
+        return nearest_length_index(obs_len.reshape(-1), self._lengths)
+
+    def embed(self, encoding: SceneEncoding) -> SceneEncoding:
+        """The encoding with the length embedding added to real agents' tokens (unchanged without one)."""
+        if self.embedding is None:
+            return encoding
+        extra = self.embedding(self.length_index(encoding.obs_len))  # [B, D]
+        extra = extra[:, None, :] * encoding.agent_mask[..., None].to(extra.dtype)  # [B, N, D]
+        return dataclasses.replace(encoding, agent_tokens=encoding.agent_tokens + extra.to(encoding.agent_tokens.dtype))
+
+    def encode_raw(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None) -> SceneEncoding:
+        return self.backbone.encode(batch, obs_len, lanes)
+
+    def encode(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None) -> SceneEncoding:
+        return self.embed(self.encode_raw(batch, obs_len, lanes))
+
+    def decode(self, encoding: SceneEncoding, return_attention: bool = False) -> DecoderOutput:
+        return self.backbone.decode(encoding, return_attention=return_attention)
+
+    def loss(self, batch: dict, output: DecoderOutput) -> dict[str, Tensor]:
+        return self.backbone.loss(batch, output)
+
+    def forward(self, batch: dict, obs_len: ObsLen, return_attention: bool = False) -> DecoderOutput:
+        return self.decode(self.encode(batch, obs_len), return_attention=return_attention)
+
+
+# ----------------------------------------------------------------------------- the method
+@register_method("fln")
+class FLN(Method):
+    """FLN on the shared backbone; see the module docstring."""
+
+    name = "fln"
+    default_options = {"lambda_distill": 1.0, "length_embedding": True}
+
+    def __init__(self, context) -> None:
+        super().__init__(context)
+        self.lengths = tuple(sorted(context.train_lengths))
+        backbone = build_backbone(context, norm_lengths=self.lengths)
+        self.net = LengthEmbeddedBackbone(backbone, self.lengths, use_embedding=bool(self.options["length_embedding"]))
+
+    def modules(self) -> dict[str, nn.Module]:
+        return {"net": self.net}
+
+    def training_losses(self, batch: dict) -> dict[str, Tensor]:
+        """All training lengths of ``batch`` in one forward; the supervised loss plus λ·distillation.
+
+        Returns the backbone's terms (averaged over copies), ``distill_feat``, ``distill_kl`` and ``total``.
+        """
+        size = int(batch["agent_hist_pos"].shape[0])
+        views = len(self.lengths)
+        device = batch["agent_hist_pos"].device
+        stacked, obs_len = stack_views(batch, lengths_grid(self.lengths, size, device))
+        truncated = truncate_batch(stacked, obs_len, self.protocol)
+        raw = self.net.encode_raw(truncated, obs_len)
+        output = self.net.decode(self.net.embed(raw))
+        terms = dict(self.net.loss(truncated, output))
+        if views > 1:  # copy views-1 is the longest length (lengths ascend)
+            tokens = raw.agent_tokens.view(views, size, *raw.agent_tokens.shape[1:])  # [V, B, N, D]
+            mask = raw.agent_mask.view(views, size, -1)  # [V, B, N]
+            feat = masked_token_mse(tokens[:-1], tokens[-1:], mask[:-1] & mask[-1:])
+            logits = output.logits.view(views, size, -1)  # [V, B, K]
+            kl = prob_kl(logits[-1:], logits[:-1])
+        else:
+            feat = kl = output.logits.sum() * 0.0
+        terms["distill_feat"], terms["distill_kl"] = feat, kl
+        terms["total"] = terms["total"] + float(self.options["lambda_distill"]) * (feat + kl)
+        return terms
+
+    def fit(self, data: Any, trainer: Any) -> None:
+        task = TrainTask(modules=self.modules(), loss=lambda batch, epoch, step: self.training_losses(batch))
+        trainer.fit(task, data.train, stage="main")
+
+    def serving_length(self, obs_len: int) -> int:
+        """The trained length whose norms and embedding serve ``obs_len``."""
+        index = self.net.length_index(obs_len_tensor(obs_len, 1, self.protocol.t_obs, torch.device("cpu")))
+        return self.lengths[int(index[0])]
+
+    def predict(self, batch: dict, obs_len: int) -> Prediction:
+        return backbone_prediction(self.net, batch, obs_len)
+
+    def record_notes(self) -> dict[str, Any]:
+        return {
+            "trained_lengths": list(self.lengths),
+            "serving_length_by_obs_len": {str(n): self.serving_length(n) for n in range(1, self.protocol.t_obs + 1)},
+            "length_norms": "backbone LengthNorm (encoder norms), nearest trained length, ties to the longer",
+            "length_embedding": ("learned per-length nn.Embedding added to real agents' tokens after the scene "
+                                 "encoder (the contract has no hook before it); stand-in for FLN's independent PE")
+            if self.options["length_embedding"] else "off",
+            "distillation": "longest → shorter copies, stop-gradient on the longest: MSE on scene-encoder agent "
+                            "tokens + KL on final mode probabilities",
+            "supervised_loss": "backbone loss averaged over the copies of all training lengths (one forward)",
+        }

@@ -1,0 +1,346 @@
+"""LaKD: length-agnostic knowledge distillation (Li et al., NeurIPS 2024, "Length-agnostic Knowledge
+Distillation for Trajectory Prediction with Any Length Observations"), on the shared backbone.
+
+What follows the paper (Alg. 1, Eqs. 2-9): per batch, M = 3 copies of each sample with different
+observed lengths are processed one after the other; per sample the copy that predicts best so far
+(Eq. 2: min over modes of the L2 norm of the focal future error) is the "good" one and distils its
+latent feature into every worse copy (KL, Eq. 3), so knowledge flows long → short or short → long;
+the loss is ``L_reg + α·L_cls + β·L_kl`` with α = β = 1 (Eq. 9); dynamic soft-masking scales the
+gradients of units important to the earlier copies by ``1 − Î·ξ`` (Eqs. 4-8: importance from
+virtual gates, per-layer tanh normalisation, running element-wise max, ξ = min(γ·L_reg, 1) when
+L_reg < 0 else 0); the optimiser steps **inside** the M loop (M updates per batch).
+
+Choices where the paper is silent or does not fit DeMo ([P] in the spec):
+
+* "Masking" is truncation to the newest T steps; the M lengths are distinct draws from the run's
+  training lengths (the protocol's, default) or, ``length_pool=uniform``, from 2..t_obs. If the
+  pool has fewer than M lengths, all of them are used. The copies are processed in draw order.
+* V = the focal agent's token after the scene encoder; KL(softmax(sg V_good) ‖ softmax(V_m)) with
+  the softmax over channels (temperature 1), averaged over the samples whose copy is worse than
+  their good one; V_good is stored detached (from the parameters of the step that produced it).
+* The supervised loss is the backbone's own (all eight DeMo terms); α weights its ``*_cls`` terms.
+  L_reg for ξ is the backbone's Laplace-NLL term of the final head (key ``final_laplace``, option
+  ``reg_key``; DeMo's smooth-L1 terms are ≥ 0 and would keep ξ at 0). Note DeMo's Laplace term also
+  holds a non-negative soft cross-entropy, so it turns negative later than a bare NLL. γ per
+  dataset: −1.35 AV2, −1 AV1 (``gamma=auto``), tuned for QCNet/HiVT's NLL scale; ξ is clamped to
+  [0, 1].
+* Units: the output channels of every ``nn.Linear`` whose forward runs inside ``encode`` (agent
+  MLP, Mamba ``in_proj``/``x_proj``/``dt_proj``/``out_proj``, lane pose MLP, the scene blocks' FFN)
+  and the output channels of every encoder ``nn.MultiheadAttention`` (its ``out_proj``; the fused
+  q/k/v projection is not an ``nn.Linear`` and is not gated). A gate's gradient is computed by a
+  forward hook as Σ_tokens ∂L/∂y ⊙ y; I_u is its absolute value averaged over the layer's leading
+  (batch) dimension — for the agent encoder and lane layers that dimension is the agents / lanes
+  the layer processes, for the scene blocks the scenarios. A unit's weight row and bias entry are
+  scaled. Î is reset at every batch; the importance of copy m comes from the backward of copy m.
+* Under ``torch.distributed`` the importances and L_reg are averaged across ranks before use, so
+  every replica applies the same mask (the mask is applied after the gradient average, before
+  clipping, via ``Trainer.backward_and_step(grad_hook=...)``).
+* Same epochs and lr schedule as Ori: M optimiser steps per batch at the batch's lr.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import random
+from typing import Any, Callable, Iterator, Optional
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from lengthbench.errors import UserError
+from lengthbench.methods import Method, Prediction, backbone_prediction, build_backbone
+from lengthbench.protocol import truncate_batch
+from lengthbench.registry import register_method
+from lengthbench.train import TrainTask, dist_info
+
+__all__ = ["LaKD", "VirtualGates", "SoftMask", "normalise_importance", "soft_mask_xi", "focal_min_error",
+           "latent_kl", "dataset_gamma"]
+
+_GAMMA_BY_FAMILY = {"av2": -1.35, "av1": -1.0}
+
+
+def dataset_gamma(value: Any, protocol_name: str) -> float:
+    """γ: ``"auto"`` gives the paper's value for the dataset family (AV2 −1.35, AV1 −1), else a float."""
+    if str(value).strip().lower() == "auto":
+        family = protocol_name.lower().removeprefix("sim-")
+        if family not in _GAMMA_BY_FAMILY:
+            raise UserError(f"lakd: no default gamma for {protocol_name!r}; give one with --set gamma=VALUE")
+        return _GAMMA_BY_FAMILY[family]
+    try:
+        return float(value)
+    except ValueError:
+        raise UserError(f"--set gamma={value}: lakd expects a number or 'auto'") from None
+
+
+def soft_mask_xi(l_reg: float, gamma: float) -> float:
+    """Eq. 8: ξ = min(γ·L_reg, 1) when L_reg < 0, else 0 (clamped at 0 for a positive γ)."""
+    if not l_reg < 0:
+        return 0.0
+    return max(0.0, min(gamma * l_reg, 1.0))
+
+
+def normalise_importance(importance: Tensor, eps: float = 1e-12) -> Tensor:
+    """Eq. 5 per layer: ``(tanh((I − μ)/σ) + 1) / 2`` over the layer's units ``[C]`` → ``[C]`` in (0, 1)."""
+    mean = importance.mean()
+    std = importance.std(unbiased=False) if importance.numel() > 1 else importance.new_zeros(())
+    return (torch.tanh((importance - mean) / (std + eps)) + 1.0) / 2.0
+
+
+def focal_min_error(traj: Tensor, target: Tensor, valid: Tensor) -> Tensor:
+    """Eq. 2: ``min_k sqrt(Σ_t ‖x̂_t^k − x_t‖²)`` over valid steps. traj ``[B,K,T,2]``, target ``[B,T,2]``,
+    valid ``[B,T]`` → ``[B]``."""
+    err = (traj.float() - target.float().unsqueeze(1)).pow(2).sum(-1)  # [B, K, T]
+    err = (err * valid.unsqueeze(1).to(err.dtype)).sum(-1)
+    return err.min(dim=1).values.sqrt()
+
+
+def latent_kl(good: Tensor, current: Tensor, select: Tensor) -> Tensor:
+    """``KL(softmax(sg good) ‖ softmax(current))`` over channels, averaged over the selected samples.
+
+    good, current ``[B, D]``; select ``[B]`` bool. 0 (keeping the graph) when none is selected.
+    """
+    log_current = F.log_softmax(current.float(), dim=-1)
+    log_good = F.log_softmax(good.detach().float(), dim=-1)
+    kl = (log_good.exp() * (log_good - log_current)).sum(-1)  # [B]
+    weight = select.to(kl.dtype)
+    return (kl * weight).sum() / weight.sum().clamp(min=1.0)
+
+
+class VirtualGates:
+    """Virtual gates (fixed at 1) on the output units of a model's ``nn.Linear`` and
+    ``nn.MultiheadAttention`` modules; while ``recording()`` is on, each forward output ``y`` gets a
+    gradient hook that adds ``I_u = mean_lead |Σ_tokens ∂L/∂y ⊙ y|`` (``[C]`` per module) to the
+    module's importance. Modules that never record are not gated.
+    """
+
+    def __init__(self, model: nn.Module) -> None:
+        self.units: dict[str, tuple[Tensor, Optional[Tensor]]] = {}
+        self._raw: dict[str, Tensor] = {}
+        self._active = False
+        self._handles = []
+        inside_attention = {id(m.out_proj) for m in model.modules() if isinstance(m, nn.MultiheadAttention)}
+        for name, module in model.named_modules():
+            if isinstance(module, nn.MultiheadAttention):
+                params = (module.out_proj.weight, module.out_proj.bias)
+            elif isinstance(module, nn.Linear) and id(module) not in inside_attention:
+                params = (module.weight, module.bias)
+            else:
+                continue
+            self.units[name] = params
+            self._handles.append(module.register_forward_hook(self._hook(name)))
+        self.seen: set[str] = set()
+
+    @contextlib.contextmanager
+    def recording(self, enabled: bool = True) -> Iterator[None]:
+        previous, self._active = self._active, enabled
+        try:
+            yield
+        finally:
+            self._active = previous
+
+    def _hook(self, name: str) -> Callable:
+        def hook(module: nn.Module, inputs: Any, output: Any) -> None:
+            y = output[0] if isinstance(output, tuple) else output
+            if not self._active or not isinstance(y, Tensor) or not y.requires_grad:
+                return
+            y_value = y.detach()
+            y.register_hook(lambda grad: self._accumulate(name, grad, y_value))
+            self.seen.add(name)
+
+        return hook
+
+    def _accumulate(self, name: str, grad: Tensor, y: Tensor) -> None:
+        channels = y.shape[-1]
+        gate_grad = (grad.float() * y.float()).reshape(y.shape[0], -1, channels).sum(1)  # [lead, C]
+        value = gate_grad.abs().mean(0)
+        self._raw[name] = self._raw[name] + value if name in self._raw else value
+
+    def take(self) -> dict[str, Tensor]:
+        """The importances accumulated since the last call (``{module name: [C]}``), then cleared."""
+        raw, self._raw = self._raw, {}
+        return raw
+
+    def remove(self) -> None:
+        for handle in self._handles:
+            handle.remove()
+        self._handles = []
+
+
+class SoftMask:
+    """Eqs. 6-7: keeps ``Î^(≤m−1)`` per gated module and scales gradient rows by ``1 − Î·ξ``."""
+
+    def __init__(self, gates: VirtualGates) -> None:
+        self.gates = gates
+        self.accumulated: dict[str, Tensor] = {}
+
+    def reset(self) -> None:
+        self.accumulated = {}
+
+    def update(self, normalised: dict[str, Tensor]) -> None:
+        """Element-wise running max with this copy's normalised importances."""
+        for name, value in normalised.items():
+            old = self.accumulated.get(name)
+            self.accumulated[name] = value.detach() if old is None else torch.maximum(old, value.detach())
+
+    @torch.no_grad()
+    def apply(self, xi: float) -> None:
+        """Scale the gradient of each gated unit's weight row and bias entry by ``1 − Î_u·ξ``."""
+        if xi == 0.0:
+            return
+        for name, importance in self.accumulated.items():
+            weight, bias = self.gates.units[name]
+            scale = 1.0 - importance.to(weight.device) * xi  # [C]
+            if weight.grad is not None:
+                weight.grad.mul_(scale.to(weight.grad.dtype).view(-1, *([1] * (weight.grad.dim() - 1))))
+            if bias is not None and bias.grad is not None:
+                bias.grad.mul_(scale.to(bias.grad.dtype))
+
+
+def _average_across_ranks(values: dict[str, Tensor], names: list[str], extra: float,
+                          sizes: dict[str, int], device: torch.device) -> tuple[dict[str, Tensor], float]:
+    """Average the importances (every rank sends every gated module, zeros if unseen) and ``extra``."""
+    import torch.distributed as dist
+
+    flat = torch.cat([values[n].float().to(device) if n in values else torch.zeros(sizes[n], device=device)
+                      for n in names] + [torch.tensor([extra], device=device)])
+    dist.all_reduce(flat)
+    flat /= dist.get_world_size()
+    out, offset = {}, 0
+    for name in names:
+        out[name] = flat[offset:offset + sizes[name]]
+        offset += sizes[name]
+    return out, float(flat[-1])
+
+
+@register_method("lakd")
+class LaKD(Method):
+    """LaKD on the shared backbone; see the module docstring."""
+
+    name = "lakd"
+    default_options = {"copies": 3, "length_pool": "protocol", "alpha": 1.0, "beta": 1.0, "gamma": "auto",
+                       "reg_key": "final_laplace", "soft_mask": True}
+
+    def __init__(self, context) -> None:
+        super().__init__(context)
+        self.backbone = build_backbone(context)
+        self.gamma = dataset_gamma(self.options["gamma"], context.protocol.name)
+        pool = str(self.options["length_pool"])
+        if pool == "protocol":
+            self.pool = tuple(sorted(context.train_lengths))
+        elif pool == "uniform":
+            self.pool = tuple(range(min(2, self.protocol.t_obs), self.protocol.t_obs + 1))
+        else:
+            raise UserError(f"--set length_pool={pool}: lakd expects 'protocol' or 'uniform'")
+        if int(self.options["copies"]) < 1:
+            raise UserError(f"--set copies={self.options['copies']}: lakd needs at least 1 copy")
+        self.copies = min(int(self.options["copies"]), len(self.pool))
+        self.gates: Optional[VirtualGates] = None
+        self.mask: Optional[SoftMask] = None
+
+    def modules(self) -> dict[str, nn.Module]:
+        return {"backbone": self.backbone}
+
+    # ------------------------------------------------------------------ one copy
+    def copy_losses(self, batch: dict, obs_len: int, good: Optional[tuple[Tensor, Tensor]],
+                    record: bool) -> tuple[dict[str, Tensor], Tensor, Tensor]:
+        """Forward one copy; returns (loss terms with ``kl`` and ``total``, D_m ``[B]``, V_m ``[B, D]``)."""
+        truncated = truncate_batch(batch, obs_len, self.protocol)
+        recording = self.gates.recording(record) if self.gates is not None else contextlib.nullcontext()
+        with recording:
+            encoding = self.backbone.encode(truncated, obs_len)
+        output = self.backbone.decode(encoding)
+        terms = dict(self.backbone.loss(truncated, output))
+        key = str(self.options["reg_key"])
+        if key not in terms:
+            raise UserError(f"--set reg_key={key}: the backbone's loss has no term {key!r}; its terms: "
+                            f"{', '.join(k for k in terms if k != 'total')}")
+        focal = encoding.focal  # [B, D]
+        error = focal_min_error(output.traj.detach(), batch["agent_fut_pos"][:, 0], batch["agent_fut_valid"][:, 0].bool())
+        if good is None:
+            kl = focal.sum() * 0.0
+            worse = torch.zeros_like(error, dtype=torch.bool)
+        else:
+            worse = error > good[0]
+            kl = latent_kl(good[1], focal, worse)
+        cls = sum(v for k, v in terms.items() if k.endswith("_cls"))
+        rest = sum(v for k, v in terms.items() if k != "total" and not k.endswith("_cls"))
+        terms["kl"] = kl
+        terms["worse_frac"] = worse.float().mean()
+        terms["total"] = rest + float(self.options["alpha"]) * cls + float(self.options["beta"]) * kl
+        return terms, error, focal.detach()
+
+    def _grad_hook(self, l_reg: float, update: bool, xi_out: list[float]) -> Callable[[], None]:
+        """Runs after the gradient average: average importances/L_reg over ranks, mask with Î^(≤m−1), then
+        fold this copy's importance into Î."""
+        assert self.gates is not None and self.mask is not None
+        gates, mask = self.gates, self.mask
+
+        def hook() -> None:
+            raw = gates.take()
+            value = l_reg
+            _, world = dist_info()
+            if world > 1:
+                names = sorted(gates.units)
+                sizes = {n: int(gates.units[n][0].shape[0]) for n in names}
+                raw, value = _average_across_ranks(raw, names, l_reg, sizes, gates.units[names[0]][0].device)
+                raw = {n: v for n, v in raw.items() if n in gates.seen}
+            xi = soft_mask_xi(value, self.gamma) if self.options["soft_mask"] else 0.0
+            xi_out.append(xi)
+            mask.apply(xi)
+            if update:
+                mask.update({n: normalise_importance(v) for n, v in raw.items()})
+
+        return hook
+
+    def train_step(self, batch: dict, epoch: int, step: int, optimizer: torch.optim.Optimizer,
+                   trainer: Any) -> dict[str, float]:
+        """Alg. 1 for one batch: M copies, each with its own backward and optimiser step."""
+        assert self.mask is not None
+        self.mask.reset()
+        lengths = random.sample(self.pool, self.copies)
+        good: Optional[tuple[Tensor, Tensor]] = None
+        sums: dict[str, float] = {}
+        for m, length in enumerate(lengths):
+            last = m == len(lengths) - 1
+            with torch.autocast(device_type=trainer.device.type, dtype=torch.bfloat16,
+                                enabled=getattr(trainer, "scaler", None) is not None):
+                terms, error, focal = self.copy_losses(batch, length, good, record=not last)
+            l_reg = float(terms[str(self.options["reg_key"])].detach())
+            xi: list[float] = []
+            trainer.backward_and_step(terms["total"], optimizer, "main", step,
+                                      grad_hook=self._grad_hook(l_reg, not last, xi))
+            if good is None:
+                good = (error, focal)
+            else:
+                better = error < good[0]
+                good = (torch.where(better, error, good[0]), torch.where(better[:, None], focal, good[1]))
+            for key in ("total", "kl", "worse_frac", str(self.options["reg_key"])):
+                sums[key] = sums.get(key, 0.0) + float(terms[key].detach())
+            sums["xi"] = sums.get("xi", 0.0) + (xi[0] if xi else 0.0)
+        return {k: v / len(lengths) for k, v in sums.items()}
+
+    def fit(self, data: Any, trainer: Any) -> None:
+        self.gates = VirtualGates(self.backbone)
+        self.mask = SoftMask(self.gates)
+        try:
+            task = TrainTask(modules=self.modules(), custom_step=self.train_step)
+            trainer.fit(task, data.train, stage="main")
+        finally:
+            self.gates.remove()
+            self.gates = None
+            self.mask = None
+
+    def predict(self, batch: dict, obs_len: int) -> Prediction:
+        return backbone_prediction(self.backbone, batch, obs_len)
+
+    def record_notes(self) -> dict[str, Any]:
+        return {
+            "copies_per_batch": self.copies,
+            "length_pool": list(self.pool) if len(self.pool) <= 10 else f"{self.pool[0]}..{self.pool[-1]}",
+            "gamma": self.gamma,
+            "optimizer_steps_per_batch": self.copies,
+            "latent": "focal agent token after the scene encoder; KL(softmax(sg V_good) || softmax(V_m))",
+            "l_reg": f"backbone loss term {self.options['reg_key']!r}",
+            "gated_units": "output channels of encoder nn.Linear layers and encoder attention out_proj",
+        }

@@ -1,0 +1,151 @@
+"""DTO: the frozen teacher gets no gradient and does not move; the student starts as the teacher;
+distillation terms vanish when student equals teacher at full length; auto teacher lookup; smoke run."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import pytest
+import torch
+
+from baselines.dto import DTO, attention_kl
+from fake_samples import FakeSamples
+from helpers_batch import random_batch
+from lengthbench.backbones.demo import CONFIGS, DeMoConfig
+from lengthbench.methods import MethodContext
+from lengthbench.presets import PRESETS
+from lengthbench.protocol import AV2, TruncationProtocol
+from lengthbench.registry import DATASETS
+from lengthbench.results import ResultStore
+from lengthbench.runner import TrainData
+from lengthbench.train import Trainer
+
+TINY_PROTOCOL = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
+TINY = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
+                  mode_cross=1, mode_self=1, hybrid_cross=1, hybrid_self=1, hybrid_mode_self=1, hybrid_mamba=1,
+                  d_state=4, embed_hidden=8, lane_hidden=(16, 16), head_hidden=16, dense_hidden=8)
+# The smoke preset, shrunk further so that the CLI smoke test stays within seconds.
+SMOKE_SMALLER = ["--set", "preset.train_size=8", "--set", "preset.batch_size=4", "--set", "preset.val_size=4",
+                 "--set", "preset.eval_batch_size=4"]
+PRESET = PRESETS["smoke"].with_overrides({"batch_size": "4"})
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models: one intra-op thread is faster and immune to oversubscription on a busy machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
+def context(monkeypatch) -> MethodContext:
+    monkeypatch.setitem(CONFIGS, "tiny", TINY)
+    return MethodContext(protocol=TINY_PROTOCOL, dataset="sim-av2", backbone_size="tiny")
+
+
+def tiny_batch(seed: int = 0) -> dict:
+    return random_batch(batch_size=4, agents=5, lanes=6, points=10, t_hist=8, t_fut=6, seed=seed)
+
+
+def trainer(tmp_path) -> Trainer:
+    return Trainer(PRESET, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2", log=lambda s: None)
+
+
+def test_teacher_gets_no_gradient_and_is_unchanged_by_a_student_step(context, tmp_path) -> None:
+    method = DTO(context)
+    before = {k: v.clone() for k, v in method.teacher.state_dict().items()}
+    student_before = [p.detach().clone() for p in method.student.parameters()]
+    task = method.student_task()
+    trainer(tmp_path).fit(task, FakeSamples(4, t_obs=8, t_fut=6, lanes=5, points=10), stage="student")
+    assert all(not p.requires_grad and p.grad is None for p in method.teacher.parameters())
+    assert all(torch.equal(before[k], v) for k, v in method.teacher.state_dict().items())
+    assert any(not torch.equal(a, b) for a, b in zip(student_before, method.student.parameters()))
+
+    # a direct backward of the distillation loss reaches the student only
+    losses = method.distillation_losses(tiny_batch())
+    losses["total"].backward()
+    assert all(p.grad is None for p in method.teacher.parameters())
+    assert all(torch.isfinite(v) for v in losses.values())
+
+
+def test_distillation_vanishes_for_a_student_equal_to_the_teacher_at_full_length(context) -> None:
+    method = DTO(context)
+    method.lengths = (TINY_PROTOCOL.t_obs,)
+    method.student.load_state_dict(method.teacher.state_dict())
+    method.teacher.eval()
+    method.student.eval()
+    with torch.no_grad():
+        losses = method.distillation_losses(tiny_batch())
+    for key in ("enc_mse", "dec_traj", "dec_prob_kl", "dec_attn_kl"):
+        assert float(losses[key]) == pytest.approx(0.0, abs=1e-5), key
+    method.lengths = (2, 8)  # a short copy (agents hidden by truncation) gives finite, positive terms
+    with torch.no_grad():
+        losses = method.distillation_losses(tiny_batch())
+    assert float(losses["enc_mse"]) > 0 and float(losses["dec_attn_kl"]) > 0
+    assert all(torch.isfinite(v) for v in losses.values())
+
+
+def test_attention_kl_renormalises_the_teacher_over_the_students_keys() -> None:
+    teacher = torch.tensor([[[[0.5, 0.25, 0.25]]]])  # [B=1, H=1, Q=1, S=3]
+    student = torch.tensor([[[[2 / 3, 1 / 3, 0.0]]]])  # key 2 hidden from the student
+    keys = torch.tensor([[True, True, False]])
+    assert float(attention_kl(teacher, student, keys)) == pytest.approx(0.0, abs=1e-6)
+    assert float(attention_kl(teacher, torch.tensor([[[[0.5, 0.5, 0.0]]]]), keys)) > 0
+
+
+def test_fit_trains_teacher_then_student_initialised_from_it(context, tmp_path) -> None:
+    method = DTO(context)
+    data = TrainData(train=FakeSamples(4, t_obs=8, t_fut=6, lanes=5, points=10), val=None)
+    run = trainer(tmp_path)
+    method.fit(data, run)
+    assert run.final_checkpoint("teacher").exists() and run.final_checkpoint("student").exists()
+    assert "stage 'teacher'" in method.record_notes()["teacher"]
+    assert set(method.state_dict()) == {"student"}
+    prediction = method.predict(tiny_batch(), 2)
+    assert prediction.traj.shape == (4, 6, 6, 2)
+
+
+def test_teacher_record_auto_loads_a_matching_ori_record(tmp_path) -> None:
+    from lengthbench.runner import RunSpec, build_method
+    from lengthbench.results import RunRecord, config_hash
+    from lengthbench.train import CHECKPOINT_VERSION, atomic_torch_save
+
+    ori, dataset, preset, config = build_method(RunSpec(method="ori", dataset="sim-av2", preset="smoke"))
+    store = ResultStore(tmp_path / "runs")
+    hash_ = config_hash(config)
+    checkpoint = store.run_dir("sim-av2", "ori", hash_, 0) / "model.pt"
+    atomic_torch_save({"checkpoint_version": CHECKPOINT_VERSION, "method": "ori", "config_hash": hash_,
+                       "modules": ori.state_dict()}, checkpoint)
+    store.save(RunRecord(method="ori", dataset="sim-av2", protocol={}, config=config, seed=0,
+                         metrics={50: {"minADE_6": 1.0}}, config_hash=hash_, checkpoint=str(checkpoint)))
+
+    dto, _, _, dto_config = build_method(RunSpec(method="dto", dataset="sim-av2", preset="smoke",
+                                                 set_options=["teacher_record=auto"]))
+    run = Trainer(preset, store.run_dir("sim-av2", "dto", config_hash(dto_config), 0), torch.device("cpu"),
+                  log=lambda s: None)
+    path = dto._teacher_record_path(run, "end")
+    assert path == store.record_path("sim-av2", "ori", hash_, 0)
+    dto.load_teacher_from_record(path)
+    assert all(torch.equal(a, b) for a, b in zip(ori.backbone.state_dict().values(), dto.teacher.state_dict().values()))
+    assert dto._teacher_record_path(run, "all-ends") is None  # other windows: no match, teacher is trained
+
+
+def _sim_missing() -> str:
+    if "sim-av2" not in DATASETS:
+        return "dataset sim-av2 is not registered yet"
+    if importlib.util.find_spec("lengthbench.data.sim") is None:
+        return "sim-av2's generator (lengthbench.data.sim) is not written yet"
+    return ""
+
+
+@pytest.mark.skipif(bool(_sim_missing()), reason=_sim_missing() or "sim-av2 ready")
+def test_smoke_run_writes_a_record_with_every_length(tmp_path) -> None:
+    from lengthbench.cli import main
+
+    code = main(["run", "--method", "dto", "--dataset", "sim-av2", "--preset", "smoke", "--runs-dir",
+                 str(tmp_path / "runs"), "--cache-dir", str(tmp_path / "cache"), *SMOKE_SMALLER])
+    assert code == 0
+    records = ResultStore(tmp_path / "runs").find(method="dto")
+    assert len(records) == 1 and set(records[0].metrics) == set(AV2.lengths)

@@ -1,0 +1,141 @@
+"""FLN: nearest-length routing of norms and embedding, no distillation gradient into the long branch,
+a training run on fake samples, and a CLI smoke run."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import pytest
+import torch
+
+from baselines.fln import FLN, lengths_grid, masked_token_mse, prob_kl, stack_views
+from fake_samples import FakeSamples
+from helpers_batch import random_batch
+from lengthbench.backbones.demo import CONFIGS, DeMoConfig
+from lengthbench.backbones.layers.norms import LengthNorm
+from lengthbench.methods import MethodContext
+from lengthbench.presets import PRESETS
+from lengthbench.protocol import AV2, TruncationProtocol
+from lengthbench.registry import DATASETS
+from lengthbench.results import ResultStore
+from lengthbench.runner import TrainData
+from lengthbench.train import Trainer
+
+TINY_PROTOCOL = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
+TINY = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
+                  mode_cross=1, mode_self=1, hybrid_cross=1, hybrid_self=1, hybrid_mode_self=1, hybrid_mamba=1,
+                  d_state=4, embed_hidden=8, lane_hidden=(16, 16), head_hidden=16, dense_hidden=8)
+# The smoke preset, shrunk further so that the CLI smoke test stays within seconds.
+SMOKE_SMALLER = ["--set", "preset.train_size=8", "--set", "preset.batch_size=4", "--set", "preset.val_size=4",
+                 "--set", "preset.eval_batch_size=4"]
+PRESET = PRESETS["smoke"].with_overrides({"batch_size": "4"})
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models: one intra-op thread is faster and immune to oversubscription on a busy machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
+def context(monkeypatch) -> MethodContext:
+    monkeypatch.setitem(CONFIGS, "tiny", TINY)
+    return MethodContext(protocol=TINY_PROTOCOL, dataset="sim-av2", backbone_size="tiny")
+
+
+def tiny_batch(seed: int = 0) -> dict:
+    return random_batch(batch_size=4, agents=5, lanes=6, points=10, t_hist=8, t_fut=6, seed=seed)
+
+
+def length_norms(method: FLN) -> list[LengthNorm]:
+    return [m for m in method.net.modules() if isinstance(m, LengthNorm) and m.is_length_specific]
+
+
+@pytest.mark.parametrize("obs_len, served", [(1, 2), (2, 2), (3, 4), (5, 6), (7, 8), (8, 8)],
+                         ids=["below", "exact", "tie-3", "tie-5", "near-8", "full"])
+def test_nearest_trained_length_serves(context, obs_len, served) -> None:
+    method = FLN(context)
+    assert method.serving_length(obs_len) == served
+    index = method.net.length_index(torch.tensor([obs_len]))
+    assert method.lengths[int(index)] == served
+
+
+def test_only_the_nearest_lengths_norm_and_embedding_act(context) -> None:
+    method = FLN(context)
+    method.train_mode(False)
+    assert len(length_norms(method)) >= 3  # norm_f, scene-block norms, final norm
+    batch = tiny_batch()
+
+    def predict() -> torch.Tensor:
+        with torch.no_grad():
+            return method.predict(batch, 3).traj  # served by length 4 = index 1
+
+    base = predict()
+    for row, should_change in ((0, False), (1, True), (2, False), (3, False)):
+        for name, param in (("embedding", method.net.embedding.weight), ("final norm", method.net.backbone.norm.weight)):
+            saved = param.detach().clone()
+            with torch.no_grad():
+                param[row] += 0.5
+            changed = not torch.allclose(predict(), base)
+            with torch.no_grad():
+                param.copy_(saved)
+            assert changed == should_change, f"{name} row {row}"
+
+
+def test_long_branch_gets_no_distillation_gradient(context) -> None:
+    method = FLN(context)
+    losses = method.training_losses(tiny_batch())
+    assert losses["distill_feat"].item() > 0 and losses["distill_kl"].item() > 0
+    (losses["distill_feat"] + losses["distill_kl"]).backward()
+    longest = len(method.lengths) - 1
+    embedding_grad = method.net.embedding.weight.grad
+    assert torch.count_nonzero(embedding_grad[longest]) == 0
+    assert torch.count_nonzero(embedding_grad[0]) > 0
+    for norm in length_norms(method):
+        assert torch.count_nonzero(norm.weight.grad[longest]) == 0
+    assert any(torch.count_nonzero(norm.weight.grad[0]) > 0 for norm in length_norms(method))
+
+
+def test_helpers_stack_views_and_losses() -> None:
+    batch = tiny_batch()
+    stacked, obs_len = stack_views(batch, lengths_grid((2, 8), 4))
+    assert stacked["agent_hist_pos"].shape[0] == 8 and obs_len.tolist() == [2] * 4 + [8] * 4
+    assert torch.equal(stacked["lane_points"][4:], batch["lane_points"]) and len(stacked["scenario_id"]) == 8
+    x = torch.randn(2, 3, 4)
+    assert float(masked_token_mse(x, x + 1, torch.tensor([[True, False, True], [False, False, False]]))) == pytest.approx(1.0)
+    logits = torch.randn(5, 6)
+    assert float(prob_kl(logits, logits)) == pytest.approx(0.0, abs=1e-6)
+    assert float(prob_kl(logits, torch.zeros(5, 6))) > 0
+
+
+def test_fit_then_predict_every_length(context, tmp_path) -> None:
+    method = FLN(context)
+    run = Trainer(PRESET, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2", log=lambda s: None)
+    method.fit(TrainData(train=FakeSamples(4, t_obs=8, t_fut=6, lanes=5, points=10), val=None), run)
+    method.train_mode(False)
+    for length in range(1, 9):
+        prediction = method.predict(tiny_batch(), length)
+        assert torch.allclose(prediction.prob.sum(-1), torch.ones(4))
+    assert method.record_notes()["serving_length_by_obs_len"]["5"] == 6
+
+
+def _sim_missing() -> str:
+    if "sim-av2" not in DATASETS:
+        return "dataset sim-av2 is not registered yet"
+    if importlib.util.find_spec("lengthbench.data.sim") is None:
+        return "sim-av2's generator (lengthbench.data.sim) is not written yet"
+    return ""
+
+
+@pytest.mark.skipif(bool(_sim_missing()), reason=_sim_missing() or "sim-av2 ready")
+def test_smoke_run_writes_a_record_with_every_length(tmp_path) -> None:
+    from lengthbench.cli import main
+
+    code = main(["run", "--method", "fln", "--dataset", "sim-av2", "--preset", "smoke", "--runs-dir",
+                 str(tmp_path / "runs"), "--cache-dir", str(tmp_path / "cache"), *SMOKE_SMALLER])
+    assert code == 0
+    records = ResultStore(tmp_path / "runs").find(method="fln")
+    assert len(records) == 1 and set(records[0].metrics) == set(AV2.lengths)

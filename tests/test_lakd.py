@@ -1,0 +1,208 @@
+"""LaKD: the virtual-gate importance is the gate gradient, the soft mask scales exactly the rows of
+important units by (1 − Î·ξ) and nothing else, ξ = 0 when L_reg ≥ 0, M optimiser steps per batch
+with the mask built from earlier copies only, and a CLI smoke run."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import pytest
+import torch
+from torch import nn
+
+import baselines.lakd as lakd_module
+from baselines.lakd import (LaKD, SoftMask, VirtualGates, dataset_gamma, focal_min_error, latent_kl,
+                            normalise_importance, soft_mask_xi)
+from fake_samples import FakeSamples
+from helpers_batch import random_batch
+from lengthbench.backbones.demo import CONFIGS, DeMoConfig
+from lengthbench.errors import UserError
+from lengthbench.methods import MethodContext
+from lengthbench.presets import PRESETS
+from lengthbench.protocol import AV2, TruncationProtocol
+from lengthbench.registry import DATASETS
+from lengthbench.results import ResultStore
+from lengthbench.runner import TrainData
+from lengthbench.train import Trainer
+
+TINY_PROTOCOL = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
+TINY = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
+                  mode_cross=1, mode_self=1, hybrid_cross=1, hybrid_self=1, hybrid_mode_self=1, hybrid_mamba=1,
+                  d_state=4, embed_hidden=8, lane_hidden=(16, 16), head_hidden=16, dense_hidden=8)
+# The smoke preset, shrunk further so that the CLI smoke test stays within seconds.
+SMOKE_SMALLER = ["--set", "preset.train_size=8", "--set", "preset.batch_size=4", "--set", "preset.val_size=4",
+                 "--set", "preset.eval_batch_size=4"]
+PRESET = PRESETS["smoke"].with_overrides({"batch_size": "4"})
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models: one intra-op thread is faster and immune to oversubscription on a busy machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
+def context(monkeypatch) -> MethodContext:
+    monkeypatch.setitem(CONFIGS, "tiny", TINY)
+    return MethodContext(protocol=TINY_PROTOCOL, dataset="sim-av2", backbone_size="tiny")
+
+
+def tiny_batch(seed: int = 0) -> dict:
+    return random_batch(batch_size=4, agents=5, lanes=6, points=10, t_hist=8, t_fut=6, seed=seed)
+
+
+@pytest.mark.parametrize("l_reg, gamma, xi", [(0.3, -1.35, 0.0), (0.0, -1.35, 0.0), (-0.5, -1.35, 0.675),
+                                             (-2.0, -1.35, 1.0), (-0.5, -1.0, 0.5), (-0.5, 2.0, 0.0)],
+                         ids=["positive", "zero", "negative", "saturated", "av1-gamma", "positive-gamma"])
+def test_xi(l_reg, gamma, xi) -> None:
+    assert soft_mask_xi(l_reg, gamma) == pytest.approx(xi)
+
+
+def test_gamma_per_dataset() -> None:
+    assert dataset_gamma("auto", "av2") == -1.35 and dataset_gamma("auto", "av1") == -1.0
+    assert dataset_gamma("-0.65", "av2") == -0.65
+    with pytest.raises(UserError):
+        dataset_gamma("steep", "av2")
+
+
+def test_gate_importance_is_the_mean_absolute_per_sample_gate_gradient() -> None:
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(3, 4), nn.GELU(), nn.Linear(4, 2))
+    x = torch.randn(5, 7, 3)
+    gates = VirtualGates(model)
+    with gates.recording():
+        out = model(x)
+    (out.pow(2).sum() + out.sum()).backward()
+    virtual = gates.take()
+
+    g1 = torch.ones(5, 1, 4, requires_grad=True)
+    g2 = torch.ones(5, 1, 2, requires_grad=True)
+    out = model[2](model[1](model[0](x) * g1)) * g2
+    (out.pow(2).sum() + out.sum()).backward()
+    assert torch.allclose(virtual["0"], g1.grad.abs().mean(0).squeeze(0), atol=1e-6)
+    assert torch.allclose(virtual["2"], g2.grad.abs().mean(0).squeeze(0), atol=1e-6)
+    normalised = normalise_importance(virtual["0"])
+    assert bool(((normalised > 0) & (normalised < 1)).all())
+
+
+def test_soft_mask_scales_exactly_the_rows_of_important_units(context) -> None:
+    method = LaKD(context)
+    method.gates = gates = VirtualGates(method.backbone)
+    terms, _, _ = method.copy_losses(tiny_batch(), 4, None, record=True)
+    terms["total"].backward()
+    raw = gates.take()
+    assert raw and set(raw) == gates.seen
+    assert not any(name.startswith(("time_decoder", "dense_predictor", "time_embedding")) for name in raw)
+    assert "blocks.0.attn" in raw and "hist_embed_mamba.0.mixer.in_proj" in raw
+
+    before = {name: p.grad.clone() for name, p in method.backbone.named_parameters() if p.grad is not None}
+    mask = SoftMask(gates)
+    torch.manual_seed(1)
+    mask.update({name: torch.rand_like(value) for name, value in raw.items()})
+    xi = 0.6
+    mask.apply(xi)
+    scaled: set[int] = set()
+    for name, importance in mask.accumulated.items():
+        weight, bias = gates.units[name]
+        scale = 1 - importance * xi
+        assert torch.allclose(weight.grad, before[_param_name(method, weight)] * scale[:, None])
+        scaled.add(id(weight))
+        if bias is not None:
+            assert torch.allclose(bias.grad, before[_param_name(method, bias)] * scale)
+            scaled.add(id(bias))
+    untouched = [p for p in method.backbone.parameters() if p.grad is not None and id(p) not in scaled]
+    assert untouched, "the decoder's parameters must be left alone"
+    for param in untouched:
+        assert torch.equal(param.grad, before[_param_name(method, param)])
+    snapshot = {n: p.grad.clone() for n, p in method.backbone.named_parameters() if p.grad is not None}
+    mask.apply(0.0)  # xi = 0 (L_reg >= 0): nothing changes
+    assert all(torch.equal(p.grad, snapshot[n]) for n, p in method.backbone.named_parameters() if p.grad is not None)
+
+
+def _param_name(method: LaKD, param: torch.Tensor) -> str:
+    return next(n for n, p in method.backbone.named_parameters() if p is param)
+
+
+class RecordingTrainer:
+    """Stands in for ``Trainer``: backward, grad hook, step; remembers gradients around the hook."""
+
+    device = torch.device("cpu")
+    scaler = None
+
+    def __init__(self, method: LaKD) -> None:
+        self.method = method
+        self.calls: list[dict] = []
+
+    def backward_and_step(self, loss, optimizer, stage, step, grad_hook=None) -> None:
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        params = dict(self.method.backbone.named_parameters())
+        accumulated = {k: v.clone() for k, v in self.method.mask.accumulated.items()}
+        grads = {n: p.grad.clone() for n, p in params.items() if p.grad is not None}
+        grad_hook()
+        self.calls.append({"accumulated": accumulated, "before": grads,
+                           "after": {n: p.grad.clone() for n, p in params.items() if p.grad is not None}})
+        optimizer.step()
+
+
+def test_m_steps_per_batch_and_the_mask_comes_from_earlier_copies(context, monkeypatch) -> None:
+    monkeypatch.setattr(lakd_module, "soft_mask_xi", lambda l_reg, gamma: 0.5)
+    method = LaKD(context)
+    method.gates = VirtualGates(method.backbone)
+    method.mask = SoftMask(method.gates)
+    optimizer = torch.optim.SGD(method.backbone.parameters(), lr=1e-3)
+    trainer = RecordingTrainer(method)
+    values = method.train_step(tiny_batch(), 0, 0, optimizer, trainer)
+    assert len(trainer.calls) == 3 and values["xi"] == 0.5
+    first, second = trainer.calls[0], trainer.calls[1]
+    assert not first["accumulated"] and all(torch.equal(first["after"][n], g) for n, g in first["before"].items())
+    assert second["accumulated"]
+    for name, importance in second["accumulated"].items():
+        weight = method.gates.units[name][0]
+        key = _param_name(method, weight)
+        assert torch.allclose(second["after"][key], second["before"][key] * (1 - 0.5 * importance)[:, None])
+
+
+def test_focal_error_and_latent_kl() -> None:
+    target = torch.zeros(1, 3, 2)
+    traj = torch.stack([torch.full((3, 2), 1.0), torch.full((3, 2), 2.0)]).unsqueeze(0)  # [1, 2, 3, 2]
+    valid = torch.tensor([[True, True, False]])
+    assert float(focal_min_error(traj, target, valid)) == pytest.approx(2.0)  # sqrt(2 steps * 2)
+    v = torch.randn(3, 8)
+    assert float(latent_kl(v, v, torch.ones(3, dtype=torch.bool))) == pytest.approx(0.0, abs=1e-6)
+    assert float(latent_kl(v, torch.zeros(3, 8), torch.tensor([True, False, False]))) > 0
+    assert float(latent_kl(v, torch.zeros(3, 8), torch.zeros(3, dtype=torch.bool))) == 0.0
+
+
+def test_fit_takes_m_optimizer_steps_per_batch(context, tmp_path) -> None:
+    method = LaKD(context)
+    run = Trainer(PRESET, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2", log=lambda s: None)
+    steps = []
+    original = run.backward_and_step
+    run.backward_and_step = lambda *a, **k: (steps.append(1), original(*a, **k))[1]
+    method.fit(TrainData(train=FakeSamples(8, t_obs=8, t_fut=6, lanes=5, points=10), val=None), run)
+    assert len(steps) == 2 * 3  # 2 batches x M = 3 copies
+    assert method.gates is None  # hooks removed after training
+    assert method.predict(tiny_batch(), 3).traj.shape == (4, 6, 6, 2)
+
+
+def _sim_missing() -> str:
+    if "sim-av2" not in DATASETS:
+        return "dataset sim-av2 is not registered yet"
+    if importlib.util.find_spec("lengthbench.data.sim") is None:
+        return "sim-av2's generator (lengthbench.data.sim) is not written yet"
+    return ""
+
+
+@pytest.mark.skipif(bool(_sim_missing()), reason=_sim_missing() or "sim-av2 ready")
+def test_smoke_run_writes_a_record_with_every_length(tmp_path) -> None:
+    from lengthbench.cli import main
+
+    code = main(["run", "--method", "lakd", "--dataset", "sim-av2", "--preset", "smoke", "--runs-dir",
+                 str(tmp_path / "runs"), "--cache-dir", str(tmp_path / "cache"), *SMOKE_SMALLER])
+    assert code == 0
+    records = ResultStore(tmp_path / "runs").find(method="lakd")
+    assert len(records) == 1 and set(records[0].metrics) == set(AV2.lengths)
