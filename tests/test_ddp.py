@@ -1,0 +1,46 @@
+"""Two CPU processes under torchrun (gloo): the record is of the same kind, and its evaluation
+equals a single-process evaluation of the same checkpoint."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from lengthbench.evaluate import evaluate
+from lengthbench.results import ResultStore
+from lengthbench.runner import load_trained_method
+
+
+@pytest.mark.slow  # about a minute on 2 idle cores: two processes each import torch and train
+def test_two_process_gloo_run_matches_single_process_evaluation(tmp_path) -> None:
+    runs, cache = tmp_path / "runs", tmp_path / "cache"
+    common = ["--method", "ori", "--dataset", "sim-av2", "--preset", "smoke", "--runs-dir", str(runs),
+              "--cache-dir", str(cache), "--set", "preset.train_size=16", "--set", "preset.val_size=10",
+              "--set", "preset.batch_size=4", "--set", "preset.eval_batch_size=4"]
+    # Prepare the cache once in this process, so the two ranks do not race to build it.
+    subprocess.run([sys.executable, "-m", "lengthbench.cli", "data", "prepare", "--dataset", "sim-av2", "--split", "val",
+                    "--size", "10", "--cache-dir", str(cache)], check=True, capture_output=True, timeout=300)
+    subprocess.run([sys.executable, "-m", "lengthbench.cli", "data", "prepare", "--dataset", "sim-av2", "--split", "train",
+                    "--size", "16", "--cache-dir", str(cache)], check=True, capture_output=True, timeout=300)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                           "-m", "lengthbench.cli", "run", *common], capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    records = ResultStore(runs).find(method="ori")
+    assert len(records) == 1, "exactly one record, written by rank 0"
+    record = records[0]
+    assert record.notes["world_size"] == 2
+    assert sorted(record.metrics) == [10, 20, 30, 40, 50]
+    method, dataset, preset = load_trained_method(record)
+    from lengthbench.data.cache import load_split
+
+    data = load_split("sim-av2", "val", cache_dir=str(cache), size=10, log=None)
+    single = evaluate(method, data, dataset.protocol, dataset.protocol.lengths, batch_size=3)
+    for length, values in record.metrics.items():
+        assert values["count"] == single.metrics[length]["count"] == 10
+        for key, value in values.items():
+            assert value == pytest.approx(single.metrics[length][key], rel=1e-6, abs=1e-6), (length, key)
