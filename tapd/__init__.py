@@ -1,1 +1,13 @@
-"""TaPD: Observation-Adaptive Forecaster + Temporal Backfilling Module."""
+"""TaPD: Observation-Adaptive Forecaster (OAF, with PS and PKD) + Temporal Backfilling Module (TBM).
+
+Importing this package registers the methods ``tapd``, ``tapd-oaf`` and ``tapd-ps``
+(``tapd.method``). Modules: ``oaf`` (the shared backbone, batched multi-length forward),
+``pkd`` (adjacent-length feature distillation), ``schedule`` (the PKD weight α), ``tbm``
+(the backfilling network and its loss), ``completion`` (completed histories), ``batching``
+(length-major stacking of one window's lengths).
+"""
+
+from tapd import batching, completion, oaf, pkd, schedule, tbm  # noqa: F401
+from tapd.method import TaPD, TaPDOAF, TaPDPS  # noqa: F401
+
+__all__ = ["TaPD", "TaPDOAF", "TaPDPS"]

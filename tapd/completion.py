@@ -1,0 +1,102 @@
+"""History completion: ``X̂^H = Concat(X̃_C^τ, X^τ)`` (TaPD paper, TBM, "Decoder and temporal backfilling").
+
+Given a batch truncated to τ and the TBM's hypotheses, the completed batch has the full
+``T_h``-step window again:
+
+* **Which agents are backfilled ("exists").** An agent is taken to exist in the hidden past when
+  it is a real agent observed at the **oldest kept step** ``s = T_h − τ`` (it was already there
+  when observation began). Agents that appear later inside the observed window are left as they
+  are (their earlier steps stay invalid), and so are padded slots.
+* **Which hypothesis.** For the OAF's input every backfilled agent (focal and others) takes its
+  most probable hypothesis (as the public code does for the focal agent).
+* **Continuity.** Hypotheses are offsets relative to the agent's position at ``s`` (its anchor),
+  so the completed trajectory meets the observed one exactly at the junction; observed steps
+  ``t ≥ s`` are copied through unchanged (positions, velocities, headings, validity).
+* **Validity.** Completed steps ``t < s`` of backfilled agents are marked valid.
+* **Velocities and headings** of completed steps come from finite differences of the completed
+  positions (central differences, one-sided at the window's first step; step ``s − 1`` uses the
+  observed position at ``s``), ``hz`` frames per second. The heading is the direction of that
+  velocity, or the observed heading at the junction where the speed is below
+  ``HEADING_MIN_SPEED`` (direction undefined when nearly static).
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+import torch
+from torch import Tensor
+
+from .tbm import TBMOutput, offsets_to_window
+
+__all__ = ["complete_history", "focal_backfill", "finite_difference_velocity", "HEADING_MIN_SPEED"]
+
+HEADING_MIN_SPEED: Final = 0.5  # m/s
+
+
+def finite_difference_velocity(pos: Tensor, hz: float) -> Tensor:
+    """``[..., T, 2] → [..., T, 2]``: central differences inside, one-sided at both ends (m/s)."""
+    vel = torch.empty_like(pos)
+    vel[..., 1:-1, :] = (pos[..., 2:, :] - pos[..., :-2, :]) * (hz / 2.0)
+    vel[..., :1, :] = (pos[..., 1:2, :] - pos[..., :1, :]) * hz
+    vel[..., -1:, :] = (pos[..., -1:, :] - pos[..., -2:-1, :]) * hz
+    return vel
+
+
+def _gather_mode(offsets: Tensor, mode: Tensor) -> Tensor:
+    """``[B, N, K, S, 2]``, ``[B, N]`` → ``[B, N, 1, S, 2]``."""
+    return offsets.gather(2, mode[:, :, None, None, None].expand(-1, -1, 1, *offsets.shape[3:]))
+
+
+def complete_history(batch: dict, output: TBMOutput, hz: float) -> dict:
+    """The batch with every backfilled agent's hidden prefix filled by its top hypothesis.
+
+    Args:
+        batch: truncated to ``output.obs_len`` (``[B]``); history tensors ``[B, N, T_h, …]``.
+        output: the TBM's output on that batch.
+        hz: frames per second (for velocities).
+    Returns:
+        a shallow copy of ``batch`` with ``agent_hist_pos/vel/heading/valid`` completed.
+    """
+    pos, vel = batch["agent_hist_pos"], batch["agent_hist_vel"]
+    heading, valid = batch["agent_hist_heading"], batch["agent_hist_valid"].bool()
+    size, agents, steps, _ = pos.shape
+    start = (steps - output.obs_len).view(size, 1)  # s, [B, 1]
+    at_start = valid.gather(2, start.unsqueeze(-1).expand(-1, agents, 1)).squeeze(-1)  # [B, N]
+    exists = at_start & batch["agent_mask"].bool()
+    top = output.logits.argmax(dim=-1)  # [B, N]
+    # For existing agents the anchor is s; others are not filled, so any anchor is harmless there.
+    prefix, in_prefix = offsets_to_window(_gather_mode(output.offsets, top), output.anchor,
+                                          output.anchor_pos, steps)
+    prefix = prefix.squeeze(2)  # [B, N, T, 2]
+    fill = in_prefix & exists.unsqueeze(-1)  # [B, N, T]
+    new_pos = torch.where(fill.unsqueeze(-1), prefix.to(pos.dtype), pos)
+    fd_vel = finite_difference_velocity(new_pos, hz)
+    new_vel = torch.where(fill.unsqueeze(-1), fd_vel, vel)
+    junction_heading = heading.gather(2, start.unsqueeze(-1).expand(-1, agents, 1))  # [B, N, 1]
+    speed = torch.linalg.vector_norm(fd_vel, dim=-1)
+    fd_heading = torch.where(speed >= HEADING_MIN_SPEED, torch.atan2(fd_vel[..., 1], fd_vel[..., 0]),
+                             junction_heading.expand_as(speed))
+    out = dict(batch)
+    out["agent_hist_pos"] = new_pos
+    out["agent_hist_vel"] = new_vel
+    out["agent_hist_heading"] = torch.where(fill, fd_heading.to(heading.dtype), heading)
+    out["agent_hist_valid"] = valid | fill
+    return out
+
+
+def focal_backfill(batch: dict, output: TBMOutput) -> tuple[Tensor, Tensor]:
+    """All K completed focal histories, most probable first, observed steps copied through.
+
+    Returns:
+        ``[B, K, T_h, 2]`` histories (steps before the focal's oldest observed step from each
+        hypothesis, the observed positions elsewhere) and ``[B, K]`` probabilities (descending).
+    """
+    pos = batch["agent_hist_pos"][:, :1]  # [B, 1, T, 2]
+    steps = pos.shape[2]
+    prefix, in_prefix = offsets_to_window(output.offsets[:, :1], output.anchor[:, :1], output.anchor_pos[:, :1], steps)
+    hyps = torch.where(in_prefix[:, :, None, :, None], prefix, pos[:, :, None]).squeeze(1)  # [B, K, T, 2]
+    prob = output.prob[:, 0]  # [B, K]
+    order = prob.argsort(dim=-1, descending=True, stable=True)
+    hyps = hyps.gather(1, order[:, :, None, None].expand(-1, -1, *hyps.shape[2:]))
+    return hyps, prob.gather(1, order)

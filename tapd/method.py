@@ -1,0 +1,334 @@
+"""TaPD as a lengthbench method: the three-stage protocol and its ablation variants.
+
+Registered names:
+
+* ``tapd`` — the full method: OAF with parameter sharing (PS) + PKD (stage 1), TBM (stage 2),
+  OAF fine-tuned on TBM-completed histories (stage 3). Inference: TBM then OAF when
+  ``obs_len < H``; OAF alone at ``H`` (= ``t_obs``).
+* ``tapd-oaf`` — PS + PKD: stage 1 only, no TBM.
+* ``tapd-ps`` — PS only: stage 1 without PKD (prediction loss at every length), no TBM.
+
+Stages (``Trainer.fit`` stage names; a finished stage is loaded on ``--resume``):
+
+1. ``oaf_pretrain`` — ``L_OAF = α·L_f + Σ_τ (L_reg^τ + L_cls^τ)`` on native truncated
+   histories at every trained length τ, all lengths of one window in one batched forward pass
+   (``OAF.forward_lengths``). The prediction terms are the backbone's own loss at each length
+   (for DeMo its regression and classification terms, plus the Laplace/dense/others terms DeMo
+   trains with). α follows ``tapd.schedule`` (``alpha_schedule=paper|code``).
+   ``length_reduction=sum`` (default) sums the per-length losses as the paper's Σ_τ writes;
+   ``mean`` averages them as the public code does. With AdamW the overall scale barely matters,
+   but it sets the balance against α·L_f (α ≤ 1 is relative to the *sum* in the paper) and how
+   often gradient clipping acts.
+2. ``tbm`` — the TBM alone on the trained lengths below H (``Σ_{τ<H}``, same reduction),
+   OAF untouched (not optimised, not even run).
+3. ``oaf_finetune`` — TBM frozen; OAF starts from stage 1 and is trained on completed histories
+   (``τ < H``: TBM top hypothesis for every backfilled agent; ``τ = H``: the native full history)
+   with the **prediction loss only**, as the paper's text says (the public code keeps PKD on
+   here; we do not). The paper's ``L_FT`` has no sum over τ: each (window, τ) is one training
+   instance, so the loss is the mean over the trained lengths. ``finetune_norm``: which
+   length-specific norms normalise a completed input — ``observed`` (default; the paper is
+   silent, the public code keeps the observed length's norms) or ``full`` (the norms of H). The
+   same choice is used at inference.
+
+Epochs: ``stage1_epochs``/``stage2_epochs``/``stage3_epochs`` (0 = the preset's ``epochs``;
+α's E is the stage-1 epoch count). Every stage uses the preset's optimiser and LR schedule
+(warm-up + cosine, restarted per stage and stretched to the stage's epochs; the paper gives no
+fine-tuning schedule).
+
+Known limitation: with ``--windows all-ends`` a window ending at e < t_obs is also trained at
+lengths τ > e (its steps before the recording began are simply unobserved), whereas the public
+code only builds windows with τ ≤ e.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from typing import Any, Iterator, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from lengthbench.backbones.base import DecoderOutput
+from lengthbench.errors import UserError
+from lengthbench.methods import Method, MethodContext, Prediction
+from lengthbench.protocol import truncate_batch
+from lengthbench.registry import register_method
+from lengthbench.train import TrainTask
+
+from .batching import repeat_batch, repeat_lanes, stacked_lengths
+from .completion import complete_history, focal_backfill
+from .oaf import OAF
+from .pkd import pkd_loss
+from .schedule import ALPHA_SCHEDULES, alpha_schedule
+from .tbm import TBM, TBMConfig, prefix_targets, tbm_loss
+
+__all__ = ["TaPD", "TaPDPS", "TaPDOAF", "slice_output"]
+
+_REDUCTIONS = ("sum", "mean")
+_FINETUNE_NORMS = ("observed", "full")
+
+
+def slice_output(output: DecoderOutput, rows: slice) -> DecoderOutput:
+    """The decoder output of a block of rows (every batch-leading tensor sliced)."""
+    values = {}
+    for field in dataclasses.fields(output):
+        value = getattr(output, field.name)
+        if isinstance(value, Tensor):
+            value = value[rows]
+        elif isinstance(value, list):
+            value = [v[rows] for v in value]
+        values[field.name] = value
+    return DecoderOutput(**values)
+
+
+@contextlib.contextmanager
+def _stage_schedule(trainer: Any, epochs: int) -> Iterator[None]:
+    """Within the block the trainer's LR schedule spans ``epochs`` (warm-up capped to it), so a
+    stage with its own epoch count still gets a full warm-up + cosine decay."""
+    preset = trainer.preset
+    if epochs == preset.epochs:
+        yield
+        return
+    trainer.preset = dataclasses.replace(preset, epochs=epochs, warmup_epochs=min(preset.warmup_epochs, epochs))
+    try:
+        yield
+    finally:
+        trainer.preset = preset
+
+
+def _slice_batch(batch: dict, rows: slice) -> dict:
+    return {k: (v[rows] if isinstance(v, (Tensor, list)) else v) for k, v in batch.items()}
+
+
+class _TaPDBase(Method):
+    """Shared machinery; subclasses set ``use_pkd`` and ``use_tbm``."""
+
+    use_pkd: bool = True
+    use_tbm: bool = True
+
+    def __init__(self, context: MethodContext) -> None:
+        super().__init__(context)
+        self._check_options()
+        self.lengths: tuple[int, ...] = tuple(sorted(set(context.train_lengths)))
+        self.full = self.protocol.t_obs
+        self.oaf = OAF(context, self.lengths)
+        self.tbm_lengths = tuple(v for v in self.lengths if v < self.full)
+        self.tbm: TBM | None = None
+        if self.use_tbm:
+            if not self.tbm_lengths:
+                raise UserError(f"{self.name}: the TBM needs a training length below t_obs={self.full}; "
+                                f"got --train-lengths {','.join(map(str, self.lengths))}")
+            config = TBMConfig.from_backbone(self.oaf.backbone, t_hist=self.full,
+                                             num_modes=int(self.options["tbm_modes"]),
+                                             norm_lengths=self.tbm_lengths)
+            self.tbm = TBM(config)
+        self.stage1_epochs = 0  # set in fit (α's E)
+        self.stage_epochs: dict[str, int] = {}
+
+    def _check_options(self) -> None:
+        checks = {"alpha_schedule": tuple(ALPHA_SCHEDULES), "length_reduction": _REDUCTIONS,
+                  "finetune_norm": _FINETUNE_NORMS}
+        for key, allowed in checks.items():
+            if key in self.options and self.options[key] not in allowed:
+                raise UserError(f"--set {key}={self.options[key]}: {self.name} expects one of {', '.join(allowed)}")
+        for key in ("stage1_epochs", "stage2_epochs", "stage3_epochs"):
+            if key in self.options and int(self.options[key]) < 0:
+                raise UserError(f"--set {key}={self.options[key]}: give 0 (the preset's epochs) or more")
+
+    # ------------------------------------------------------------------ Method API
+    def modules(self) -> dict[str, nn.Module]:
+        parts: dict[str, nn.Module] = {"oaf": self.oaf}
+        if self.tbm is not None:
+            parts["tbm"] = self.tbm
+        return parts
+
+    def fit(self, data: Any, trainer: Any) -> None:
+        epochs = trainer.preset.epochs
+        self.stage1_epochs = int(self.options.get("stage1_epochs", 0)) or epochs
+        self._alpha = alpha_schedule(self.options.get("alpha_schedule", "paper"), self.stage1_epochs)
+        self.stage_epochs = {"oaf_pretrain": self.stage1_epochs}
+        with _stage_schedule(trainer, self.stage1_epochs):
+            trainer.fit(TrainTask(modules={"oaf": self.oaf}, loss=self.stage1_loss), data.train,
+                        stage="oaf_pretrain", epochs=self.stage1_epochs)
+        if self.tbm is None:
+            return
+        self.stage_epochs["tbm"] = int(self.options["stage2_epochs"]) or epochs
+        self.stage_epochs["oaf_finetune"] = int(self.options["stage3_epochs"]) or epochs
+        with _stage_schedule(trainer, self.stage_epochs["tbm"]):
+            trainer.fit(TrainTask(modules={"tbm": self.tbm}, loss=self.stage2_loss), data.train,
+                        stage="tbm", epochs=self.stage_epochs["tbm"])
+        with _stage_schedule(trainer, self.stage_epochs["oaf_finetune"]):
+            trainer.fit(TrainTask(modules={"oaf": self.oaf}, loss=self.stage3_loss, frozen={"tbm": self.tbm}),
+                        data.train, stage="oaf_finetune", epochs=self.stage_epochs["oaf_finetune"])
+
+    def predict(self, batch: dict, obs_len: int) -> Prediction:
+        """``obs_len < H`` (full method): TBM → completed history → OAF; else OAF alone."""
+        if self.tbm is None or obs_len >= self.full:
+            output, _ = self.oaf(batch, obs_len)
+            return OAF.prediction(output)
+        tbm_out = self.tbm(batch, obs_len)
+        completed = complete_history(batch, tbm_out, float(self.protocol.hz))
+        output, _ = self.oaf(completed, self.full, norm_len=self._finetune_norm_len(obs_len))
+        backfill, backfill_prob = focal_backfill(batch, tbm_out)
+        prediction = OAF.prediction(output)
+        prediction.backfill, prediction.backfill_prob = backfill, backfill_prob
+        return prediction
+
+    def inference_module(self, obs_len: int) -> nn.Module:
+        """OAF, plus the TBM when ``obs_len < H`` (the modules on the inference path)."""
+        method = self
+        uses_tbm = self.tbm is not None and obs_len < self.full
+
+        class TaPDInference(nn.Module):
+            def __init__(self) -> None:
+                super().__init__()
+                self.oaf = method.oaf
+                self.tbm = method.tbm if uses_tbm else None
+
+            def forward(self, batch: dict) -> Tensor:
+                return method.predict(batch, obs_len).traj
+
+        return TaPDInference()
+
+    def record_notes(self) -> dict[str, Any]:
+        notes: dict[str, Any] = {
+            "trained_lengths": list(self.lengths),
+            "components": {"parameter_sharing": True, "pkd": self.use_pkd, "tbm": self.use_tbm},
+            "stages": ["oaf_pretrain"] + (["tbm", "oaf_finetune"] if self.use_tbm else []),
+            "epochs_per_stage": dict(self.stage_epochs) or None,
+            "length_specific_norms": "OAF encoder norms per trained length (backbone LengthNorm); decoder shared",
+            "stage1_loss": ("alpha*L_f + " if self.use_pkd else "") + f"{self.options['length_reduction']} over "
+                           "lengths of the backbone's prediction loss; all lengths of a window in one batched pass",
+            "length_reduction": self.options["length_reduction"],
+        }
+        if self.use_pkd:
+            notes["pkd"] = {"pairs": [[a, b] for a, b in zip(self.lengths, self.lengths[1:])],
+                            "features": "all agents after the scene encoder, teacher detached",
+                            "distance": "mean |diff| over channels, averaged over real agents observed in the student window",
+                            "alpha_schedule": self.options["alpha_schedule"],
+                            "alpha_epochs": self.stage1_epochs or None}
+        if self.use_tbm:
+            notes["tbm"] = {"lengths": list(self.tbm_lengths), "modes": int(self.options["tbm_modes"]),
+                            "decoder": "one head for all lengths: T_h-1 reversed-time offsets from each agent's oldest "
+                                       "observed step, masked to the missing part",
+                            "loss": f"WTA smooth-L1 + CE (label smoothing 0.2), all agents + focal x "
+                                    f"{self.options['tbm_focal_weight']}, {self.options['length_reduction']} over lengths",
+                            "completion": "top hypothesis per agent; agents observed at the oldest kept step are "
+                                          "backfilled; velocity/heading by finite differences"}
+            notes["finetune"] = {"loss": "prediction only (no PKD), mean over trained lengths",
+                                 "norm": self.options["finetune_norm"],
+                                 "inference_norm": self.options["finetune_norm"]}
+        return notes
+
+    # ------------------------------------------------------------------ stage losses
+    def _finetune_norm_len(self, obs_len: int) -> int | None:
+        return int(obs_len) if self.options.get("finetune_norm") == "observed" else None
+
+    def _reduce_lengths(self, values: Sequence[Tensor]) -> Tensor:
+        stacked = torch.stack(list(values))
+        return stacked.sum() if self.options["length_reduction"] == "sum" else stacked.mean()
+
+    def stage1_loss(self, batch: dict, epoch: int, step: int) -> dict[str, Tensor]:
+        """``α·L_f + Σ_τ L_pred^τ`` from one batched forward over all trained lengths."""
+        fwd = self.oaf.forward_lengths(batch, self.lengths)
+        size = batch["agent_hist_pos"].shape[0]
+        per_length = []
+        terms: dict[str, Tensor] = {}
+        for i, length in enumerate(fwd.lengths):
+            rows = slice(i * size, (i + 1) * size)
+            value = self.oaf.loss(_slice_batch(fwd.batch, rows), slice_output(fwd.output, rows))["total"]
+            per_length.append(value)
+            terms[f"pred_L{length}"] = value.detach()
+        pred = self._reduce_lengths(per_length)
+        terms["pred"] = pred.detach()
+        total = pred
+        if self.use_pkd:
+            alpha = float(self._alpha(epoch))
+            feature_loss = pkd_loss(fwd.encoding.agent_tokens, fwd.encoding.agent_mask, len(fwd.lengths))
+            total = total + alpha * feature_loss
+            terms["pkd"] = feature_loss.detach()
+            terms["alpha"] = torch.tensor(alpha)
+        terms["total"] = total
+        return terms
+
+    def _tbm_on_lengths(self, batch: dict, lengths: Sequence[int]):
+        """TBM on every short length of every window at once: (full stacked batch, truncated, output)."""
+        num = len(lengths)
+        size = batch["agent_hist_pos"].shape[0]
+        obs_len = stacked_lengths(lengths, size, batch["agent_hist_pos"].device)
+        full = repeat_batch(batch, num)
+        truncated = truncate_batch(full, obs_len, self.protocol)
+        output = self.tbm(truncated, obs_len, lanes=repeat_lanes(self.tbm.encode_lanes(batch), num))
+        return full, truncated, output
+
+    def stage2_loss(self, batch: dict, epoch: int, step: int) -> dict[str, Tensor]:
+        """``Σ_{τ<H} (L_reg^τ + L_cls^τ)`` of the TBM on the short trained lengths."""
+        full, _, output = self._tbm_on_lengths(batch, self.tbm_lengths)
+        targets, valid = prefix_targets(full, output)
+        return tbm_loss(output, targets, valid, len(self.tbm_lengths), reduction=self.options["length_reduction"],
+                        focal_weight=float(self.options["tbm_focal_weight"]))
+
+    def stage3_loss(self, batch: dict, epoch: int, step: int) -> dict[str, Tensor]:
+        """Prediction loss of the OAF on TBM-completed (τ < H) and native (τ = H) full histories."""
+        size = batch["agent_hist_pos"].shape[0]
+        short = self.tbm_lengths
+        with torch.no_grad():
+            _, truncated, tbm_out = self._tbm_on_lengths(batch, short)
+            completed = complete_history(truncated, tbm_out, float(self.protocol.hz))
+        blocks = [(length, _slice_batch(completed, slice(i * size, (i + 1) * size))) for i, length in enumerate(short)]
+        if self.full in self.lengths:
+            blocks.append((self.full, batch))
+        lanes = self.oaf.backbone.encode_lanes(batch)
+        terms: dict[str, Tensor] = {}
+        per_length: list[Tensor] = []
+        if self.options["finetune_norm"] == "full":  # one pass: every block is a full-length input
+            stacked = {k: (torch.cat([b[k] for _, b in blocks]) if isinstance(v, Tensor) else
+                           sum((b[k] for _, b in blocks), [])) for k, v in batch.items()}
+            output, _ = self.oaf(stacked, self.full, lanes=repeat_lanes(lanes, len(blocks)))
+            for i, (length, block) in enumerate(blocks):
+                rows = slice(i * size, (i + 1) * size)
+                per_length.append(self.oaf.loss(block, slice_output(output, rows))["total"])
+        else:  # one pass per observed length, each with that length's norms
+            for length, block in blocks:
+                norm_len = length if length < self.full else None
+                output, _ = self.oaf(block, self.full, lanes=lanes, norm_len=norm_len)
+                per_length.append(self.oaf.loss(block, output)["total"])
+        for (length, _), value in zip(blocks, per_length):
+            terms[f"pred_L{length}"] = value.detach()
+        terms["total"] = torch.stack(per_length).mean()
+        return terms
+
+
+_COMMON_OPTIONS = {"length_reduction": "sum", "stage1_epochs": 0}
+
+
+@register_method("tapd")
+class TaPD(_TaPDBase):
+    """PS + PKD + TBM, three stages."""
+
+    name = "tapd"
+    use_pkd = True
+    use_tbm = True
+    default_options = {**_COMMON_OPTIONS, "alpha_schedule": "paper", "finetune_norm": "observed",
+                       "stage2_epochs": 0, "stage3_epochs": 0, "tbm_modes": 6, "tbm_focal_weight": 1.0}
+
+
+@register_method("tapd-oaf")
+class TaPDOAF(_TaPDBase):
+    """PS + PKD (stage 1 only)."""
+
+    name = "tapd-oaf"
+    use_pkd = True
+    use_tbm = False
+    default_options = {**_COMMON_OPTIONS, "alpha_schedule": "paper"}
+
+
+@register_method("tapd-ps")
+class TaPDPS(_TaPDBase):
+    """Parameter sharing + length-specific norms only (stage 1 without PKD)."""
+
+    name = "tapd-ps"
+    use_pkd = False
+    use_tbm = False
+    default_options = dict(_COMMON_OPTIONS)

@@ -1,0 +1,349 @@
+"""TBM, the Temporal Backfilling Module (TaPD paper, "Temporal Backfilling Module", Stage 2).
+
+An encoder–decoder independent of the OAF that, from a short history ``X^τ`` (τ < H) and the
+map, predicts K hypotheses of the **missing prefix of every agent**.
+
+What follows the paper:
+
+* Same parameter-sharing principle as the OAF: one shared core for all short lengths, with
+  length-specific norms (``LengthNorm``) in the encoder — after the agent Mamba (RMS) and in
+  every scene-attention block and the final scene norm — and a decoder shared across lengths.
+* Encoder = agent Mamba encoder (temporal encoding) + PointNet lane encoder + scene transformer
+  (inter-agent interaction and map–trajectory fusion), built from the backbone's layers
+  (``lengthbench.backbones.layers``), with DeMo's per-step input ``[dx, dy, d|v|, valid]``.
+* Loss = Σ_{τ<H} (L_reg^τ + L_cls^τ): winner-take-all Smooth-L1 of the best hypothesis against
+  the true missing segment + cross-entropy of the hypothesis scores against the best one
+  (label smoothing 0.2, as the backbone's mode loss), so the reconstruction loss is "aligned
+  with OAF's supervision" as the paper asks.
+
+Choices where the paper is silent (all documented here):
+
+* **One decoder for every τ.** The decoder predicts the whole ``T_h − 1`` steps back from each
+  agent's **oldest observed step** ``o`` (its *anchor*), as offsets relative to the anchor's
+  position, in reversed time (offset ``j`` is step ``o − 1 − j``). For a given τ only the first
+  ``o`` offsets are used (masked to the missing part), so one head serves all lengths (the
+  public code has one decoder per missing length). Because the offsets are relative to the
+  anchor, the completed history is continuous at the junction by construction.
+* Decoder: per agent, K mode queries = agent token + a learned mode embedding, one
+  self-attention block across the K modes of that agent (diversity), then an MLP to the
+  ``2·(T_h − 1)`` offsets and an MLP to the score. Vectorised over agents and modes.
+* Supervised agents: every real agent observed in the kept window (``agent_mask``), at every
+  hidden step where its true past is valid. The focal agent (the AOI, the one scored) also gets
+  its own copy of both terms with weight ``focal_weight`` (default 1), mirroring how DeMo's loss
+  and the public TBM supervise the focal agent separately from the others.
+* Within one τ, the regression term is the mean over valid (agent, step, coordinate) elements
+  and the classification term the mean over supervised agents; lengths are summed (paper) or
+  averaged (``length_reduction``).
+* Sizes follow the OAF backbone's config where it has one (width, heads, block counts), so the
+  TBM is a DeMo-sized encoder with a light decoder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from lengthbench.backbones.base import LaneEncoding, ObsLen, obs_len_tensor
+from lengthbench.backbones.demo import history_features
+from lengthbench.backbones.layers.attention import SelfAttentionBlock
+from lengthbench.backbones.layers.lane_encoder import LaneEncoder
+from lengthbench.backbones.layers.mamba import Mamba, MambaBlock, run_mamba_stack
+from lengthbench.backbones.layers.mlp import DropPath, mlp
+from lengthbench.backbones.layers.norms import LengthNorm
+from lengthbench.protocol import keep_mask, truncate
+
+from .batching import unstack
+
+__all__ = ["TBMConfig", "TBMOutput", "TBM", "prefix_targets", "tbm_loss", "offsets_to_window"]
+
+
+@dataclass(frozen=True)
+class TBMConfig:
+    """Sizes of the TBM. ``t_hist`` = T_h (the standard history length); ``norm_lengths`` = the
+    short training lengths (each gets its own encoder norms)."""
+
+    t_hist: int = 50
+    hidden: int = 128
+    num_heads: int = 8
+    agent_blocks: int = 4
+    scene_blocks: int = 5
+    mode_blocks: int = 1
+    d_state: int = 16
+    d_conv: int = 4
+    expand: int = 2
+    embed_hidden: int = 64
+    lane_hidden: tuple[int, int] = (128, 256)
+    head_hidden: int = 256
+    dropout: float = 0.2
+    drop_path: float = 0.2
+    num_modes: int = 6
+    num_actor_types: int = 4
+    num_lane_types: int = 3
+    norm_lengths: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.t_hist < 2:
+            raise ValueError(f"TBMConfig: t_hist must be at least 2, got {self.t_hist}")
+        if self.hidden % self.num_heads:
+            raise ValueError(f"TBMConfig: hidden {self.hidden} must be divisible by num_heads {self.num_heads}")
+
+    @classmethod
+    def from_backbone(cls, backbone: nn.Module, **overrides) -> "TBMConfig":
+        """Copy the sizes that the backbone's ``config`` shares with ``TBMConfig`` (else its ``hidden_dim``)."""
+        source = getattr(backbone, "config", None)
+        values: dict = {}
+        if source is not None and dataclasses.is_dataclass(source):
+            names = {f.name for f in dataclasses.fields(cls)} - {"t_hist", "num_modes", "norm_lengths"}
+            values = {f.name: getattr(source, f.name) for f in dataclasses.fields(source) if f.name in names}
+        else:
+            values["hidden"] = int(getattr(backbone, "hidden_dim", cls.hidden))
+        values.update(overrides)
+        return cls(**values)
+
+    @property
+    def prefix_steps(self) -> int:
+        """S = T_h − 1: the most steps that can be missing before an agent's oldest observed step."""
+        return self.t_hist - 1
+
+
+@dataclass
+class TBMOutput:
+    """The TBM's hypotheses for every agent (B samples, N agents, K modes, S = T_h − 1).
+
+    Attributes:
+        offsets: ``[B, N, K, S, 2]`` position of step ``anchor − 1 − j`` minus the anchor position.
+        logits: ``[B, N, K]`` hypothesis scores.
+        anchor: ``[B, N]`` long, each agent's oldest observed step in the kept window.
+        anchor_pos: ``[B, N, 2]`` its position there.
+        agent_mask: ``[B, N]`` bool, real agents with at least one observed kept step.
+        obs_len: ``[B]`` long.
+    """
+
+    offsets: Tensor
+    logits: Tensor
+    anchor: Tensor
+    anchor_pos: Tensor
+    agent_mask: Tensor
+    obs_len: Tensor
+
+    @property
+    def prob(self) -> Tensor:
+        """``[B, N, K]`` hypothesis probabilities."""
+        return self.logits.float().softmax(dim=-1)
+
+
+class TBMEncoder(nn.Module):
+    """Agent Mamba + lanes + scene transformer with length-specific norms. ``→ [B, N, D]``."""
+
+    def __init__(self, c: TBMConfig) -> None:
+        super().__init__()
+        dim, lengths = c.hidden, c.norm_lengths
+        self.hist_embed_mlp = mlp(4, c.embed_hidden, dim)
+        self.hist_embed_mamba = nn.ModuleList(
+            MambaBlock(dim, bimamba=False, drop_path=c.drop_path, d_state=c.d_state, d_conv=c.d_conv,
+                       expand=c.expand) for _ in range(c.agent_blocks))
+        self.norm_f = LengthNorm(dim, lengths, kind="rms")
+        self.drop_path = DropPath(c.drop_path)
+        self.lane_embed = LaneEncoder(3, dim, hidden=c.lane_hidden)
+        self.pos_embed = mlp(4, dim, dim)
+        self.actor_type_embed = nn.Parameter(torch.randn(c.num_actor_types, dim) * 0.02)
+        self.lane_type_embed = nn.Parameter(torch.randn(c.num_lane_types, dim) * 0.02)
+        self.blocks = nn.ModuleList(
+            SelfAttentionBlock(dim, c.num_heads, 4.0, False, c.dropout, c.dropout, c.drop_path, norm_lengths=lengths)
+            for _ in range(c.scene_blocks))
+        self.norm = LengthNorm(dim, lengths, kind="layer")
+
+    def encode_lanes(self, batch: dict) -> LaneEncoding:
+        """Lane tokens ``[B, M, D]`` (PointNet + type + pose embedding, as DeMo) and mask ``[B, M]``."""
+        points, valid = batch["lane_points"], batch["lane_valid"]
+        size, lanes, num_points, _ = points.shape
+        mid = num_points // 2
+        center = points[:, :, mid - 1: mid + 1].mean(dim=2)
+        direction = points[:, :, mid] - points[:, :, mid - 1]
+        angle = torch.atan2(direction[..., 1], direction[..., 0])
+        local = points * valid.unsqueeze(-1).to(points.dtype) - center.unsqueeze(2)
+        local = torch.cat([local, valid.unsqueeze(-1).to(points.dtype)], dim=-1)
+        feat = self.lane_embed(local.view(size * lanes, num_points, 3)).view(size, lanes, -1)
+        pose = torch.cat([center, angle.cos().unsqueeze(-1), angle.sin().unsqueeze(-1)], dim=-1)
+        tokens = feat + self.lane_type_embed[batch["lane_type"].long()] + self.pos_embed(pose)
+        return LaneEncoding(tokens=tokens, mask=batch["lane_mask"].bool() & valid.any(dim=-1))
+
+    def forward(self, batch: dict, lengths: Tensor, lanes: LaneEncoding | None = None) -> tuple[Tensor, Tensor]:
+        """``lengths`` ``[B]``; returns agent tokens ``[B, N, D]`` and mask ``[B, N]``.
+
+        Masking equals truncation, as in the backbone: steps older than the longest length are
+        dropped, the rest masked per sample (masked Mamba steps are exact no-ops)."""
+        pos, vel, valid = batch["agent_hist_pos"], batch["agent_hist_vel"], batch["agent_hist_valid"].bool()
+        size, agents, steps, _ = pos.shape
+        start = steps - int(lengths.max())
+        pos, vel, valid = pos[:, :, start:], vel[:, :, start:], valid[:, :, start:]
+        pos, valid = truncate(pos, valid, lengths)
+        vel = vel * valid.unsqueeze(-1).to(vel.dtype)
+        feat = history_features(pos, vel, valid)  # [B, N, T', 4]
+        agent_mask = batch["agent_mask"].bool() & valid.any(dim=-1)
+        rows = agent_mask.reshape(-1).nonzero().squeeze(-1)
+        row_len = lengths.repeat_interleave(agents)[rows]
+        keep = keep_mask(row_len, pos.shape[2], device=pos.device) if bool((lengths != lengths[0]).any()) else None
+        hidden = self.hist_embed_mlp(feat.reshape(size * agents, -1, 4)[rows])
+        last = run_mamba_stack(self.hist_embed_mamba, hidden, self.norm_f, self.drop_path, keep=keep,
+                               obs_len=row_len, last_only=True)
+        history = last.new_zeros(size * agents, last.shape[-1]).index_copy(0, rows, last).view(size, agents, -1)
+
+        heading = batch["agent_hist_heading"][:, :, -1]
+        pose = torch.cat([batch["agent_hist_pos"][:, :, -1], heading.cos().unsqueeze(-1),
+                          heading.sin().unsqueeze(-1)], dim=-1)
+        agent_tokens = history + self.actor_type_embed[batch["agent_type"].long()] + self.pos_embed(pose)
+        lanes = self.encode_lanes(batch) if lanes is None else lanes
+        tokens = torch.cat([agent_tokens, lanes.tokens], dim=1)
+        padding = ~torch.cat([agent_mask, lanes.mask], dim=1)
+        for block in self.blocks:
+            tokens = block(tokens, key_padding_mask=padding, obs_len=lengths)
+        tokens = self.norm(tokens, lengths)
+        return tokens[:, :agents], agent_mask
+
+
+class PrefixDecoder(nn.Module):
+    """Per agent: K mode queries → self-attention across modes → offsets ``[S, 2]`` and a score."""
+
+    def __init__(self, c: TBMConfig) -> None:
+        super().__init__()
+        self.steps, self.num_modes = c.prefix_steps, c.num_modes
+        self.mode_embed = nn.Embedding(c.num_modes, c.hidden)
+        self.mode_blocks = nn.ModuleList(
+            SelfAttentionBlock(c.hidden, c.num_heads, 4.0, False, c.dropout, c.dropout, c.drop_path)
+            for _ in range(c.mode_blocks))
+        self.norm = nn.LayerNorm(c.hidden)
+        self.traj = mlp(c.hidden, c.head_hidden, 2 * c.prefix_steps)
+        self.score = mlp(c.hidden, c.head_hidden // 4, 1)
+
+    def forward(self, tokens: Tensor) -> tuple[Tensor, Tensor]:
+        """tokens ``[B, N, D]`` → offsets ``[B, N, K, S, 2]``, logits ``[B, N, K]``."""
+        size, agents, dim = tokens.shape
+        queries = tokens.reshape(size * agents, 1, dim) + self.mode_embed.weight.unsqueeze(0)  # [B·N, K, D]
+        for block in self.mode_blocks:
+            queries = block(queries)
+        queries = self.norm(queries).view(size, agents, self.num_modes, dim)
+        offsets = self.traj(queries).view(size, agents, self.num_modes, self.steps, 2)
+        return offsets, self.score(queries).squeeze(-1)
+
+
+class TBM(nn.Module):
+    """Encoder + prefix decoder. ``forward(batch, obs_len)`` on a batch truncated to ``obs_len``."""
+
+    def __init__(self, config: TBMConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = TBMEncoder(config)
+        self.decoder = PrefixDecoder(config)
+        self.reset_parameters()
+
+    @torch.no_grad()
+    def reset_parameters(self) -> None:
+        """DeMo's initialisation (Xavier Linear, unit norms), then Mamba's own Δ init."""
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                nn.init.xavier_uniform_(module.weight)
+                if module.bias is not None:
+                    nn.init.zeros_(module.bias)
+        for module in self.modules():
+            if isinstance(module, Mamba):
+                module.reset_ssm_parameters()
+
+    def encode_lanes(self, batch: dict) -> LaneEncoding:
+        return self.encoder.encode_lanes(batch)
+
+    def forward(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None) -> TBMOutput:
+        pos, valid = batch["agent_hist_pos"], batch["agent_hist_valid"].bool()
+        size, _, steps, _ = pos.shape
+        lengths = obs_len_tensor(obs_len, size, steps, pos.device)
+        tokens, agent_mask = self.encoder(batch, lengths, lanes)
+        offsets, logits = self.decoder(tokens)
+        kept = valid & keep_mask(lengths, steps, device=pos.device)[:, None, :]
+        anchor = kept.to(torch.int8).argmax(dim=-1)  # first observed kept step (0 when none)
+        anchor_pos = pos.gather(2, anchor[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
+        return TBMOutput(offsets=offsets, logits=logits, anchor=anchor, anchor_pos=anchor_pos,
+                         agent_mask=agent_mask, obs_len=lengths)
+
+
+def offsets_to_window(offsets: Tensor, anchor: Tensor, anchor_pos: Tensor, steps: int) -> tuple[Tensor, Tensor]:
+    """Place reversed-time offsets on the history window.
+
+    Args:
+        offsets: ``[B, N, K, S, 2]``; anchor: ``[B, N]`` long; anchor_pos: ``[B, N, 2]``; steps: T_h.
+    Returns:
+        positions ``[B, N, K, T_h, 2]`` (``anchor_pos + offsets[anchor − 1 − t]`` for ``t < anchor``,
+        ``anchor_pos`` elsewhere) and ``[B, N, T_h]`` bool, True where ``t < anchor``.
+    """
+    size, agents, modes, span, _ = offsets.shape
+    t = torch.arange(steps, device=offsets.device)
+    back = anchor.unsqueeze(-1) - 1 - t  # [B, N, T]
+    in_prefix = back >= 0
+    index = back.clamp(0, span - 1)[:, :, None, :, None].expand(-1, -1, modes, -1, 2)
+    picked = offsets.gather(3, index) * in_prefix[:, :, None, :, None].to(offsets.dtype)
+    return anchor_pos[:, :, None, None, :] + picked, in_prefix
+
+
+def prefix_targets(full_batch: dict, output: TBMOutput) -> tuple[Tensor, Tensor]:
+    """True missing segments in the decoder's parameterisation.
+
+    Args:
+        full_batch: the **untruncated** batch (same rows as the TBM's input).
+        output: the TBM's output (for the anchors and the agent mask).
+    Returns:
+        targets ``[B, N, S, 2]`` (true position at ``anchor − 1 − j`` minus the anchor position)
+        and valid ``[B, N, S]`` (that step exists, is truly observed, and the agent is real and observed).
+    """
+    pos, valid = full_batch["agent_hist_pos"], full_batch["agent_hist_valid"].bool()
+    span = output.offsets.shape[3]
+    j = torch.arange(span, device=pos.device)
+    back = output.anchor.unsqueeze(-1) - 1 - j  # [B, N, S]
+    exists = back >= 0
+    index = back.clamp(min=0)
+    true_pos = pos.gather(2, index.unsqueeze(-1).expand(-1, -1, -1, 2))
+    true_valid = valid.gather(2, index) & exists & output.agent_mask.unsqueeze(-1)
+    return true_pos - output.anchor_pos.unsqueeze(2), true_valid
+
+
+def _per_length_mean(values: Tensor, weight: Tensor, num_lengths: int) -> Tensor:
+    """Weighted mean of ``values`` within each length block: ``[L·B, …] → [L]``."""
+    v = unstack(values * weight, num_lengths).reshape(num_lengths, -1).sum(-1)
+    w = unstack(weight, num_lengths).reshape(num_lengths, -1).sum(-1)
+    return v / w.clamp(min=1.0)
+
+
+def tbm_loss(output: TBMOutput, targets: Tensor, valid: Tensor, num_lengths: int, reduction: str = "sum",
+             focal_weight: float = 1.0, label_smoothing: float = 0.2) -> dict[str, Tensor]:
+    """WTA Smooth-L1 + hypothesis cross-entropy per length, reduced over lengths.
+
+    Args:
+        output: TBM output on ``L·B`` length-major rows; targets ``[L·B, N, S, 2]``; valid ``[L·B, N, S]``.
+        reduction: ``"sum"`` (the paper's Σ_τ) or ``"mean"`` over the L lengths.
+    Returns:
+        ``reg``, ``cls``, ``focal_reg``, ``focal_cls`` (reduced over lengths) and their weighted sum ``total``.
+    """
+    offsets, logits = output.offsets, output.logits
+    w = valid.unsqueeze(2).to(offsets.dtype)  # [R, N, 1, S]
+    dist = (torch.linalg.vector_norm(offsets - targets.unsqueeze(2), dim=-1) * w).sum(-1)  # [R, N, K]
+    best = dist.argmin(dim=-1)  # [R, N]
+    chosen = offsets.gather(2, best[:, :, None, None, None].expand(-1, -1, 1, *offsets.shape[3:])).squeeze(2)
+    reg = F.smooth_l1_loss(chosen, targets, reduction="none")  # [R, N, S, 2]
+    reg_w = valid.unsqueeze(-1).expand_as(reg).to(reg.dtype)
+    supervised = valid.any(dim=-1).to(offsets.dtype)  # [R, N]
+    cls = F.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(), best.reshape(-1),
+                          label_smoothing=label_smoothing, reduction="none").view_as(supervised)
+    terms = {
+        "reg": _per_length_mean(reg, reg_w, num_lengths),
+        "cls": _per_length_mean(cls, supervised, num_lengths),
+        "focal_reg": _per_length_mean(reg[:, :1], reg_w[:, :1], num_lengths),
+        "focal_cls": _per_length_mean(cls[:, :1], supervised[:, :1], num_lengths),
+    }
+    if reduction not in ("sum", "mean"):
+        raise ValueError(f"tbm_loss reduction {reduction!r}: choose sum or mean")
+    reduced = {k: v.sum() if reduction == "sum" else v.mean() for k, v in terms.items()}
+    reduced["total"] = reduced["reg"] + reduced["cls"] + focal_weight * (reduced["focal_reg"] + reduced["focal_cls"])
+    return reduced

@@ -1,0 +1,78 @@
+"""TaPD end to end: the three stages through the real Trainer and evaluator (fast, tiny protocol),
+``--resume`` loading finished stages, and ``lengthbench run`` on ``sim-av2`` (slow)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from fake_samples import FakeSamples
+from lengthbench.evaluate import evaluate
+from lengthbench.presets import PRESETS
+from lengthbench.runner import TrainData
+from lengthbench.train import Trainer
+from test_tapd import TINY, tiny_method
+
+PRESET = PRESETS["smoke"].with_overrides({"batch_size": "4", "eval_batch_size": "4"})
+SHAPE = dict(agents=4, lanes=6, t_obs=TINY.t_obs, t_fut=TINY.t_fut)
+
+
+def _fit(name: str, run_dir: Path, resume: bool = False):
+    method = tiny_method(name)
+    trainer = Trainer(PRESET, run_dir, torch.device("cpu"), seed=0, resume=resume, protocol_name="av2",
+                      identity={"method": name}, log=lambda s: None)
+    method.fit(TrainData(train=FakeSamples(4, seed=1, **SHAPE), val=None), trainer)
+    return method, trainer
+
+
+@pytest.mark.parametrize("name, stages", [("tapd", ["oaf_pretrain", "tbm", "oaf_finetune"]),
+                                          ("tapd-oaf", ["oaf_pretrain"]), ("tapd-ps", ["oaf_pretrain"])])
+def test_fit_evaluate_and_resume(tmp_path, name, stages) -> None:
+    method, _ = _fit(name, tmp_path)
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == sorted(stages)
+    result = evaluate(method, FakeSamples(4, seed=2, **SHAPE), TINY, TINY.lengths, batch_size=4)
+    assert sorted(result.metrics) == list(TINY.lengths)
+    assert all(torch.isfinite(torch.tensor(v["minFDE_6"])) for v in result.metrics.values())
+    if name == "tapd":
+        assert sorted(result.backfill) == [n for n in TINY.lengths if n < TINY.t_obs]
+        assert {"minADE_1", "minADE_6", "minFDE_1", "minFDE_6"} <= set(result.backfill[2])
+    else:
+        assert result.backfill == {}
+    if name == "tapd":  # --resume: every finished stage is loaded, nothing is retrained
+        logs = {p.name: p.read_text() for p in (tmp_path / "logs").iterdir()}
+        again, _ = _fit(name, tmp_path, resume=True)
+        for part, module in method.modules().items():
+            for a, b in zip(module.state_dict().values(), again.modules()[part].state_dict().values()):
+                assert torch.equal(a, b)
+        assert {p.name: p.read_text() for p in (tmp_path / "logs").iterdir()} == logs
+
+
+def _sim_ready() -> bool:
+    try:
+        return importlib.util.find_spec("lengthbench.data.sim") is not None
+    except ModuleNotFoundError:
+        return False
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _sim_ready(), reason="the sim-av2 generator (lengthbench.data.sim) is not available yet")
+@pytest.mark.parametrize("name", ["tapd", "tapd-oaf", "tapd-ps"])
+def test_cli_smoke_run_writes_a_record(tmp_path, name) -> None:
+    from lengthbench.cli import main
+
+    argv = ["run", "--method", name, "--dataset", "sim-av2", "--preset", "smoke",
+            "--runs-dir", str(tmp_path / "runs"), "--cache-dir", str(tmp_path / "cache")]
+    assert main(argv) == 0
+    (path,) = (tmp_path / "runs").glob(f"sim-av2/{name}/*/record.json")
+    record = json.loads(path.read_text())
+    assert sorted(int(k) for k in record["metrics"]) == [10, 20, 30, 40, 50]
+    assert all("minFDE_6" in v for v in record["metrics"].values())
+    if name == "tapd":
+        assert sorted(int(k) for k in record["backfill_metrics"]) == [10, 20, 30, 40]
+    else:
+        assert not record["backfill_metrics"]
+    assert record["notes"]["trained_lengths"] == [10, 20, 30, 40, 50]
