@@ -31,10 +31,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from baselines.fln import stack_views
 from lengthbench.errors import UserError
 from lengthbench.methods import Method, Prediction, backbone_prediction, build_backbone
-from lengthbench.protocol import truncate_batch
+from lengthbench.multilength import truncated_views
 from lengthbench.registry import register_method
 from lengthbench.train import TrainTask, dist_info
 
@@ -143,8 +142,7 @@ class CLLS(Method):
         """All views in one forward: the backbone's terms (mean over views), ``contrast`` and ``total``."""
         size = int(batch["agent_hist_pos"].shape[0])
         grid = draw_view_lengths(self.protocol.t_obs, self.pool, self.views, size, batch["agent_hist_pos"].device)
-        stacked, obs_len = stack_views(batch, grid)
-        truncated = truncate_batch(stacked, obs_len, self.protocol)
+        truncated, obs_len = truncated_views(batch, grid, self.protocol)
         encoding = self.backbone.encode(truncated, obs_len)
         terms = dict(self.backbone.loss(truncated, self.backbone.decode(encoding)))
         z = self.head(encoding.focal).view(grid.shape[0], size, -1)  # [1 + views, B, D]

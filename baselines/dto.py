@@ -42,9 +42,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from baselines.fln import lengths_grid, masked_token_mse, prob_kl, stack_views
+from baselines.fln import masked_token_mse, prob_kl
 from lengthbench.errors import UserError
 from lengthbench.methods import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
+from lengthbench.multilength import lengths_grid, truncated_views
 from lengthbench.protocol import truncate_batch
 from lengthbench.registry import register_method
 from lengthbench.train import TrainTask, load_checkpoint
@@ -189,8 +190,8 @@ class DTO(Method):
             t_enc = self.teacher.encode(teacher_batch, full)
             t_out = self.teacher.decode(t_enc, return_attention=True)
 
-        stacked, obs_len = stack_views(batch, lengths_grid(self.lengths, size, batch["agent_hist_pos"].device))
-        truncated = truncate_batch(stacked, obs_len, self.protocol)
+        grid = lengths_grid(self.lengths, size, batch["agent_hist_pos"].device)
+        truncated, obs_len = truncated_views(batch, grid, self.protocol)
         s_enc = self.student.encode(truncated, obs_len)
         with attention_dropout_off(self.student):
             s_out = self.student.decode(s_enc, return_attention=True)

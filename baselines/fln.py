@@ -26,8 +26,8 @@ Choices where the paper is silent or does not apply ([P] in the spec):
 * Routing: ``LengthNorm`` picks the nearest trained length (ties go to the longer one); the
   embedding uses the same rule (``nearest_length_index``).
 
-This module also holds the small multi-view helpers DTO and CLLS share (``stack_views``,
-``lengths_grid``, ``masked_token_mse``, ``prob_kl``).
+This module also holds the distillation losses DTO shares (``masked_token_mse``, ``prob_kl``); stacking
+the lengths of a window in one batch is ``lengthbench.multilength``.
 """
 
 from __future__ import annotations
@@ -42,43 +42,14 @@ from torch import Tensor, nn
 from lengthbench.backbones.base import DecoderOutput, LaneEncoding, ObsLen, SceneEncoding, obs_len_tensor
 from lengthbench.backbones.layers.norms import nearest_length_index
 from lengthbench.methods import Method, Prediction, backbone_prediction, build_backbone
-from lengthbench.protocol import truncate_batch
+from lengthbench.multilength import lengths_grid, truncated_views
 from lengthbench.registry import register_method
 from lengthbench.train import TrainTask
 
-__all__ = ["FLN", "LengthEmbeddedBackbone", "stack_views", "lengths_grid", "masked_token_mse", "prob_kl"]
+__all__ = ["FLN", "LengthEmbeddedBackbone", "masked_token_mse", "prob_kl"]
 
 
 # ----------------------------------------------------------------------------- shared helpers
-def lengths_grid(lengths: Sequence[int], batch_size: int, device: torch.device | None = None) -> Tensor:
-    """``[V, B]`` long: view ``v`` gives every sample the length ``lengths[v]``."""
-    values = torch.tensor([int(v) for v in lengths], dtype=torch.long, device=device)
-    return values.view(-1, 1).expand(-1, batch_size).contiguous()
-
-
-def stack_views(batch: dict, view_lengths: Tensor) -> tuple[dict, Tensor]:
-    """Stack ``V`` copies of a Batch for one forward pass with per-sample observation lengths.
-
-    Args:
-        batch: a Batch with ``B`` samples (full history).
-        view_lengths: ``[V, B]`` long, the observation length of each copy of each sample.
-    Returns:
-        ``(stacked, obs_len)``: a Batch of ``V·B`` samples (copy ``v`` of sample ``b`` at row
-        ``v·B + b``; tensors concatenated, metadata lists repeated) and ``obs_len`` ``[V·B]``.
-        The history is *not* truncated here: pass both to ``truncate_batch``.
-    """
-    views, size = view_lengths.shape
-    stacked: dict = {}
-    for key, value in batch.items():
-        if isinstance(value, Tensor):
-            stacked[key] = value.repeat(views, *([1] * (value.dim() - 1)))
-        elif isinstance(value, list):
-            stacked[key] = value * views
-        else:
-            stacked[key] = value
-    return stacked, view_lengths.reshape(views * size)
-
-
 def masked_token_mse(student: Tensor, teacher: Tensor, mask: Tensor) -> Tensor:
     """Mean squared error over the masked tokens' channels, teacher detached.
 
@@ -176,8 +147,7 @@ class FLN(Method):
         size = int(batch["agent_hist_pos"].shape[0])
         views = len(self.lengths)
         device = batch["agent_hist_pos"].device
-        stacked, obs_len = stack_views(batch, lengths_grid(self.lengths, size, device))
-        truncated = truncate_batch(stacked, obs_len, self.protocol)
+        truncated, obs_len = truncated_views(batch, lengths_grid(self.lengths, size, device), self.protocol)
         raw = self.net.encode_raw(truncated, obs_len)
         output = self.net.decode(self.net.embed(raw))
         terms = dict(self.net.loss(truncated, output))

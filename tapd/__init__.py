@@ -3,11 +3,11 @@
 Importing this package registers the methods ``tapd``, ``tapd-oaf`` and ``tapd-ps``
 (``tapd.method``). Modules: ``oaf`` (the shared backbone, batched multi-length forward),
 ``pkd`` (adjacent-length feature distillation), ``schedule`` (the PKD weight α), ``tbm``
-(the backfilling network and its loss), ``completion`` (completed histories), ``batching``
-(length-major stacking of one window's lengths).
+(the backfilling network and its loss), ``completion`` (completed histories).
+Stacking several lengths of one window in a batch lives in ``lengthbench.multilength``.
 """
 
-from tapd import batching, completion, oaf, pkd, schedule, tbm  # noqa: F401
+from tapd import completion, oaf, pkd, schedule, tbm  # noqa: F401
 from tapd.method import TaPD, TaPDOAF, TaPDPS  # noqa: F401
 
 __all__ = ["TaPD", "TaPDOAF", "TaPDPS"]

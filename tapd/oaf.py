@@ -15,7 +15,7 @@ What follows the paper exactly:
 Choices where the paper is silent:
 
 * Several lengths of one window run in **one batched forward pass** (``forward_lengths``): the
-  batch is repeated once per length (length-major, ``tapd.batching``), each copy truncated by
+  batch is repeated once per length (length-major, ``lengthbench.multilength``), each copy truncated by
   ``truncate_batch`` with a per-sample ``obs_len`` LongTensor, and the lane encoding — which does
   not depend on the length — is computed once on the un-repeated batch and shared by all copies.
   Because masking equals truncation in the backbone, this equals separate forwards per length
@@ -39,9 +39,8 @@ from torch import Tensor, nn
 from lengthbench.backbones.base import DecoderOutput, LaneEncoding, ObsLen, SceneEncoding
 from lengthbench.backbones.layers.norms import LengthNorm
 from lengthbench.methods import MethodContext, Prediction, build_backbone
-from lengthbench.protocol import TruncationProtocol, truncate_batch
-
-from .batching import repeat_batch, repeat_lanes, stacked_lengths
+from lengthbench.multilength import lengths_grid, repeat_lanes, truncated_views
+from lengthbench.protocol import TruncationProtocol
 
 __all__ = ["OAF", "StackedForward", "norm_length_override"]
 
@@ -125,8 +124,8 @@ class OAF(nn.Module):
         num = len(lengths)
         size = batch["agent_hist_pos"].shape[0]
         lanes = repeat_lanes(self.backbone.encode_lanes(batch), num)
-        obs_len = stacked_lengths(lengths, size, batch["agent_hist_pos"].device)
-        stacked = truncate_batch(repeat_batch(batch, num), obs_len, self.protocol)
+        stacked, obs_len = truncated_views(batch, lengths_grid(lengths, size, batch["agent_hist_pos"].device),
+                                           self.protocol)
         encoding = self.backbone.encode(stacked, obs_len, lanes=lanes)
         return StackedForward(batch=stacked, obs_len=obs_len, encoding=encoding,
                               output=self.backbone.decode(encoding), lengths=lengths)

@@ -19,7 +19,6 @@ Choices where the paper is silent:
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
 __all__ = ["pkd_loss"]
@@ -30,7 +29,7 @@ def pkd_loss(features: Tensor, mask: Tensor, num_lengths: int) -> Tensor:
 
     Args:
         features: ``[L·B, N, D]`` all-agent features, length-major with lengths ascending
-            (``tapd.batching``).
+            (``lengthbench.multilength``).
         mask: ``[L·B, N]`` bool, real agents of each row (``SceneEncoding.agent_mask``).
         num_lengths: L.
     Returns:

@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Sequence
+
 
 import torch
 import torch.nn.functional as F
@@ -57,7 +57,7 @@ from lengthbench.backbones.layers.mlp import DropPath, mlp
 from lengthbench.backbones.layers.norms import LengthNorm
 from lengthbench.protocol import keep_mask, truncate
 
-from .batching import unstack
+from lengthbench.multilength import unstack
 
 __all__ = ["TBMConfig", "TBMOutput", "TBM", "prefix_targets", "tbm_loss", "offsets_to_window"]
 

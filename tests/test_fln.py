@@ -8,7 +8,8 @@ import importlib.util
 import pytest
 import torch
 
-from baselines.fln import FLN, lengths_grid, masked_token_mse, prob_kl, stack_views
+from baselines.fln import FLN, masked_token_mse, prob_kl
+from lengthbench.multilength import lengths_grid, truncated_views
 from fake_samples import FakeSamples
 from helpers_batch import random_batch
 from lengthbench.backbones.demo import CONFIGS, DeMoConfig
@@ -101,8 +102,9 @@ def test_long_branch_gets_no_distillation_gradient(context) -> None:
 
 def test_helpers_stack_views_and_losses() -> None:
     batch = tiny_batch()
-    stacked, obs_len = stack_views(batch, lengths_grid((2, 8), 4))
+    stacked, obs_len = truncated_views(batch, lengths_grid((2, 8), 4), TINY_PROTOCOL)
     assert stacked["agent_hist_pos"].shape[0] == 8 and obs_len.tolist() == [2] * 4 + [8] * 4
+    assert not stacked["agent_hist_valid"][:4, :, :-2].any()
     assert torch.equal(stacked["lane_points"][4:], batch["lane_points"]) and len(stacked["scenario_id"]) == 8
     x = torch.randn(2, 3, 4)
     assert float(masked_token_mse(x, x + 1, torch.tensor([[True, False, True], [False, False, False]]))) == pytest.approx(1.0)

@@ -15,7 +15,7 @@ from helpers_batch import random_batch
 from lengthbench.methods import MethodContext
 from lengthbench.protocol import TruncationProtocol, truncate_batch
 from lengthbench.registry import METHODS
-from tapd.batching import repeat_batch, stacked_lengths, unstack
+from lengthbench.multilength import lengths_grid, repeat_batch, unstack
 from tapd.completion import complete_history, finite_difference_velocity, focal_backfill
 from tapd.oaf import OAF, norm_length_override
 from tapd.pkd import pkd_loss
@@ -107,7 +107,7 @@ def test_stacked_lengths_forward_equals_separate_forwards() -> None:
 
 
 def test_stacked_rows_are_length_major() -> None:
-    lengths = stacked_lengths((2, 4), 3, torch.device("cpu"))
+    lengths = lengths_grid((2, 4), 3).reshape(-1)
     assert lengths.tolist() == [2, 2, 2, 4, 4, 4]
     batch = repeat_batch({"x": torch.arange(3), "id": ["a", "b", "c"]}, 2)
     assert batch["x"].tolist() == [0, 1, 2, 0, 1, 2] and batch["id"] == ["a", "b", "c"] * 2
