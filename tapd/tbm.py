@@ -43,7 +43,6 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
