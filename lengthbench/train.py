@@ -281,7 +281,10 @@ class Trainer:
             first = start_step if epoch == start_epoch else 0
             batches = [indices[i * self.preset.batch_size:(i + 1) * self.preset.batch_size]
                        for i in range(first, steps_per_epoch)]
-            loader = DataLoader(train_data, batch_sampler=batches, collate_fn=collate, num_workers=0)
+            # A private generator: creating the loader's iterator draws a base seed, and from the
+            # global RNG that draw would shift dropout after a mid-epoch resume.
+            loader = DataLoader(train_data, batch_sampler=batches, collate_fn=collate, num_workers=0,
+                                generator=torch.Generator())
             epoch_losses: dict[str, float] = {}
             for offset, batch in enumerate(_progress(loader, len(batches), f"{stage} epoch {epoch + 1}/{epochs}", show_bar)):
                 step_in_epoch = first + offset
