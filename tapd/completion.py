@@ -48,6 +48,14 @@ def _gather_mode(offsets: Tensor, mode: Tensor) -> Tensor:
     return offsets.gather(2, mode[:, :, None, None, None].expand(-1, -1, 1, *offsets.shape[3:]))
 
 
+def _backfilled(batch: dict, output: TBMOutput) -> Tensor:
+    """``[B, N]`` bool: real agents observed at the oldest kept step ``s = T_h − τ`` (see above)."""
+    valid = batch["agent_hist_valid"].bool()
+    size, agents, steps = valid.shape
+    start = (steps - output.obs_len).view(size, 1, 1).expand(-1, agents, 1)
+    return valid.gather(2, start).squeeze(-1) & batch["agent_mask"].bool()
+
+
 def complete_history(batch: dict, output: TBMOutput, hz: float) -> dict:
     """The batch with every backfilled agent's hidden prefix filled by its top hypothesis.
 
@@ -62,8 +70,7 @@ def complete_history(batch: dict, output: TBMOutput, hz: float) -> dict:
     heading, valid = batch["agent_hist_heading"], batch["agent_hist_valid"].bool()
     size, agents, steps, _ = pos.shape
     start = (steps - output.obs_len).view(size, 1)  # s, [B, 1]
-    at_start = valid.gather(2, start.unsqueeze(-1).expand(-1, agents, 1)).squeeze(-1)  # [B, N]
-    exists = at_start & batch["agent_mask"].bool()
+    exists = _backfilled(batch, output)
     top = output.logits.argmax(dim=-1)  # [B, N]
     # For existing agents the anchor is s; others are not filled, so any anchor is harmless there.
     prefix, in_prefix = offsets_to_window(_gather_mode(output.offsets, top), output.anchor,
@@ -90,11 +97,13 @@ def focal_backfill(batch: dict, output: TBMOutput) -> tuple[Tensor, Tensor]:
 
     Returns:
         ``[B, K, T_h, 2]`` histories (steps before the focal's oldest observed step from each
-        hypothesis, the observed positions elsewhere) and ``[B, K]`` probabilities (descending).
+        hypothesis when the focal is backfilled, as in ``complete_history``; the observed positions
+        elsewhere) and ``[B, K]`` probabilities (descending).
     """
     pos = batch["agent_hist_pos"][:, :1]  # [B, 1, T, 2]
     steps = pos.shape[2]
     prefix, in_prefix = offsets_to_window(output.offsets[:, :1], output.anchor[:, :1], output.anchor_pos[:, :1], steps)
+    in_prefix = in_prefix & _backfilled(batch, output)[:, :1, None]  # exactly what the OAF is given
     hyps = torch.where(in_prefix[:, :, None, :, None], prefix, pos[:, :, None]).squeeze(1)  # [B, K, T, 2]
     prob = output.prob[:, 0]  # [B, K]
     order = prob.argsort(dim=-1, descending=True, stable=True)

@@ -272,6 +272,7 @@ class _TaPDBase(Method):
         """Prediction loss of the OAF on TBM-completed (τ < H) and native (τ = H) full histories."""
         size = batch["agent_hist_pos"].shape[0]
         short = self.tbm_lengths
+        self.tbm.eval()  # frozen: no dropout, no BatchNorm statistics update (the trainer does this too)
         with torch.no_grad():
             _, truncated, tbm_out = self._tbm_on_lengths(batch, short)
             completed = complete_history(truncated, tbm_out, float(self.protocol.hz))

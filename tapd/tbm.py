@@ -28,7 +28,10 @@ Choices where the paper is silent (all documented here):
   self-attention block across the K modes of that agent (diversity), then an MLP to the
   ``2·(T_h − 1)`` offsets and an MLP to the score. Vectorised over agents and modes.
 * Supervised agents: every real agent observed in the kept window (``agent_mask``), at every
-  hidden step where its true past is valid. The focal agent (the AOI, the one scored) also gets
+  hidden step where its true past is valid — also agents that first appear after the window's
+  oldest step (their own earlier steps are the missing part). Completion only fills agents
+  observed at the oldest kept step (``tapd.completion``); the extra supervision is kept because
+  the paper reconstructs "the missing past of all agents" and it costs nothing at inference. The focal agent (the AOI, the one scored) also gets
   its own copy of both terms with weight ``focal_weight`` (default 1), mirroring how DeMo's loss
   and the public TBM supervise the focal agent separately from the others.
 * Within one τ, the regression term is the mean over valid (agent, step, coordinate) elements
@@ -79,7 +82,10 @@ class TBMConfig:
     lane_hidden: tuple[int, int] = (128, 256)
     head_hidden: int = 256
     dropout: float = 0.2
+    attn_dropout: float = 0.2
     drop_path: float = 0.2
+    mlp_ratio: float = 4.0
+    qkv_bias: bool = False
     num_modes: int = 6
     num_actor_types: int = 4
     num_lane_types: int = 3
@@ -153,7 +159,8 @@ class TBMEncoder(nn.Module):
         self.actor_type_embed = nn.Parameter(torch.randn(c.num_actor_types, dim) * 0.02)
         self.lane_type_embed = nn.Parameter(torch.randn(c.num_lane_types, dim) * 0.02)
         self.blocks = nn.ModuleList(
-            SelfAttentionBlock(dim, c.num_heads, 4.0, False, c.dropout, c.dropout, c.drop_path, norm_lengths=lengths)
+            SelfAttentionBlock(dim, c.num_heads, c.mlp_ratio, c.qkv_bias, c.dropout, c.attn_dropout, c.drop_path,
+                               norm_lengths=lengths)
             for _ in range(c.scene_blocks))
         self.norm = LengthNorm(dim, lengths, kind="layer")
 
@@ -214,7 +221,7 @@ class PrefixDecoder(nn.Module):
         self.steps, self.num_modes = c.prefix_steps, c.num_modes
         self.mode_embed = nn.Embedding(c.num_modes, c.hidden)
         self.mode_blocks = nn.ModuleList(
-            SelfAttentionBlock(c.hidden, c.num_heads, 4.0, False, c.dropout, c.dropout, c.drop_path)
+            SelfAttentionBlock(c.hidden, c.num_heads, c.mlp_ratio, c.qkv_bias, c.dropout, c.attn_dropout, c.drop_path)
             for _ in range(c.mode_blocks))
         self.norm = nn.LayerNorm(c.hidden)
         self.traj = mlp(c.hidden, c.head_hidden, 2 * c.prefix_steps)

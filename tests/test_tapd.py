@@ -233,7 +233,11 @@ def test_stage_losses_train_only_their_module() -> None:
     assert any(p.grad is not None for p in method.tbm.parameters())
 
     method.tbm.zero_grad(set_to_none=True)
+    method.tbm.train()  # stage 3 must freeze it itself: no dropout, no running-statistics update
+    before = {k: v.clone() for k, v in method.tbm.state_dict().items()}
     stage3 = method.stage3_loss(batch, 0, 0)
+    assert not method.tbm.training
+    assert all(torch.equal(before[k], v) for k, v in method.tbm.state_dict().items())
     assert "pkd" not in stage3 and {"pred_L2", "pred_L8"} <= set(stage3)
     stage3["total"].backward()
     assert all(p.grad is None for p in method.tbm.parameters())
