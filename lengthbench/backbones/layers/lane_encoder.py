@@ -10,6 +10,7 @@ depends on that lane only. Lanes do not depend on the observation length at all.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = ["LaneEncoder"]
@@ -29,8 +30,23 @@ class LaneEncoder(nn.Module):
         )
 
     def forward(self, points: Tensor) -> Tensor:
+        """Channel-last: the 1×1 convolutions run as matrix products (``F.linear`` on the Conv1d
+        weights, same parameters), which on CPU is several times faster than the convolution
+        kernels, backwards especially; BatchNorm over ``[R·P, C]`` has DeMo's statistics."""
         num_points = points.shape[1]
-        local = self.first_conv(points.transpose(1, 2))  # [R, c2, P]
-        pooled = local.max(dim=2, keepdim=True).values
-        feat = self.second_conv(torch.cat([pooled.expand(-1, -1, num_points), local], dim=1))
-        return feat.max(dim=2).values
+        local = self._run(self.first_conv, points)  # [R, P, c2]
+        pooled = local.max(dim=1, keepdim=True).values
+        feat = self._run(self.second_conv, torch.cat([pooled.expand(-1, num_points, -1), local], dim=-1))
+        return feat.max(dim=1).values
+
+    @staticmethod
+    def _run(layers: nn.Sequential, x: Tensor) -> Tensor:
+        """``[R, P, C] → [R, P, C']`` through (Conv1d(1×1), BatchNorm1d, ReLU, Conv1d(1×1))."""
+        for layer in layers:
+            if isinstance(layer, nn.Conv1d):
+                x = F.linear(x, layer.weight.squeeze(-1), layer.bias)
+            elif isinstance(layer, nn.BatchNorm1d):
+                x = layer(x.reshape(-1, x.shape[-1])).view_as(x)
+            else:
+                x = layer(x)
+        return x
