@@ -224,6 +224,7 @@ class Trainer:
         self.scaler: Optional[torch.amp.GradScaler] = None
         self._modules: dict[str, nn.Module] = {}
         self._params: list[nn.Parameter] = []
+        self._tb_writers: dict[str, Any] = {}
 
     # ----------------------------------------------------------------- public API
     def checkpoint_dir(self, stage: str) -> Path:
@@ -440,8 +441,11 @@ class Trainer:
         return int(state["epoch"]), int(state["step_in_epoch"])
 
     def _append_log(self, path: Path, row: Mapping[str, Any]) -> None:
+        """One CSV row per optimiser step (``logs/<stage>.csv``), mirrored to TensorBoard
+        (``tensorboard/<stage>``) when the ``tensorboard`` package is installed."""
         if self.rank != 0:
             return
+        self._tensorboard_log(path.stem, row)
         path.parent.mkdir(parents=True, exist_ok=True)
         new = not path.exists()
         with path.open("a", newline="") as handle:
@@ -449,3 +453,21 @@ class Trainer:
             if new:
                 writer.writeheader()
             writer.writerow(row)
+
+    def _tensorboard_log(self, stage: str, row: Mapping[str, Any]) -> None:
+        writer = self._tb_writers.get(stage)
+        if writer is None and stage not in self._tb_writers:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:  # optional: the CSV log is the record
+                writer = None
+            else:
+                writer = SummaryWriter(log_dir=str(self.run_dir / "tensorboard" / stage))
+            self._tb_writers[stage] = writer
+        if writer is None:
+            return
+        step = int(row["step"])
+        for key, value in row.items():
+            if key not in ("epoch", "step"):
+                writer.add_scalar(key, float(value), step)
+        writer.flush()

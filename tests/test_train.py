@@ -115,3 +115,16 @@ def test_warmup_cosine_schedule() -> None:
     assert warmup_cosine_lr(10.0, preset) == pytest.approx(preset.lr)
     assert warmup_cosine_lr(60.0, preset) == pytest.approx(preset.min_lr)
     assert warmup_cosine_lr(35.0, preset) == pytest.approx((preset.lr + preset.min_lr) / 2)
+
+
+def test_step_log_is_csv_and_tensorboard_when_installed(tmp_path) -> None:
+    _train(tmp_path)
+    rows = (tmp_path / "logs" / "main.csv").read_text().splitlines()
+    assert rows[0].split(",")[:3] == ["epoch", "step", "lr"] and len(rows) == 1 + 3 * (24 // 4)
+    pytest.importorskip("tensorboard", reason="TensorBoard logging is optional (pip install tensorboard)")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(tmp_path / "tensorboard" / "main"))
+    events.Reload()
+    assert {"lr", "total"} <= set(events.Tags()["scalars"])
+    assert [e.step for e in events.Scalars("total")] == list(range(1, 19))
