@@ -51,13 +51,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from lengthbench.backbones.base import LaneEncoding, ObsLen, obs_len_tensor
-from lengthbench.backbones.demo import history_features
+from lengthbench.backbones.demo import DeMoSceneEncoder
 from lengthbench.backbones.layers.attention import SelfAttentionBlock
-from lengthbench.backbones.layers.lane_encoder import LaneEncoder
-from lengthbench.backbones.layers.mamba import Mamba, MambaBlock, run_mamba_stack
-from lengthbench.backbones.layers.mlp import DropPath, mlp
-from lengthbench.backbones.layers.norms import LengthNorm
-from lengthbench.protocol import keep_mask, truncate
+from lengthbench.backbones.layers.mamba import Mamba
+from lengthbench.backbones.layers.mlp import mlp
+from lengthbench.protocol import keep_mask
 
 from lengthbench.multilength import unstack
 
@@ -142,75 +140,19 @@ class TBMOutput:
         return self.logits.float().softmax(dim=-1)
 
 
-class TBMEncoder(nn.Module):
-    """Agent Mamba + lanes + scene transformer with length-specific norms. ``→ [B, N, D]``."""
+class TBMEncoder(DeMoSceneEncoder, nn.Module):
+    """DeMo's scene encoder (``DeMoSceneEncoder``: agent Mamba, lanes, scene transformer) with the
+    short lengths' norms, unidirectional agent Mamba. ``→ agent tokens [B, N, D]``."""
 
     def __init__(self, c: TBMConfig) -> None:
         super().__init__()
-        dim, lengths = c.hidden, c.norm_lengths
-        self.hist_embed_mlp = mlp(4, c.embed_hidden, dim)
-        self.hist_embed_mamba = nn.ModuleList(
-            MambaBlock(dim, bimamba=False, drop_path=c.drop_path, d_state=c.d_state, d_conv=c.d_conv,
-                       expand=c.expand) for _ in range(c.agent_blocks))
-        self.norm_f = LengthNorm(dim, lengths, kind="rms")
-        self.drop_path = DropPath(c.drop_path)
-        self.lane_embed = LaneEncoder(3, dim, hidden=c.lane_hidden)
-        self.pos_embed = mlp(4, dim, dim)
-        self.actor_type_embed = nn.Parameter(torch.randn(c.num_actor_types, dim) * 0.02)
-        self.lane_type_embed = nn.Parameter(torch.randn(c.num_lane_types, dim) * 0.02)
-        self.blocks = nn.ModuleList(
-            SelfAttentionBlock(dim, c.num_heads, c.mlp_ratio, c.qkv_bias, c.dropout, c.attn_dropout, c.drop_path,
-                               norm_lengths=lengths)
-            for _ in range(c.scene_blocks))
-        self.norm = LengthNorm(dim, lengths, kind="layer")
-
-    def encode_lanes(self, batch: dict) -> LaneEncoding:
-        """Lane tokens ``[B, M, D]`` (PointNet + type + pose embedding, as DeMo) and mask ``[B, M]``."""
-        points, valid = batch["lane_points"], batch["lane_valid"]
-        size, lanes, num_points, _ = points.shape
-        mid = num_points // 2
-        center = points[:, :, mid - 1: mid + 1].mean(dim=2)
-        direction = points[:, :, mid] - points[:, :, mid - 1]
-        angle = torch.atan2(direction[..., 1], direction[..., 0])
-        local = points * valid.unsqueeze(-1).to(points.dtype) - center.unsqueeze(2)
-        local = torch.cat([local, valid.unsqueeze(-1).to(points.dtype)], dim=-1)
-        feat = self.lane_embed(local.view(size * lanes, num_points, 3)).view(size, lanes, -1)
-        pose = torch.cat([center, angle.cos().unsqueeze(-1), angle.sin().unsqueeze(-1)], dim=-1)
-        tokens = feat + self.lane_type_embed[batch["lane_type"].long()] + self.pos_embed(pose)
-        return LaneEncoding(tokens=tokens, mask=batch["lane_mask"].bool() & valid.any(dim=-1))
+        self._build_scene_encoder(c, c.norm_lengths, bimamba=False)
 
     def forward(self, batch: dict, lengths: Tensor, lanes: LaneEncoding | None = None) -> tuple[Tensor, Tensor]:
-        """``lengths`` ``[B]``; returns agent tokens ``[B, N, D]`` and mask ``[B, N]``.
-
-        Masking equals truncation, as in the backbone: steps older than the longest length are
-        dropped, the rest masked per sample (masked Mamba steps are exact no-ops)."""
-        pos, vel, valid = batch["agent_hist_pos"], batch["agent_hist_vel"], batch["agent_hist_valid"].bool()
-        size, agents, steps, _ = pos.shape
-        start = steps - int(lengths.max())
-        pos, vel, valid = pos[:, :, start:], vel[:, :, start:], valid[:, :, start:]
-        pos, valid = truncate(pos, valid, lengths)
-        vel = vel * valid.unsqueeze(-1).to(vel.dtype)
-        feat = history_features(pos, vel, valid)  # [B, N, T', 4]
-        agent_mask = batch["agent_mask"].bool() & valid.any(dim=-1)
-        rows = agent_mask.reshape(-1).nonzero().squeeze(-1)
-        row_len = lengths.repeat_interleave(agents)[rows]
-        keep = keep_mask(row_len, pos.shape[2], device=pos.device) if bool((lengths != lengths[0]).any()) else None
-        hidden = self.hist_embed_mlp(feat.reshape(size * agents, -1, 4)[rows])
-        last = run_mamba_stack(self.hist_embed_mamba, hidden, self.norm_f, self.drop_path, keep=keep,
-                               obs_len=row_len, last_only=True)
-        history = last.new_zeros(size * agents, last.shape[-1]).index_copy(0, rows, last).view(size, agents, -1)
-
-        heading = batch["agent_hist_heading"][:, :, -1]
-        pose = torch.cat([batch["agent_hist_pos"][:, :, -1], heading.cos().unsqueeze(-1),
-                          heading.sin().unsqueeze(-1)], dim=-1)
-        agent_tokens = history + self.actor_type_embed[batch["agent_type"].long()] + self.pos_embed(pose)
-        lanes = self.encode_lanes(batch) if lanes is None else lanes
-        tokens = torch.cat([agent_tokens, lanes.tokens], dim=1)
-        padding = ~torch.cat([agent_mask, lanes.mask], dim=1)
-        for block in self.blocks:
-            tokens = block(tokens, key_padding_mask=padding, obs_len=lengths)
-        tokens = self.norm(tokens, lengths)
-        return tokens[:, :agents], agent_mask
+        """``lengths`` ``[B]``; returns agent tokens ``[B, N, D]`` and mask ``[B, N]`` (masking equals
+        truncation, as in the backbone)."""
+        encoding = self._encode_scene(batch, lengths, lanes)
+        return encoding.agent_tokens, encoding.agent_mask
 
 
 class PrefixDecoder(nn.Module):
@@ -259,6 +201,8 @@ class TBM(nn.Module):
         for module in self.modules():
             if isinstance(module, Mamba):
                 module.reset_ssm_parameters()
+        nn.init.normal_(self.encoder.actor_type_embed, std=0.02)
+        nn.init.normal_(self.encoder.lane_type_embed, std=0.02)
 
     def encode_lanes(self, batch: dict) -> LaneEncoding:
         return self.encoder.encode_lanes(batch)

@@ -44,7 +44,7 @@ from .layers.mlp import DropPath, mlp
 from .layers.norms import LengthNorm
 from .layers.time_decoder import TimeDecoder
 
-__all__ = ["DeMoConfig", "CONFIGS", "DeMo", "build_demo", "history_features", "load_demo_state_dict"]
+__all__ = ["DeMoConfig", "CONFIGS", "DeMo", "DeMoSceneEncoder", "build_demo", "history_features", "load_demo_state_dict"]
 
 
 @dataclass(frozen=True)
@@ -129,19 +129,25 @@ def history_features(pos: Tensor, vel: Tensor, valid: Tensor) -> Tensor:
     return torch.cat([dpos, dspeed.unsqueeze(-1), valid.unsqueeze(-1).to(pos.dtype)], dim=-1)
 
 
-class DeMo(Backbone):
-    """DeMo: Mamba agent encoder + PointNet lanes + transformer scene encoder + decoupled-query decoder."""
+class DeMoSceneEncoder:
+    """DeMo's scene encoder, shared by the ``DeMo`` backbone and TaPD's TBM (``tapd.tbm``).
 
-    def __init__(self, config: DeMoConfig) -> None:
-        super().__init__()
-        c = self.config = config
-        self.hidden_dim, self.num_modes, self.t_fut = c.hidden, c.num_modes, c.t_fut
-        dim, lengths = c.hidden, c.norm_lengths
-        ssm = dict(d_state=c.d_state, d_conv=c.d_conv, expand=c.expand, dt_rank=c.dt_rank)
+    A mixin for an ``nn.Module``: ``_build_scene_encoder`` creates DeMo's encoder modules under
+    DeMo's names (agent MLP + Mamba blocks + ``norm_f``, PointNet lanes, pose and type
+    embeddings, scene transformer + final ``norm``; the type embeddings are left uninitialised for
+    the owner's ``reset_parameters``); ``encode_lanes``, ``_encode_agents`` and ``_encode_scene``
+    run them. ``c`` needs the DeMo config's encoder fields (``hidden``, ``num_heads``,
+    ``mlp_ratio``, ``qkv_bias``, ``dropout``, ``attn_dropout``, ``drop_path``, ``agent_blocks``,
+    ``scene_blocks``, ``d_state``, ``d_conv``, ``expand``, ``embed_hidden``, ``lane_hidden``,
+    ``num_actor_types``, ``num_lane_types``; ``dt_rank`` optional).
+    """
 
+    def _build_scene_encoder(self, c, lengths: Sequence[int], bimamba: bool) -> None:
+        dim = c.hidden
+        ssm = dict(d_state=c.d_state, d_conv=c.d_conv, expand=c.expand, dt_rank=getattr(c, "dt_rank", None))
         self.hist_embed_mlp = mlp(4, c.embed_hidden, dim)
         self.hist_embed_mamba = nn.ModuleList(
-            MambaBlock(dim, bimamba=c.agent_bimamba, drop_path=c.drop_path, **ssm) for _ in range(c.agent_blocks)
+            MambaBlock(dim, bimamba=bimamba, drop_path=c.drop_path, **ssm) for _ in range(c.agent_blocks)
         )
         self.norm_f = LengthNorm(dim, lengths, kind="rms")
         self.drop_path = DropPath(c.drop_path)
@@ -155,37 +161,7 @@ class DeMo(Backbone):
         self.norm = LengthNorm(dim, lengths, kind="layer")
         self.actor_type_embed = nn.Parameter(torch.empty(c.num_actor_types, dim))
         self.lane_type_embed = nn.Parameter(torch.empty(c.num_lane_types, dim))
-        self.dense_predictor = mlp(dim, c.head_hidden, 2 * c.t_fut)
-        self.time_embedding_mlp = mlp(1, c.embed_hidden, dim)
-        self.time_decoder = TimeDecoder(
-            dim, c.num_heads, c.t_fut, c.num_modes, state_cross=c.state_cross, state_mamba=c.state_mamba,
-            mode_cross=c.mode_cross, mode_self=c.mode_self, hybrid_cross=c.hybrid_cross,
-            hybrid_self=c.hybrid_self, hybrid_mode_self=c.hybrid_mode_self, hybrid_mamba=c.hybrid_mamba,
-            mlp_ratio=c.mlp_ratio, qkv_bias=c.qkv_bias, dropout=c.dropout, attn_dropout=c.attn_dropout,
-            drop_path=c.drop_path,
-            head_hidden=c.head_hidden, dense_hidden=c.dense_hidden, **ssm,
-        )
-        self.reset_parameters()
 
-    @torch.no_grad()
-    def reset_parameters(self) -> None:
-        nn.init.normal_(self.actor_type_embed, std=0.02)
-        nn.init.normal_(self.lane_type_embed, std=0.02)
-        for module in self.modules():
-            if isinstance(module, nn.Linear):
-                nn.init.xavier_uniform_(module.weight)
-                if module.bias is not None:
-                    nn.init.zeros_(module.bias)
-            elif isinstance(module, (nn.LayerNorm, LengthNorm)):
-                nn.init.ones_(module.weight)
-                if module.bias is not None:
-                    nn.init.zeros_(module.bias)
-        if not self.config.demo_exact_init:
-            for module in self.modules():
-                if isinstance(module, Mamba):
-                    module.reset_ssm_parameters()
-
-    # ------------------------------------------------------------------ encoder
     def encode_lanes(self, batch: dict) -> LaneEncoding:
         """Lane tokens ``[B, M, D]`` (PointNet feature + type + pose embedding) and mask ``[B, M]``."""
         points, valid = batch["lane_points"], batch["lane_valid"]  # [B, M, P, 2], [B, M, P]
@@ -227,11 +203,10 @@ class DeMo(Backbone):
         tokens = last.new_zeros(batch_size * agents, last.shape[-1]).index_copy(0, rows, last)
         return tokens.view(batch_size, agents, -1), agent_mask
 
-    def encode(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None) -> SceneEncoding:
-        """Encode the scene from the newest ``obs_len`` history steps (int or LongTensor ``[B]``)."""
+    def _encode_scene(self, batch: dict, lengths: Tensor, lanes: LaneEncoding | None = None) -> SceneEncoding:
+        """Encode the scene from the newest ``lengths`` ``[B]`` history steps of each sample."""
         pos = batch["agent_hist_pos"]
-        batch_size, agents, steps, _ = pos.shape
-        lengths = obs_len_tensor(obs_len, batch_size, steps, pos.device)
+        agents = pos.shape[1]
         history, agent_mask = self._encode_agents(batch, lengths)
 
         heading = batch["agent_hist_heading"][:, :, -1]  # the last step is always kept
@@ -246,6 +221,53 @@ class DeMo(Backbone):
         tokens = self.norm(tokens, lengths)
         return SceneEncoding(agent_tokens=tokens[:, :agents], lane_tokens=tokens[:, agents:], agent_mask=agent_mask,
                              lane_mask=lanes.mask, obs_len=lengths, agent_history=history)
+
+
+class DeMo(DeMoSceneEncoder, Backbone):
+    """DeMo: Mamba agent encoder + PointNet lanes + transformer scene encoder + decoupled-query decoder."""
+
+    def __init__(self, config: DeMoConfig) -> None:
+        super().__init__()
+        c = self.config = config
+        self.hidden_dim, self.num_modes, self.t_fut = c.hidden, c.num_modes, c.t_fut
+        dim = c.hidden
+        ssm = dict(d_state=c.d_state, d_conv=c.d_conv, expand=c.expand, dt_rank=c.dt_rank)
+        self._build_scene_encoder(c, c.norm_lengths, bimamba=c.agent_bimamba)
+        self.dense_predictor = mlp(dim, c.head_hidden, 2 * c.t_fut)
+        self.time_embedding_mlp = mlp(1, c.embed_hidden, dim)
+        self.time_decoder = TimeDecoder(
+            dim, c.num_heads, c.t_fut, c.num_modes, state_cross=c.state_cross, state_mamba=c.state_mamba,
+            mode_cross=c.mode_cross, mode_self=c.mode_self, hybrid_cross=c.hybrid_cross,
+            hybrid_self=c.hybrid_self, hybrid_mode_self=c.hybrid_mode_self, hybrid_mamba=c.hybrid_mamba,
+            mlp_ratio=c.mlp_ratio, qkv_bias=c.qkv_bias, dropout=c.dropout, attn_dropout=c.attn_dropout,
+            drop_path=c.drop_path,
+            head_hidden=c.head_hidden, dense_hidden=c.dense_hidden, **ssm,
+        )
+        self.reset_parameters()
+
+    @torch.no_grad()
+    def reset_parameters(self) -> None:
+        nn.init.normal_(self.actor_type_embed, std=0.02)
+        nn.init.normal_(self.lane_type_embed, std=0.02)
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                nn.init.xavier_uniform_(module.weight)
+                if module.bias is not None:
+                    nn.init.zeros_(module.bias)
+            elif isinstance(module, (nn.LayerNorm, LengthNorm)):
+                nn.init.ones_(module.weight)
+                if module.bias is not None:
+                    nn.init.zeros_(module.bias)
+        if not self.config.demo_exact_init:
+            for module in self.modules():
+                if isinstance(module, Mamba):
+                    module.reset_ssm_parameters()
+
+    def encode(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None) -> SceneEncoding:
+        """Encode the scene from the newest ``obs_len`` history steps (int or LongTensor ``[B]``)."""
+        pos = batch["agent_hist_pos"]
+        lengths = obs_len_tensor(obs_len, pos.shape[0], pos.shape[2], pos.device)
+        return self._encode_scene(batch, lengths, lanes)
 
     # ------------------------------------------------------------------ decoder
     def decode(self, encoding: SceneEncoding, return_attention: bool = False) -> DecoderOutput:
