@@ -3,6 +3,10 @@
 - ``smoke``: seconds; tiny data, tiny model, one epoch. For tests only: numbers mean nothing.
 - ``quick``: the CPU demo on the built-in procedural data: a small DeMo, enough data and epochs
   that learned methods clearly beat constant velocity, a few minutes per model on 2 cores.
+  Training at this size is limited by the number of updates, not by data: with batch 32 (155
+  steps) Ori stayed behind constant velocity on sim-av2 (minFDE_6 15.45 vs 11.52 m, it
+  under-predicted the speed of fast agents); batch 16 (the paper's batch, 310 steps, same compute)
+  gives 8.36 m. Measured once each, seed 0, before any method comparison was run.
 - ``paper``: the TaPD paper's settings (60 epochs, AdamW lr 6e-4, weight decay 0.01, batch 16,
   150 m radius, ``paper``-size DeMo). Warm-up (10 epochs), cosine floor (1e-5) and gradient
   clipping (5.0) are not given by the TaPD paper and follow DeMo's code.
@@ -88,7 +92,7 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     "smoke": Preset(name="smoke", backbone_size="small", epochs=1, batch_size=8, lr=1e-3, weight_decay=0.01,
                     warmup_epochs=0, min_lr=1e-5, grad_clip=5.0, train_size=24, val_size=16, eval_batch_size=16),
-    "quick": Preset(name="quick", backbone_size="small", epochs=5, batch_size=32, lr=2e-3, weight_decay=0.01,
+    "quick": Preset(name="quick", backbone_size="small", epochs=5, batch_size=16, lr=2e-3, weight_decay=0.01,
                     warmup_epochs=1, min_lr=1e-5, grad_clip=5.0, train_size=1000, val_size=300, eval_batch_size=64),
     "paper": Preset(name="paper", backbone_size="paper", epochs=60, batch_size=16, lr=6e-4, weight_decay=0.01,
                     warmup_epochs=10, min_lr=1e-5, grad_clip=5.0, train_size=None, val_size=None,
