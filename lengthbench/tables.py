@@ -590,6 +590,49 @@ def tables_from_args(args: argparse.Namespace) -> int:
     kinds = KINDS if args.kind == "all" else (args.kind,)
     metrics = parse_metrics(args.metric)
     tables = build_tables(store, kinds, _split(args.dataset), metrics, strict=args.kind != "all")
-    for path in write_tables(tables, args.format, args.out):
+    written = write_tables(tables, args.format, args.out)
+    if args.out is not None:
+        written.append(write_index(Path(args.out), load_records(store, _split(args.dataset)), _command_line(args)))
+    for path in written:
         print(f"wrote {path}", file=sys.stderr)
     return 0
+
+
+def _command_line(args: argparse.Namespace) -> list[str]:
+    """The ``tables`` invocation as options (from the parsed arguments, so it is true however it was called)."""
+    words = ["tables"]
+    for key in ("dataset", "kind", "format", "metric", "runs_dir", "out"):
+        value = getattr(args, key, None)
+        if value not in (None, ""):
+            words += [f"--{key.replace('_', '-')}", str(value)]
+    return words
+
+
+def provenance_lines(records: Sequence[RunRecord]) -> list[str]:
+    """One Markdown bullet per (dataset, method, config): preset, backbone, seeds, dates, revisions."""
+    lines = []
+    for group in sorted(group_records(records, ResultStore(None)), key=lambda g: (g.dataset, method_sort_key(g.method))):
+        first = group.records[0]
+        preset = first.config.get("preset", {})
+        seeds = ",".join(str(r.seed) for r in group.records)
+        dates = sorted({r.created_at[:10] for r in group.records})
+        revisions = sorted({str(r.git_revision)[:12] for r in group.records})
+        lines.append(f"- {group.dataset} / {group.method}: config {group.config_hash}, preset "
+                     f"{preset.get('name', '?') if isinstance(preset, dict) else preset}, backbone "
+                     f"{first.config.get('backbone', '-')}, windows {first.config.get('windows', '-')}, seeds {seeds}, trained {' '.join(dates)}, "
+                     f"git {' '.join(revisions)}")
+    return lines
+
+
+def write_index(folder: Path, records: Sequence[RunRecord], argv: Sequence[str]) -> Path:
+    """``README.md`` in ``folder``: the tables there and how they were produced (the command and
+    each run's preset, seeds, date and git revision)."""
+    files = sorted(p.name for p in folder.iterdir() if p.is_file() and p.name != "README.md")
+    text = "\n".join([
+        f"# Tables in `{folder.name}`", "",
+        "Generated from run records by `lengthbench " + " ".join(argv) + "` (records only; nothing was trained "
+        "by this command).", "",
+        "## Files", "", *[f"- [{name}]({name})" for name in files], "",
+        "## Runs behind them", "", *provenance_lines(records), "",
+    ])
+    return atomic_write_text(folder / "README.md", text)

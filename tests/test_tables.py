@@ -355,6 +355,9 @@ def test_unknown_metric_is_a_user_error() -> None:
 def test_cli_writes_every_kind(full_store, tmp_path, capsys) -> None:
     out = tmp_path / "tables"
     assert main(["tables", "--runs-dir", str(full_store.root), "--kind", "all", "--format", "tex", "--out", str(out)]) == 0
-    assert sorted(p.name for p in out.iterdir()) == sorted(f"{k}.tex" for k in KINDS)
+    assert sorted(p.name for p in out.iterdir()) == sorted([f"{k}.tex" for k in KINDS] + ["README.md"])
+    index = (out / "README.md").read_text()
+    assert "--kind all" in index and "lengthbench tables" in index and all(f"({k}.tex)" in index for k in KINDS)
+    assert "preset" in index and "seeds" in index and "git" in index
     assert main(["tables", "--runs-dir", str(full_store.root), "--kind", "compare", "--metric", "MR_6"]) == 0
     assert "MR_6 by observation length" in capsys.readouterr().out
