@@ -1,31 +1,33 @@
-"""Data-path speed: DataLoader throughput over the cache, Scene → Sample time per scenario.
+"""Data-path speed: training DataLoader throughput over the cache, cache opening, sim scenes.
 
-Run ``python -m pytest benchmarks/bench_data.py --benchmark-only`` (``-s`` shows the samples/s
-lines). Targets: ≥ 2,000 samples/s per core from the cache; extraction well under the av2 API's
-own load of a scenario (parquet + map JSON). Rounds are few so the suite stays quick in CI.
+    OMP_NUM_THREADS=1 python -m pytest benchmarks/bench_data.py --benchmark-enable -s -p no:cacheprovider
+
+Target: ≥ 2,000 samples/s per core from the cache (one process, ``num_workers=0``, shuffled,
+``collate`` included); the timed test prints samples/s and its ratio to the target. The
+real-scenario preprocessing benchmarks (Scene → Sample vs the av2 API's load) are in
+``bench_preprocess.py``. Rounds are few so the suite stays quick.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from torch.utils.data import DataLoader
 
+from _bench import report, skip_unless_timing, timed_only
 from lengthbench.data import datasets
 from lengthbench.data.cache import load_split
-from lengthbench.data.features import FeatureConfig, extract_sample, sample_windows
-from lengthbench.data.sample import collate
+from lengthbench.data.features import extract_sample
+from lengthbench.data.sample import TENSOR_KEYS, collate
 from lengthbench.data.scene import LaneSegment, Scene, Track, TrackCategory
-from lengthbench.protocol import AV2
 
 LOADER_SAMPLES = 512
 BATCH = 32
+TARGET_PER_CORE = 2000
 
 
 def _toy_scene(index: int) -> Scene:
@@ -53,86 +55,55 @@ def _toy_scene(index: int) -> Scene:
     return Scene(f"toy-{index}", "toy", steps, tuple(tracks), "focal", tuple(lanes))
 
 
-@pytest.fixture(scope="module")
-def cached_split(tmp_path_factory):
-    cache = tmp_path_factory.mktemp("bench-cache")
+def _toy_split(cache, size: int):
     patch = pytest.MonkeyPatch()
     patch.setattr(datasets, "load_source", lambda source: _toy_scene(source.index))
     try:
-        yield load_split("sim-av2", "val", cache_dir=cache, size=LOADER_SAMPLES, log=None)
+        return load_split("sim-av2", "val", cache_dir=cache, size=size, log=None)
     finally:
         patch.undo()
 
 
-def _epoch(dataset) -> int:
-    loader = DataLoader(dataset, batch_size=BATCH, shuffle=True, collate_fn=collate, num_workers=0)
+@pytest.fixture(scope="module")
+def cached_split(tmp_path_factory, request):
+    skip_unless_timing(request.config)
+    return _toy_split(tmp_path_factory.mktemp("bench-cache"), LOADER_SAMPLES)
+
+
+def _epoch(dataset, batch_size: int = BATCH) -> int:
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=True, collate_fn=collate, num_workers=0)
     return sum(int(batch["agent_mask"].shape[0]) for batch in loader)
 
 
+def test_loader_yields_every_sample_once(tmp_path) -> None:
+    """Correctness (default suite): a shuffled epoch over a small cache gives each sample once, collated."""
+    split = _toy_split(tmp_path, 20)
+    loader = DataLoader(split, batch_size=8, shuffle=True, collate_fn=collate, num_workers=0)
+    batches = list(loader)
+    assert [b["agent_hist_pos"].shape[0] for b in batches] == [8, 8, 4]
+    assert sorted(sid for b in batches for sid in b["scenario_id"]) == sorted(f"toy-{i}" for i in range(20))
+    assert all(key in batches[0] for key in TENSOR_KEYS)
+    first = next(s for s in (split[i] for i in range(len(split))) if s["scenario_id"] == batches[0]["scenario_id"][0])
+    real = int(first["agent_mask"].sum())
+    torch.testing.assert_close(batches[0]["agent_hist_pos"][0, :real], first["agent_hist_pos"][:real])
+
+
 def test_loader_samples_per_second(benchmark, cached_split):
-    """One process (one core): shuffled DataLoader epoch with ``collate``."""
+    """Timed: one process (one core), shuffled DataLoader epochs with ``collate``."""
+    timed_only(benchmark)
     torch.set_num_threads(1)
     count = benchmark.pedantic(_epoch, args=(cached_split,), rounds=3, iterations=1, warmup_rounds=1)
-    start = time.perf_counter()
-    _epoch(cached_split)
-    rate = count / (time.perf_counter() - start)
-    benchmark.extra_info["samples_per_s_one_core"] = round(rate)
-    print(f"\nDataLoader + collate, batch {BATCH}, 1 core: {rate:,.0f} samples/s")
     assert count == len(cached_split)
-
-
-def _av2_sample_dir() -> Path:
-    env = os.environ.get("LENGTHBENCH_AV2_SAMPLE")
-    root = Path(env) if env else Path(__file__).resolve().parents[2] / "shared/data/av2-sample"
-    dirs = sorted(p for p in root.glob("*/*") if p.is_dir()) if root.is_dir() else []
-    if not dirs:
-        pytest.skip(f"real AV2 sample not found at {root} (set LENGTHBENCH_AV2_SAMPLE)")
-    return dirs[0]
-
-
-@pytest.fixture(scope="module")
-def real_scene():
-    av2_reader = pytest.importorskip("lengthbench.data.av2")
-    return av2_reader.read_av2_scene(_av2_sample_dir())
-
-
-CONFIG = FeatureConfig(max_agents=64, max_lanes=256)
-
-
-def test_extract_sample_real(benchmark, real_scene):
-    """Scene → Sample (window ending at 50) on the real AV2 scenario."""
-    benchmark.pedantic(extract_sample, args=(real_scene, AV2, CONFIG), rounds=50, iterations=1, warmup_rounds=2)
-    start = time.perf_counter()
-    for _ in range(20):
-        extract_sample(real_scene, AV2, CONFIG)
-    milliseconds = 1e3 * (time.perf_counter() - start) / 20
-    benchmark.extra_info["ms_per_scenario"] = round(milliseconds, 3)
-    print(f"\nScene → Sample on the real AV2 scenario: {milliseconds:.2f} ms")
-
-
-def test_extract_all_ends_real(benchmark, real_scene):
-    """Scene → 5 Samples (windows ending at 10..50) on the real AV2 scenario."""
-    benchmark.pedantic(sample_windows, args=(real_scene, AV2, CONFIG, "all-ends"), rounds=20, iterations=1)
-
-
-def test_av2_api_load_real(benchmark):
-    """The av2 API's own load of the same scenario (parquet + map JSON), for comparison."""
-    from av2.datasets.motion_forecasting.scenario_serialization import load_argoverse_scenario_parquet
-    from av2.map.map_api import ArgoverseStaticMap
-
-    folder = _av2_sample_dir()
-
-    def load():
-        load_argoverse_scenario_parquet(folder / f"scenario_{folder.name}.parquet")
-        ArgoverseStaticMap.from_json(folder / f"log_map_archive_{folder.name}.json")
-
-    benchmark.pedantic(load, rounds=10, iterations=1, warmup_rounds=1)
-
-
-def test_read_av2_scene_real(benchmark):
-    """lengthbench's reader (av2 API + conversion to Scene) on the same scenario."""
-    av2_reader = pytest.importorskip("lengthbench.data.av2")
-    benchmark.pedantic(av2_reader.read_av2_scene, args=(_av2_sample_dir(),), rounds=10, iterations=1)
+    times = []
+    for _ in range(5):
+        start = time.perf_counter()
+        _epoch(cached_split)
+        times.append(time.perf_counter() - start)
+    rate = count / sorted(times)[len(times) // 2]
+    benchmark.extra_info["samples_per_s_one_core"] = round(rate)
+    report(benchmark, f"cached DataLoader + collate, batch {BATCH}, 1 core: {rate:,.0f} samples/s "
+                      f"(samples/s over the target)", rate / TARGET_PER_CORE, f">= 1 ({TARGET_PER_CORE:,} samples/s per core)",
+           rate >= TARGET_PER_CORE)
 
 
 def test_cache_open_time(benchmark, cached_split):

@@ -1,15 +1,20 @@
 """Efficiency records: parameters, FLOPs and latency per method and observation length.
 
-Written by ``lengthbench efficiency`` to ``<runs>/<dataset>/efficiency/*.json``; each file is a
-JSON list of rows (or an object ``{"rows": [...]}``)::
+Written by ``lengthbench efficiency`` (``lengthbench.efficiency``) to
+``<runs>/<dataset>/efficiency/*.json``. A file is either the probe's record, an object
+``{"schema": "lengthbench.efficiency/1", "created": ISO time, "settings", "environment",
+"scenes", "rows": [...]}``, or a bare JSON list of rows (hand-written or older files). The
+fields read here, per row::
 
     {"method": "tapd", "obs_len": 10, "params": 6831000, "flops": 1.213e9,
      "latency_ms_median": 88.6, "latency_ms_p90": 91.0, "device": "cuda"}
 
-``params``: parameter count; ``flops``: floating-point operations of one forward pass (the
-batch size the probe used); latencies in milliseconds. ``latency_ms_p90`` and ``device`` are
-optional. When several files hold the same (method, obs_len, device), the file that sorts last
-by name wins (name files by time stamp to make that the newest).
+``params``: parameters on the inference path; ``flops``: floating-point operations of one
+forward pass (the batch size the probe used; FLOPs, not MACs); latencies in milliseconds.
+``latency_ms_p90``, ``device``, ``params_effective`` and ``batch_size`` are optional; the probe
+writes many more fields (see ``lengthbench.efficiency``), which the table does not need.
+When several files hold the same (method, obs_len, device), the newest wins: files are read in
+the order of their ``created`` time (bare lists, which have none, first), then by name.
 """
 
 from __future__ import annotations
@@ -35,6 +40,8 @@ class EfficiencyRow:
     latency_ms_median: float
     latency_ms_p90: Optional[float] = None
     device: str = ""
+    params_effective: Optional[float] = None
+    batch_size: Optional[int] = None
 
 
 def efficiency_dir(runs_root: str | Path, dataset: str) -> Path:
@@ -58,13 +65,16 @@ def _parse_row(row: Any, path: Path, index: int) -> EfficiencyRow:
         raise DataError(path, f"row {index} lacks {missing}; rerun `lengthbench efficiency`")
     if not isinstance(row["method"], str) or isinstance(row["obs_len"], bool) or not isinstance(row["obs_len"], int):
         raise DataError(path, f"row {index}: method must be a string and obs_len an integer")
+    batch = row.get("batch_size")
     return EfficiencyRow(method=row["method"], obs_len=row["obs_len"],
                          **{key: _number(row, key, path, index)
-                            for key in ("params", "flops", "latency_ms_median", "latency_ms_p90")},
-                         device=str(row.get("device", "")))
+                            for key in ("params", "flops", "latency_ms_median", "latency_ms_p90", "params_effective")},
+                         device=str(row.get("device", "")),
+                         batch_size=batch if isinstance(batch, int) and not isinstance(batch, bool) else None)
 
 
-def _read_file(path: Path) -> list[EfficiencyRow]:
+def _read_file(path: Path) -> tuple[str, list[EfficiencyRow]]:
+    """(created time or "", rows) of one file."""
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as error:
@@ -74,13 +84,15 @@ def _read_file(path: Path) -> list[EfficiencyRow]:
     rows = data.get("rows") if isinstance(data, dict) else data
     if not isinstance(rows, list):
         raise DataError(path, "holds neither a list of rows nor {\"rows\": [...]}")
-    return [_parse_row(row, path, n) for n, row in enumerate(rows)]
+    created = data.get("created") if isinstance(data, dict) else None
+    return (created if isinstance(created, str) else ""), [_parse_row(row, path, n) for n, row in enumerate(rows)]
 
 
 def load_efficiency(runs_root: str | Path, dataset: str) -> list[EfficiencyRow]:
     """All efficiency rows of a dataset (empty when none were written), one per (method, obs_len, device)."""
     latest: dict[tuple[str, int, str], EfficiencyRow] = {}
-    for path in sorted(efficiency_dir(runs_root, dataset).glob("*.json")):
-        for row in _read_file(path):
+    files = [(path, *_read_file(path)) for path in sorted(efficiency_dir(runs_root, dataset).glob("*.json"))]
+    for _, _, rows in sorted(files, key=lambda item: (item[1], item[0].name)):
+        for row in rows:
             latest[(row.method, row.obs_len, row.device)] = row
     return sorted(latest.values(), key=lambda r: (r.method, r.device, r.obs_len))

@@ -1,0 +1,91 @@
+"""Shared by the benchmarks: side-by-side timing, the ratio line, the real AV2 scenario.
+
+Every ``bench_*.py`` has a quick correctness test that runs in the default suite (tiny sizes, no
+timing asserted) and a timed test that is skipped unless ``--benchmark-enable`` is given. A timed
+test times its two sides **interleaved in one process** (round r runs A then B), so the load of a
+shared machine hits both alike, and prints one line: the measured ratio, the target and whether it
+is met. Ratios are what to compare across machines; absolute times are not.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import pytest
+
+__all__ = ["timed_only", "skip_unless_timing", "Medians", "interleaved", "report", "av2_sample_dir"]
+
+_SKIP_REASON = "timed benchmark: run with --benchmark-enable (see benchmarks/README.md)"
+
+
+def timed_only(benchmark) -> None:
+    """Skip a timed benchmark in the default suite (``--benchmark-disable``)."""
+    if getattr(benchmark, "disabled", False):
+        pytest.skip(_SKIP_REASON)
+
+
+def skip_unless_timing(config) -> None:
+    """The same, for a (module-scoped) fixture that only timed benchmarks need, so the default
+    suite does not build it (pytest-benchmark's own rule for when benchmarks are disabled)."""
+    if config.getoption("benchmark_disable") and not config.getoption("benchmark_enable"):
+        pytest.skip(_SKIP_REASON)
+
+
+@dataclass
+class Medians:
+    """Median seconds per call: ``wall`` (``perf_counter``) and ``cpu`` (this process's CPU time,
+    ``process_time``: less sensitive to other jobs on a shared machine, blind to waiting)."""
+
+    wall: dict[str, float]
+    cpu: dict[str, float]
+
+    def __getitem__(self, name: str) -> float:
+        return self.wall[name]
+
+    def ratio(self, a: str, b: str) -> tuple[float, float]:
+        """(wall, cpu) ratios ``a / b``."""
+        return self.wall[a] / self.wall[b], self.cpu[a] / self.cpu[b]
+
+
+def interleaved(calls: Mapping[str, Callable[[], Any]], rounds: int, warmup: int = 1) -> Medians:
+    """Median seconds of each call over ``rounds`` interleaved rounds, after ``warmup`` rounds."""
+    for _ in range(warmup):
+        for call in calls.values():
+            call()
+    wall: dict[str, list[float]] = {name: [] for name in calls}
+    cpu: dict[str, list[float]] = {name: [] for name in calls}
+    for _ in range(rounds):
+        for name, call in calls.items():
+            start, start_cpu = time.perf_counter(), time.process_time()
+            call()
+            wall[name].append(time.perf_counter() - start)
+            cpu[name].append(time.process_time() - start_cpu)
+    return Medians(wall={k: statistics.median(v) for k, v in wall.items()},
+                   cpu={k: statistics.median(v) for k, v in cpu.items()})
+
+
+def report(benchmark, line: str, ratio: float, target: str, met: bool, cpu_ratio: float | None = None,
+           **extra: Any) -> None:
+    """Print ``line`` with the (wall-clock) ratio, the CPU-time ratio if given, and the target;
+    store them in the benchmark's extra_info."""
+    benchmark.extra_info.update({"ratio": round(ratio, 3), "target": target, "target_met": met, **extra})
+    cpu = ""
+    if cpu_ratio is not None:
+        benchmark.extra_info["cpu_time_ratio"] = round(cpu_ratio, 3)
+        cpu = f", CPU-time ratio {cpu_ratio:.2f}"
+    print(f"\n{line}: ratio {ratio:.2f}{cpu} (target {target}: {'met' if met else 'NOT met'})")
+
+
+def av2_sample_dir() -> Path:
+    """The real AV2 scenario's folder (``LENGTHBENCH_AV2_SAMPLE`` or ``../shared/data/av2-sample``); skips if absent."""
+    env = os.environ.get("LENGTHBENCH_AV2_SAMPLE")
+    root = Path(env) if env else Path(__file__).resolve().parents[2] / "shared/data/av2-sample"
+    dirs = sorted(p for p in root.glob("*/*") if p.is_dir()) if root.is_dir() else []
+    if not dirs:
+        pytest.skip(f"real AV2 sample not found at {root} (set LENGTHBENCH_AV2_SAMPLE)")
+    return dirs[0]
