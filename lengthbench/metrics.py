@@ -79,7 +79,8 @@ def forecast_metrics(
     prob = prob.to(traj.dtype)
     # Modes sorted by probability, most probable first (stable, so ties keep the given order).
     order = torch.sort(prob, dim=1, descending=True, stable=True).indices  # [B, K]
-    dist = torch.linalg.vector_norm(traj - gt[:, None], dim=-1)  # [B, K, T]
+    diff = traj - gt[:, None]
+    dist = torch.hypot(diff[..., 0], diff[..., 1])  # [B, K, T]; faster than vector_norm over a size-2 dim
     ade = dist.mean(dim=-1).gather(1, order)  # [B, K] in probability order
     fde = dist[..., -1].gather(1, order)
     sorted_prob = prob.gather(1, order)

@@ -119,3 +119,16 @@ def test_cuda_kernel_matches_pure_pytorch():
     mixer.use_cuda_kernel = False
     slow = mixer(x, keep)
     torch.testing.assert_close(fast[keep], slow[keep], atol=1e-4, rtol=1e-4)
+
+
+def test_inference_scan_equals_the_training_scan() -> None:
+    from lengthbench.backbones.layers.mamba import selective_scan
+
+    gen = torch.Generator().manual_seed(3)
+    u, delta = torch.randn(6, 9, 4, generator=gen), torch.rand(6, 9, 4, generator=gen)
+    A = (-torch.rand(4, 3, generator=gen)).requires_grad_(True)
+    B, C, D = torch.randn(6, 9, 3, generator=gen), torch.randn(6, 9, 3, generator=gen), torch.randn(4, generator=gen)
+    trained = selective_scan(u, delta, A, B, C, D)
+    assert trained.requires_grad
+    with torch.no_grad():
+        assert torch.equal(selective_scan(u, delta, A, B, C, D), trained.detach())

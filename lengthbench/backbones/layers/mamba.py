@@ -101,9 +101,25 @@ def selective_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D:
         ``[R, L, E]``: ``y_t = C_t · h_t + D ⊙ u_t`` with ``h_t = exp(Δ_t A) ⊙ h_{t-1} + Δ_t u_t B_t``.
     """
     dtype = u.dtype
-    y = _SelectiveScan.apply(u.float().contiguous(), delta.float().contiguous(), A.float(),
-                             B.float().contiguous(), C.float().contiguous())
+    args = (u.float().contiguous(), delta.float().contiguous(), A.float(), B.float().contiguous(),
+            C.float().contiguous())
+    if torch.is_grad_enabled() and any(x.requires_grad for x in (u, delta, A, B, C)):
+        y = _SelectiveScan.apply(*args)
+    else:
+        y = _scan_forward_only(*args)
     return (y + u.float() * D.float()).to(dtype)
+
+
+def _scan_forward_only(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor) -> Tensor:
+    """``_SelectiveScan.forward`` without keeping the states (inference): same arithmetic, less memory."""
+    rows, length, inner = u.shape
+    y = u.new_empty(rows, length, inner)
+    h = u.new_zeros(rows, inner, A.shape[1])
+    delta_u = delta * u
+    for t in range(length):
+        h.mul_(torch.exp(delta[:, t, :, None] * A)).addcmul_(delta_u[:, t, :, None], B[:, t, None, :])
+        y[:, t] = torch.bmm(h, C[:, t, :, None]).squeeze(-1)
+    return y
 
 
 def causal_depthwise_conv(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
