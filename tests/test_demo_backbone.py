@@ -235,7 +235,10 @@ def test_masking_equals_truncation(small_model, obs_len):
         _assert_outputs_close(small_model.decode(masked_enc), small_model.decode(cut_enc))
 
 
-def test_mixed_length_batch_equals_separate_forwards(small_model):
+@pytest.mark.parametrize("grouped", [True, False], ids=["one-pass-per-length", "one-masked-pass"])
+def test_mixed_length_batch_equals_separate_forwards(small_model, monkeypatch, grouped):
+    if not grouped:  # more distinct lengths than groups: the single masked pass over the longest window
+        monkeypatch.setattr(small_model, "MAX_LENGTH_GROUPS", 1)
     batch = random_batch(seed=11)
     lengths = torch.tensor([3, 50, 18])
     with torch.no_grad():

@@ -142,6 +142,8 @@ class DeMoSceneEncoder:
     ``num_actor_types``, ``num_lane_types``; ``dt_rank`` optional).
     """
 
+    MAX_LENGTH_GROUPS = 8  # more distinct lengths in one batch: a single masked pass instead
+
     def _build_scene_encoder(self, c, lengths: Sequence[int], bimamba: bool) -> None:
         dim = c.hidden
         ssm = dict(d_state=c.d_state, d_conv=c.d_conv, expand=c.expand, dt_rank=getattr(c, "dt_rank", None))
@@ -192,16 +194,29 @@ class DeMoSceneEncoder:
         feat = history_features(pos, vel, valid)  # [B, N, T', 4]
 
         agent_mask = batch["agent_mask"].bool() & valid.any(dim=-1)  # [B, N]
-        rows = agent_mask.reshape(-1).nonzero().squeeze(-1)
-        row_len = lengths.repeat_interleave(agents)[rows]
-        keep = None
-        if bool((lengths != lengths[0]).any()):
-            keep = keep_mask(row_len, pos.shape[2], device=pos.device)  # [R, T']
-        hidden = self.hist_embed_mlp(feat.reshape(batch_size * agents, -1, 4)[rows])
-        last = run_mamba_stack(self.hist_embed_mamba, hidden, self.norm_f, self.drop_path, keep=keep,
-                               obs_len=row_len, last_only=True)  # [R, D]
-        tokens = last.new_zeros(batch_size * agents, last.shape[-1]).index_copy(0, rows, last)
+        feat = feat.reshape(batch_size * agents, -1, 4)
+        row_len_all = lengths.repeat_interleave(agents)  # [B·N]
+        distinct = torch.unique(lengths).tolist()
+        if len(distinct) <= self.MAX_LENGTH_GROUPS:
+            # One pass per distinct length, each on its own newest steps only: with several lengths
+            # in a batch (TaPD, FLN, DTO, CLLS stack them) short rows do not scan the masked steps.
+            # Exact, because masking equals truncation; the tokens are scattered back in row order.
+            groups = [(agent_mask.reshape(-1) & (row_len_all == n)).nonzero().squeeze(-1) for n in distinct]
+            groups = [(rows, n) for rows, n in zip(groups, distinct) if rows.numel()]
+            parts = [self._agent_tokens(feat[rows, -n:], row_len_all[rows], None) for rows, n in groups]
+        else:  # many lengths: one masked pass over the longest window
+            rows = agent_mask.reshape(-1).nonzero().squeeze(-1)
+            keep = keep_mask(row_len_all[rows], feat.shape[1], device=pos.device)  # [R, T']
+            groups, parts = [(rows, None)], [self._agent_tokens(feat[rows], row_len_all[rows], keep)]
+        tokens = feat.new_zeros(batch_size * agents, self.actor_type_embed.shape[-1])
+        for (rows, _), part in zip(groups, parts):
+            tokens = tokens.index_copy(0, rows, part.to(tokens.dtype))
         return tokens.view(batch_size, agents, -1), agent_mask
+
+    def _agent_tokens(self, feat: Tensor, row_len: Tensor, keep: Tensor | None) -> Tensor:
+        """``[R, T, 4]`` step features → ``[R, D]`` last-step tokens (MLP, Mamba blocks, ``norm_f``)."""
+        return run_mamba_stack(self.hist_embed_mamba, self.hist_embed_mlp(feat), self.norm_f, self.drop_path,
+                               keep=keep, obs_len=row_len, last_only=True)
 
     def _encode_scene(self, batch: dict, lengths: Tensor, lanes: LaneEncoding | None = None) -> SceneEncoding:
         """Encode the scene from the newest ``lengths`` ``[B]`` history steps of each sample."""
