@@ -22,6 +22,7 @@ epoch. Each rank takes a disjoint slice of one seeded permutation per epoch, lik
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 import random
@@ -39,6 +40,7 @@ from torch.utils.data import DataLoader, Dataset
 from lengthbench.data.sample import collate, to_device
 from lengthbench.errors import UserError
 from lengthbench.presets import Preset
+from lengthbench.results import atomic_write_text
 
 __all__ = [
     "TrainTask",
@@ -270,6 +272,8 @@ class Trainer:
             self._broadcast_parameters()
 
         log_path = self.run_dir / "logs" / f"{stage}.csv"
+        if self.rank == 0:
+            self._truncate_log(log_path, start_epoch * steps_per_epoch + start_step)
         show_bar = sys.stderr.isatty() and self.rank == 0
         started = time.perf_counter()
         global_step = start_epoch * steps_per_epoch + start_step
@@ -439,6 +443,24 @@ class Trainer:
             self.scaler.load_state_dict(state["scaler"])
         self._set_rng_state(state["rng"])
         return int(state["epoch"]), int(state["step_in_epoch"])
+
+    @staticmethod
+    def _truncate_log(path: Path, last_step: int) -> None:
+        """Drop the rows of steps after ``last_step`` (a killed run logged steps its last
+        checkpoint does not hold; the resumed run logs them again)."""
+        if not path.exists():
+            return
+        with path.open(newline="") as handle:
+            rows = list(csv.DictReader(handle))
+        kept = [row for row in rows if int(row["step"]) <= last_step]
+        if len(kept) == len(rows):
+            return
+        fields = list(rows[0]) if rows else []
+        buffer = io.StringIO()
+        writer = csv.DictWriter(buffer, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(kept)
+        atomic_write_text(path, buffer.getvalue())
 
     def _append_log(self, path: Path, row: Mapping[str, Any]) -> None:
         """One CSV row per optimiser step (``logs/<stage>.csv``), mirrored to TensorBoard

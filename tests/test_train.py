@@ -54,8 +54,12 @@ def test_killed_run_resumes_to_identical_weights(tmp_path) -> None:
     (tmp_path / "killed" / "checkpoints" / "main" / "final.pt").unlink()
     state = load_checkpoint(tmp_path / "killed" / "checkpoints" / "main" / "latest.pt")
     assert state["epoch"] == 1
+    log = tmp_path / "killed" / "logs" / "main.csv"
+    log.write_text(log.read_text() + "1,7,0.001,9.9\n")  # a step logged after the last checkpoint
     resumed = _train(tmp_path / "killed", resume=True)
     assert torch.equal(_weights(uninterrupted), _weights(resumed))
+    steps = [int(line.split(",")[1]) for line in log.read_text().splitlines()[1:]]
+    assert steps == list(range(1, 19)), "the log holds every step once, in order"
 
 
 def test_finished_stage_is_loaded_not_retrained(tmp_path) -> None:
