@@ -118,9 +118,9 @@ class _TaPDBase(Method):
             if not self.tbm_lengths:
                 raise UserError(f"{self.name}: the TBM needs a training length below t_obs={self.full}; "
                                 f"got --train-lengths {','.join(map(str, self.lengths))}")
-            config = TBMConfig.from_backbone(self.oaf.backbone, t_hist=self.full,
-                                             num_modes=int(self.options["tbm_modes"]),
-                                             norm_lengths=self.tbm_lengths)
+            config = TBMConfig.for_backbone(self.oaf.backbone, context.backbone_size, t_hist=self.full,
+                                            num_modes=int(self.options["tbm_modes"]),
+                                            norm_lengths=self.tbm_lengths)
             self.tbm = TBM(config)
         self.stage1_epochs = 0  # set in fit (α's E)
         self.stage_epochs: dict[str, int] = {}

@@ -37,8 +37,10 @@ Choices where the paper is silent (all documented here):
 * Within one τ, the regression term is the mean over valid (agent, step, coordinate) elements
   and the classification term the mean over supervised agents; lengths are summed (paper) or
   averaged (``length_reduction``).
-* Sizes follow the OAF backbone's config where it has one (width, heads, block counts), so the
-  TBM is a DeMo-sized encoder with a light decoder.
+* Sizes (width, heads, block counts, dropout) are DeMo's for the run's size: the OAF's own
+  config when the OAF is DeMo, else DeMo's config of the same preset size (``for_backbone``), so
+  the TBM is a DeMo-sized encoder with a light decoder on every backbone (the paper builds the
+  TBM from the same encoder family as its DeMo OAF).
 """
 
 from __future__ import annotations
@@ -96,15 +98,19 @@ class TBMConfig:
             raise ValueError(f"TBMConfig: hidden {self.hidden} must be divisible by num_heads {self.num_heads}")
 
     @classmethod
-    def from_backbone(cls, backbone: nn.Module, **overrides) -> "TBMConfig":
-        """Copy the sizes that the backbone's ``config`` shares with ``TBMConfig`` (else its ``hidden_dim``)."""
+    def for_backbone(cls, backbone: nn.Module, size: str, **overrides) -> "TBMConfig":
+        """The TBM's sizes for an OAF ``backbone`` of preset size ``size``.
+
+        The TBM is a DeMo-style encoder whatever the OAF's backbone, so its sizes come from a DeMo
+        config: the backbone's own when it is DeMo, else DeMo's config of the same size name
+        (``small``/``paper``; DeMo's paper sizes for a size DeMo does not have)."""
+        from lengthbench.backbones.demo import CONFIGS, DeMoConfig
+
         source = getattr(backbone, "config", None)
-        values: dict = {}
-        if source is not None and dataclasses.is_dataclass(source):
-            names = {f.name for f in dataclasses.fields(cls)} - {"t_hist", "num_modes", "norm_lengths"}
-            values = {f.name: getattr(source, f.name) for f in dataclasses.fields(source) if f.name in names}
-        else:
-            values["hidden"] = int(getattr(backbone, "hidden_dim", cls.hidden))
+        if not isinstance(source, DeMoConfig):
+            source = CONFIGS.get(size, CONFIGS["paper"])
+        names = {f.name for f in dataclasses.fields(cls)} - {"t_hist", "num_modes", "norm_lengths"}
+        values = {name: getattr(source, name) for name in names if hasattr(source, name)}
         values.update(overrides)
         return cls(**values)
 
