@@ -104,7 +104,7 @@ _MOVEMENT: Final = frozenset({
     "unbind", "narrow", "zeros", "zeros_like", "empty", "empty_like", "empty_strided", "full", "full_like", "fill",
     "arange", "new_zeros", "new_ones", "new_empty", "new_empty_strided", "new_full", "detach", "alias", "lift_fresh",
     "lift_fresh_copy", "as_strided", "constant_pad_nd", "embedding", "scalar_tensor", "ones", "ones_like",
-    "masked_select", "nonzero", "sort", "argsort", "topk", "any", "all", "unfold", "roll", "tril", "triu",
+    "masked_select", "nonzero", "_unique2", "unique_dim", "sort", "argsort", "topk", "any", "all", "unfold", "roll", "tril", "triu",
     "linspace", "zero", "_local_scalar_dense", "is_same_size", "expand_as", "masked_scatter", "rand", "randn",
     "rand_like", "randn_like", "bernoulli", "diagonal", "view_as", "select_scatter", "slice_scatter", "movedim",
     "repeat_interleave", "_unsafe_index", "resize", "set", "bucketize", "searchsorted", "unsqueeze_copy",

@@ -157,7 +157,9 @@ def test_loader_batches_and_settings_change_the_key(fake_sim, tmp_path):
     assert settings["sources"]["count"] == 4 and settings["windows"] == "end"
     loader = torch.utils.data.DataLoader(end, batch_size=3, collate_fn=collate)
     batch = next(iter(loader))
-    assert batch["agent_hist_pos"].shape == (3, 32, 50, 2) and len(batch["scenario_id"]) == 3
+    # collate crops the agent padding to the batch's largest scene (as DeMo's collate does)
+    most_agents = max(int(end[i]["agent_mask"].sum()) for i in range(3))
+    assert batch["agent_hist_pos"].shape == (3, most_agents, 50, 2) and len(batch["scenario_id"]) == 3
     assert isinstance(end, CachedSplit)
 
 
