@@ -52,7 +52,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lengthbench.backbones.base import LaneEncoding, ObsLen, obs_len_tensor
+from lengthbench.backbones.base import LaneEncoding, ObsLen, init_linear_and_norms_, obs_len_tensor
 from lengthbench.backbones.demo import DeMoSceneEncoder
 from lengthbench.backbones.layers.attention import SelfAttentionBlock
 from lengthbench.backbones.layers.mamba import Mamba
@@ -199,11 +199,7 @@ class TBM(nn.Module):
     @torch.no_grad()
     def reset_parameters(self) -> None:
         """DeMo's initialisation (Xavier Linear, unit norms), then Mamba's own Δ init."""
-        for module in self.modules():
-            if isinstance(module, nn.Linear):
-                nn.init.xavier_uniform_(module.weight)
-                if module.bias is not None:
-                    nn.init.zeros_(module.bias)
+        init_linear_and_norms_(self)
         for module in self.modules():
             if isinstance(module, Mamba):
                 module.reset_ssm_parameters()

@@ -12,14 +12,16 @@ batch computes it once with ``encode_lanes`` and passes it to every ``encode``.
 
 from __future__ import annotations
 
+import dataclasses
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Union
+from typing import Any, Mapping, Union
 
 import torch
 from torch import Tensor, nn
 
-__all__ = ["ObsLen", "LaneEncoding", "SceneEncoding", "DecoderOutput", "Backbone", "obs_len_tensor"]
+__all__ = ["ObsLen", "LaneEncoding", "SceneEncoding", "DecoderOutput", "Backbone", "obs_len_tensor", "sized_config",
+           "init_linear_and_norms_"]
 
 ObsLen = Union[int, Tensor]
 
@@ -149,3 +151,32 @@ class Backbone(nn.Module, ABC):
 
     def forward(self, batch: dict, obs_len: ObsLen, return_attention: bool = False) -> DecoderOutput:
         return self.decode(self.encode(batch, obs_len), return_attention=return_attention)
+
+
+def sized_config(config: Any, configs: Mapping[str, Any], family: str, **changes: Any) -> Any:
+    """``config`` (a size name in ``configs`` or a config dataclass) with the non-None ``changes``
+    applied (e.g. ``t_fut``, ``norm_lengths``); an unknown name is a ``ValueError`` listing the sizes."""
+    if isinstance(config, str):
+        if config not in configs:
+            raise ValueError(f"unknown {family} size {config!r}: choose one of {', '.join(sorted(configs))}")
+        config = configs[config]
+    changes = {key: value for key, value in changes.items() if value is not None}
+    return dataclasses.replace(config, **changes) if changes else config
+
+
+@torch.no_grad()
+def init_linear_and_norms_(module: nn.Module) -> None:
+    """The Xavier initialisation DeMo, HiVT and the TBM share: every ``nn.Linear`` Xavier-uniform
+    with zero bias, every LayerNorm/``LengthNorm`` unit weight and zero bias (in module order)."""
+    from .layers.norms import LengthNorm
+
+    for sub in module.modules():
+        if isinstance(sub, nn.Linear):
+            nn.init.xavier_uniform_(sub.weight)
+            if sub.bias is not None:
+                nn.init.zeros_(sub.bias)
+        elif isinstance(sub, (nn.LayerNorm, LengthNorm)):
+            nn.init.ones_(sub.weight)
+            if sub.bias is not None:
+                nn.init.zeros_(sub.bias)
+

@@ -26,7 +26,6 @@ Deliberate choices, documented:
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
@@ -36,7 +35,8 @@ from torch import Tensor, nn
 from ..protocol import keep_mask, truncate
 from ..registry import register_backbone
 from . import losses
-from .base import Backbone, DecoderOutput, LaneEncoding, ObsLen, SceneEncoding, obs_len_tensor
+from .base import (Backbone, DecoderOutput, LaneEncoding, ObsLen, SceneEncoding, init_linear_and_norms_,
+                   obs_len_tensor, sized_config)
 from .layers.attention import SelfAttentionBlock
 from .layers.lane_encoder import LaneEncoder
 from .layers.mamba import Mamba, MambaBlock, run_mamba_stack
@@ -264,15 +264,7 @@ class DeMo(DeMoSceneEncoder, Backbone):
     def reset_parameters(self) -> None:
         nn.init.normal_(self.actor_type_embed, std=0.02)
         nn.init.normal_(self.lane_type_embed, std=0.02)
-        for module in self.modules():
-            if isinstance(module, nn.Linear):
-                nn.init.xavier_uniform_(module.weight)
-                if module.bias is not None:
-                    nn.init.zeros_(module.bias)
-            elif isinstance(module, (nn.LayerNorm, LengthNorm)):
-                nn.init.ones_(module.weight)
-                if module.bias is not None:
-                    nn.init.zeros_(module.bias)
+        init_linear_and_norms_(self)
         if not self.config.demo_exact_init:
             for module in self.modules():
                 if isinstance(module, Mamba):
@@ -355,13 +347,5 @@ def build_demo(config: str | DeMoConfig = "paper", t_fut: int | None = None,
 
     ``t_fut`` (60 for AV2, 30 for AV1) and ``norm_lengths`` override the config's when given.
     """
-    if isinstance(config, str):
-        if config not in CONFIGS:
-            raise ValueError(f"unknown DeMo size {config!r}: choose one of {', '.join(sorted(CONFIGS))}")
-        config = CONFIGS[config]
-    changes: dict = {}
-    if t_fut is not None:
-        changes["t_fut"] = int(t_fut)
-    if norm_lengths is not None:
-        changes["norm_lengths"] = tuple(norm_lengths)
-    return DeMo(dataclasses.replace(config, **changes) if changes else config)
+    return DeMo(sized_config(config, CONFIGS, "DeMo", t_fut=None if t_fut is None else int(t_fut),
+                             norm_lengths=None if norm_lengths is None else tuple(norm_lengths)))

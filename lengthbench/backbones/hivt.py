@@ -102,7 +102,6 @@ Choices where HiVT does not fit the agent-centric batch or where its paper/code 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -114,7 +113,8 @@ from torch import Tensor, nn
 from ..protocol import truncate
 from ..registry import register_backbone
 from . import losses
-from .base import Backbone, DecoderOutput, LaneEncoding, ObsLen, SceneEncoding, obs_len_tensor
+from .base import (Backbone, DecoderOutput, LaneEncoding, ObsLen, SceneEncoding, init_linear_and_norms_,
+                   obs_len_tensor, sized_config)
 from .layers.hivt_attention import GatedGraphAttention, dense_attention, edges_from_mask
 from .layers.hivt_embedding import MultipleInputEmbedding, SingleInputEmbedding, rotate_to_local, rotate_to_scene
 from .layers.hivt_temporal import TemporalEncoder
@@ -350,16 +350,9 @@ class HiVT(Backbone):
     @torch.no_grad()
     def reset_parameters(self) -> None:
         """HiVT's initialisation."""
+        init_linear_and_norms_(self)
         for module in self.modules():
-            if isinstance(module, nn.Linear):
-                nn.init.xavier_uniform_(module.weight)
-                if module.bias is not None:
-                    nn.init.zeros_(module.bias)
-            elif isinstance(module, (nn.LayerNorm, LengthNorm)):
-                nn.init.ones_(module.weight)
-                if module.bias is not None:
-                    nn.init.zeros_(module.bias)
-            elif isinstance(module, nn.MultiheadAttention):
+            if isinstance(module, nn.MultiheadAttention):
                 bound = math.sqrt(6.0 / (2 * module.embed_dim))
                 nn.init.uniform_(module.in_proj_weight, -bound, bound)
                 nn.init.zeros_(module.in_proj_bias)
@@ -488,15 +481,6 @@ def build_hivt(config: str | HiVTConfig = "paper", t_fut: int | None = None,
 
     ``t_fut`` (60 for AV2, 30 for AV1), ``norm_lengths`` and ``t_hist`` override the config's when given.
     """
-    if isinstance(config, str):
-        if config not in CONFIGS:
-            raise ValueError(f"unknown HiVT size {config!r}: choose one of {', '.join(sorted(CONFIGS))}")
-        config = CONFIGS[config]
-    changes: dict = {}
-    if t_fut is not None:
-        changes["t_fut"] = int(t_fut)
-    if norm_lengths is not None:
-        changes["norm_lengths"] = tuple(norm_lengths)
-    if t_hist is not None:
-        changes["t_hist"] = int(t_hist)
-    return HiVT(dataclasses.replace(config, **changes) if changes else config)
+    return HiVT(sized_config(config, CONFIGS, "HiVT", t_fut=None if t_fut is None else int(t_fut),
+                             norm_lengths=None if norm_lengths is None else tuple(norm_lengths),
+                             t_hist=None if t_hist is None else int(t_hist)))
