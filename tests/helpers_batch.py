@@ -89,3 +89,33 @@ def select_samples(batch: dict, index) -> dict:
     return {k: (v[idx] if isinstance(v, torch.Tensor) else [v[int(i)] for i in idx]) for k, v in batch.items()}
 
 
+OUTPUT_FIELDS = ("traj", "logits", "scale", "mode_traj", "mode_logits", "mode_scale", "dense_traj", "others_traj")
+
+
+def assert_outputs_close(a, b, atol: float = 1e-5) -> None:
+    """Two ``DecoderOutput``s agree on every prediction field."""
+    for name in OUTPUT_FIELDS:
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), atol=atol, rtol=1e-5, msg=name)
+
+
+def check_lane_encoding_reuse(model) -> None:
+    """Encoding with a precomputed lane encoding equals encoding from scratch."""
+    batch = random_batch()
+    with torch.no_grad():
+        lanes = model.encode_lanes(batch)
+        for length in (50, 7):
+            a = model.encode(batch, length, lanes=lanes).agent_tokens
+            torch.testing.assert_close(a, model.encode(batch, length).agent_tokens)
+
+
+def check_masking_equals_truncation(model, obs_len: int) -> None:
+    """A batch masked to ``obs_len`` (``truncate``) encodes and decodes exactly like the batch whose
+    history was physically cut to ``obs_len`` steps."""
+    batch = random_batch(seed=obs_len)
+    with torch.no_grad():
+        masked_enc = model.encode(batch, obs_len)
+        cut_enc = model.encode(slice_history(batch, obs_len), obs_len)
+        torch.testing.assert_close(masked_enc.agent_tokens, cut_enc.agent_tokens, atol=1e-5, rtol=1e-5)
+        assert torch.equal(masked_enc.agent_mask, cut_enc.agent_mask)
+        assert_outputs_close(model.decode(masked_enc), model.decode(cut_enc))
+

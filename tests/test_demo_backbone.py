@@ -7,12 +7,12 @@ from dataclasses import replace as dataclasses_replace
 import pytest
 import torch
 
-from helpers_batch import random_batch, select_samples, slice_history
+from helpers_batch import (OUTPUT_FIELDS, assert_outputs_close, check_lane_encoding_reuse,
+                           check_masking_equals_truncation, random_batch, select_samples, slice_history)
 from lengthbench.backbones import CONFIGS, DeMo, build_demo, load_demo_state_dict
 from lengthbench.backbones.base import DecoderOutput
 
 LENGTHS = (10, 20, 30, 40, 50)
-OUTPUT_FIELDS = ("traj", "logits", "scale", "mode_traj", "mode_logits", "mode_scale", "dense_traj", "others_traj")
 
 
 # ---------------------------------------------------------------- DeMo's official state-dict layout
@@ -211,28 +211,12 @@ def test_other_agents_without_targets_do_not_count():
 
 
 def test_lane_encoding_can_be_reused(small_model):
-    batch = random_batch()
-    with torch.no_grad():
-        lanes = small_model.encode_lanes(batch)
-        for length in (50, 7):
-            a = small_model.encode(batch, length, lanes=lanes).agent_tokens
-            torch.testing.assert_close(a, small_model.encode(batch, length).agent_tokens)
-
-
-def _assert_outputs_close(a: DecoderOutput, b: DecoderOutput, atol: float = 1e-5) -> None:
-    for name in OUTPUT_FIELDS:
-        torch.testing.assert_close(getattr(a, name), getattr(b, name), atol=atol, rtol=1e-5, msg=name)
+    check_lane_encoding_reuse(small_model)
 
 
 @pytest.mark.parametrize("obs_len", [1, 2, 3, 7, 10, 24, 49, 50])
 def test_masking_equals_truncation(small_model, obs_len):
-    batch = random_batch(seed=obs_len)
-    with torch.no_grad():
-        masked_enc = small_model.encode(batch, obs_len)
-        cut_enc = small_model.encode(slice_history(batch, obs_len), obs_len)
-        torch.testing.assert_close(masked_enc.agent_tokens, cut_enc.agent_tokens, atol=1e-5, rtol=1e-5)
-        assert torch.equal(masked_enc.agent_mask, cut_enc.agent_mask)
-        _assert_outputs_close(small_model.decode(masked_enc), small_model.decode(cut_enc))
+    check_masking_equals_truncation(small_model, obs_len)
 
 
 @pytest.mark.parametrize("grouped", [True, False], ids=["one-pass-per-length", "one-masked-pass"])
@@ -255,7 +239,7 @@ def test_mixed_length_batch_equals_separate_forwards(small_model, monkeypatch, g
 def test_masking_equals_truncation_paper_size(paper_model, obs_len):
     batch = random_batch(seed=100 + obs_len)
     with torch.no_grad():
-        _assert_outputs_close(paper_model(batch, obs_len), paper_model(slice_history(batch, obs_len), obs_len))
+        assert_outputs_close(paper_model(batch, obs_len), paper_model(slice_history(batch, obs_len), obs_len))
         lengths = torch.tensor([obs_len, 50, max(1, obs_len // 2)])
         mixed = paper_model(batch, lengths)
         for i, length in enumerate(lengths.tolist()):

@@ -7,23 +7,18 @@ import math
 import pytest
 import torch
 
-from helpers_batch import random_batch, select_samples, slice_history
+from helpers_batch import (OUTPUT_FIELDS, assert_outputs_close, check_lane_encoding_reuse,
+                           check_masking_equals_truncation, random_batch, select_samples, slice_history)
 from lengthbench.backbones import HIVT_CONFIGS, HiVT, build_hivt
 from lengthbench.backbones.base import DecoderOutput
 from lengthbench.backbones.layers.hivt_temporal import temporal_attention_mask
 from lengthbench.backbones.layers.norms import LengthNorm
 
 LENGTHS = (10, 20, 30, 40, 50)
-OUTPUT_FIELDS = ("traj", "logits", "scale", "mode_traj", "mode_logits", "mode_scale", "dense_traj", "others_traj")
 HIVT64_PAPER_PARAMS = 662_000  # HiVT paper, Table "HiVT-64: 662K"
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # ---------------------------------------------------------------- sizes
@@ -113,32 +108,16 @@ def test_encoding_fields(small_model) -> None:
 
 
 def test_lane_encoding_can_be_reused(small_model) -> None:
-    batch = random_batch()
-    with torch.no_grad():
-        lanes = small_model.encode_lanes(batch)
-        for length in (50, 7):
-            a = small_model.encode(batch, length, lanes=lanes).agent_tokens
-            torch.testing.assert_close(a, small_model.encode(batch, length).agent_tokens)
+    check_lane_encoding_reuse(small_model)
 
 
 # ---------------------------------------------------------------- masking equals truncation
-def _assert_outputs_close(a: DecoderOutput, b: DecoderOutput, atol: float = 1e-5) -> None:
-    for name in OUTPUT_FIELDS:
-        torch.testing.assert_close(getattr(a, name), getattr(b, name), atol=atol, rtol=1e-5, msg=name)
-
-
 @pytest.mark.parametrize("trim", [True, False], ids=["trimmed", "all-steps-masked"])
 @pytest.mark.parametrize("obs_len", [1, 2, 3, 7, 10, 24, 49, 50])
 def test_masking_equals_truncation(small_model, obs_len, trim, monkeypatch) -> None:
     """``trim=False`` keeps every hidden step in the tensors, so the masks alone must hide them."""
     monkeypatch.setattr(small_model, "trim_hidden_steps", trim)
-    batch = random_batch(seed=obs_len)
-    with torch.no_grad():
-        masked_enc = small_model.encode(batch, obs_len)
-        cut_enc = small_model.encode(slice_history(batch, obs_len), obs_len)
-        torch.testing.assert_close(masked_enc.agent_tokens, cut_enc.agent_tokens, atol=1e-5, rtol=1e-5)
-        assert torch.equal(masked_enc.agent_mask, cut_enc.agent_mask)
-        _assert_outputs_close(small_model.decode(masked_enc), small_model.decode(cut_enc))
+    check_masking_equals_truncation(small_model, obs_len)
 
 
 def test_mixed_length_batch_equals_separate_forwards(small_model) -> None:
@@ -292,7 +271,7 @@ def test_length_specific_model_with_copied_norms_equals_the_shared_one() -> None
     batch = random_batch(seed=2)
     lengths = torch.tensor([50, 13, 2])
     with torch.no_grad():
-        _assert_outputs_close(shared(batch, lengths), specific(batch, lengths))
+        assert_outputs_close(shared(batch, lengths), specific(batch, lengths))
 
 
 @pytest.mark.parametrize("bad", [0, 51, torch.tensor([1, 2]), 2.5], ids=["zero", "too-long", "wrong-size", "float"])

@@ -35,13 +35,7 @@ SMOKE_SMALLER = ["--set", "preset.train_size=8", "--set", "preset.batch_size=4",
 PRESET = PRESETS["smoke"].with_overrides({"batch_size": "4"})
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models: one intra-op thread is faster and immune to oversubscription on a busy machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture
