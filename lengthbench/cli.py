@@ -71,6 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
                           description="Train every method × seed that has no record yet (reusing by config hash), then write the table.")
     _add_common_run_args(cmp_, many_methods=True)
     cmp_.add_argument("--format", choices=("md", "tex", "csv"), default="md")
+    cmp_.add_argument("--metric", default=None,
+                      help="cell metric(s), e.g. MR_6 or minADE_6,minFDE_6 (default minADE_6/minFDE_6)")
+    cmp_.add_argument("--out", default=None, help="write compare.<format> into this folder instead of printing")
     cmp_.set_defaults(func=_cmd_compare)
 
     eff = sub.add_parser("efficiency", help="parameters, FLOPs and latency per method and length",

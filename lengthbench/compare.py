@@ -17,7 +17,7 @@ from lengthbench.protocol import parse_lengths
 from lengthbench.registry import DATASETS, METHODS
 from lengthbench.results import ResultStore, RunRecord
 from lengthbench.runner import RunSpec, run_method
-from lengthbench.tables import DEFAULT_METRICS, build_compare, group_records, write_tables
+from lengthbench.tables import DEFAULT_METRICS, build_compare, group_records, parse_metrics, write_tables
 from lengthbench.tables_model import Table
 
 __all__ = ["parse_names", "parse_seeds", "compare_specs", "run_compare", "compare_table", "requested_lengths", "compare_from_args"]
@@ -92,6 +92,9 @@ def compare_from_args(args: argparse.Namespace) -> int:
     """``lengthbench compare``: run or reuse, then print the table in ``--format``."""
     specs = compare_specs(args)
     lengths = requested_lengths(list(dict.fromkeys(s.dataset for s in specs)), args.lengths)
+    metrics = parse_metrics(args.metric) if getattr(args, "metric", None) else DEFAULT_METRICS
     records = run_compare(specs, log=_log)
-    write_tables([compare_table(records, args.runs_dir, lengths=lengths)], args.format, None)
+    for path in write_tables([compare_table(records, args.runs_dir, metrics=metrics, lengths=lengths)], args.format,
+                             getattr(args, "out", None)):
+        _log(f"wrote {path}")
     return 0

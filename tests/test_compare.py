@@ -62,6 +62,10 @@ def test_rerun_reuses_records_and_prints_their_table(tmp_path, monkeypatch, caps
     assert [r.created_at for r in ResultStore(tmp_path / "runs").find(method="cv")] == stamps
     assert second.out == first.out
     assert "10Ts" in second.out and "50Ts" in second.out and "20Ts" not in second.out
+    out = tmp_path / "tables"
+    assert main(["compare", "--methods", "cv", "--dataset", "sim-av2", "--seeds", "0,1", "--lengths", "10,50",
+                 "--runs-dir", str(tmp_path / "runs"), "--device", "cpu", "--metric", "MR_6", "--out", str(out)]) == 0
+    assert "MR_6 by observation length" in (out / "compare.md").read_text() and not capsys.readouterr().out
 
 
 def test_table_is_of_exactly_the_records_run(tmp_path, monkeypatch, capsys) -> None:
