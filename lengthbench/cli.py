@@ -119,6 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--methods", default=None)
     plot.add_argument("--out", default="plots")
     plot.add_argument("--runs-dir", default=None)
+    plot.add_argument("--obs-len", type=int, default=None, help="observed steps in the scene figure (default: the shortest length)")
+    plot.add_argument("--scenes", type=int, default=4, help="validation scenes in the scene figure (default 4)")
+    plot.add_argument("--data-root", default=None, help="root of a real dataset")
+    plot.add_argument("--cache-dir", default=None, help="feature cache folder")
     plot.set_defaults(func=_cmd_plot)
 
     data = sub.add_parser("data", help="generate, prepare and describe datasets",

@@ -247,26 +247,30 @@ def scene_predictions(methods: Mapping[str, "Method"], batch: Mapping, obs_len: 
 # Loading trained methods (as ``lengthbench eval`` does)
 
 
-def load_trained_method(record: RunRecord, record_path: str | Path = "<record>"):
+def load_trained_method(record: RunRecord, record_path: str | Path = "<record>", data_root: Optional[str] = None,
+                        cache_dir: Optional[str] = None):
     """``(method, preset)`` rebuilt from a record, weights loaded from its checkpoint when it trains."""
     from lengthbench.runner import load_trained_method as rebuild
 
-    method, _, preset = rebuild(record, record_path)
+    method, _, preset = rebuild(record, record_path, data_root=data_root, cache_dir=cache_dir)
     return method, preset
 
 
-def _validation_batch(dataset: str, count: int, size: Optional[int]) -> dict:
+def _validation_batch(dataset: str, count: int, size: Optional[int], data_root: Optional[str] = None,
+                      cache_dir: Optional[str] = None) -> dict:
     """The first ``count`` validation Samples of ``dataset``, collated (full history)."""
     from lengthbench.data.cache import load_split
     from lengthbench.data.sample import collate
 
-    data = load_split(dataset, "val", windows="end", size=size)
+    data = load_split(dataset, "val", windows="end", size=size, data_root=data_root, cache_dir=cache_dir)
     if len(data) == 0:
         raise UserError(f"plot scene: dataset {dataset} has no validation samples")
     return collate([data[i] for i in range(min(count, len(data)))])
 
 
-def _scene_figure(groups: Sequence[RunGroup], store: ResultStore, out: Path) -> list[Path]:
+def _scene_figure(groups: Sequence[RunGroup], store: ResultStore, out: Path, obs_len: Optional[int] = None,
+                  scenes: int = SCENE_COUNT, data_root: Optional[str] = None,
+                  cache_dir: Optional[str] = None) -> list[Path]:
     from lengthbench.registry import DATASETS
 
     protocol = DATASETS.get(groups[0].dataset).protocol
@@ -274,13 +278,18 @@ def _scene_figure(groups: Sequence[RunGroup], store: ResultStore, out: Path) -> 
     for group in groups:
         record = group.records[0]
         path = store.record_path(record.dataset, record.method, record.config_hash, record.seed)
-        method, preset = load_trained_method(record, path)
+        method, preset = load_trained_method(record, path, data_root=data_root, cache_dir=cache_dir)
         methods[method_label(group.method, group.backbone)] = method
         size = preset.val_size if size is None else size
-    obs_len = int(protocol.lengths[0])
-    batch = _validation_batch(groups[0].dataset, SCENE_COUNT, size)
+    obs_len = int(protocol.lengths[0]) if obs_len is None else int(obs_len)
+    if not 1 <= obs_len <= protocol.t_obs:
+        raise UserError(f"--obs-len {obs_len}: choose 1..{protocol.t_obs} for {groups[0].dataset}")
+    if scenes < 1:
+        raise UserError(f"--scenes {scenes}: draw at least one scene")
+    batch = _validation_batch(groups[0].dataset, scenes, size, data_root, cache_dir)
     predictions = scene_predictions(methods, batch, obs_len, protocol)
-    return plot_scenes(batch, predictions, obs_len, out / f"scene_{groups[0].dataset}_{obs_len}")
+    return plot_scenes(batch, predictions, obs_len, out / f"scene_{groups[0].dataset}_{obs_len}",
+                       indices=range(batch["agent_hist_pos"].shape[0]))
 
 
 def _plot_groups(store: ResultStore, dataset: str, methods: Optional[Sequence[str]]) -> list[RunGroup]:
@@ -311,7 +320,9 @@ def plot_from_args(args: argparse.Namespace) -> int:
         paths += plot_gap(groups, out / f"gap_{args.dataset}")
     if "scene" in kinds:
         try:
-            paths += _scene_figure(groups, store, out)
+            paths += _scene_figure(groups, store, out, getattr(args, "obs_len", None),
+                                   getattr(args, "scenes", SCENE_COUNT), getattr(args, "data_root", None),
+                                   getattr(args, "cache_dir", None))
         except UserError as error:
             if args.kind != "all":
                 raise

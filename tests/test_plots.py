@@ -57,7 +57,7 @@ def test_cli_plots_everything_for_a_cv_record(tmp_path, monkeypatch) -> None:
     store = _store(tmp_path)
     store.save(RunRecord(method="cv", dataset="sim-av2", protocol=PROTOCOL, config=config, seed=0,
                          metrics={n: {"minADE_6": 2.0, "minFDE_6": 4.0} for n in PROTOCOL["lengths"]}))
-    monkeypatch.setattr(plots, "_validation_batch", lambda dataset, count, size: _batch(count))
+    monkeypatch.setattr(plots, "_validation_batch", lambda dataset, count, size, *roots: _batch(count))
     out = tmp_path / "plots"
     assert main(["plot", "--kind", "all", "--dataset", "sim-av2", "--methods", "cv", "--out", str(out),
                  "--runs-dir", str(store.root)]) == 0
