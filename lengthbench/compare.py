@@ -92,9 +92,9 @@ def compare_from_args(args: argparse.Namespace) -> int:
     """``lengthbench compare``: run or reuse, then print the table in ``--format``."""
     specs = compare_specs(args)
     lengths = requested_lengths(list(dict.fromkeys(s.dataset for s in specs)), args.lengths)
-    metrics = parse_metrics(args.metric) if getattr(args, "metric", None) else DEFAULT_METRICS
+    metrics = parse_metrics(args.metric) if args.metric else DEFAULT_METRICS
     records = run_compare(specs, log=_log)
     for path in write_tables([compare_table(records, args.runs_dir, metrics=metrics, lengths=lengths)], args.format,
-                             getattr(args, "out", None)):
+                             args.out):
         _log(f"wrote {path}")
     return 0

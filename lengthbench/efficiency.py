@@ -49,7 +49,6 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
-import math
 import platform
 import statistics
 import time
@@ -58,6 +57,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Final, Optional, Sequence
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.utils._python_dispatch import TorchDispatchMode
@@ -325,12 +325,6 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _percentile(sorted_values: Sequence[float], q: float) -> float:
-    """Nearest-rank percentile of already sorted values."""
-    rank = max(1, math.ceil(q * len(sorted_values)))
-    return sorted_values[rank - 1]
-
-
 def time_interleaved(calls: Sequence[Callable[[], Any]], repeats: int, device: torch.device,
                      warmup: int = 3) -> list[list[float]]:
     """Milliseconds of each call, ``repeats`` times, interleaved (round r runs every call once).
@@ -354,9 +348,8 @@ def time_interleaved(calls: Sequence[Callable[[], Any]], repeats: int, device: t
 
 
 def summarise(times: Sequence[float]) -> tuple[float, float]:
-    """(median, p90) of a list of milliseconds."""
-    ordered = sorted(times)
-    return float(statistics.median(ordered)), float(_percentile(ordered, 0.9))
+    """(median, p90) of a list of milliseconds; p90 by nearest rank (numpy's ``inverted_cdf``)."""
+    return float(statistics.median(times)), float(np.percentile(times, 90, method="inverted_cdf"))
 
 
 def measure_latency(module: nn.Module, batch: dict, repeats: int, device: torch.device,

@@ -320,9 +320,7 @@ def plot_from_args(args: argparse.Namespace) -> int:
         paths += plot_gap(groups, out / f"gap_{args.dataset}")
     if "scene" in kinds:
         try:
-            paths += _scene_figure(groups, store, out, getattr(args, "obs_len", None),
-                                   getattr(args, "scenes", SCENE_COUNT), getattr(args, "data_root", None),
-                                   getattr(args, "cache_dir", None))
+            paths += _scene_figure(groups, store, out, args.obs_len, args.scenes, args.data_root, args.cache_dir)
         except UserError as error:
             if args.kind != "all":
                 raise

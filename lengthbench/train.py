@@ -272,11 +272,11 @@ class Trainer:
             self._broadcast_parameters()
 
         log_path = self.run_dir / "logs" / f"{stage}.csv"
+        global_step = start_epoch * steps_per_epoch + start_step
         if self.rank == 0:
-            self._truncate_log(log_path, start_epoch * steps_per_epoch + start_step)
+            self._truncate_log(log_path, global_step)
         show_bar = sys.stderr.isatty() and self.rank == 0
         started = time.perf_counter()
-        global_step = start_epoch * steps_per_epoch + start_step
         for epoch in range(start_epoch, epochs):
             if task.on_epoch_start is not None:
                 task.on_epoch_start(epoch)
@@ -309,6 +309,8 @@ class Trainer:
                 if every and global_step % every == 0 and step_in_epoch + 1 < steps_per_epoch:
                     self._save(latest, stage, modules, optimizer, epoch, step_in_epoch + 1)
             self._average_buffers(modules)
+            if self._tb_writers.get(stage) is not None:
+                self._tb_writers[stage].flush()  # once per epoch, not on every step
             means = {k: v / max(len(batches), 1) for k, v in epoch_losses.items()}
             if self.rank == 0:
                 summary = " ".join(f"{k}={v:.4f}" for k, v in sorted(means.items()) if k == "total" or len(means) <= 6)
@@ -492,4 +494,3 @@ class Trainer:
         for key, value in row.items():
             if key not in ("epoch", "step"):
                 writer.add_scalar(key, float(value), step)
-        writer.flush()

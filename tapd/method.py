@@ -52,7 +52,8 @@ from torch import Tensor, nn
 from lengthbench.backbones.base import DecoderOutput
 from lengthbench.errors import UserError
 from lengthbench.methods import Method, MethodContext, Prediction
-from lengthbench.multilength import lengths_grid, repeat_batch, repeat_lanes, truncated_views
+from lengthbench.multilength import lengths_grid, repeat_batch, repeat_lanes
+from lengthbench.protocol import truncate_batch
 from lengthbench.registry import register_method
 from lengthbench.train import TrainTask
 
@@ -255,9 +256,9 @@ class _TaPDBase(Method):
         """TBM on every short length of every window at once: (full stacked batch, truncated, output)."""
         num = len(lengths)
         size = batch["agent_hist_pos"].shape[0]
-        grid = lengths_grid(lengths, size, batch["agent_hist_pos"].device)
-        truncated, obs_len = truncated_views(batch, grid, self.protocol)
-        full = repeat_batch(batch, num)
+        obs_len = lengths_grid(lengths, size, batch["agent_hist_pos"].device).reshape(-1)
+        full = repeat_batch(batch, num)  # stacked once: the truncated rows and the targets both come from it
+        truncated = truncate_batch(full, obs_len, self.protocol)
         output = self.tbm(truncated, obs_len, lanes=repeat_lanes(self.tbm.encode_lanes(batch), num))
         return full, truncated, output
 

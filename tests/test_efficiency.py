@@ -17,7 +17,7 @@ from torch import nn
 from helpers_batch import random_batch
 from lengthbench.cli import main
 from lengthbench.efficiency import (RECORD_SCHEMA, SCENES_VERSION, SceneSet, count_flops, count_parameters,
-                                    measure_latency, parameter_usage, probe_methods, write_record)
+                                    measure_latency, parameter_usage, probe_methods, summarise, write_record)
 from lengthbench.errors import UserError
 from lengthbench.methods import MethodContext
 from lengthbench.protocol import TruncationProtocol, truncate_batch
@@ -243,3 +243,9 @@ def test_a_trained_run_record_is_used(tmp_path) -> None:
     assert main(argv) == 0
     record = json.loads((runs.root / "sim-av2" / "efficiency" / "demo-small-cpu-b1.json").read_text())
     assert record["rows"][0]["trained"] is True
+
+
+def test_latency_summary_is_median_and_nearest_rank_p90() -> None:
+    assert summarise([10.0, 1.0, 9.0, 2.0, 8.0, 3.0, 7.0, 4.0, 6.0, 5.0]) == (5.5, 9.0)
+    assert summarise([4.0, 1.0, 3.0]) == (3.0, 4.0)  # nearest rank: ceil(0.9 * 3) = 3rd value
+

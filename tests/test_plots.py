@@ -66,6 +66,15 @@ def test_cli_plots_everything_for_a_cv_record(tmp_path, monkeypatch) -> None:
                      "scene_sim-av2_10.pdf", "scene_sim-av2_10.png"]
     assert all((out / n).stat().st_size > 0 for n in names)
 
+    asked = []
+    monkeypatch.setattr(plots, "_validation_batch",
+                        lambda dataset, count, size, *roots: asked.append(count) or _batch(count))
+    assert main(["plot", "--kind", "scene", "--dataset", "sim-av2", "--methods", "cv", "--out", str(out),
+                 "--runs-dir", str(store.root), "--obs-len", "25", "--scenes", "1"]) == 0
+    assert asked == [1] and (out / "scene_sim-av2_25.png").stat().st_size > 0
+    assert main(["plot", "--kind", "scene", "--dataset", "sim-av2", "--methods", "cv", "--out", str(out),
+                 "--runs-dir", str(store.root), "--obs-len", "51"]) == 2
+
 
 def test_cli_plot_without_records_is_a_user_error(tmp_path, capsys) -> None:
     assert main(["plot", "--runs-dir", str(tmp_path), "--out", str(tmp_path / "p")]) == 2
