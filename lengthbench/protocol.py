@@ -5,6 +5,26 @@ and the observation lengths the paper evaluates (multiples of ``step``, i.e. ΔT
 ``truncate`` is the single place in the harness where history is hidden: it keeps the newest
 ``obs_len`` steps of every agent and masks the older ones (positions zeroed, valid False).
 Any ``obs_len`` in ``1..t_obs`` is legal; the protocol's ``lengths`` are only the defaults.
+
+**No value depends on a hidden step.** At ``obs_len = L`` a method may see the newest L history
+steps and nothing derived from any other step:
+
+- Positions are per-step measurements. Velocities and headings are per-step measurements where
+  the source has them (AV2's columns; the generator's state plus its observation noise), so
+  masking alone hides everything.
+- AV1 has positions only; its reader derives velocity and heading by *backward* differences
+  (step t uses steps t − 1 and t: causal, never the future) and leaves them zero where step
+  t − 1 is not observed. For samples whose ``kinematics_derived`` is set, ``truncate_batch``
+  then gives every visible step **without a visible predecessor** — the oldest step of the
+  window, t0 = T − L, whose predecessor is hidden, and any step after a gap or at a track's
+  start — the velocity and heading of the step after it, i.e. the forward difference over
+  (t, t + 1), when that step is visible too; otherwise (the newest step, an isolated step) zero.
+  So no value uses a hidden neighbour, and a masked history equals a physically truncated
+  file. Derived samples need ``L >= 2``: the frame's rotation (the focal heading at the last
+  step) is the direction of the last displacement.
+- The frame (origin and rotation) is the focal agent's position and heading at the last observed
+  step, which every ``L >= 1`` keeps (``L >= 2`` for derived kinematics, see above).
+- Futures are targets only; no method input is computed from them.
 """
 
 from __future__ import annotations
@@ -24,6 +44,7 @@ __all__ = [
     "keep_mask",
     "truncate",
     "truncate_batch",
+    "MIN_DERIVED_OBS_LEN",
 ]
 
 
@@ -189,6 +210,22 @@ def truncate(history: torch.Tensor, valid: torch.Tensor, obs_len: ObsLen,
 
 # Batch keys holding per-step history (see lengthbench.data.sample); truncate_batch hides their old steps.
 _HISTORY_KEYS = ("agent_hist_pos", "agent_hist_vel", "agent_hist_heading")
+# Per-step values that a derived-kinematics reader (AV1) computes from the step before.
+_DERIVED_KEYS = ("agent_hist_vel", "agent_hist_heading")
+# Derived headings need two visible positions (see the module docstring).
+MIN_DERIVED_OBS_LEN: Final = 2
+
+
+def _orphans_from_next(value: torch.Tensor, valid: torch.Tensor, orphan: torch.Tensor) -> torch.Tensor:
+    """``value`` ``[B, N, T(, C)]`` with each ``orphan`` step ``[B, N, T]`` set to the next step's
+    value where that step is visible (``valid``, truncated), else zero."""
+    steps = valid.shape[-1]
+    has_next = torch.roll(valid, shifts=-1, dims=2)
+    has_next[..., steps - 1] = False  # the newest step has no visible successor
+    newer = torch.roll(value, shifts=-1, dims=2)
+    fill = has_next if value.dim() == 3 else has_next.unsqueeze(-1)
+    at = orphan if value.dim() == 3 else orphan.unsqueeze(-1)
+    return torch.where(at, torch.where(fill, newer, torch.zeros_like(newer)), value)
 
 
 def truncate_batch(batch: dict, obs_len: ObsLen, protocol: TruncationProtocol | None = None) -> dict:
@@ -196,7 +233,9 @@ def truncate_batch(batch: dict, obs_len: ObsLen, protocol: TruncationProtocol | 
 
     Every per-step history tensor (positions, velocities, headings) is masked with the same
     ``agent_hist_valid``; futures, lanes and metadata are shared with the input batch.
-    ``obs_len`` may be an int or a LongTensor ``[B]``.
+    ``obs_len`` may be an int or a LongTensor ``[B]``. For samples with ``kinematics_derived``
+    (AV1) a visible step without a visible predecessor takes the velocity and heading of the step
+    after it (module docstring), and ``obs_len`` must be at least ``MIN_DERIVED_OBS_LEN``.
     """
     valid = batch["agent_hist_valid"]
     out = dict(batch)
@@ -206,4 +245,20 @@ def truncate_batch(batch: dict, obs_len: ObsLen, protocol: TruncationProtocol | 
         truncated, new_valid = truncate(history, valid, obs_len, protocol)
         out[key] = truncated.squeeze(-1) if value.dim() == 3 else truncated
     out["agent_hist_valid"] = new_valid
+    derived = batch.get("kinematics_derived")
+    if derived is not None and bool(derived.any()):
+        size = valid.shape[0]
+        lengths = (obs_len.to(valid.device).long().view(-1) if isinstance(obs_len, torch.Tensor)
+                   else torch.full((size,), int(obs_len), device=valid.device))
+        if bool((derived.bool() & (lengths < MIN_DERIVED_OBS_LEN)).any()):
+            raise ValueError(
+                f"observation length {int(lengths.min())} is impossible on data whose velocities and headings "
+                f"are derived from positions (AV1): the frame's heading needs two visible steps; "
+                f"choose obs_len >= {MIN_DERIVED_OBS_LEN}"
+            )
+        has_previous = torch.zeros_like(new_valid)
+        has_previous[..., 1:] = new_valid[..., :-1]
+        orphan = new_valid & ~has_previous & derived.bool().view(-1, 1, 1)  # [B, N, T]
+        for key in _DERIVED_KEYS:
+            out[key] = _orphans_from_next(out[key], new_valid, orphan)
     return out

@@ -29,6 +29,7 @@ def random_sample(generator: torch.Generator, agents: int = 4, lanes: int = 6, p
         "lane_intersection": torch.zeros(lanes, dtype=torch.bool),
         "origin": torch.zeros(2, dtype=torch.float64),
         "theta": torch.zeros((), dtype=torch.float64),
+        "kinematics_derived": torch.zeros((), dtype=torch.bool),
         "scenario_id": f"fake-{int(torch.randint(0, 10**9, (1,), generator=generator))}",
         "city": "nowhere",
     }

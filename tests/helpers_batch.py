@@ -70,6 +70,7 @@ def random_batch(batch_size: int = 3, agents: int = 8, lanes: int = 12, points: 
         "lane_intersection": torch.zeros(B, M, dtype=torch.bool),
         "origin": torch.zeros(B, 2, dtype=torch.float64),
         "theta": torch.zeros(B, dtype=torch.float64),
+        "kinematics_derived": torch.zeros(B, dtype=torch.bool),
         "scenario_id": [f"scene-{i}" for i in range(B)],
         "city": ["sim"] * B,
     }

@@ -25,7 +25,7 @@ from lengthbench.data.av1 import (
     write_av1_map,
     write_av1_scene,
 )
-from lengthbench.data.scene import LaneSegment, Scene, Track, TrackCategory
+from lengthbench.data.scene import Kinematics, LaneSegment, Scene, Track, TrackCategory
 from lengthbench.errors import DataError, UserError
 
 T0 = 315969629.019741  # AV1 timestamps are seconds
@@ -131,17 +131,23 @@ def test_reads_tracks_frames_and_categories(fixture_csv: Path) -> None:
     np.testing.assert_allclose(scene.timestamps_ns, (T0 + 0.1 * np.arange(50)) * 1e9, rtol=0, atol=1e3)
     focal = scene.focal_track
     np.testing.assert_array_equal(focal.positions[:, 0], np.arange(50.0))  # frame = timestamp rank
-    np.testing.assert_allclose(focal.velocities, np.tile([10.0, 0.0], (50, 1)), atol=1e-4)
+    np.testing.assert_allclose(focal.velocities[1:], np.tile([10.0, 0.0], (49, 1)), atol=1e-4)
+    np.testing.assert_array_equal(focal.velocities[0], [0.0, 0.0])  # no predecessor: set on truncation
     np.testing.assert_allclose(focal.headings, 0.0, atol=1e-6)
     fragment = scene.track(FRAGMENT_ID)
     assert fragment.valid.sum() == 10 and fragment.valid[5] and not fragment.valid[4]
     assert av1_ego_track_id(scene) == AV1_AV_TRACK_ID
 
 
-def test_av_heading_carried_back_while_standing(fixture_csv: Path) -> None:
-    av = read_av1_scene(fixture_csv, fixture_csv.parents[2] / "map_files").track(AV1_AV_TRACK_ID)
-    np.testing.assert_allclose(av.headings, math.pi / 2, atol=1e-6)  # standing still at first: +y heading
+def test_av_heading_is_causal_while_standing(fixture_csv: Path) -> None:
+    """Standing still first: no displacement, heading 0 (nothing is carried back from later steps)."""
+    scene = read_av1_scene(fixture_csv, fixture_csv.parents[2] / "map_files")
+    av = scene.track(AV1_AV_TRACK_ID)
+    assert scene.kinematics == Kinematics.DERIVED
     np.testing.assert_allclose(av.velocities[:10], 0.0, atol=1e-6)
+    np.testing.assert_allclose(av.headings[:10], 0.0, atol=1e-6)
+    moving = np.linalg.norm(av.velocities, axis=1) > 0.5
+    np.testing.assert_allclose(av.headings[moving], math.pi / 2, atol=1e-6)
 
 
 def test_reads_lanes_near_the_focal_track(fixture_csv: Path) -> None:
@@ -182,19 +188,33 @@ def test_partial_sequences_need_expected_steps_none(tmp_path: Path) -> None:
 # Kinematics
 
 
-def test_kinematics_central_one_sided_and_isolated() -> None:
+def test_kinematics_backward_onset_and_isolated() -> None:
     positions = np.array([[0.0, 0], [1, 0], [3, 0], [0, 0], [7, 7], [8, 8]])
     valid = np.array([True, True, True, False, True, False])
     times = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
     headings, velocities = derive_kinematics(positions, valid, times)
-    np.testing.assert_allclose(velocities, [[1, 0], [1.5, 0], [2, 0], [0, 0], [0, 0], [0, 0]])
-    np.testing.assert_allclose(headings, [0, 0, 0, 0, 0, 0])  # isolated frame 4 keeps the last heading
+    # steps 1, 2: backward differences; 0 (first observed) and 4 (after a gap): no predecessor
+    np.testing.assert_allclose(velocities, [[0, 0], [1, 0], [2, 0], [0, 0], [0, 0], [0, 0]])
+    np.testing.assert_allclose(headings, [0, 0, 0, 0, 0, 0])
 
 
-def test_kinematics_heading_carried_over_when_stationary() -> None:
+def test_kinematics_never_use_a_later_step() -> None:
+    rng = np.random.default_rng(0)
+    positions = np.cumsum(rng.normal(size=(12, 2)), axis=0)
+    valid = np.ones(12, bool)
+    times = np.arange(12) * 0.1
+    headings, velocities = derive_kinematics(positions, valid, times)
+    changed = positions.copy()
+    changed[8:] += 5.0  # move every step from 8 on
+    headings2, velocities2 = derive_kinematics(changed, valid, times)
+    np.testing.assert_array_equal(velocities[:8], velocities2[:8])
+    np.testing.assert_array_equal(headings[:8], headings2[:8])
+
+
+def test_kinematics_heading_is_the_last_displacement() -> None:
     positions = np.array([[0.0, 0], [0, 1], [0, 1], [0, 1], [-1, 1]])
     headings, _ = derive_kinematics(positions, np.ones(5, bool), np.arange(5.0))
-    np.testing.assert_allclose(headings, [math.pi / 2, math.pi / 2, math.pi / 2, math.pi, math.pi])
+    np.testing.assert_allclose(headings, [0.0, math.pi / 2, 0.0, 0.0, math.pi])
 
 
 # ---------------------------------------------------------------------------------------------

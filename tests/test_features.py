@@ -152,7 +152,7 @@ def test_keys_shapes_and_dtypes():
         "agent_type": ((n,), torch.int64), "agent_category": ((n,), torch.int64), "agent_mask": ((n,), torch.bool),
         "lane_points": ((m, p, 2), torch.float32), "lane_valid": ((m, p), torch.bool),
         "lane_mask": ((m,), torch.bool), "lane_type": ((m,), torch.int64), "lane_intersection": ((m,), torch.bool),
-        "origin": ((2,), torch.float64), "theta": ((), torch.float64),
+        "origin": ((2,), torch.float64), "theta": ((), torch.float64), "kinematics_derived": ((), torch.bool),
     }
     assert set(sample) == set(TENSOR_KEYS) | {"scenario_id", "city"}
     for key, (shape, dtype) in expected.items():

@@ -91,3 +91,30 @@ def test_parse_lengths(text: str, expected: tuple) -> None:
 def test_parse_lengths_rejects(text: str) -> None:
     with pytest.raises(ValueError):
         parse_lengths(text, AV2)
+
+
+def _derived_batch(derived: bool) -> dict:
+    valid = torch.tensor([[[True, True, True, False, True, True]]])  # [B=1, N=1, T=6]
+    vel = torch.arange(1.0, 7.0).view(1, 1, 6, 1).repeat(1, 1, 1, 2) * valid.unsqueeze(-1)
+    heading = torch.arange(1.0, 7.0).view(1, 1, 6) / 10 * valid
+    return {"agent_hist_pos": vel.clone(), "agent_hist_vel": vel, "agent_hist_heading": heading,
+            "agent_hist_valid": valid, "kinematics_derived": torch.tensor([derived])}
+
+
+@pytest.mark.parametrize("obs_len, expected", [
+    (6, [2, 2, 3, 0, 6, 6]),  # step 0: no predecessor → step 1's; step 4 after the gap → step 5's
+    (4, [0, 0, 0, 0, 6, 6]),  # oldest visible step 2: its successor 3 is unobserved → zero
+    (3, [0, 0, 0, 0, 6, 6]),
+    (2, [0, 0, 0, 0, 6, 6]),  # step 4 is the oldest visible one: step 5's values
+], ids=["full", "oldest-before-gap", "gap-is-oldest", "two-steps"])
+def test_derived_kinematics_take_the_next_visible_step_where_the_previous_is_hidden(obs_len, expected) -> None:
+    out = truncate_batch(_derived_batch(True), obs_len)
+    assert out["agent_hist_vel"][0, 0, :, 0].tolist() == expected
+    assert out["agent_hist_heading"][0, 0].tolist() == pytest.approx([v / 10 for v in expected])
+    again = truncate_batch(out, obs_len)  # idempotent: truncating twice changes nothing
+    assert torch.equal(again["agent_hist_vel"], out["agent_hist_vel"])
+
+
+def test_measured_kinematics_are_only_masked() -> None:
+    out = truncate_batch(_derived_batch(False), 4)
+    assert out["agent_hist_vel"][0, 0, :, 0].tolist() == [0, 0, 3, 0, 5, 6]

@@ -208,12 +208,23 @@ def _smoother_residual(xy: np.ndarray) -> float:
     return float(np.std(xy[5:-5] - windows @ centre_row, axis=0).mean())
 
 
-def test_velocities_match_positions(results):
+def test_velocities_are_the_simulator_state_plus_smooth_noise(results):
+    """The velocity column is the true motion plus tracker-like noise (AV2: smooth, σ ~0.1 m/s), not
+    a difference of observed positions (a central difference would put step t + 1 into step t)."""
+    errors, lag1 = [], []
     for r in results[:10]:
         for track in r.scene.tracks:
+            truth = r.true_positions[track.track_id]
             run = track.valid[:-2] & track.valid[1:-1] & track.valid[2:]
-            central = (track.positions[2:] - track.positions[:-2]) / (2 * DT)
-            assert np.abs(track.velocities[1:-1][run] - central[run]).max() < 1e-6
+            true_velocity = (truth[2:] - truth[:-2]) / (2 * DT)  # [T-2, 2]: noise-free motion
+            residual = (track.velocities[1:-1] - true_velocity)[run]
+            if len(residual) > 20:
+                errors.append(np.median(np.abs(residual)))
+                lag1.append(np.corrcoef(residual[1:, 0], residual[:-1, 0])[0, 1])
+            observed = (track.positions[2:] - track.positions[:-2]) / (2 * DT)
+            assert not np.allclose(track.velocities[1:-1][run], observed[run], atol=1e-6)
+    assert 0.02 < np.median(errors) < 0.3
+    assert np.median(lag1) > 0.5
 
 
 def _inside(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:

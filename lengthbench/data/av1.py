@@ -21,12 +21,16 @@ Choices:
   official data the AV is always ``AV1_AV_TRACK_ID`` (the all-zero UUID), which is how
   ``av1_ego_track_id`` and the writer find it again (a Scene has no ego field). ``object_type``
   is ``"vehicle"`` for every track: AV1 has no object types. Tracks are sorted by id.
-- **Kinematics** (``derive_kinematics``): velocity by central differences over the true Δt where
-  both neighbours are valid, one-sided differences where only one is, zero for an isolated
-  frame. Heading = direction of the velocity while the speed is at least
-  ``STATIONARY_SPEED_MPS`` (0.5 m/s); below it (AV1 positions jitter by a few cm) the last
-  heading is carried forward, and before the first moving step the first moving heading is
-  carried backward; a track that never moves has heading 0.
+- **Kinematics** (``derive_kinematics``): AV1 stores positions only, so velocity and heading are
+  derived, **causally**: velocity at step t is the backward difference (p_t − p_{t−1}) / Δt over
+  the true Δt when step t − 1 is observed, and zero at a step without an observed predecessor
+  (a track's first step, or after a gap); heading is the direction of that velocity (``atan2``,
+  HiVT's AV1 convention: the last displacement; 0 where it is exactly zero). Nothing is carried
+  over from older steps and nothing comes from later ones: the value at t depends on steps
+  t − 1 and t only. A step without a *visible* predecessor (such an onset, or the oldest step of a
+  truncated window) gets its values from ``lengthbench.protocol.truncate_batch``, which knows the
+  window (Scenes read here have ``kinematics = DERIVED``). The cost: a stopped vehicle's heading
+  follows its centimetre jitter, as in HiVT's AV1 pipeline.
 - **Map.** Each ``<way>`` becomes a LaneSegment with its centerline (the ``nd`` nodes in order;
   node heights ignored), no boundaries, lane_type VEHICLE, and the AV1 tags. A parsed city map
   is cached per process, keyed on the file path *and* its mtime/size (so a rewritten map is never
@@ -48,7 +52,6 @@ Choices:
 
 from __future__ import annotations
 
-import math
 import os
 import re
 import tempfile
@@ -62,7 +65,7 @@ from typing import Callable, Final, Iterable, Mapping, Optional, Sequence
 import numpy as np
 import pandas as pd
 
-from lengthbench.data.scene import LaneSegment, Scene, Track, TrackCategory
+from lengthbench.data.scene import Kinematics, LaneSegment, Scene, Track, TrackCategory
 from lengthbench.errors import DataError, UserError
 
 __all__ = [
@@ -73,7 +76,6 @@ __all__ = [
     "AV1_ROOT_ENV",
     "AV1_DOWNLOAD_URL",
     "LANE_MARGIN_M",
-    "STATIONARY_SPEED_MPS",
     "list_av1_sequences",
     "default_av1_map_dir",
     "av1_map_path",
@@ -95,7 +97,6 @@ AV1_AV_TRACK_ID: Final = "00000000-0000-0000-0000-000000000000"
 AV1_ROOT_ENV: Final = "LENGTHBENCH_AV1_ROOT"
 AV1_DOWNLOAD_URL: Final = "https://www.argoverse.org/av1.html"
 LANE_MARGIN_M: Final = 150.0
-STATIONARY_SPEED_MPS: Final = 0.5
 DEFAULT_STEP_S: Final = 0.1  # used by the writer when a scene has no timestamps
 
 _NUMERIC_COLUMNS: Final = ("TIMESTAMP", "X", "Y")
@@ -242,6 +243,7 @@ def read_av1_scene(csv_path: os.PathLike | str, map_dir: os.PathLike | str, radi
         focal_track_id=focal.track_id,
         lanes=lanes,
         timestamps_ns=times_us * 1e3,
+        kinematics=Kinematics.DERIVED,
         source=str(csv_path),
     )
 
@@ -340,32 +342,18 @@ def _box(focal: Track, margin: float) -> tuple[np.ndarray, np.ndarray]:
 
 def derive_kinematics(positions: np.ndarray, valid: np.ndarray, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Headings ``[T]`` and velocities ``[T, 2]`` from positions ``[T, 2]``, valid ``[T]`` and
-    times ``[T]`` (seconds, increasing); zeros where not valid. See the module docstring."""
+    times ``[T]`` (seconds, increasing) by backward differences; zero at steps that are not valid
+    or have no valid predecessor. See the module docstring."""
     positions = np.asarray(positions, dtype=np.float64)
     valid = np.asarray(valid, dtype=bool)
     times_s = np.asarray(times_s, dtype=np.float64)
     velocities = np.zeros_like(positions)
-    steps = len(valid)
-    for t in np.flatnonzero(valid):
-        before = t > 0 and valid[t - 1]
-        after = t + 1 < steps and valid[t + 1]
-        lo, hi = (t - 1 if before else t), (t + 1 if after else t)
-        if hi > lo:
-            velocities[t] = (positions[hi] - positions[lo]) / (times_s[hi] - times_s[lo])
-    return _headings(velocities, valid), velocities
-
-
-def _headings(velocities: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    headings = np.zeros(len(valid))
-    moving = valid & (np.linalg.norm(velocities, axis=1) >= STATIONARY_SPEED_MPS)
-    if not moving.any():
-        return headings
-    current = math.atan2(velocities[np.argmax(moving), 1], velocities[np.argmax(moving), 0])
-    for t in np.flatnonzero(valid):
-        if moving[t]:
-            current = math.atan2(velocities[t, 1], velocities[t, 0])
-        headings[t] = current
-    return headings
+    after = np.flatnonzero(valid[1:] & valid[:-1]) + 1  # steps whose predecessor is observed
+    velocities[after] = (positions[after] - positions[after - 1]) / (times_s[after] - times_s[after - 1])[:, None]
+    moved = np.zeros(len(valid), dtype=bool)
+    moved[after] = True
+    headings = np.where(moved, np.arctan2(velocities[:, 1], velocities[:, 0]), 0.0)
+    return headings, velocities
 
 
 def av1_ego_track_id(scene: Scene) -> Optional[str]:

@@ -32,7 +32,7 @@ from typing import Final, Literal, Optional
 from lengthbench.data.features import FeatureConfig
 from lengthbench.data.scene import Scene
 from lengthbench.errors import UserError
-from lengthbench.protocol import AV1, AV2, TruncationProtocol
+from lengthbench.protocol import AV1, AV2, MIN_DERIVED_OBS_LEN, TruncationProtocol
 from lengthbench.registry import register_dataset
 
 __all__ = [
@@ -133,6 +133,8 @@ class DatasetSpec:
         sizes: sim: default scenes per split, ``((split, count), ...)``.
         seeds: sim: fixed seed per split, ``((split, seed), ...)``.
         feature_config: default Scene → Sample settings (slot counts suited to the data).
+        min_obs_len: the shortest observation length whose inputs use visible steps only (AV1
+            derives headings from two positions, so 2; see ``lengthbench.protocol``).
     """
 
     name: str
@@ -146,6 +148,7 @@ class DatasetSpec:
     sizes: tuple[tuple[str, int], ...] = ()
     seeds: tuple[tuple[str, int], ...] = ()
     feature_config: FeatureConfig = field(default_factory=FeatureConfig)
+    min_obs_len: int = 1
 
     def __post_init__(self) -> None:
         if self.kind not in ("real", "sim"):
@@ -264,7 +267,7 @@ AV1_SPEC: Final = DatasetSpec(
     description="Argoverse 1 motion forecasting (50 steps at 10 Hz: 20 observed, 30 predicted)",
     root_env="LENGTHBENCH_AV1_ROOT", download="https://www.argoverse.org/av1.html",
     layout="<root>/{train,val,test_obs}/data/*.csv and the hd_maps in <root>/map_files",
-    feature_config=_REAL_AV1_CONFIG,
+    feature_config=_REAL_AV1_CONFIG, min_obs_len=MIN_DERIVED_OBS_LEN,
 )
 SIM_AV2_SPEC: Final = DatasetSpec(
     name="sim-av2", protocol=AV2, kind="sim",

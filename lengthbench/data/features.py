@@ -4,7 +4,8 @@ The extraction follows DeMo's AV2 preprocessing (specs/backbone_data.md §1.2), 
 window end ``e`` (TaPD trains on several):
 
 - **Frame**: origin at the focal agent's position at step ``e − 1``, x-axis along its heading
-  there. Positions and lane points are translated and rotated, velocities rotated, headings
+  there (the source's heading: measured in AV2 and the built-in scenes, derived from steps
+  ``e − 2`` and ``e − 1`` in AV1; never from a later step, see ``lengthbench.protocol``). Positions and lane points are translated and rotated, velocities rotated, headings
   shifted by ``−theta`` and wrapped to (−π, π].
 - **Agents**: valid at step ``e − 1`` and within ``radius_m`` (L2) of the origin; agents whose
   nearest in-range lane point is ``drop_agents_far_from_lanes_m`` or more away are dropped (the
@@ -30,7 +31,7 @@ import numpy as np
 import torch
 
 from lengthbench.data.sample import AGENT_TYPE_IDS, LANE_TYPE_IDS
-from lengthbench.data.scene import Scene, TrackCategory
+from lengthbench.data.scene import Kinematics, Scene, TrackCategory
 from lengthbench.errors import DataError
 from lengthbench.protocol import TruncationProtocol
 
@@ -48,7 +49,8 @@ __all__ = [
 ]
 
 # Bump whenever the meaning or layout of any Sample tensor changes: caches keyed by it rebuild.
-FEATURE_VERSION: Final = 1
+# 2: ``kinematics_derived`` added; AV1 kinematics by backward differences; sim velocities measured.
+FEATURE_VERSION: Final = 2
 
 WindowMode = Literal["end", "all-ends"]
 WINDOW_MODES: Final = ("end", "all-ends")
@@ -178,6 +180,7 @@ class SceneArrays:
         valid: ``[A, T]`` bool. agent_type / agent_category: ``[A]`` int64. focal: focal row.
         lane_points: ``[L, P, 2]`` resampled centerlines (city frame) of the candidate lanes.
         lane_type: ``[L]`` int64. lane_intersection: ``[L]`` bool.
+        kinematics_derived: the scene's velocities and headings are derived from positions (AV1).
     """
 
     scenario_id: str
@@ -193,6 +196,7 @@ class SceneArrays:
     lane_points: np.ndarray
     lane_type: np.ndarray
     lane_intersection: np.ndarray
+    kinematics_derived: bool = False
 
     @classmethod
     def from_scene(cls, scene: Scene, config: FeatureConfig) -> "SceneArrays":
@@ -221,6 +225,7 @@ class SceneArrays:
             lane_points=_resample_polylines([lane.centerline for lane in lanes], config.lane_points),
             lane_type=np.array([LANE_TYPE_IDS[lane.lane_type] for lane in lanes], dtype=np.int64),
             lane_intersection=np.array([bool(lane.is_intersection) for lane in lanes], dtype=bool),
+            kinematics_derived=scene.kinematics == Kinematics.DERIVED,
         )
 
     @property
@@ -363,6 +368,7 @@ def _extract(arrays: SceneArrays, protocol: TruncationProtocol, config: FeatureC
         "lane_intersection": torch.from_numpy(_pad(arrays.lane_intersection[lane_src], m, bool)),
         "origin": torch.from_numpy(origin.astype(np.float64)),
         "theta": torch.tensor(theta, dtype=torch.float64),
+        "kinematics_derived": torch.tensor(bool(arrays.kinematics_derived)),
         "scenario_id": arrays.scenario_id,
         "city": arrays.city,
     }

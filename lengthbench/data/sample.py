@@ -27,6 +27,8 @@ lane_type              [M]         i64     0 VEHICLE, 1 BIKE, 2 BUS
 lane_intersection      [M]         bool    lane lies in an intersection
 origin                 [2]         f64     frame origin in city coordinates
 theta                  []          f64     frame rotation (focal heading), radians
+kinematics_derived     []          bool    velocities/headings derived from positions (AV1),
+                                           not measured per step (see protocol.truncate_batch)
 =====================  ==================  ====================================================
 
 Non-tensor metadata (``scenario_id``, ``city``) is carried in a Batch as lists under the same keys.
@@ -44,7 +46,7 @@ TENSOR_KEYS: Final = (
     "agent_hist_pos", "agent_hist_heading", "agent_hist_vel", "agent_hist_valid",
     "agent_fut_pos", "agent_fut_valid", "agent_type", "agent_category", "agent_mask",
     "lane_points", "lane_valid", "lane_mask", "lane_type", "lane_intersection",
-    "origin", "theta",
+    "origin", "theta", "kinematics_derived",
 )
 META_KEYS: Final = ("scenario_id", "city")
 

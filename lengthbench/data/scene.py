@@ -12,13 +12,14 @@ Scene read from AV2 files and one generated in memory compare field by field.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import IntEnum, unique
+from enum import Enum, IntEnum, unique
 from typing import Optional
 
 import numpy as np
 
 __all__ = [
     "TrackCategory",
+    "Kinematics",
     "OBJECT_TYPES",
     "Track",
     "LaneSegment",
@@ -36,6 +37,21 @@ class TrackCategory(IntEnum):
     UNSCORED_TRACK = 1
     SCORED_TRACK = 2
     FOCAL_TRACK = 3
+
+
+@unique
+class Kinematics(str, Enum):
+    """Where a Scene's per-step velocities and headings come from.
+
+    ``MEASURED``: the source states them per step (AV2's tracker columns, the generator's own
+    state plus observation noise); each value belongs to its step alone. ``DERIVED``: the source
+    has positions only (AV1) and the reader derived them by backward differences, so the value at
+    step t also depends on step t − 1: ``protocol.truncate_batch`` then treats the oldest visible
+    step specially so that no value depends on a hidden step.
+    """
+
+    MEASURED = "measured"
+    DERIVED = "derived"
 
 
 # av2 ObjectType values, in av2's order; AV1 tracks are all "vehicle" (AV1 has no types).
@@ -177,6 +193,8 @@ class Scene:
         lanes, ped_crossings, drivable_areas: the map.
         timestamps_ns: ``[T]`` float64 timestamps (AV2 stores float64).
         map_id: AV2's map id, when known.
+        kinematics: whether velocities and headings are measured per step or derived from
+            positions (``Kinematics``).
     """
 
     scenario_id: str
@@ -189,6 +207,7 @@ class Scene:
     drivable_areas: tuple[DrivableArea, ...] = ()
     timestamps_ns: Optional[np.ndarray] = None
     map_id: Optional[int] = None
+    kinematics: Kinematics = Kinematics.MEASURED
     source: str = field(default="", compare=False)
 
     def __post_init__(self) -> None:
@@ -196,6 +215,7 @@ class Scene:
         object.__setattr__(self, "lanes", tuple(self.lanes))
         object.__setattr__(self, "ped_crossings", tuple(self.ped_crossings))
         object.__setattr__(self, "drivable_areas", tuple(self.drivable_areas))
+        object.__setattr__(self, "kinematics", Kinematics(self.kinematics))
         where = f"scenario {self.scenario_id}" + (f" ({self.source})" if self.source else "")
         for track in self.tracks:
             if track.num_steps != self.num_steps:

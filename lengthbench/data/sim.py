@@ -61,8 +61,12 @@ position noise                  AR(1), ρ = 0.8, σ 1-3 cm per agent     AV2: 0.
                                                                        after an 11-step smoother
 heading noise                   AR(1), ρ = 0.8, σ 0.01-0.02 rad        (vehicles); 0.02-0.04 for
                                                                        pedestrians and cyclists
-velocity                        central difference of the noisy        consistent with positions
-                                positions
+velocity                        the simulator's own velocity at step   AV2's velocity column is a
+                                t (speed along the path tangent) +     tracker's smoothed state:
+                                AR(1) noise, ρ = 0.9, σ 0.1-0.3 m/s    speed changes autocorrelate
+                                per agent; never from positions, so    0.7-0.9 step to step, and
+                                no step's value uses another step      deviate 3-15 cm/s from an
+                                                                       11-step moving average
 visibility                      within 80 m of the ego; 40 % of tracks
                                 get 1-3 dropouts of 1-8 steps; 30 %
                                 are cut at a random start or end
@@ -177,6 +181,8 @@ class SimConfig:
     pos_noise_m: tuple[float, float] = (0.01, 0.03)
     heading_noise_rad: tuple[float, float] = (0.01, 0.02)
     noise_rho: float = 0.8
+    vel_noise_mps: tuple[float, float] = (0.1, 0.3)
+    vel_noise_rho: float = 0.9
     dropout_prob: float = 0.4
     partial_prob: float = 0.3
     city_offset_m: tuple[float, float] = (1000.0, 8000.0)
@@ -403,7 +409,6 @@ def _observe(rng, cfg: SimConfig, rm: RoadMap, ag: Agents, st: Stationary, pos, 
     sigma_head = rng.uniform(*cfg.heading_noise_rad, m) * np.where(is_ped_or_cyc, 2.0, 1.0)
     obs_pos = all_pos + _ar1(rng, m, steps, 2, cfg.noise_rho, sigma_pos)
     obs_heading = all_heading + _ar1(rng, m, steps, 1, cfg.noise_rho, sigma_head)[..., 0]
-    velocity = np.gradient(obs_pos, cfg.step_s, axis=1)
     keep_full = np.zeros(m, dtype=bool)
     keep_full[[ego, focal]] = True
     valid = _visibility(rng, cfg, _in_range(all_pos, all_pos[ego], cfg.sensor_range_m), keep_full)
@@ -419,6 +424,14 @@ def _observe(rng, cfg: SimConfig, rm: RoadMap, ag: Agents, st: Stationary, pos, 
         return xy @ rot.T + offset
 
     ids = _track_ids(rng, cfg, m, ego)
+    city = str(rng.choice(list(cfg.cities)))
+    lanes = _lanes(rng, cfg, rm, to_city)
+    start_ns = float(rng.integers(315_000_000, 320_000_000)) * 1e9
+    if cfg.map_style == "av1":
+        scenario_id, map_id = str(int(rng.integers(1, 2**31 - 1))), AV1_MAP_IDS.get(city)
+    else:
+        scenario_id, map_id = str(uuid.UUID(int=int.from_bytes(rng.bytes(16), "big"), version=4)), int(rng.integers(10_000, 100_000))
+    velocity = _measured_velocity(rng, cfg, speed, all_heading, n)  # drawn last: positions keep their stream
     tracks, truth = [], {}
     for i in np.flatnonzero(keep):
         v = valid[i]
@@ -432,13 +445,6 @@ def _observe(rng, cfg: SimConfig, rm: RoadMap, ag: Agents, st: Stationary, pos, 
         ))
         truth[ids[i]] = to_city(all_pos[i])
     tracks.sort(key=lambda t: (t.track_id != ids[ego], t.track_id))
-    city = str(rng.choice(list(cfg.cities)))
-    lanes = _lanes(rng, cfg, rm, to_city)
-    start_ns = float(rng.integers(315_000_000, 320_000_000)) * 1e9
-    if cfg.map_style == "av1":
-        scenario_id, map_id = str(int(rng.integers(1, 2**31 - 1))), AV1_MAP_IDS.get(city)
-    else:
-        scenario_id, map_id = str(uuid.UUID(int=int.from_bytes(rng.bytes(16), "big"), version=4)), int(rng.integers(10_000, 100_000))
     scene = Scene(
         scenario_id=scenario_id, city=city, num_steps=steps, tracks=tuple(tracks), focal_track_id=ids[focal],
         lanes=lanes,
@@ -450,6 +456,21 @@ def _observe(rng, cfg: SimConfig, rm: RoadMap, ag: Agents, st: Stationary, pos, 
         map_id=map_id, source=f"sim:{cfg.name}",
     )
     return SimResult(scene=scene, layout=rm.layout, focal_maneuvers=maneuvers, ego_track_id=ids[ego], true_positions=truth)
+
+
+def _measured_velocity(rng, cfg: SimConfig, speed: np.ndarray, heading: np.ndarray, moving: int) -> np.ndarray:
+    """What a tracker reports per step: the true velocity (speed ``[T, N]`` of the ``moving`` agents
+    along their path heading ``[M, T]``; stationary objects 0) plus AR(1) noise; ``[M, T, 2]``.
+
+    Each step's value comes from the simulator's state at that step only, never from positions of
+    other steps (a central difference of positions would leak the next step into the last
+    observed one)."""
+    m, steps = heading.shape
+    true_speed = np.zeros((m, steps))
+    true_speed[:moving] = speed.T
+    true_velocity = true_speed[..., None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    sigma = rng.uniform(*cfg.vel_noise_mps, m)
+    return true_velocity + _ar1(rng, m, steps, 2, cfg.vel_noise_rho, sigma)
 
 
 def _categories(rng, cfg: SimConfig, valid, pos, focal: int, ego: int, moving_kind) -> list[TrackCategory]:
