@@ -19,10 +19,13 @@ Choices where the paper is silent or does not apply ([P] in the spec):
   stand-in. The backbone contract has no hook before the scene transformer, so the embedding is
   added to the real agents' tokens **after** the scene encoder, before the decoder (the mode
   queries start from the focal token, so it reaches every head).
-* Distillation: MSE between the scene-encoder agent tokens (before the length embedding) of each
-  shorter copy and the stop-gradient tokens of the longest copy, over agents real in both, plus
-  KL(sg p_long ‖ p_short) on the final mode probabilities; weight λ = 1 (option ``lambda_distill``).
-* Supervised loss: the backbone's own loss averaged over all copies (so its scale equals Ori's).
+* Loss (specs/baselines.md §2, FLC): ``L = Σ_L L_backbone(L) + λ·Σ_{L<L_max} [MSE(H_L, sg H_max)
+  + KL(sg π_max ‖ π_L)]``, λ = 1 (option ``lambda_distill``). Both sums run over the training
+  lengths, they are **not** averaged: with V lengths the supervised part is V times one length's
+  loss (V× Ori's scale, at the same learning rate). ``L_backbone(L)`` is the backbone's own loss
+  on the rows of length L (every returned backbone term is likewise the sum of its per-length
+  values). H = the scene-encoder agent tokens (before the length embedding), the MSE over the
+  agents real in both copies; π = the final mode probabilities.
 * Routing: ``LengthNorm`` picks the nearest trained length (ties go to the longer one); the
   embedding uses the same rule (``nearest_length_index``).
 
@@ -42,11 +45,11 @@ from torch import Tensor, nn
 from lengthbench.backbones.base import DecoderOutput, LaneEncoding, ObsLen, SceneEncoding, obs_len_tensor
 from lengthbench.backbones.layers.norms import nearest_length_index
 from lengthbench.methods import Method, Prediction, backbone_prediction, build_backbone
-from lengthbench.multilength import lengths_grid, truncated_views
+from lengthbench.multilength import lengths_grid, truncated_views, unstack
 from lengthbench.registry import register_method
 from lengthbench.train import TrainTask
 
-__all__ = ["FLN", "LengthEmbeddedBackbone", "masked_token_mse", "prob_kl"]
+__all__ = ["FLN", "LengthEmbeddedBackbone", "masked_token_mse", "prob_kl", "per_view_loss_sum"]
 
 
 # ----------------------------------------------------------------------------- shared helpers
@@ -74,6 +77,33 @@ def prob_kl(teacher_logits: Tensor, student_logits: Tensor) -> Tensor:
     teacher_log = F.log_softmax(teacher_logits.detach().float(), dim=-1).expand_as(student_log)
     kl = (teacher_log.exp() * (teacher_log - student_log)).sum(-1)
     return kl.mean()
+
+
+def _batch_rows(batch: dict, rows: slice) -> dict:
+    return {k: (v[rows] if (isinstance(v, Tensor) and v.dim()) or isinstance(v, list) else v) for k, v in batch.items()}
+
+
+def _output_rows(output: DecoderOutput, rows: slice) -> DecoderOutput:
+    values = {}
+    for item in dataclasses.fields(output):
+        value = getattr(output, item.name)
+        if isinstance(value, Tensor):
+            value = value[rows]
+        elif isinstance(value, list):
+            value = [v[rows] for v in value]
+        values[item.name] = value
+    return DecoderOutput(**values)
+
+
+def per_view_loss_sum(net: nn.Module, batch: dict, output: DecoderOutput, views: int) -> dict[str, Tensor]:
+    """``Σ_v net.loss(rows of view v)``, key by key, for a view-major stacked batch of ``views`` views."""
+    size = int(batch["agent_hist_pos"].shape[0]) // views
+    total: dict[str, Tensor] = {}
+    for v in range(views):
+        rows = slice(v * size, (v + 1) * size)
+        for key, value in net.loss(_batch_rows(batch, rows), _output_rows(output, rows)).items():
+            total[key] = total[key] + value if key in total else value
+    return total
 
 
 # ----------------------------------------------------------------------------- the network
@@ -140,9 +170,10 @@ class FLN(Method):
         return {"net": self.net}
 
     def training_losses(self, batch: dict) -> dict[str, Tensor]:
-        """All training lengths of ``batch`` in one forward; the supervised loss plus λ·distillation.
+        """All training lengths of ``batch`` in one forward; Σ_L supervised loss plus λ·Σ_{L<max} distillation.
 
-        Returns the backbone's terms (averaged over copies), ``distill_feat``, ``distill_kl`` and ``total``.
+        Returns the backbone's terms (each summed over the lengths), ``distill_feat`` and
+        ``distill_kl`` (each summed over the shorter lengths) and ``total``.
         """
         size = int(batch["agent_hist_pos"].shape[0])
         views = len(self.lengths)
@@ -150,13 +181,13 @@ class FLN(Method):
         truncated, obs_len = truncated_views(batch, lengths_grid(self.lengths, size, device), self.protocol)
         raw = self.net.encode_raw(truncated, obs_len)
         output = self.net.decode(self.net.embed(raw))
-        terms = dict(self.net.loss(truncated, output))
-        if views > 1:  # copy views-1 is the longest length (lengths ascend)
-            tokens = raw.agent_tokens.view(views, size, *raw.agent_tokens.shape[1:])  # [V, B, N, D]
-            mask = raw.agent_mask.view(views, size, -1)  # [V, B, N]
-            feat = masked_token_mse(tokens[:-1], tokens[-1:], mask[:-1] & mask[-1:])
-            logits = output.logits.view(views, size, -1)  # [V, B, K]
-            kl = prob_kl(logits[-1:], logits[:-1])
+        terms = per_view_loss_sum(self.net, truncated, output, views)
+        if views > 1:  # view views-1 is the longest length (lengths ascend)
+            tokens = unstack(raw.agent_tokens, views)  # [V, B, N, D]
+            mask = unstack(raw.agent_mask, views)  # [V, B, N]
+            logits = unstack(output.logits, views)  # [V, B, K]
+            feat = sum(masked_token_mse(tokens[v], tokens[-1], mask[v] & mask[-1]) for v in range(views - 1))
+            kl = sum(prob_kl(logits[-1], logits[v]) for v in range(views - 1))
         else:
             feat = kl = output.logits.sum() * 0.0
         terms["distill_feat"], terms["distill_kl"] = feat, kl
@@ -184,6 +215,6 @@ class FLN(Method):
                                  "encoder (the contract has no hook before it); stand-in for FLN's independent PE")
             if self.options["length_embedding"] else "off",
             "distillation": "longest → shorter copies, stop-gradient on the longest: MSE on scene-encoder agent "
-                            "tokens + KL on final mode probabilities",
-            "supervised_loss": "backbone loss averaged over the copies of all training lengths (one forward)",
+                            "tokens + KL on final mode probabilities, summed over the shorter lengths",
+            "supervised_loss": "backbone loss summed over the training lengths (Σ_L L(L), not averaged; one forward)",
         }

@@ -18,12 +18,32 @@ Choices where the paper is silent or does not fit DeMo ([P] in the spec):
 * V = the focal agent's token after the scene encoder; KL(softmax(sg V_good) ‖ softmax(V_m)) with
   the softmax over channels (temperature 1), averaged over the samples whose copy is worse than
   their good one; V_good is stored detached (from the parameters of the step that produced it).
-* The supervised loss is the backbone's own (all eight DeMo terms); α weights its ``*_cls`` terms.
-  L_reg for ξ is the backbone's Laplace-NLL term of the final head (key ``final_laplace``, option
-  ``reg_key``; DeMo's smooth-L1 terms are ≥ 0 and would keep ξ at 0). Note DeMo's Laplace term also
-  holds a non-negative soft cross-entropy, so it turns negative later than a bare NLL. γ per
-  dataset: −1.35 AV2, −1 AV1 (``gamma=auto``), tuned for QCNet/HiVT's NLL scale; ξ is clamped to
-  [0, 1].
+* The supervised loss is the backbone's own ``total`` (all eight DeMo terms, weight 1), with α
+  weighting its ``*_cls`` terms: ``total + (α − 1)·Σ *_cls + β·L_kl`` (the backbones put their
+  ``*_cls`` terms into ``total`` with weight 1; keys outside ``total`` are not trained on).
+* **L_reg for ξ (Eq. 8)** is, as in LaKD, the regression loss as a Laplace NLL — only the
+  regression, because only an NLL can go negative and switch ξ on. On DeMo that is the key
+  ``final_nll``: the Laplace NLL of the final head's best mode, mean over its valid (step,
+  coordinate) elements and the batch. DeMo's own ``final_laplace`` term is *not* usable: it adds
+  0.5 × a soft cross-entropy over the modes (≥ 0, about 0.5·ln K ≈ 0.9 when the modes are alike), so
+  it stays positive long after the NLL has gone negative and ξ would stay 0; DeMo's smooth-L1
+  terms are ≥ 0 as well. On HiVT, ``final_laplace`` already is the bare NLL (its cross-entropy is
+  ``final_cls``). ``reg_key=auto`` picks ``final_nll`` on DeMo and ``final_laplace`` on HiVT; any
+  loss key can be named instead. ``final_nll`` is computed outside ``total`` (no gradient), so
+  gating on it changes nothing else. The value used is the current copy's L_reg (averaged over
+  ranks under ``torch.distributed``).
+* γ per dataset: −1.35 AV2, −1 AV1 (``gamma=auto``), the paper's values (QCNet on AV2, HiVT on
+  AV1). Their NLL scales differ: HiVT, like ``final_nll``, averages over the coordinates; QCNet
+  sums over its output dimensions per step (x, y, and the heading when predicted), so its L_reg
+  is about twice ours for the same fit. γ is not re-tuned here (option ``gamma``); ξ is clamped
+  to [0, 1].
+* ξ is logged per step (``xi``: mean over the M copies; the first copy has no earlier importance,
+  so ξ has nothing to scale there) and the run record holds its per-epoch means
+  (``lakd_xi_per_epoch``), the per-epoch mean L_reg (``lakd_l_reg_per_epoch``) and
+  ``lakd_mask_activated`` (ξ > 0 at some step); a run whose mask never activated gets a sentence in
+  the notes' ``caveats``. The history is read back from the trainer's step log
+  (``logs/main.csv``), which a resumed run truncates to its checkpoint and then extends, so the
+  epochs finished before a resume are kept.
 * Units: the output channels of every ``nn.Linear`` whose forward runs inside ``encode`` (agent
   MLP, Mamba ``in_proj``/``x_proj``/``dt_proj``/``out_proj``, lane pose MLP, the scene blocks' FFN)
   and the output channels of every encoder ``nn.MultiheadAttention`` (its ``out_proj``; the fused
@@ -41,7 +61,9 @@ Choices where the paper is silent or does not fit DeMo ([P] in the spec):
 from __future__ import annotations
 
 import contextlib
+import csv
 import random
+from pathlib import Path
 from typing import Any, Callable, Iterator, Optional
 
 import torch
@@ -55,9 +77,11 @@ from lengthbench.registry import register_method
 from lengthbench.train import TrainTask, dist_info
 
 __all__ = ["LaKD", "VirtualGates", "SoftMask", "normalise_importance", "soft_mask_xi", "focal_min_error",
-           "latent_kl", "dataset_gamma"]
+           "latent_kl", "dataset_gamma", "regression_key", "per_epoch_means"]
 
 _GAMMA_BY_FAMILY = {"av2": -1.35, "av1": -1.0}
+# The backbone loss key holding a pure Laplace NLL of the focal regression (LaKD's L_reg).
+_REG_KEY_BY_BACKBONE = {"demo": "final_nll", "hivt": "final_laplace"}
 
 
 def dataset_gamma(value: Any, protocol_name: str) -> float:
@@ -71,6 +95,33 @@ def dataset_gamma(value: Any, protocol_name: str) -> float:
         return float(value)
     except ValueError:
         raise UserError(f"--set gamma={value}: lakd expects a number or 'auto'") from None
+
+
+def regression_key(value: Any, backbone: str) -> str:
+    """The loss key ξ gates on: ``"auto"`` gives the backbone's pure regression NLL, else the name."""
+    key = str(value).strip()
+    if key.lower() != "auto":
+        return key
+    if backbone not in _REG_KEY_BY_BACKBONE:
+        raise UserError(f"lakd: no default reg_key for backbone {backbone!r}; name its regression-NLL loss "
+                        "term with --set reg_key=KEY")
+    return _REG_KEY_BY_BACKBONE[backbone]
+
+
+def per_epoch_means(log_path: Path, columns: tuple[str, ...]) -> Optional[dict[str, list[float]]]:
+    """Per-epoch means of ``columns`` from a trainer step log (CSV with an ``epoch`` column), epochs
+    in order; None when the log is missing or lacks a column."""
+    if not log_path.is_file():
+        return None
+    with log_path.open(newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    if not rows or any(c not in rows[0] for c in ("epoch", *columns)):
+        return None
+    by_epoch: dict[int, list[dict[str, str]]] = {}
+    for row in rows:
+        by_epoch.setdefault(int(row["epoch"]), []).append(row)
+    return {c: [sum(float(r[c]) for r in by_epoch[e]) / len(by_epoch[e]) for e in sorted(by_epoch)]
+            for c in columns}
 
 
 def soft_mask_xi(l_reg: float, gamma: float) -> float:
@@ -219,12 +270,13 @@ class LaKD(Method):
 
     name = "lakd"
     default_options = {"copies": 3, "length_pool": "protocol", "alpha": 1.0, "beta": 1.0, "gamma": "auto",
-                       "reg_key": "final_laplace", "soft_mask": True}
+                       "reg_key": "auto", "soft_mask": True}
 
     def __init__(self, context) -> None:
         super().__init__(context)
         self.backbone = build_backbone(context)
         self.gamma = dataset_gamma(self.options["gamma"], context.protocol.name)
+        self.reg_key = regression_key(self.options["reg_key"], context.backbone)
         pool = str(self.options["length_pool"])
         if pool == "protocol":
             self.pool = tuple(sorted(context.train_lengths))
@@ -237,6 +289,7 @@ class LaKD(Method):
         self.copies = min(int(self.options["copies"]), len(self.pool))
         self.gates: Optional[VirtualGates] = None
         self.mask: Optional[SoftMask] = None
+        self.history: Optional[dict[str, list[float]]] = None  # per-epoch means of xi and L_reg, after fit
 
     def modules(self) -> dict[str, nn.Module]:
         return {"backbone": self.backbone}
@@ -251,7 +304,7 @@ class LaKD(Method):
             encoding = self.backbone.encode(truncated, obs_len)
         output = self.backbone.decode(encoding)
         terms = dict(self.backbone.loss(truncated, output))
-        key = str(self.options["reg_key"])
+        key = self.reg_key
         if key not in terms:
             raise UserError(f"--set reg_key={key}: the backbone's loss has no term {key!r}; its terms: "
                             f"{', '.join(k for k in terms if k != 'total')}")
@@ -263,11 +316,11 @@ class LaKD(Method):
         else:
             worse = error > good[0]
             kl = latent_kl(good[1], focal, worse)
-        cls = sum(v for k, v in terms.items() if k.endswith("_cls"))
-        rest = sum(v for k, v in terms.items() if k != "total" and not k.endswith("_cls"))
+        cls = sum(v for k, v in terms.items() if k.endswith("_cls"))  # each is in the backbone's total with weight 1
         terms["kl"] = kl
         terms["worse_frac"] = worse.float().mean()
-        terms["total"] = rest + float(self.options["alpha"]) * cls + float(self.options["beta"]) * kl
+        terms["total"] = (terms["total"] + (float(self.options["alpha"]) - 1.0) * cls
+                          + float(self.options["beta"]) * kl)
         return terms, error, focal.detach()
 
     def _grad_hook(self, l_reg: float, update: bool, xi_out: list[float]) -> Callable[[], None]:
@@ -306,7 +359,7 @@ class LaKD(Method):
             with torch.autocast(device_type=trainer.device.type, dtype=torch.bfloat16,
                                 enabled=getattr(trainer, "scaler", None) is not None):
                 terms, error, focal = self.copy_losses(batch, length, good, record=not last)
-            l_reg = float(terms[str(self.options["reg_key"])].detach())
+            l_reg = float(terms[self.reg_key].detach())
             xi: list[float] = []
             trainer.backward_and_step(terms["total"], optimizer, "main", step,
                                       grad_hook=self._grad_hook(l_reg, not last, xi))
@@ -315,7 +368,7 @@ class LaKD(Method):
             else:
                 better = error < good[0]
                 good = (torch.where(better, error, good[0]), torch.where(better[:, None], focal, good[1]))
-            for key in ("total", "kl", "worse_frac", str(self.options["reg_key"])):
+            for key in ("total", "kl", "worse_frac", self.reg_key):
                 sums[key] = sums.get(key, 0.0) + float(terms[key].detach())
             sums["xi"] = sums.get("xi", 0.0) + (xi[0] if xi else 0.0)
         return {k: v / len(lengths) for k, v in sums.items()}
@@ -330,6 +383,11 @@ class LaKD(Method):
             self.gates.remove()
             self.gates = None
             self.mask = None
+        # The trainer's step log is the durable record: a resumed run truncates it to its
+        # checkpoint and appends, and a stage found already trained leaves it as it was.
+        run_dir = getattr(trainer, "run_dir", None)
+        if run_dir is not None:
+            self.history = per_epoch_means(Path(run_dir) / "logs" / "main.csv", ("xi", self.reg_key))
 
     def predict(self, batch: dict, obs_len: int) -> Prediction:
         return backbone_prediction(self.backbone, batch, obs_len)
@@ -341,6 +399,29 @@ class LaKD(Method):
             "gamma": self.gamma,
             "optimizer_steps_per_batch": self.copies,
             "latent": "focal agent token after the scene encoder; KL(softmax(sg V_good) || softmax(V_m))",
-            "l_reg": f"backbone loss term {self.options['reg_key']!r}",
+            "l_reg": f"backbone loss term {self.reg_key!r} (pure Laplace NLL of the focal regression)",
             "gated_units": "output channels of encoder nn.Linear layers and encoder attention out_proj",
+            **self._xi_notes(),
         }
+
+    def _xi_notes(self) -> dict[str, Any]:
+        """ξ per epoch, whether the soft mask ever acted, and a caveat when it did not."""
+        if self.history is None:
+            return {"lakd_xi_per_epoch": None, "lakd_mask_activated": None,
+                    "caveats": ["LaKD: the ξ history is unavailable (no training step log), so whether its "
+                                "soft gradient mask ever activated is unknown."]}
+        xi = [float(v) for v in self.history["xi"]]
+        notes: dict[str, Any] = {"lakd_xi_per_epoch": xi,
+                                 "lakd_l_reg_per_epoch": [float(v) for v in self.history[self.reg_key]],
+                                 "lakd_mask_activated": any(v > 0 for v in xi)}
+        if not notes["lakd_mask_activated"]:
+            if not self.options["soft_mask"]:
+                why = "soft masking was switched off (soft_mask=false)"
+            elif self.gamma >= 0:
+                why = f"γ = {self.gamma:g} is not negative, so ξ = min(γ·L_reg, 1) is never positive"
+            else:
+                why = (f"L_reg ({self.reg_key!r}, the regression NLL) never went below 0 in a training step, so "
+                       f"ξ = min(γ·L_reg, 1) with γ = {self.gamma:g} stayed 0")
+            notes["caveats"] = [f"LaKD's soft gradient mask never activated: {why}; this run is LaKD with "
+                                f"the latent KL distillation only, without dynamic soft-masking."]
+        return notes

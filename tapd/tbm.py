@@ -90,8 +90,11 @@ class TBMConfig:
     num_actor_types: int = 4
     num_lane_types: int = 3
     norm_lengths: tuple[int, ...] = ()
+    ssm_init: str = "demo"  # as DeMoConfig.ssm_init: "demo" (DeMo's/TaPD's Xavier Δ, short memory) or "mamba"
 
     def __post_init__(self) -> None:
+        if self.ssm_init not in ("demo", "mamba"):
+            raise ValueError(f"TBMConfig: ssm_init must be 'demo' or 'mamba', got {self.ssm_init!r}")
         if self.t_hist < 2:
             raise ValueError(f"TBMConfig: t_hist must be at least 2, got {self.t_hist}")
         if self.hidden % self.num_heads:
@@ -198,11 +201,13 @@ class TBM(nn.Module):
 
     @torch.no_grad()
     def reset_parameters(self) -> None:
-        """DeMo's initialisation (Xavier Linear, unit norms), then Mamba's own Δ init."""
+        """DeMo's initialisation (Xavier Linear with zero bias, ``dt_proj`` included; unit norms), as
+        TaPD's public TBM does; with ``ssm_init="mamba"`` Mamba's own Δ init is re-applied."""
         init_linear_and_norms_(self)
-        for module in self.modules():
-            if isinstance(module, Mamba):
-                module.reset_ssm_parameters()
+        if self.config.ssm_init == "mamba":
+            for module in self.modules():
+                if isinstance(module, Mamba):
+                    module.reset_ssm_parameters()
         nn.init.normal_(self.encoder.actor_type_embed, std=0.02)
         nn.init.normal_(self.encoder.lane_type_embed, std=0.02)
 

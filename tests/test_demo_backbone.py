@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace as dataclasses_replace
 
 import pytest
@@ -11,6 +12,7 @@ from helpers_batch import (OUTPUT_FIELDS, assert_outputs_close, check_lane_encod
                            check_masking_equals_truncation, random_batch, select_samples, slice_history)
 from lengthbench.backbones import CONFIGS, DeMo, build_demo, load_demo_state_dict
 from lengthbench.backbones.base import DecoderOutput
+from lengthbench.backbones.layers.mamba import Mamba
 
 LENGTHS = (10, 20, 30, 40, 50)
 
@@ -191,9 +193,10 @@ def test_loss_terms_and_backward():
     batch = random_batch()
     terms = model.loss(batch, model(batch, torch.tensor([50, 20, 10])))
     assert set(terms) == {"dense_reg", "mode_reg", "mode_cls", "final_reg", "final_cls", "others_reg",
-                          "mode_laplace", "final_laplace", "total"}
+                          "mode_laplace", "final_laplace", "total", "final_nll"}
     assert all(torch.isfinite(v) for v in terms.values())
-    torch.testing.assert_close(terms["total"], sum(v for k, v in terms.items() if k != "total"))
+    torch.testing.assert_close(terms["total"], sum(v for k, v in terms.items() if k not in ("total", "final_nll")))
+    assert not terms["final_nll"].requires_grad  # a diagnostic for LaKD's gate, outside the total
     terms["total"].backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None]
     assert not missing
@@ -208,6 +211,51 @@ def test_other_agents_without_targets_do_not_count():
         base = model.loss(batch, out)["others_reg"]
         out.others_traj[:, -1] += 1e3  # padding slot: no target
         assert model.loss(batch, out)["others_reg"] == base
+
+
+def test_other_agents_of_type_other_are_not_supervised():
+    """DeMo's target_mask drops the combined type 3 ("other": static, background, …) from others_reg."""
+    from lengthbench.data.sample import AGENT_TYPE_IDS
+
+    torch.manual_seed(0)
+    model = build_demo("small").eval()
+    batch = random_batch()
+    batch["agent_type"][:] = AGENT_TYPE_IDS["vehicle"]
+    batch["agent_type"][:, 4] = AGENT_TYPE_IDS["static"]
+    batch["agent_type"][:, 5] = AGENT_TYPE_IDS["riderless_bicycle"]
+    vehicles = dict(batch, agent_type=torch.zeros_like(batch["agent_type"]))
+    with torch.no_grad():
+        out = model(batch, 50)
+        base, base_vehicles = model.loss(batch, out)["others_reg"], model.loss(vehicles, out)["others_reg"]
+        out.others_traj[:, 3:5] += 1e3  # slots 4, 5 (others index 3, 4): type "other" in `batch`
+        assert model.loss(batch, out)["others_reg"] == base
+        assert model.loss(vehicles, out)["others_reg"] > base_vehicles + 1.0  # as vehicles they count
+        out.others_traj[:, 0] += 1e3  # slot 1, a vehicle: supervised
+        assert model.loss(batch, out)["others_reg"] > base + 1.0
+    # A focal agent of type "other" keeps its own terms: the filter is for the other agents only.
+    focal_other = dict(batch, agent_type=batch["agent_type"].clone())
+    focal_other["agent_type"][:, 0] = AGENT_TYPE_IDS["unknown"]
+    with torch.no_grad():
+        out = model(batch, 50)
+        a, b = model.loss(batch, out), model.loss(focal_other, out)
+    for key in ("dense_reg", "mode_reg", "final_reg", "final_laplace", "others_reg"):
+        torch.testing.assert_close(a[key], b[key])
+
+
+def test_final_nll_is_final_laplace_without_its_soft_cross_entropy():
+    """A perfect best mode with scale 0.25: NLL = ln 0.5 < 0, but DeMo's final_laplace adds 0.5 × the
+    soft cross-entropy (ln 6 for uniform logits and identical modes) and stays positive."""
+    torch.manual_seed(0)
+    model = build_demo("small", t_fut=4).eval()
+    batch = random_batch(t_fut=4)
+    target = batch["agent_fut_pos"][:, 0]
+    traj = target[:, None].expand(-1, 6, -1, -1).clone()
+    scale = torch.full_like(traj, 0.25)
+    out = DecoderOutput(traj=traj, logits=torch.zeros(3, 6), scale=scale, mode_traj=traj, mode_logits=torch.zeros(3, 6),
+                        mode_scale=scale, dense_traj=target, others_traj=torch.zeros(3, 7, 4, 2))
+    terms = model.loss(batch, out)
+    assert float(terms["final_nll"]) == pytest.approx(math.log(0.5), abs=1e-6)
+    assert float(terms["final_laplace"]) == pytest.approx(math.log(0.5) + 0.5 * math.log(6), abs=1e-5)
 
 
 def test_lane_encoding_can_be_reused(small_model):
@@ -274,9 +322,41 @@ def test_registered_as_demo():
         build_demo("huge")
 
 
-def test_demo_exact_init_keeps_demos_blanket_linear_init():
-    exact = build_demo(dataclasses_replace(CONFIGS["small"], demo_exact_init=True))
-    assert torch.count_nonzero(exact.hist_embed_mamba[0].mixer.dt_proj.bias) == 0  # DeMo's Xavier pass zeroes it
-    default = build_demo("small")
-    dt = torch.nn.functional.softplus(default.hist_embed_mamba[0].mixer.dt_proj.bias)
-    assert 1e-4 - 1e-7 <= dt.min() and dt.max() <= 0.1 + 1e-6
+def _mixers(model):
+    return [m for m in model.modules() if isinstance(m, Mamba)]
+
+
+def test_default_ssm_init_is_demos_blanket_xavier_init():
+    """DeMo's initialize_weights: every Linear Xavier-uniform with zero bias, dt_proj included, in the
+    encoder and the decoder; A_log = log(1..S) and D = 1 stay Mamba's."""
+    assert CONFIGS["paper"].ssm_init == "demo" and CONFIGS["small"].ssm_init == "demo"
+    torch.manual_seed(0)
+    model = build_demo("small")
+    mixers = _mixers(model)
+    assert any(m is model.hist_embed_mamba[0].mixer for m in mixers) and len(mixers) > len(model.hist_embed_mamba)
+    assert any(m.bimamba for m in mixers)  # the decoder's bidirectional blocks: dt_proj_b too
+    for mixer in mixers:
+        mixer.requires_grad_(False)
+        for dt_proj in [mixer.dt_proj] + ([mixer.dt_proj_b] if mixer.bimamba else []):
+            assert torch.count_nonzero(dt_proj.bias) == 0  # Δ ≈ softplus(0) = 0.69 at init: short memory
+            fan_out, fan_in = dt_proj.weight.shape
+            bound = math.sqrt(6.0 / (fan_in + fan_out))
+            assert float(dt_proj.weight.abs().max()) <= bound
+            assert float(dt_proj.weight.abs().max()) > 0.8 * bound  # Xavier's range, not Mamba's U(±rank^-½)
+            assert bound < 0.8 * mixer.dt_rank ** -0.5
+        states = mixer.A_log.shape[1]
+        torch.testing.assert_close(mixer.A_log, torch.log(torch.arange(1, states + 1.0)).expand_as(mixer.A_log))
+        assert bool((mixer.D == 1).all())
+
+
+def test_mamba_ssm_init_restores_mambas_delta_init():
+    torch.manual_seed(0)
+    model = build_demo(dataclasses_replace(CONFIGS["small"], ssm_init="mamba"))
+    for mixer in _mixers(model):
+        mixer.requires_grad_(False)
+        for dt_proj in [mixer.dt_proj] + ([mixer.dt_proj_b] if mixer.bimamba else []):
+            dt = torch.nn.functional.softplus(dt_proj.bias)
+            assert 1e-4 - 1e-7 <= dt.min() and dt.max() <= 0.1 + 1e-6  # log-uniform in [1e-3, 0.1]: long memory
+            assert float(dt_proj.weight.abs().max()) <= mixer.dt_rank ** -0.5
+    with pytest.raises(ValueError, match="ssm_init"):
+        dataclasses_replace(CONFIGS["small"], ssm_init="xavier")

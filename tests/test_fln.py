@@ -1,5 +1,5 @@
-"""FLN: nearest-length routing of norms and embedding, no distillation gradient into the long branch,
-a training run on fake samples, and a CLI smoke run."""
+"""FLN: nearest-length routing of norms and embedding, the loss summed (not averaged) over the lengths,
+no distillation gradient into the long branch, a training run on fake samples, and a CLI smoke run."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import importlib.util
 import pytest
 import torch
 
-from baselines.fln import FLN, masked_token_mse, prob_kl
+from baselines.fln import FLN, masked_token_mse, per_view_loss_sum, prob_kl
 from lengthbench.multilength import lengths_grid, truncated_views
 from fake_samples import FakeSamples
 from helpers_batch import random_batch
@@ -16,7 +16,7 @@ from lengthbench.backbones.demo import CONFIGS, DeMoConfig
 from lengthbench.backbones.layers.norms import LengthNorm
 from lengthbench.methods import MethodContext
 from lengthbench.presets import PRESETS
-from lengthbench.protocol import AV2, TruncationProtocol
+from lengthbench.protocol import AV2, TruncationProtocol, truncate_batch
 from lengthbench.registry import DATASETS
 from lengthbench.results import ResultStore
 from lengthbench.runner import TrainData
@@ -78,6 +78,51 @@ def test_only_the_nearest_lengths_norm_and_embedding_act(context) -> None:
             with torch.no_grad():
                 param.copy_(saved)
             assert changed == should_change, f"{name} row {row}"
+
+
+def test_loss_is_the_sum_over_lengths_of_the_per_length_losses(context) -> None:
+    """Σ_L L_backbone(L) + λ·Σ_{L<max}(MSE + KL), each length run on its own (eval mode: no dropout)."""
+    torch.manual_seed(0)
+    method = FLN(context)
+    method.train_mode(False)
+    batch = tiny_batch()
+    with torch.no_grad():
+        terms = method.training_losses(batch)
+        per_length, tokens, masks, logits = [], [], [], []
+        for length in method.lengths:
+            truncated = truncate_batch(batch, length, TINY_PROTOCOL)
+            raw = method.net.encode_raw(truncated, length)
+            output = method.net.decode(method.net.embed(raw))
+            per_length.append(method.net.loss(truncated, output))
+            tokens.append(raw.agent_tokens), masks.append(raw.agent_mask), logits.append(output.logits)
+    assert len(per_length) == 4
+    for key in ("final_reg", "mode_cls", "others_reg", "final_laplace"):
+        torch.testing.assert_close(terms[key], sum(p[key] for p in per_length), atol=1e-4, rtol=1e-4)
+    assert float(terms["final_reg"]) > 2.0 * float(per_length[-1]["final_reg"])  # summed, not averaged
+    feat = sum(masked_token_mse(tokens[v], tokens[-1], masks[v] & masks[-1]) for v in range(3))
+    kl = sum(prob_kl(logits[-1], logits[v]) for v in range(3))
+    torch.testing.assert_close(terms["distill_feat"], feat, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(terms["distill_kl"], kl, atol=1e-5, rtol=1e-4)
+    lam = float(method.options["lambda_distill"])
+    torch.testing.assert_close(terms["total"], sum(p["total"] for p in per_length) + lam * (feat + kl),
+                               atol=1e-4, rtol=1e-4)
+
+
+def test_per_view_loss_sum_adds_each_views_loss() -> None:
+    class Net(torch.nn.Module):
+        def loss(self, batch, output):
+            return {"total": batch["x"].sum() * output.traj.sum(), "rows": torch.tensor(float(batch["x"].shape[0]))}
+
+    from lengthbench.backbones.base import DecoderOutput
+
+    z = torch.zeros(6, 1, 1, 1)
+    output = DecoderOutput(traj=torch.arange(6.0).view(6, 1, 1, 1), logits=z[..., 0, 0], scale=z, mode_traj=z,
+                           mode_logits=z[..., 0, 0], mode_scale=z, dense_traj=z[:, 0], others_traj=z)
+    batch = {"agent_hist_pos": torch.zeros(6, 1, 1, 2), "x": torch.ones(6), "ids": list("abcdef"),
+             "scalar": torch.tensor(1.0)}
+    terms = per_view_loss_sum(Net(), batch, output, views=3)
+    # views of 2 rows: (0+1)·2 + (2+3)·2 + (4+5)·2
+    assert float(terms["total"]) == 30.0 and float(terms["rows"]) == 6.0
 
 
 def test_long_branch_gets_no_distillation_gradient(context) -> None:

@@ -1,10 +1,14 @@
 """LaKD: the virtual-gate importance is the gate gradient, the soft mask scales exactly the rows of
-important units by (1 − Î·ξ) and nothing else, ξ = 0 when L_reg ≥ 0, M optimiser steps per batch
-with the mask built from earlier copies only, and a CLI smoke run."""
+important units by (1 − Î·ξ) and nothing else, ξ = 0 when L_reg ≥ 0, ξ gates on the pure regression
+NLL (so it switches on once that NLL is negative), M optimiser steps per batch with the mask built
+from earlier copies only, ξ per epoch and caveats in the record notes (kept across a resume), and a
+CLI smoke run."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
+import math
 
 import pytest
 import torch
@@ -12,12 +16,12 @@ from torch import nn
 
 import baselines.lakd as lakd_module
 from baselines.lakd import (LaKD, SoftMask, VirtualGates, dataset_gamma, focal_min_error, latent_kl,
-                            normalise_importance, soft_mask_xi)
+                            normalise_importance, regression_key, soft_mask_xi)
 from fake_samples import FakeSamples
 from helpers_batch import random_batch
 from lengthbench.backbones.demo import CONFIGS, DeMoConfig
 from lengthbench.errors import UserError
-from lengthbench.methods import MethodContext
+from lengthbench.methods import MethodContext, truncated_loss
 from lengthbench.presets import PRESETS
 from lengthbench.protocol import AV2, TruncationProtocol
 from lengthbench.registry import DATASETS
@@ -60,6 +64,75 @@ def test_gamma_per_dataset() -> None:
     assert dataset_gamma("-0.65", "av2") == -0.65
     with pytest.raises(UserError):
         dataset_gamma("steep", "av2")
+
+
+def test_regression_key_is_the_backbones_pure_nll(context) -> None:
+    assert LaKD(context).reg_key == "final_nll"
+    assert regression_key("auto", "demo") == "final_nll" and regression_key("auto", "hivt") == "final_laplace"
+    assert regression_key("mode_laplace", "demo") == "mode_laplace"
+    with pytest.raises(UserError, match="reg_key"):
+        regression_key("auto", "unknown-backbone")
+
+
+def _confident_output(output, target: torch.Tensor, scale: float):
+    """The decoder output with every mode on the target and Laplace scale ``scale`` (graph kept)."""
+    traj = output.traj * 0.0 + target[:, None]
+    mode_traj = output.mode_traj * 0.0 + target[:, None]
+    return dataclasses.replace(output, traj=traj, mode_traj=mode_traj, scale=output.scale * 0.0 + scale,
+                               mode_scale=output.mode_scale * 0.0 + scale,
+                               logits=output.logits * 0.0, mode_logits=output.mode_logits * 0.0)
+
+
+def test_xi_gates_on_the_regression_nll_not_on_demos_laplace_term(context) -> None:
+    """Best mode exact, scale 0.25: the regression NLL is ln 0.5 < 0, so ξ = min(1.35·0.69, 1) > 0;
+    DeMo's final_laplace adds 0.5 × the soft cross-entropy (0.5·ln 6) and stays positive (ξ would be 0)."""
+    method = LaKD(context)
+    method.backbone.eval()
+    batch = tiny_batch()
+    target = batch["agent_fut_pos"][:, 0]
+    with torch.no_grad():
+        output = _confident_output(method.backbone(batch, 8), target, 0.25)
+        terms = method.backbone.loss(batch, output)
+    l_reg = float(terms[method.reg_key])
+    assert l_reg == pytest.approx(math.log(0.5), abs=1e-5)
+    assert soft_mask_xi(l_reg, method.gamma) == pytest.approx(min(-1.35 * math.log(0.5), 1.0), abs=1e-5)
+    assert float(terms["final_laplace"]) > 0 and soft_mask_xi(float(terms["final_laplace"]), method.gamma) == 0.0
+
+
+def test_xi_switches_on_in_train_step_once_the_nll_is_negative(context, monkeypatch) -> None:
+    method = LaKD(context)
+    method.gates = VirtualGates(method.backbone)
+    method.mask = SoftMask(method.gates)
+    decode = method.backbone.decode
+    batch = tiny_batch()
+    monkeypatch.setattr(method.backbone, "decode", lambda encoding, **kw: _confident_output(
+        decode(encoding, **kw), batch["agent_fut_pos"][:, 0], 0.25))
+    optimizer = torch.optim.SGD(method.backbone.parameters(), lr=1e-3)
+    trainer = RecordingTrainer(method)
+    values = method.train_step(batch, 0, 0, optimizer, trainer)
+    expected = min(-1.35 * math.log(0.5), 1.0)
+    assert values["final_nll"] == pytest.approx(math.log(0.5), abs=1e-5)
+    assert values["xi"] == pytest.approx(expected, abs=1e-5)
+    second = trainer.calls[1]  # copy 2: scaled by 1 − ξ·Î from copy 1's importance
+    name, importance = next(iter(second["accumulated"].items()))
+    key = _param_name(method, method.gates.units[name][0])
+    assert torch.allclose(second["after"][key], second["before"][key] * (1 - expected * importance)[:, None])
+
+
+def test_copy_total_is_the_backbones_total_plus_kl(context) -> None:
+    """Keys outside the backbone's total (``final_nll``) are not trained on; α = 1 keeps the total."""
+    torch.manual_seed(0)
+    method = LaKD(context)
+    method.backbone.eval()
+    batch = tiny_batch()
+    with torch.no_grad():
+        terms, error, focal = method.copy_losses(batch, 4, None, record=False)
+        own = truncated_loss(method.backbone, batch, 4, TINY_PROTOCOL)
+        torch.testing.assert_close(terms["total"], own["total"])
+        worse, _, _ = method.copy_losses(batch, 2, (error - 1.0, focal + 1.0), record=False)
+        own = truncated_loss(method.backbone, batch, 2, TINY_PROTOCOL)
+        assert float(worse["kl"]) > 0
+        torch.testing.assert_close(worse["total"], own["total"] + worse["kl"])
 
 
 def test_gate_importance_is_the_mean_absolute_per_sample_gate_gradient() -> None:
@@ -181,6 +254,48 @@ def test_fit_takes_m_optimizer_steps_per_batch(context, tmp_path) -> None:
     assert len(steps) == 2 * 3  # 2 batches x M = 3 copies
     assert method.gates is None  # hooks removed after training
     assert method.predict(tiny_batch(), 3).traj.shape == (4, 6, 6, 2)
+
+
+def test_record_notes_hold_xi_per_epoch_and_a_caveat_when_the_mask_never_activates(context, tmp_path) -> None:
+    method = LaKD(context)
+    run = Trainer(PRESET.with_overrides({"epochs": "2"}), tmp_path, torch.device("cpu"), seed=0, protocol_name="av2",
+                  log=lambda s: None)
+    method.fit(TrainData(train=FakeSamples(8, t_obs=8, t_fut=6, lanes=5, points=10), val=None), run)
+    notes = method.record_notes()
+    assert notes["lakd_xi_per_epoch"] == [0.0, 0.0]  # an untrained model's NLL is positive
+    assert len(notes["lakd_l_reg_per_epoch"]) == 2 and min(notes["lakd_l_reg_per_epoch"]) > 0
+    assert notes["lakd_mask_activated"] is False
+    assert len(notes["caveats"]) == 1 and "never activated" in notes["caveats"][0]
+    assert "'final_nll'" in notes["caveats"][0]
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_xi_history_survives_a_resume(context, tmp_path, monkeypatch) -> None:
+    """Killed at the first step of epoch 2, resumed from the epoch-1 checkpoint: epoch 1's ξ stays."""
+    data = TrainData(train=FakeSamples(8, t_obs=8, t_fut=6, lanes=5, points=10), val=None)  # 2 steps per epoch
+    preset = PRESET.with_overrides({"epochs": "2"})
+    monkeypatch.setattr(lakd_module, "soft_mask_xi", lambda l_reg, gamma: 0.25)
+    first = LaKD(context)
+    step = first.train_step
+
+    def dies_in_epoch_2(batch, epoch, *args):
+        if epoch == 1:
+            raise _Killed
+        return step(batch, epoch, *args)
+
+    first.train_step = dies_in_epoch_2
+    with pytest.raises(_Killed):
+        first.fit(data, Trainer(preset, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2", log=lambda s: None))
+    monkeypatch.setattr(lakd_module, "soft_mask_xi", lambda l_reg, gamma: 0.5)
+    resumed = LaKD(context)
+    resumed.fit(data, Trainer(preset, tmp_path, torch.device("cpu"), seed=0, resume=True, protocol_name="av2",
+                              log=lambda s: None))
+    notes = resumed.record_notes()
+    assert notes["lakd_xi_per_epoch"] == pytest.approx([0.25, 0.5])
+    assert notes["lakd_mask_activated"] is True and "caveats" not in notes
 
 
 def _sim_missing() -> str:

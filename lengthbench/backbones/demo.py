@@ -16,10 +16,15 @@ initialises every length's norms. (The difference is 10 extra LayerNorms per len
 parameters each at D=128.)
 
 Deliberate choices, documented:
-* Initialisation: DeMo applies Xavier to *every* ``nn.Linear`` after building the Mamba layers,
-  which also overwrites Mamba's Δ-projection init (bias 0, i.e. Δ ≈ softplus(0) = 0.69). By default
-  we re-apply Mamba's own Δ init afterwards (§1.7 of the spec); ``demo_exact_init=True`` keeps
-  DeMo's literal behaviour.
+* Initialisation (``DeMoConfig.ssm_init``). DeMo's ``ModelForecast.initialize_weights`` applies
+  Xavier-uniform with zero bias to *every* ``nn.Linear`` of the model after the Mamba layers are
+  built, so it also overwrites each Mamba's Δ projection ``dt_proj`` (encoder and decoder
+  alike); A_log = log(1..S) and D = 1 stay Mamba's. This is the default, ``ssm_init="demo"``.
+  ``ssm_init="mamba"`` re-applies Mamba's own Δ init afterwards (bias = softplus⁻¹ of a
+  log-uniform draw in [1e-3, 0.1], weight U(±rank^-½); ``Mamba.reset_ssm_parameters``). What it
+  does to the scan: each step multiplies the state by exp(Δ·A), A = −1 … −S, so a small Δ keeps
+  exp(ΔA) near 1 (long memory) and a large Δ forgets within a few steps. The Δ measured at
+  initialisation under each option is in ``DeMoConfig``'s docstring.
 * The lane encoder keeps DeMo's BatchNorm (its statistics include padded lanes in training).
 * Losses are DeMo's, with target masks applied (``lengthbench.backbones.losses``).
 """
@@ -27,11 +32,12 @@ Deliberate choices, documented:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Literal, Mapping, Sequence, get_args
 
 import torch
 from torch import Tensor, nn
 
+from ..data.sample import AGENT_TYPE_IDS
 from ..protocol import keep_mask, truncate
 from ..registry import register_backbone
 from . import losses
@@ -44,7 +50,14 @@ from .layers.mlp import DropPath, mlp
 from .layers.norms import LengthNorm
 from .layers.time_decoder import TimeDecoder
 
-__all__ = ["DeMoConfig", "CONFIGS", "DeMo", "DeMoSceneEncoder", "build_demo", "history_features", "load_demo_state_dict"]
+__all__ = ["DeMoConfig", "SSMInit", "CONFIGS", "DeMo", "DeMoSceneEncoder", "build_demo", "history_features",
+           "load_demo_state_dict", "OTHER_AGENT_TYPE"]
+
+
+SSMInit = Literal["demo", "mamba"]
+
+# DeMo's combined actor type "other" (static, background, construction, riderless bicycle, unknown).
+OTHER_AGENT_TYPE = AGENT_TYPE_IDS["unknown"]
 
 
 @dataclass(frozen=True)
@@ -53,6 +66,21 @@ class DeMoConfig:
 
     ``norm_lengths``: the training lengths that get their own encoder norms (empty or one length =
     ordinary norms). ``hz`` sets the state queries' times t = 1/hz … T_f/hz seconds.
+
+    ``ssm_init`` — how every Mamba's Δ projection (``dt_proj``) starts; the selective scan updates
+    ``h_t = exp(Δ_t·A)·h_{t−1} + Δ_t·B_t·x_t`` with A = −1 … −S and Δ = softplus(dt_proj(·)), so
+    the initial Δ sets how many steps a state remembers (about 1/(Δ·|A|)):
+
+    * ``"demo"`` (default; DeMo's released code): Xavier-uniform weight, **zero bias**, as DeMo's
+      blanket Linear init leaves it. Δ ≈ softplus(0) = 0.69 (measured in a forward pass at
+      init, ``paper`` and ``small`` sizes, encoder and decoder: median 0.69, 5–95 % 0.61–0.78), so
+      exp(ΔA) ≈ 0.50 per step for the slowest state (A = −1) and 1.5e-5 for A = −16: **short
+      memory** at init, a state forgets within 1–2 steps (the 4-wide causal conv and learning a
+      smaller Δ give the longer context).
+    * ``"mamba"``: Mamba's own init re-applied after the Xavier pass — bias = softplus⁻¹ of a
+      log-uniform draw in [1e-3, 0.1], weight U(±rank^-½). Δ median 0.010 (5–95 %
+      0.0012–0.085), so exp(ΔA) ≈ 0.99 per step for A = −1 (time constant ≈ 100 steps, more
+      than the 50-step history) and ≈ 0.85 for A = −16 (≈ 6 steps): **long memory** at init.
     """
 
     hidden: int = 128
@@ -87,7 +115,7 @@ class DeMoConfig:
     num_actor_types: int = 4
     num_lane_types: int = 3
     norm_lengths: tuple[int, ...] = ()
-    demo_exact_init: bool = False
+    ssm_init: SSMInit = "demo"
 
     def __post_init__(self) -> None:
         if self.hidden % self.num_heads:
@@ -98,6 +126,9 @@ class DeMoConfig:
         object.__setattr__(self, "norm_lengths", tuple(sorted(set(int(v) for v in self.norm_lengths))))
         if any(v < 1 for v in self.norm_lengths):
             raise ValueError(f"DeMoConfig: norm_lengths must be positive, got {self.norm_lengths}")
+        if self.ssm_init not in get_args(SSMInit):
+            raise ValueError(f"DeMoConfig: ssm_init must be one of {', '.join(get_args(SSMInit))}, "
+                             f"got {self.ssm_init!r}")
 
 
 CONFIGS: dict[str, DeMoConfig] = {
@@ -264,8 +295,8 @@ class DeMo(DeMoSceneEncoder, Backbone):
     def reset_parameters(self) -> None:
         nn.init.normal_(self.actor_type_embed, std=0.02)
         nn.init.normal_(self.lane_type_embed, std=0.02)
-        init_linear_and_norms_(self)
-        if not self.config.demo_exact_init:
+        init_linear_and_norms_(self)  # DeMo's blanket Xavier pass: every Linear, dt_proj included
+        if self.config.ssm_init == "mamba":
             for module in self.modules():
                 if isinstance(module, Mamba):
                     module.reset_ssm_parameters()
@@ -292,12 +323,20 @@ class DeMo(DeMoSceneEncoder, Backbone):
 
     # ------------------------------------------------------------------ loss
     def loss(self, batch: dict, output: DecoderOutput) -> dict[str, Tensor]:
-        """DeMo's eight loss terms (all weight 1) and their sum ``"total"``.
+        """DeMo's eight loss terms (all weight 1), their sum ``"total"``, and ``"final_nll"``.
 
         Focal target: ``agent_fut_pos[:, 0]`` (the frame's origin is the focal agent's last observed
         position, so it is already relative), masked by ``agent_fut_valid[:, 0]``. Other agents:
-        future minus their own last observed position, masked by ``agent_fut_valid`` and by being a
-        real agent valid at the last observed step.
+        future minus their own last observed position, masked by ``agent_fut_valid``, by being a
+        real agent valid at the last observed step, and — as DeMo's ``target_mask``
+        (``av2_dataset.py``: ``attr[:, -1] != 3``) — by not being of the combined type "other"
+        (``OTHER_AGENT_TYPE``: static, background, construction, riderless bicycle, unknown).
+        DeMo's AV1 loader has no such filter; lengthbench's AV1 agents are all type 0, so it
+        changes nothing there.
+
+        ``"final_nll"`` is **not** part of ``"total"``: the Laplace NLL of the final head's best mode
+        alone (``final_laplace`` without its 0.5 × soft cross-entropy), a pure regression NLL that
+        can go negative — what LaKD's soft mask gates on (its L_reg).
         """
         target, valid = batch["agent_fut_pos"][:, 0], batch["agent_fut_valid"][:, 0].bool()
         best = losses.best_mode(output.mode_traj, target, valid)
@@ -306,7 +345,8 @@ class DeMo(DeMoSceneEncoder, Backbone):
         hist_pos, hist_valid = batch["agent_hist_pos"][:, 1:], batch["agent_hist_valid"][:, 1:].bool()
         others_target = batch["agent_fut_pos"][:, 1:] - hist_pos[:, :, -1:]
         others_valid = (batch["agent_fut_valid"][:, 1:].bool() & hist_valid[:, :, -1:]
-                        & batch["agent_mask"][:, 1:, None].bool())
+                        & batch["agent_mask"][:, 1:, None].bool()
+                        & (batch["agent_type"][:, 1:, None] != OTHER_AGENT_TYPE))
         terms = {
             "dense_reg": losses.masked_smooth_l1(output.dense_traj, target, valid),
             "mode_reg": losses.wta_smooth_l1(output.mode_traj, target, best, valid),
@@ -318,6 +358,9 @@ class DeMo(DeMoSceneEncoder, Backbone):
             "final_laplace": losses.laplace_nll(output.traj, output.scale, output.logits, target, valid),
         }
         terms["total"] = sum(terms.values())
+        with torch.no_grad():  # a diagnostic, not trained on
+            terms["final_nll"] = losses.laplace_nll(output.traj, output.scale, output.logits, target, valid,
+                                                    soft_weight=0.0)
         return terms
 
 

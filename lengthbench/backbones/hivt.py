@@ -74,7 +74,10 @@ Choices where HiVT does not fit the agent-centric batch or where its paper/code 
 * **Other agents.** HiVT trains every agent with its loss. The backbone contract's
   ``DecoderOutput`` carries a single trajectory per other agent, so only the focal agent gets
   HiVT's multi-modal loss; other agents' most probable mode is trained with a smooth-L1 term
-  (``others_reg``, weight ``others_weight``; DeMo's ``others_reg`` with the same targets and masks).
+  (``others_reg``, weight ``others_weight``; DeMo's ``others_reg`` with the same targets and
+  validity masks). Unlike DeMo's, it keeps agents of type "other" (static, background, …): HiVT's
+  code supervises every agent with an observed future (``reg_mask = ~padding_mask[:, 20:]``, no
+  type filter; AV1 has no types, and lengthbench's AV1 agents are all type 0).
   Loss keys follow the harness's vocabulary: ``final_laplace`` (HiVT's ``reg_loss``),
   ``final_cls`` (HiVT's ``cls_loss``), ``others_reg``, ``total``.
 * **Length-specific norms** (``norm_lengths``): the norms of the temporal transformer (every
@@ -441,7 +444,8 @@ class HiVT(Backbone):
         focal's frame, averaged over the valid (sample, step, coordinate) elements; ``final_cls``:
         soft-target cross-entropy (targets ``softmax(−ΣL2 / #valid)``), averaged over samples with a
         valid step; ``others_reg``: smooth-L1 of the other agents' most probable mode against their
-        future relative to their current position (valid there, real, future step observed).
+        future relative to their current position (valid there, real, future step observed; every
+        agent type, as in HiVT's code — DeMo's backbone instead drops type "other").
         """
         pos, valid = batch["agent_hist_pos"], batch["agent_hist_valid"].bool()
         heading = batch["agent_hist_heading"] * valid.to(pos.dtype)
