@@ -3,7 +3,9 @@
 For each length, every validation batch is truncated with ``protocol.truncate_batch`` (the one
 truncation function), the method predicts from the truncated batch only, and per-sample
 ``forecast_metrics`` of the focal agent are accumulated (exact sums and counts; reduced across
-ranks under ``torch.distributed``). Methods that return a backfilled past are also scored on it
+ranks under ``torch.distributed``): every key of ``metric_keys(EVAL_KS)``, i.e. the official
+minADE/minFDE/MR/brier-minFDE and the paper-convention ``minADE_6_indep``, at every length, in the
+means and in the per-sample arrays. Methods that return a backfilled past are also scored on it
 against the hidden true past (``backfill_metrics``).
 """
 
@@ -71,8 +73,9 @@ def backfill_metrics(backfill: torch.Tensor, prob: Optional[torch.Tensor], true_
         obs_len: the observed length; the hidden prefix is the first ``T_h - obs_len`` steps.
     Returns:
         per-sample ``minADE_k``/``minFDE_k`` (K = 1 and 6 where available) with FDE taken at the
-        **oldest** reconstructed step (the far end from the observation), and the ``[B]`` mask of
-        samples whose hidden past is fully observed (only those are scored).
+        **oldest** reconstructed step (the far end from the observation), ``minADE_6_indep`` (the
+        paper's min-over-modes ADE) where K = 6 is available, and the ``[B]`` mask of samples whose
+        hidden past is fully observed (only those are scored).
     """
     hidden = true_history.shape[1] - obs_len
     # Reverse time so that the "final" step of forecast_metrics is the oldest hidden step.
@@ -82,7 +85,7 @@ def backfill_metrics(backfill: torch.Tensor, prob: Optional[torch.Tensor], true_
         prob = torch.full(pred.shape[:2], 1.0 / pred.shape[1], device=pred.device)
     ks = tuple(k for k in EVAL_KS if k <= pred.shape[1])
     values = forecast_metrics(pred, prob, gt, ks=ks)
-    keep = {k: v for k, v in values.items() if k.startswith(("minADE", "minFDE")) and not k.endswith("indep")}
+    keep = {k: v for k, v in values.items() if k.startswith(("minADE", "minFDE"))}
     return keep, true_valid[:, :hidden].all(dim=1)
 
 

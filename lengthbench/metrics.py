@@ -6,8 +6,13 @@ endpoint error; minADE_K is that mode's ADE, minFDE_K its FDE, MR_K whether its 
 miss threshold, brier-minFDE_K its FDE plus (1 - p)^2, with p renormalised over the K modes.
 K = 1 takes the most probable mode.
 
-The TaPD/DeMo papers' torchmetrics instead take the minimum ADE over modes independently of the
-FDE; that variant is reported under ``minADE_K_indep`` so the two are never confused.
+Paper convention (the TaPD paper's eq. for minADE_K, and the DeMo/Forecast-MAE torchmetrics the
+baselines it quotes were scored with): minADE_K = min over the K modes of ADE_k, taken
+independently of the FDE, so it is never above the official minADE_K. It is reported as its own
+key, ``minADE_K_indep`` (``paper_key("minADE_K")``), so the two are never confused. The paper's
+minFDE_K (min over modes of FDE_k) and MR_K (that minFDE above 2 m) equal the official ones; with
+K = 1 there is one mode and both minADE conventions coincide, so there is no ``minADE_1_indep``:
+``minADE_1`` serves both.
 
 All functions take torch tensors:
     traj [B, K, T, 2]  predicted positions,
@@ -19,11 +24,13 @@ over several processes are exact.
 
 from __future__ import annotations
 
-from typing import Iterable, Mapping, Sequence
+import re
+from typing import Final, Iterable, Mapping, Optional, Sequence
 
 import torch
 
-__all__ = ["MISS_THRESHOLD_M", "metric_keys", "forecast_metrics", "MetricAccumulator"]
+__all__ = ["MISS_THRESHOLD_M", "metric_keys", "forecast_metrics", "MetricAccumulator", "indep_key", "paper_key",
+           "ade_convention", "OFFICIAL", "INDEPENDENT"]
 
 MISS_THRESHOLD_M = 2.0
 
@@ -34,8 +41,34 @@ def metric_keys(ks: Sequence[int] = (1, 6)) -> list[str]:
     for k in ks:
         keys += [f"minADE_{k}", f"minFDE_{k}", f"MR_{k}"]
     keys.append(f"brier_minFDE_{max(ks)}")
-    keys += [f"minADE_{k}_indep" for k in ks]
+    keys += [indep_key(k) for k in ks if k > 1]
     return keys
+
+
+OFFICIAL: Final = "official"
+INDEPENDENT: Final = "independent"
+_ADE_KEY: Final = re.compile(r"minADE_(\d+)(_indep)?")
+
+
+def indep_key(k: int) -> str:
+    """``minADE_<k>_indep``: the paper-convention minADE (min over the top-k modes of ADE)."""
+    return f"minADE_{k}_indep"
+
+
+def ade_convention(key: str) -> Optional[str]:
+    """Which minADE convention a metric key follows: ``OFFICIAL`` (ADE of the min-FDE mode),
+    ``INDEPENDENT`` (min over modes of ADE), None when ``key`` is no multi-mode minADE (minADE_1,
+    where the two coincide, and every other metric)."""
+    match = _ADE_KEY.fullmatch(key)
+    if match is None or int(match.group(1)) == 1:
+        return None
+    return INDEPENDENT if match.group(2) else OFFICIAL
+
+
+def paper_key(key: str) -> str:
+    """Our key for the quantity the TaPD paper reports as ``key``: ``minADE_6`` → ``minADE_6_indep``;
+    minADE_1, minFDE_K, MR_K and already-independent keys are returned unchanged."""
+    return indep_key(int(key.split("_")[1])) if ade_convention(key) == OFFICIAL else key
 
 
 def _check_inputs(traj: torch.Tensor, prob: torch.Tensor, gt: torch.Tensor, ks: Sequence[int]) -> None:
@@ -71,7 +104,8 @@ def forecast_metrics(
         miss_threshold_m: an endpoint error above this is a miss.
     Returns:
         ``{key: [B] float tensor}`` with keys ``metric_keys(ks)``: minADE_k, minFDE_k, MR_k for each
-        k, brier_minFDE_{max k}, and minADE_k_indep (min ADE over modes taken independently).
+        k, brier_minFDE_{max k}, and minADE_k_indep for each k > 1 (the paper convention: min over
+        the top-k modes of ADE, taken independently of the FDE; ≤ minADE_k).
     """
     _check_inputs(traj, prob, gt, ks)
     traj = traj.double() if traj.dtype == torch.float64 else traj.float()
@@ -96,7 +130,8 @@ def forecast_metrics(
     p_best = (p_top / p_top.sum(dim=1, keepdim=True).clamp_min(1e-12)).gather(1, best_top[:, None]).squeeze(1)
     out[f"brier_minFDE_{k_max}"] = fde_top + (1.0 - p_best) ** 2
     for k in ks:
-        out[f"minADE_{k}_indep"] = ade[:, :k].min(dim=1).values
+        if k > 1:
+            out[indep_key(k)] = ade[:, :k].min(dim=1).values
     return {key: out[key] for key in metric_keys(ks)}
 
 

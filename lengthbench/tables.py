@@ -12,7 +12,8 @@ Kinds (``KINDS``), each a function ``build_<kind>`` returning a ``Table``:
 - ``efficiency``: params (M), FLOPs (G), latency (ms) from ``<runs>/<dataset>/efficiency/*.json``
   (``lengthbench.tables_efficiency``).
 - ``fixed-length``: minFDE_6 / minADE_6 / MR_6 at the full history, our rows above the paper's
-  published rows (``leaderboards/reference``), which are marked as numbers on other data.
+  published rows (``leaderboards/reference``), which are marked as numbers on other data. Both use
+  the paper's minADE convention (min over modes, our ``minADE_6_indep``; see ``lengthbench.metrics``).
 - ``plugplay``: methods on the ``hivt`` backbone beside the same methods on ``demo``.
 
 Choices: when a dataset holds several configs of one method for a table, the one with the most
@@ -21,6 +22,13 @@ seeds (sample std). Best is bold and second underlined per column, metric and se
 better, compared at the printed precision; ties share a mark). Where both have per-sample files
 (``lengthbench.stats_tests``), the best's lead over the second is tested and a ``†`` marks a
 lead that is not significant (p ≥ 0.05).
+
+Footnotes (``add_footnotes``, every kind built from run records): each minADE column's convention
+(official: ADE of the lowest-FDE mode; ``_indep``: the paper's min over modes); ``—`` for a value
+a record lacks (written before lengthbench reported that metric), never replaced by another
+metric; and the caveats methods record in ``record.notes["caveats"]`` (a list of strings), marked
+``[c1]`` … after the row's name and printed once per distinct text, naming the row, method,
+dataset and seeds.
 """
 
 from __future__ import annotations
@@ -32,19 +40,20 @@ from pathlib import Path
 from typing import Callable, Final, Iterable, Mapping, Optional, Sequence
 
 from lengthbench.errors import UserError
-from lengthbench.metrics import metric_keys
+from lengthbench.metrics import INDEPENDENT, OFFICIAL, ade_convention, metric_keys, paper_key
 from lengthbench.results import ResultStore, RunRecord, atomic_write_text
 from lengthbench.stats_tests import DEFAULT_ALPHA, PerSample, compare_runs, load_per_sample, per_sample_key
 from lengthbench.tables_efficiency import EfficiencyRow, efficiency_dir, load_efficiency
-from lengthbench.tables_model import Column, Entry, Row, Stat, Table, rank_table
-from lengthbench.tables_reference import load_reference
-from lengthbench.tables_render import FORMATS, render, render_csv
+from lengthbench.tables_model import Caveat, Column, Entry, Row, Stat, Table, rank_table
+from lengthbench.tables_reference import load_reference, reference_metric
+from lengthbench.tables_render import FORMATS, UNAVAILABLE, render, render_csv
 
 __all__ = [
     "KINDS", "DEFAULT_METRICS", "NoRecords", "RunGroup", "group_records", "parse_metrics", "method_label",
     "compare_groups", "method_sort_key",
     "build_compare", "build_ablation", "build_combination", "build_backfill", "build_efficiency",
-    "build_fixed_length", "build_plugplay", "build_tables", "load_records", "attach_tests", "tables_from_args",
+    "build_fixed_length", "build_plugplay", "build_tables", "load_records", "attach_tests", "add_footnotes",
+    "record_caveats", "tables_from_args",
 ]
 
 KINDS: Final = ("compare", "ablation", "combination", "backfill", "efficiency", "fixed-length", "plugplay")
@@ -127,6 +136,27 @@ class RunGroup:
         """The seed statistic of ``metric`` at ``obs_len`` (None when no seed has it)."""
         tables = [r.backfill_metrics if backfill else r.metrics for r in self.records]
         return Stat.of([t[obs_len][metric] for t in tables if metric in t.get(obs_len, {})])
+
+    def lacking(self, obs_len: int, metric: str, backfill: bool = False) -> list[int]:
+        """Seeds evaluated at ``obs_len`` whose record has no ``metric`` there (older records)."""
+        seeds = []
+        for record in self.records:
+            table = record.backfill_metrics if backfill else record.metrics
+            if obs_len in table and metric not in table[obs_len]:
+                seeds.append(record.seed)
+        return seeds
+
+    def caveats(self) -> list[Caveat]:
+        """Every seed's ``record.notes["caveats"]``."""
+        return [Caveat(self.dataset, r.seed, text) for r in self.records for text in record_caveats(r)]
+
+
+def record_caveats(record: RunRecord) -> list[str]:
+    """The human-readable caveats a method recorded (``record.notes["caveats"]``: a list of strings;
+    a lone string counts as one), without empty or repeated ones."""
+    value = record.notes.get("caveats") or []
+    texts = list(value) if isinstance(value, (list, tuple)) else [value]
+    return list(dict.fromkeys(" ".join(str(text).split()) for text in texts if str(text).strip()))
 
 
 def group_records(records: Iterable[RunRecord], store: ResultStore) -> list[RunGroup]:
@@ -235,16 +265,26 @@ def _length_columns(groups: Sequence[RunGroup], metrics: tuple[str, ...], backfi
     return columns
 
 
+def _entry(group: Optional[RunGroup], obs_len: int, metric: str, backfill: bool) -> Entry:
+    """The cell entry of ``group``; unavailable (never another metric) when a seed's record lacks ``metric``."""
+    if group is None:
+        return Entry(metric)
+    lacking = group.lacking(obs_len, metric, backfill)
+    if lacking:
+        which = (f"the record of seed {lacking[0]} predates" if len(lacking) == 1
+                 else f"the records of seeds {', '.join(map(str, lacking))} predate")
+        return Entry(metric, unavailable=f"{which} {metric}; rerun eval", lacking_seeds=tuple(lacking))
+    return Entry(metric, group.stat(obs_len, metric, backfill))
+
+
 def _build_rows(specs: Sequence[_RowSpec], columns: Sequence[Column], backfill: bool) -> list[Row]:
     rows = []
     for spec in specs:
-        cells = []
-        for column in columns:
-            group = spec.groups.get(column.dataset)
-            cells.append([Entry(m, group.stat(column.obs_len, m, backfill) if group else None) for m in column.metrics])
+        cells = [[_entry(spec.groups.get(c.dataset), c.obs_len, m, backfill) for m in c.metrics] for c in columns]
         rows.append(Row(stub=spec.stub, cells=cells, section=spec.section, method=spec.method, setting=spec.setting,
                         config_hashes={d: g.config_hash for d, g in spec.groups.items()},
-                        run_dirs={d: list(g.run_dirs) for d, g in spec.groups.items()}))
+                        run_dirs={d: list(g.run_dirs) for d, g in spec.groups.items()},
+                        caveats=[c for g in spec.groups.values() for c in g.caveats()]))
     return rows
 
 
@@ -269,7 +309,7 @@ def _finish(table: Table, groups: Sequence[RunGroup], notes: Sequence[str], back
     attach_tests(table, backfill=backfill, alpha=alpha)
     note = _seed_note(groups)
     table.notes = ([note] if note else []) + table.notes + list(notes)
-    return table
+    return add_footnotes(table)
 
 
 def _need(groups: Sequence[RunGroup], message: str) -> None:
@@ -402,7 +442,9 @@ def build_plugplay(groups: Sequence[RunGroup], metrics: tuple[str, ...] = DEFAUL
 
 
 def _published_rows(protocol: str, dataset: str, columns: Sequence[Column]) -> list[Row]:
-    """The paper's full-history rows for a protocol, in the columns of ``dataset``."""
+    """The paper's full-history rows for a protocol, in the columns of ``dataset``; a column of our
+    metric ``m`` shows the paper's number for the same quantity (``reference_metric(m)``: the
+    paper's minADE_6 under ``minADE_6_indep``), or nothing where the paper publishes none."""
     source = _PUBLISHED_SOURCES.get(protocol)
     reference = [r for r in load_reference(table="fixed-length") if r.source == source]
     by_method: dict[str, dict[str, float]] = {}
@@ -412,15 +454,21 @@ def _published_rows(protocol: str, dataset: str, columns: Sequence[Column]) -> l
                "for orientation only")
     rows = []
     for method, values in by_method.items():
-        cells = [[Entry(m, Stat(values[m], float("nan"), 1) if c.dataset == dataset and m in values else None,
-                        published=True) for m in c.metrics] for c in columns]
+        cells = [[Entry(m, Stat(values[reference_metric(m)], float("nan"), 1)
+                        if c.dataset == dataset and reference_metric(m) in values else None, published=True)
+                  for m in c.metrics] for c in columns]
         rows.append(Row(stub=[f"{method} [paper]"], cells=cells, section=section, method="", rankable=False,
                         source=source))
     return rows
 
 
 def build_fixed_length(groups: Sequence[RunGroup], metrics: Sequence[str] = FIXED_LENGTH_METRICS) -> Table:
-    """minFDE_6 / minADE_6 / MR_6 at the full history: our rows, then the paper's published rows."""
+    """minFDE_6 / minADE_6 / MR_6 at the full history: our rows, then the paper's published rows.
+
+    ``metrics`` name the paper's quantities; each column shows our metric for the same quantity
+    (``paper_key``), so the minADE column is ``minADE_6_indep`` (min over modes) for our rows and
+    the paper's alike. A record without ``minADE_6_indep`` shows ``—`` there (never the official
+    minADE_6)."""
     notes: list[str] = []
     groups = [g for g in groups if g.method not in ABLATION_VARIANTS and g.backbone in (None, "demo") and g.default_lengths]
     groups = _canonical(groups, lambda g: (g.method,), notes)
@@ -429,11 +477,13 @@ def build_fixed_length(groups: Sequence[RunGroup], metrics: Sequence[str] = FIXE
                   "`lengthbench compare --methods ori,tapd --dataset sim-av2` writes them")
     datasets = _datasets(groups)
     t_obs = {d: next(g.t_obs for g in groups if g.dataset == d) for d in datasets}
+    ours = [paper_key(m) for m in metrics]
     columns = [Column(label=m, metrics=(m,), group=f"{d} ({t_obs[d]}Ts)", dataset=d, obs_len=t_obs[d])
-               for d in datasets for m in metrics]
+               for d in datasets for m in ours]
     rows_by = _rows_by(groups, lambda g: (method_sort_key(g.method), method_label(g.method, g.backbone)))
     specs = [_RowSpec([label], next(iter(by.values())).method, by, section="ours") for (_, label), by in rows_by.items()]
-    table = Table("fixed-length", "Full-history accuracy: our runs above the TaPD paper's published numbers",
+    table = Table("fixed-length", "Full-history accuracy: our runs above the TaPD paper's published numbers "
+                  "(minADE in the paper's convention, min over modes, in both)",
                   ["Method"], columns, _build_rows(specs, columns, backfill=False))
     rank_table(table)
     attach_tests(table)
@@ -443,11 +493,13 @@ def build_fixed_length(groups: Sequence[RunGroup], metrics: Sequence[str] = FIXE
         if protocol in _PUBLISHED_SOURCES and protocol not in shown:
             shown.add(protocol)
             table.rows += _published_rows(protocol, dataset, columns)
-    table.notes = [n for n in [_seed_note(groups)] if n] + notes
+    table.notes = [n for n in [_seed_note(groups)] if n] + table.notes + notes
     if shown:
         table.notes.append("[paper]: published numbers (leaderboards/reference) on the real validation sets with "
-                           "the paper's training; not comparable with runs on other data")
-    return table
+                           "the paper's training; not comparable with runs on other data. Their minADE_6 is the "
+                           "paper's min over modes, shown under minADE_6_indep beside ours in the same convention; "
+                           "minFDE_6 and MR_6 mean the same in both conventions")
+    return add_footnotes(table)
 
 
 def build_efficiency(store: ResultStore, datasets: Sequence[str]) -> Table:
@@ -483,6 +535,74 @@ def build_efficiency(store: ResultStore, datasets: Sequence[str]) -> Table:
     devices = sorted({r.device or "unknown" for rows in rows_by_dataset.values() for r in rows})
     table = Table("efficiency", "Parameters (M), FLOPs (G) and latency (ms, median and 90th percentile) by input length",
                   ["Len"], columns, table_rows, notes=[f"device: {', '.join(devices)}"], ranked=False)
+    return table
+
+
+# ---------------------------------------------------------------------------------------------
+# Footnotes: minADE conventions, values a record lacks, method caveats
+
+
+def _convention_note(metric: str) -> Optional[str]:
+    convention, k = ade_convention(metric), metric.split("_")[1]
+    if convention == OFFICIAL:
+        return (f"{metric}: official Argoverse convention, the ADE of the mode with the lowest FDE; the TaPD paper's "
+                f"numbers (leaderboards/reference) take the minimum ADE over the modes instead ({paper_key(metric)}, "
+                f"`--metric {paper_key(metric)}`), so they are not comparable with this column")
+    if convention == INDEPENDENT:
+        return (f"{metric}: the TaPD paper's convention, the minimum over the {k} modes of each mode's ADE, taken "
+                f"independently of the FDE (the paper's minADE_{k}); never above the official minADE_{k} (the ADE "
+                "of the lowest-FDE mode)")
+    return None
+
+
+def _row_name(row: Row) -> str:
+    """``DeMo_LaKD (lakd)``; rows whose stub is only check marks: ``TaPD (tapd, PS+PKD+TBM)``."""
+    label = " ".join(s for s in row.stub if s)
+    if not any(ch.isalnum() for ch in label):
+        label = METHOD_LABELS.get(row.method, row.method)
+        return f"{label} ({row.method}, {row.setting})" if row.setting else f"{label} ({row.method})"
+    return f"{label} ({row.method})" if row.method else label
+
+
+def _seeds_text(pairs: Iterable[tuple[str, int]]) -> str:
+    """``sim-av2 seeds 0, 1; sim-av1 seed 0`` from (dataset, seed) pairs."""
+    by_dataset: dict[str, list[int]] = {}
+    for dataset, seed in pairs:
+        by_dataset.setdefault(dataset, [])
+        if seed not in by_dataset[dataset]:
+            by_dataset[dataset].append(seed)
+    return "; ".join(f"{d} seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, sorted(seeds)))}"
+                     for d, seeds in by_dataset.items())
+
+
+def add_footnotes(table: Table) -> Table:
+    """Append the footnotes every table built from run records carries (see module docstring):
+    which convention each minADE column uses, why a ``—`` cell has no value, and the caveats of
+    the runs behind each row (``[cN]`` marks on the rows, one note per distinct caveat text)."""
+    shown = list(dict.fromkeys(m for c in table.columns for m in c.metrics))
+    table.notes += [note for note in map(_convention_note, shown) if note]
+    lacking: dict[str, dict[str, list[tuple[str, int]]]] = {}
+    for row in table.rows:
+        for column, entries in zip(table.columns, row.cells):
+            for entry in entries:
+                if entry.stat is None and entry.unavailable:
+                    runs = lacking.setdefault(entry.metric, {}).setdefault(_row_name(row), [])
+                    runs += [(column.dataset, seed) for seed in entry.lacking_seeds]
+    for metric, rows in lacking.items():
+        what = " (the paper-convention minADE)" if ade_convention(metric) == INDEPENDENT else ""
+        runs = "; ".join(f"{name}, {_seeds_text(pairs)}" for name, pairs in rows.items())
+        table.notes.append(f"{UNAVAILABLE} {metric} unavailable: the record predates {metric}{what}; rerun eval to "
+                           f"fill it (no other metric is shown in its place). Records without it: {runs}")
+    texts: dict[str, dict[str, list[tuple[str, int]]]] = {}
+    for row in table.rows:
+        for caveat in row.caveats:
+            texts.setdefault(caveat.text, {}).setdefault(_row_name(row), []).append((caveat.dataset, caveat.seed))
+    marks = {text: f"c{n}" for n, text in enumerate(texts, start=1)}
+    for row in table.rows:
+        row.marks = list(dict.fromkeys(marks[c.text] for c in row.caveats))
+    for text, rows in texts.items():
+        runs = " and ".join(f"{name}, {_seeds_text(pairs)}" for name, pairs in rows.items())
+        table.notes.append(f"[{marks[text]}] caveat recorded by {runs}: {text}")
     return table
 
 

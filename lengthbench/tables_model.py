@@ -5,6 +5,10 @@ an observation length, or a metric), and ``Row``s grouped into sections. Each ce
 ``Entry`` per metric (``0.617/1.203`` is two entries), each a seed ``Stat`` (mean, std, n).
 ``rank_table`` marks the best (rank 1) and second best (rank 2) per column, metric and
 section, lower being better; ``tables_render`` turns a Table into Markdown, LaTeX or CSV.
+
+Footnotes: an ``Entry`` whose record lacks its metric carries the reason in ``unavailable``
+(rendered ``—``, never another metric in its place); a ``Row`` carries its runs' ``Caveat``s
+(``record.notes["caveats"]``) and the footnote ``marks`` the table builder gave them.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import numpy as np
 
 from lengthbench.stats_tests import PairedResult
 
-__all__ = ["Stat", "Entry", "Column", "Row", "Table", "rank_table", "rank_cells"]
+__all__ = ["Stat", "Entry", "Caveat", "Column", "Row", "Table", "rank_table", "rank_cells"]
 
 
 @dataclass(frozen=True)
@@ -49,6 +53,9 @@ class Entry:
         rank: 1 best, 2 second best, 0 not ranked.
         test: for a rank-1 entry whose lead was tested on per-sample data, the paired result.
         published: a number from the paper (``leaderboards/reference``), not one of our runs.
+        unavailable: why there is no value although the row has runs here (e.g. the record
+            predates the metric); empty otherwise. Rendered ``—`` with a footnote.
+        lacking_seeds: the seeds whose records lack the metric (for that footnote).
     """
 
     metric: str
@@ -56,10 +63,21 @@ class Entry:
     rank: int = 0
     test: Optional[PairedResult] = None
     published: bool = False
+    unavailable: str = ""
+    lacking_seeds: tuple[int, ...] = ()
 
     @property
     def lead_not_significant(self) -> bool:
         return self.rank == 1 and self.test is not None and not self.test.significant
+
+
+@dataclass(frozen=True)
+class Caveat:
+    """A human-readable caveat a method recorded about one run (``record.notes["caveats"]``)."""
+
+    dataset: str
+    seed: int
+    text: str
 
 
 @dataclass(frozen=True)
@@ -86,6 +104,8 @@ class Row:
         run_dirs: ``{dataset: [run folder per seed]}`` for per-sample files.
         rankable: whether the row takes part in best/second marking.
         source: ``"ours"`` or the paper table label of a published row.
+        caveats: the caveats recorded by the runs behind the row (every dataset and seed).
+        marks: footnote labels (``c1`` …) of those caveats, printed after the first stub cell.
     """
 
     stub: list[str]
@@ -97,6 +117,8 @@ class Row:
     run_dirs: dict[str, list[Path]] = field(default_factory=dict)
     rankable: bool = True
     source: str = "ours"
+    caveats: list[Caveat] = field(default_factory=list)
+    marks: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -125,8 +147,11 @@ class Table:
 
 
 def rank_cells(entries: Sequence[Entry], digits: int) -> None:
-    """Set rank 1 on the lowest displayed mean(s) and rank 2 on the next distinct one(s)."""
+    """Set rank 1 on the lowest displayed mean(s) and rank 2 on the next distinct one(s); a lone
+    value (the others missing or unavailable) is not ranked."""
     valued = [e for e in entries if e.stat is not None and math.isfinite(e.stat.mean)]
+    if len(valued) < 2:
+        return
     levels = sorted({round(e.stat.mean, digits) for e in valued})
     for entry in valued:
         level = round(entry.stat.mean, digits)

@@ -13,6 +13,12 @@ These are facts from the paper, never outputs of lengthbench. Columns (``REFEREN
 
 Cells the paper leaves as "-" (not reported) have no row. ``tests/test_reference.py`` checks every
 value against the paper's LaTeX source.
+
+Metric names are the paper's, in the paper's convention: its ``minADE_K`` is the minimum over the
+K modes of each mode's ADE (the paper's eq. for minADE_K; the DeMo/Forecast-MAE torchmetrics), which
+lengthbench reports as ``minADE_K_indep``; lengthbench's own ``minADE_K`` is the official Argoverse
+one (the ADE of the lowest-FDE mode), a number the paper does not publish. ``minFDE_K`` and ``MR_K``
+mean the same in both. ``reference_metric`` maps our key to the reference name of the same quantity.
 """
 
 from __future__ import annotations
@@ -23,8 +29,9 @@ from pathlib import Path
 from typing import Final, Optional
 
 from lengthbench.errors import DataError, UserError
+from lengthbench.metrics import INDEPENDENT, OFFICIAL, ade_convention
 
-__all__ = ["REFERENCE_COLUMNS", "ReferenceRow", "reference_dir", "load_reference"]
+__all__ = ["REFERENCE_COLUMNS", "ReferenceRow", "reference_dir", "load_reference", "reference_metric"]
 
 REFERENCE_COLUMNS: Final = ("source", "table", "method", "method_key", "backbone", "dataset", "obs_len",
                             "setting", "metric", "value", "mark")
@@ -45,6 +52,16 @@ class ReferenceRow:
     metric: str
     value: float
     mark: str
+
+
+def reference_metric(key: str) -> Optional[str]:
+    """The reference CSVs' metric name for the quantity our ``key`` measures, None if the paper
+    publishes no such number: ``minADE_6_indep`` → ``minADE_6``; our official ``minADE_6`` → None;
+    ``minFDE_6``, ``MR_6``, ``minADE_1`` … unchanged."""
+    convention = ade_convention(key)
+    if convention == INDEPENDENT:
+        return key.removesuffix("_indep")
+    return None if convention == OFFICIAL else key
 
 
 def reference_dir() -> Path:

@@ -1,12 +1,16 @@
 """Render a ``Table`` as Markdown (GitHub), LaTeX (a booktabs ``tabular``) or long-format CSV.
 
 - Markdown: best ``**x**``, second ``<u>x</u>``, a ``†`` after a best whose lead over the second
-  best is not significant; sections as italic rows; caption above, notes below.
+  best is not significant; ``–`` no value, ``—`` a value the record lacks (footnoted); a row's
+  caveat marks (``[c1]``) after its first stub cell; sections as italic rows; caption above,
+  notes (footnotes) below.
 - LaTeX: one ``tabular`` environment (``\\toprule``/``\\midrule``/``\\bottomrule``, grouped
   headers with ``\\multicolumn`` and ``\\cmidrule``, ``\\textbf``/``\\underline``); notes are
   full-width rows after ``\\bottomrule``, so the output is a complete table body for a
   ``table`` float. Needs ``booktabs`` and ``amssymb`` (for ``\\checkmark``).
-- CSV: one row per table row × column × metric with the seed statistics (``CSV_COLUMNS``).
+- CSV: one row per table row × column × metric with the seed statistics (``CSV_COLUMNS``); an
+  entry the record lacks has a row with an empty ``mean`` and the reason in ``notes``, which also
+  holds the caveats of the row's runs on that dataset (``[c1] text (seeds 0, 1)``, ``; ``-joined).
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import unicodedata
 from typing import Callable, Final, Sequence
 
 from lengthbench.tables_model import Column, Entry, Row, Table
@@ -23,16 +28,18 @@ __all__ = ["FORMATS", "CSV_COLUMNS", "render", "render_markdown", "render_latex"
 
 FORMATS: Final = ("md", "tex", "csv")
 MISSING: Final = "–"
+UNAVAILABLE: Final = "—"
 DAGGER: Final = "†"
 CSV_COLUMNS: Final = ("kind", "section", "row", "method", "setting", "dataset", "config_hash", "obs_len",
                       "column", "metric", "mean", "std", "n_seeds", "rank", "p_value", "ci_low", "ci_high",
-                      "test", "source")
+                      "test", "source", "notes")
 
 
 def format_stat(entry: Entry, digits: int) -> str:
-    """``0.617`` or ``0.617 ± 0.004`` (with several seeds); ``–`` when there is no value."""
+    """``0.617`` or ``0.617 ± 0.004`` (with several seeds); ``—`` when the record lacks the value
+    (``entry.unavailable``), ``–`` when the row has nothing there."""
     if entry.stat is None:
-        return MISSING
+        return UNAVAILABLE if entry.unavailable else MISSING
     text = f"{entry.stat.mean:.{digits}f}"
     if entry.stat.n > 1 and math.isfinite(entry.stat.std):
         text += f" ± {entry.stat.std:.{digits}f}"
@@ -59,6 +66,15 @@ def _tex_cell(entries: Sequence[Entry], digits: int) -> str:
                  r"$^\dagger$")
 
 
+def _stub(row: Row, mark: Callable[[str], str], escape: Callable[[str], str]) -> list[str]:
+    """The row's stub cells, escaped, with its footnote marks after the first one."""
+    cells = [escape(s) for s in row.stub]
+    if row.marks and cells:
+        text = mark("[" + ",".join(row.marks) + "]")
+        cells[0] = f"{cells[0]} {text}" if cells[0] else text
+    return cells
+
+
 def _header_labels(table: Table) -> list[str]:
     return [f"{c.group} {c.label}".strip() for c in table.columns]
 
@@ -74,7 +90,7 @@ def render_markdown(table: Table) -> str:
         if show_sections:
             lines.append("| " + " | ".join([f"*{esc(section)}*"] + [""] * (len(header) - 1)) + " |")
         for row in table.rows_in(section):
-            cells = [esc(s) for s in row.stub] + [_md_cell(entries, table.digits) for entries in row.cells]
+            cells = _stub(row, lambda m: m, esc) + [_md_cell(entries, table.digits) for entries in row.cells]
             lines.append("| " + " | ".join(cells) + " |")
     if table.notes:
         lines += [""] + [f"{note}  " for note in table.notes]
@@ -85,13 +101,36 @@ _LATEX_CHARS: Final = {
     "\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{",
     "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}", "±": r"$\pm$", "✓": r"\checkmark",
     "†": r"$^\dagger$", "–": "--", "—": "---", "·": r"$\cdot$", "≥": r"$\geq$", "≤": r"$\leq$", "−": "$-$",
-    "↓": r"$\downarrow$", "×": r"$\times$", "<": r"$<$", ">": r"$>$",
+    "↓": r"$\downarrow$", "×": r"$\times$", "<": r"$<$", ">": r"$>$", "‡": r"$^\ddagger$", "→": r"$\rightarrow$",
+    "≈": r"$\approx$", "≠": r"$\neq$", "∞": r"$\infty$", "…": r"\ldots{}", "°": r"$^\circ$", "µ": r"$\mu$",
+    "ς": r"$\varsigma$", "‘": "`", "’": "'", "“": "``", "”": "''", "\u00a0": "~",
 }
+# Greek letters without a LaTeX command of their own look like these Latin letters.
+_GREEK_AS_LATIN: Final = {"omicron": "o", "Alpha": "A", "Beta": "B", "Epsilon": "E", "Zeta": "Z", "Eta": "H",
+                          "Iota": "I", "Kappa": "K", "Mu": "M", "Nu": "N", "Omicron": "O", "Rho": "P", "Tau": "T",
+                          "Chi": "X"}
+
+
+def _latex_char(ch: str) -> str:
+    """One character for pdflatex: ASCII as is (specials escaped), Greek letters as math
+    (``ξ`` → ``$\\xi$``), other non-ASCII characters by their base letter without accents (``é`` → ``e``)
+    or, failing that, as ``[U+XXXX]``."""
+    if ch in _LATEX_CHARS:
+        return _LATEX_CHARS[ch]
+    if ch.isascii():
+        return ch
+    words = unicodedata.name(ch, "").split()
+    if len(words) == 4 and words[:3] in (["GREEK", "SMALL", "LETTER"], ["GREEK", "CAPITAL", "LETTER"]):
+        letter = words[3].lower() if words[1] == "SMALL" else words[3].capitalize()
+        letter = letter.replace("amda", "ambda")  # Unicode spells lambda LAMDA
+        return _GREEK_AS_LATIN.get(letter, f"$\\{letter}$")
+    base = "".join(c for c in unicodedata.normalize("NFKD", ch) if not unicodedata.combining(c))
+    return latex_escape(base) if base and base != ch else f"[U+{ord(ch):04X}]"
 
 
 def latex_escape(text: str) -> str:
-    """Plain (unicode) text → LaTeX source that typesets it."""
-    return "".join(_LATEX_CHARS.get(ch, ch) for ch in text)
+    """Plain (unicode) text → LaTeX source that typesets it with pdflatex (see ``_latex_char``)."""
+    return "".join(_latex_char(ch) for ch in text)
 
 
 def _group_spans(columns: Sequence[Column]) -> list[tuple[str, int, int]]:
@@ -121,7 +160,8 @@ def _latex_header(table: Table) -> list[str]:
 
 
 def _latex_row(table: Table, row: Row) -> str:
-    cells = [latex_escape(s) for s in row.stub] + [_tex_cell(entries, table.digits) for entries in row.cells]
+    cells = _stub(row, lambda m: rf"\textsuperscript{{{m}}}", latex_escape) + [_tex_cell(entries, table.digits)
+                                                                                 for entries in row.cells]
     return " & ".join(cells) + r" \\"
 
 
@@ -148,13 +188,38 @@ def _number(value: float) -> str:
     return "" if value is None or not math.isfinite(value) else format(float(value), ".10g")
 
 
+def _caveat_notes(row: Row, dataset: str) -> list[str]:
+    """``[c1] text (seeds 0, 1)`` for each caveat of the row's runs on ``dataset`` (marks as in md/tex)."""
+    texts: dict[str, list[int]] = {}
+    for caveat in row.caveats:
+        if caveat.dataset == dataset:
+            texts.setdefault(caveat.text, []).append(caveat.seed)
+    # add_footnotes gives row.marks in the order of the row's distinct caveat texts
+    marks = dict(zip(dict.fromkeys(c.text for c in row.caveats), row.marks))
+    out = []
+    for text, seeds in texts.items():
+        seeds = sorted(set(seeds))
+        mark = f"[{marks[text]}] " if text in marks else ""
+        out.append(f"{mark}{text} (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))})")
+    return out
+
+
 def csv_rows(table: Table) -> list[dict[str, str]]:
-    """One dict per row × column × metric that has a value (keys ``CSV_COLUMNS``)."""
+    """One dict per row × column × metric that has a value or is unavailable (keys ``CSV_COLUMNS``)."""
     out = []
     for row in table.rows:
         for column, entries in zip(table.columns, row.cells):
+            caveats = _caveat_notes(row, column.dataset)
             for entry in entries:
                 if entry.stat is None:
+                    if entry.unavailable:
+                        out.append({**dict.fromkeys(CSV_COLUMNS, ""), "kind": table.kind, "section": row.section,
+                                    "row": " ".join(s for s in row.stub if s), "method": row.method,
+                                    "setting": row.setting, "dataset": column.dataset,
+                                    "config_hash": row.config_hashes.get(column.dataset, ""),
+                                    "obs_len": "" if column.obs_len is None else str(column.obs_len),
+                                    "column": column.label, "metric": entry.metric, "source": row.source,
+                                    "notes": "; ".join([f"unavailable: {entry.unavailable}"] + caveats)})
                     continue
                 test = entry.test
                 out.append({
@@ -166,7 +231,7 @@ def csv_rows(table: Table) -> list[dict[str, str]]:
                     "n_seeds": "" if entry.published else str(entry.stat.n), "rank": str(entry.rank or ""),
                     "p_value": _number(test.p_value) if test else "", "ci_low": _number(test.ci_low) if test else "",
                     "ci_high": _number(test.ci_high) if test else "", "test": test.test if test else "",
-                    "source": row.source,
+                    "source": row.source, "notes": "; ".join(caveats),
                 })
     return out
 

@@ -7,12 +7,16 @@ import pytest
 import torch
 from av2.datasets.motion_forecasting.eval import metrics as av2_metrics
 
-from lengthbench.metrics import MetricAccumulator, forecast_metrics, metric_keys
+from lengthbench.metrics import (INDEPENDENT, OFFICIAL, MetricAccumulator, ade_convention, forecast_metrics,
+                                 metric_keys, paper_key)
 
 
 def av2_reference(traj: np.ndarray, prob: np.ndarray, gt: np.ndarray, k: int, threshold: float = 2.0) -> dict:
-    """Official definitions, sample by sample: best of the top-k modes by FDE (av2/AV1 convention)."""
-    out = {f"minADE_{k}": [], f"minFDE_{k}": [], f"MR_{k}": [], f"brier_minFDE_{k}": [], f"minADE_{k}_indep": []}
+    """Official definitions, sample by sample: best of the top-k modes by FDE (av2/AV1 convention),
+    plus the paper's minADE (min over the top-k modes of av2's per-mode ADE) for k > 1."""
+    out = {f"minADE_{k}": [], f"minFDE_{k}": [], f"MR_{k}": [], f"brier_minFDE_{k}": []}
+    if k > 1:
+        out[f"minADE_{k}_indep"] = []
     for b in range(traj.shape[0]):
         top = np.argsort(-prob[b], kind="stable")[:k]
         forecasts = traj[b, top]
@@ -26,7 +30,8 @@ def av2_reference(traj: np.ndarray, prob: np.ndarray, gt: np.ndarray, k: int, th
         out[f"minFDE_{k}"].append(fde[best])
         out[f"MR_{k}"].append(float(missed[best]))
         out[f"brier_minFDE_{k}"].append(brier[best])
-        out[f"minADE_{k}_indep"].append(ade.min())
+        if k > 1:
+            out[f"minADE_{k}_indep"].append(ade.min())
     return {key: np.asarray(v) for key, v in out.items()}
 
 
@@ -86,15 +91,71 @@ def test_hand_computed(prob, expected) -> None:
         assert out[key].item() == pytest.approx(value), key
 
 
-def test_best_mode_is_chosen_by_endpoint_not_by_ade() -> None:
+# Modes over 3 steps against a ground truth at the origin, given as the distance at each step (an
+# offset along y): (per-step distances, ADE, FDE).
+GOOD_ADE_BAD_END = ([0.0, 0.0, 2.5], 2.5 / 3, 2.5)
+BAD_ADE_GOOD_END = ([1.5, 1.5, 0.5], 3.5 / 3, 0.5)
+CLOSE_ALL_ALONG = ([0.1, 0.1, 0.1], 0.1, 0.1)
+END_1_CLOSE_START = ([0.0, 0.0, 1.0], 1.0 / 3, 1.0)
+END_1_FAR_START = ([1.0, 1.0, 1.0], 1.0, 1.0)
+
+
+@pytest.mark.parametrize(
+    "modes, prob, k, official, indep, min_fde",
+    [
+        # the lowest-FDE mode is not the lowest-ADE mode: official takes its ADE, the paper the other mode's
+        ([GOOD_ADE_BAD_END, BAD_ADE_GOOD_END], [0.5, 0.5], 2, 3.5 / 3, 2.5 / 3, 0.5),
+        ([BAD_ADE_GOOD_END, GOOD_ADE_BAD_END], [0.6, 0.4], 2, 3.5 / 3, 2.5 / 3, 0.5),
+        # the mode best in both is the least probable one: outside the top 2, it decides K = 3 alone
+        ([GOOD_ADE_BAD_END, BAD_ADE_GOOD_END, CLOSE_ALL_ALONG], [0.5, 0.3, 0.2], 2, 3.5 / 3, 2.5 / 3, 0.5),
+        ([GOOD_ADE_BAD_END, BAD_ADE_GOOD_END, CLOSE_ALL_ALONG], [0.5, 0.3, 0.2], 3, 0.1, 0.1, 0.1),
+        # equal endpoint errors: official takes the more probable mode, the paper still the lower ADE
+        ([END_1_CLOSE_START, END_1_FAR_START], [0.3, 0.7], 2, 1.0, 1.0 / 3, 1.0),
+        ([END_1_CLOSE_START, END_1_FAR_START], [0.7, 0.3], 2, 1.0 / 3, 1.0 / 3, 1.0),
+    ],
+    ids=["endpoint-mode-is-not-ade-mode", "same-modes-other-order", "best-mode-outside-top-k",
+         "one-mode-best-in-both", "fde-tie-probable-mode-has-worse-ade", "fde-tie-probable-mode-has-better-ade"],
+)
+def test_official_and_paper_minade_by_hand(modes, prob, k, official, indep, min_fde) -> None:
     gt = torch.zeros(1, 3, 2)
-    good_ade_bad_end = torch.tensor([[0.0, 0], [0, 0], [0, 2.5]])  # ADE 0.833, FDE 2.5
-    bad_ade_good_end = torch.tensor([[0.0, 1.5], [0, 1.5], [0, 0.5]])  # ADE 1.167, FDE 0.5
-    traj = torch.stack([good_ade_bad_end, bad_ade_good_end])[None]
-    out = forecast_metrics(traj, torch.tensor([[0.5, 0.5]]), gt, ks=(2,))
-    assert out["minFDE_2"].item() == pytest.approx(0.5)
-    assert out["minADE_2"].item() == pytest.approx(3.5 / 3)
-    assert out["minADE_2_indep"].item() == pytest.approx(2.5 / 3)
+    traj = torch.tensor([[[[0.0, d] for d in distances] for distances, _, _ in modes]], dtype=torch.float64)
+    out = forecast_metrics(traj, torch.tensor([prob], dtype=torch.float64), gt.double(), ks=(k,))
+    assert out[f"minADE_{k}"].item() == pytest.approx(official)
+    assert out[f"minADE_{k}_indep"].item() == pytest.approx(indep)
+    assert out[f"minFDE_{k}"].item() == pytest.approx(min_fde), "minFDE is the same in both conventions"
+    # the paper's definition, literally: min over the top-k modes of each mode's ADE
+    top = sorted(range(len(modes)), key=lambda i: -prob[i])[:k]
+    assert out[f"minADE_{k}_indep"].item() == pytest.approx(min(modes[i][1] for i in top))
+
+
+def test_k1_has_one_minade_for_both_conventions() -> None:
+    """With one mode the min over modes is that mode's ADE, so there is no ``minADE_1_indep``."""
+    traj, gt = _straight_case()
+    out = forecast_metrics(traj, torch.tensor([[0.7, 0.3]]), gt, ks=(1, 2))
+    assert "minADE_1_indep" not in out and "minADE_1_indep" not in metric_keys((1, 6))
+    assert out["minADE_1"].item() == pytest.approx(3.0)  # the most probable mode's ADE, by either definition
+    assert out["minADE_2_indep"].item() == pytest.approx(0.25)
+
+
+def test_paper_minade_never_exceeds_official() -> None:
+    rng = np.random.default_rng(11)
+    gt = torch.from_numpy(rng.normal(size=(256, 20, 2)).cumsum(axis=1))
+    traj = gt[:, None] + torch.from_numpy(rng.normal(size=(256, 6, 20, 2)).cumsum(axis=2))
+    out = forecast_metrics(traj, torch.softmax(torch.from_numpy(rng.normal(size=(256, 6))), dim=1), gt)
+    assert bool((out["minADE_6_indep"] <= out["minADE_6"] + 1e-12).all())
+    assert bool((out["minADE_6_indep"] < out["minADE_6"] - 1e-6).any()), "the conventions differ on random data"
+
+
+@pytest.mark.parametrize(
+    "key, convention, paper",
+    [("minADE_6", OFFICIAL, "minADE_6_indep"), ("minADE_6_indep", INDEPENDENT, "minADE_6_indep"),
+     ("minADE_1", None, "minADE_1"), ("minFDE_6", None, "minFDE_6"), ("MR_6", None, "MR_6"),
+     ("brier_minFDE_6", None, "brier_minFDE_6")],
+    ids=["official-minADE", "paper-minADE", "K1-minADE", "minFDE", "MR", "brier"],
+)
+def test_conventions_of_keys(key, convention, paper) -> None:
+    assert ade_convention(key) == convention
+    assert paper_key(key) == paper
 
 
 @pytest.mark.parametrize(

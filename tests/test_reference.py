@@ -276,3 +276,24 @@ def test_reference_reader_loads_every_file() -> None:
     rows = load_reference()
     assert {r.source for r in rows} >= {"tab:av2_av1_compare", "tab:av2_single", "tab:table_av1"}
     assert all(isinstance(r.value, float) for r in rows)
+
+
+def test_paper_defines_minade_as_the_independent_minimum() -> None:
+    """The paper's minADE_K is min over k of ADE_k (our minADE_K_indep), its minFDE_K min over k of FDE_k."""
+    if not PAPER.exists():
+        pytest.skip(f"the TaPD paper source is not at {PAPER}")
+    text = re.sub(r"\s+", " ", PAPER.read_text(encoding="utf-8"))
+    assert re.search(r"\\mathrm\{minADE\}_\{K\}=\\min_\{k\\in\\\{1,\\dots,K\\\}\} \\mathrm\{ADE\}", text)
+    assert re.search(r"\\mathrm\{minFDE\}_\{K\}=\\min_\{k\\in\\\{1,\\dots,K\\\}\} \\mathrm\{FDE\}", text)
+
+
+@pytest.mark.parametrize(
+    "ours, reference",
+    [("minADE_6_indep", "minADE_6"), ("minADE_6", None), ("minADE_1", "minADE_1"), ("minFDE_6", "minFDE_6"),
+     ("MR_6", "MR_6")],
+    ids=["paper-minADE-is-reference-minADE", "official-minADE-is-unpublished", "K1-minADE", "minFDE", "MR"],
+)
+def test_reference_metric_maps_our_keys_to_the_papers(ours, reference) -> None:
+    from lengthbench.tables_reference import reference_metric
+
+    assert reference_metric(ours) == reference

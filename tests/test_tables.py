@@ -361,3 +361,113 @@ def test_cli_writes_every_kind(full_store, tmp_path, capsys) -> None:
     assert "preset" in index and "seeds" in index and "git" in index
     assert main(["tables", "--runs-dir", str(full_store.root), "--kind", "compare", "--metric", "MR_6"]) == 0
     assert "MR_6 by observation length" in capsys.readouterr().out
+
+
+# --- minADE conventions beside the paper's numbers ---------------------------------------------
+
+
+def _with_paper_minade(store: ResultStore, record: RunRecord, offset: float = 0.25) -> RunRecord:
+    """Give the record a paper-convention minADE_6_indep distinct from its official minADE_6."""
+    for values in record.metrics.values():
+        values["minADE_6_indep"] = values["minADE_6"] - offset
+    store.save(record)
+    return record
+
+
+def test_fixed_length_shows_the_paper_convention_beside_the_paper(tmp_path) -> None:
+    store = ResultStore(tmp_path)
+    _with_paper_minade(store, save(store, "ori", 0.9))
+    _with_paper_minade(store, save(store, "tapd", 0.5), offset=0.3)
+    (table,) = build_tables(store, ["fixed-length"])
+    assert [c.metrics for c in table.columns] == [("minFDE_6",), ("minADE_6_indep",), ("MR_6",)]
+    text = render(table, "md")
+    rows = md_rows(text)
+    assert rows["DeMo_TaPD"][2] == "**0.220**"         # 0.5 + 1/50 - 0.3, not the official 0.520
+    assert rows["DeMo_Ori"][2] == "<u>0.670</u>"
+    assert rows["QCNet [paper]"][2] == "0.730"          # the paper's minADE_6 is the same quantity
+    assert "0.520" not in text
+    assert "minADE_6_indep: the TaPD paper's convention" in text and "independently of the FDE" in text
+    assert "paper's convention" in table.caption
+    published = [r for r in csv.DictReader(io.StringIO(render(table, "csv"))) if r["row"] == "QCNet [paper]"]
+    assert {r["metric"] for r in published} == {"minFDE_6", "minADE_6_indep", "MR_6"}
+
+
+def test_record_without_the_paper_minade_is_unavailable_not_the_official_value(tmp_path) -> None:
+    store = ResultStore(tmp_path)
+    _with_paper_minade(store, save(store, "ori", 0.9))
+    save(store, "tapd", 0.5)                            # an older record: official minADE_6 only
+    save(store, "it", 0.7, seed=0)
+    _with_paper_minade(store, save(store, "it", 0.7, seed=1))
+    (table,) = build_tables(store, ["fixed-length"])
+    text = render(table, "md")
+    rows = md_rows(text)
+    assert rows["DeMo_TaPD"][2] == "—" and rows["DeMo_IT"][2] == "—", "a seed without it makes the cell unavailable"
+    assert rows["DeMo_Ori"][2] == "0.670", "a lone value is not marked best"
+    assert "0.520" not in rows["DeMo_TaPD"][2]
+    note = next(n for n in table.notes if n.startswith("— minADE_6_indep unavailable"))
+    assert "predates minADE_6_indep" in note and "rerun eval" in note
+    assert "DeMo_TaPD (tapd), sim-av2 seed 0" in note and "DeMo_IT (it), sim-av2 seed 0" in note
+    assert "seeds 0, 1" not in note, "only the seed that lacks it is named"
+    tex = render(table, "tex")
+    check_latex_structure(tex)
+    assert " & --- & " in tex and "predates minADE\\_6\\_indep" in tex
+    rows_csv = list(csv.DictReader(io.StringIO(render(table, "csv"))))
+    tapd = next(r for r in rows_csv if r["method"] == "tapd" and r["metric"] == "minADE_6_indep")
+    assert tapd["mean"] == "" and tapd["notes"].startswith("unavailable: the record of seed 0 predates minADE_6_indep")
+
+
+@pytest.mark.parametrize("kind", ["compare", "ablation", "combination", "plugplay"])
+def test_official_minade_columns_say_their_convention(full_store, kind) -> None:
+    (table,) = build_tables(full_store, [kind])
+    note = next(n for n in table.notes if n.startswith("minADE_6: official Argoverse convention"))
+    assert "lowest FDE" in note and "minADE_6_indep" in note
+    (paper,) = build_tables(full_store, [kind], metrics=("minADE_6_indep", "minFDE_6"))
+    assert any(n.startswith("minADE_6_indep: the TaPD paper's convention") for n in paper.notes)
+    assert not any(n.startswith("minADE_6: official") for n in paper.notes)
+
+
+# --- caveats recorded by methods -------------------------------------------------------------
+
+MASK = "soft gradient mask never activated (ξ = 0 every epoch)"
+
+
+@pytest.fixture
+def caveat_store(full_store) -> ResultStore:
+    """full_store with tapd (sim-av2, default config) on two seeds that record caveats."""
+    first = next(r for r in full_store.find(method="tapd", dataset="sim-av2")
+                 if r.config["train_lengths"] == AV2["lengths"] and r.config.get("backbone") == "demo")
+    first.notes["caveats"] = [MASK, "50% of batches & more"]
+    full_store.save(first)
+    second = save(full_store, "tapd", 0.5, seed=1, backfill=True)
+    second.notes["caveats"] = [MASK, MASK]
+    full_store.save(second)
+    return full_store
+
+
+@pytest.mark.parametrize("kind", [k for k in KINDS if k != "efficiency"])
+def test_every_record_table_prints_caveats_once_naming_method_and_seeds(caveat_store, kind) -> None:
+    (table,) = build_tables(caveat_store, [kind])
+    text = render(table, "md")
+    mask_notes = [line for line in text.splitlines() if MASK in line]
+    assert len(mask_notes) == 1, "one footnote per distinct caveat"
+    assert mask_notes[0].startswith("[c1] caveat recorded by ") and re.search(r"TaPD[^:]* \(tapd[,)]", mask_notes[0])
+    assert "sim-av2 seeds 0, 1" in mask_notes[0]
+    other = next(line for line in text.splitlines() if "50% of batches" in line)
+    assert other.startswith("[c2]") and "sim-av2 seed 0:" in other
+    marked = [line for line in text.splitlines() if line.startswith("| ") and "[c1,c2]" in line]
+    assert marked, "the row of the runs carries the marks"
+    tex = render(table, "tex")
+    check_latex_structure(tex)
+    assert r"\textsuperscript{[c1,c2]}" in tex and r"$\xi$" in tex and r"50\% of batches \& more" in tex
+    rows = list(csv.DictReader(io.StringIO(render(table, "csv"))))
+    hash_ = caveat_store.find(method="tapd", seed=1)[0].config_hash
+    tapd = [r for r in rows if r["method"] == "tapd" and r["dataset"] == "sim-av2" and r["config_hash"] == hash_]
+    assert tapd and all(f"[c1] {MASK} (seeds 0, 1)" in r["notes"] for r in tapd)
+    assert all("[c2] 50% of batches & more (seed 0)" in r["notes"] for r in tapd)
+    assert not any(MASK in r["notes"] for r in rows if r["method"] != "tapd")
+
+
+def test_records_without_caveats_add_no_marks(store) -> None:
+    (table,) = build_tables(store, ["compare"])
+    assert not any(row.marks for row in table.rows) and not any("caveat" in n for n in table.notes)
+    assert all(r["notes"] == "" for r in csv.DictReader(io.StringIO(render(table, "csv"))))
