@@ -43,7 +43,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from baselines.fln import masked_token_mse, prob_kl
-from lengthbench.errors import UserError
+from lengthbench.errors import DataError, UserError
 from lengthbench.methods import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
 from lengthbench.multilength import lengths_grid, truncated_views
 from lengthbench.protocol import truncate_batch
@@ -96,7 +96,10 @@ def find_ori_record(dataset: str, backbone: str, preset: Any, train_lengths: tup
     preset_sets = [f"preset.{k}={v}" for k, v in preset.to_dict().items() if k != "name"]
     spec = RunSpec(method="ori", dataset=dataset, seed=seed, preset=preset.name, backbone=backbone,
                    train_lengths=",".join(str(v) for v in train_lengths), windows=windows, set_options=preset_sets)
-    _, _, _, config = build_method(spec)
+    try:
+        _, _, _, config = build_method(spec)
+    except UserError:  # e.g. real data whose root only the DTO run was given: no teacher found
+        return None
     store = ResultStore(runs_root)
     record = store.get("ori", dataset, config_hash(config), seed)
     if record is None or record.status != "complete" or not record.checkpoint:
@@ -149,14 +152,18 @@ class DTO(Method):
         if record.method != "ori" or not record.checkpoint:
             raise UserError(f"{record_path}: teacher_record must be a complete Ori record with a checkpoint "
                             f"(this one is {record.method!r}, checkpoint {record.checkpoint!r})")
-        state = load_checkpoint(Path(record.checkpoint))
+        try:
+            checkpoint = record.verified_checkpoint()
+        except DataError as error:
+            raise UserError(str(error)) from None
+        state = load_checkpoint(checkpoint)
         if state.get("method") != "ori" or state.get("config_hash") != record.config_hash:
-            raise UserError(f"{record.checkpoint}: not the checkpoint of {record_path}; rerun Ori or give another record")
+            raise UserError(f"{checkpoint}: not the checkpoint of {record_path}; rerun Ori or give another record")
         try:
             self.teacher.load_state_dict(state["modules"]["backbone"])
         except (KeyError, RuntimeError) as error:
             first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-            raise UserError(f"{record.checkpoint}: Ori's backbone does not fit this DTO teacher ({first[:160]}); "
+            raise UserError(f"{checkpoint}: Ori's backbone does not fit this DTO teacher ({first[:160]}); "
                             "use a record with the same backbone and size") from None
         self.teacher_source = f"ori record {record_path}"
 

@@ -564,13 +564,14 @@ def efficiency_from_args(args: argparse.Namespace) -> int:
     methods, sizes = [], set()
     for name in names:
         spec = RunSpec(method=name, dataset=args.dataset, seed=args.seed, preset=args.preset, backbone=args.backbone,
-                       train_lengths=args.train_lengths, windows=args.windows, set_options=list(args.set or []))
+                       train_lengths=args.train_lengths, windows=args.windows, set_options=list(args.set or []),
+                       data_root=args.data_root, cache_dir=args.cache_dir)
         method, _, preset, config = build_method(spec)
         sizes.add(preset.backbone_size)
         record = store.get(name, args.dataset, config_hash(config), args.seed)
         trained = False
-        if method.needs_training and record is not None and record.status == "complete" and record.checkpoint \
-                and Path(record.checkpoint).exists():
+        checkpoint = record.checkpoint_path() if record is not None else None
+        if method.needs_training and checkpoint is not None and record.status == "complete" and checkpoint.exists():
             method, _, _ = load_trained_method(record, store.record_path(args.dataset, name, record.config_hash,
                                                                          args.seed))
             trained = True

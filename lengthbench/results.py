@@ -5,6 +5,10 @@ Layout: ``<runs>/<dataset>/<method>/<config_hash>-s<seed>/record.json`` where ``
 (temporary file in the same folder, fsync, rename), so a reader sees the old record or the new
 one, never half of one. Records are validated against their schema when read; ``compare`` and
 ``tables`` read records and never retrain what a record with the same config hash holds.
+
+A run folder is self-contained: the record names its checkpoint relative to the record's own
+folder (``model.pt``) with the checkpoint's SHA-256, so a copied or moved folder still works and
+a checkpoint that is not the one the run wrote is refused (``RunRecord.verified_checkpoint``).
 """
 
 from __future__ import annotations
@@ -28,11 +32,13 @@ __all__ = [
     "config_hash",
     "runs_root",
     "atomic_write_text",
+    "file_sha256",
     "git_revision",
     "package_versions",
 ]
 
-SCHEMA_VERSION = 1
+# 2: checkpoint relative to the record's folder, with checkpoint_sha256.
+SCHEMA_VERSION = 2
 
 
 def _canonical(value: Any) -> Any:
@@ -50,6 +56,15 @@ def config_hash(config: Mapping[str, Any]) -> str:
     """12-hex-digit SHA-256 of the canonical JSON of ``config`` (the seed is not part of it)."""
     text = json.dumps(_canonical(config), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 of a file's bytes (hex), read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def runs_root(runs_dir: str | os.PathLike | None = None) -> Path:
@@ -132,10 +147,13 @@ class RunRecord:
     versions: dict[str, str] = field(default_factory=package_versions)
     timings: dict[str, float] = field(default_factory=dict)
     checkpoint: Optional[str] = None
+    checkpoint_sha256: Optional[str] = None
     notes: dict[str, Any] = field(default_factory=dict)
     status: str = "complete"
     created_at: str = field(default_factory=_now)
     schema_version: int = SCHEMA_VERSION
+    # Where the record was read from or written to (not saved): relative paths resolve against it.
+    location: Optional[Path] = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if not self.config_hash:
@@ -147,8 +165,39 @@ class RunRecord:
     def run_id(self) -> str:
         return f"{self.config_hash}-s{self.seed}"
 
+    def checkpoint_path(self) -> Optional[Path]:
+        """The checkpoint file: ``checkpoint`` resolved against the record's folder (the working
+        directory for a record never saved or loaded); None when the run has none. A name that
+        leaves the run folder (absolute, or through ``..``) is refused with a ``DataError``."""
+        if not self.checkpoint:
+            return None
+        folder = (self.location.parent if self.location is not None else Path.cwd()).resolve()
+        path = (folder / self.checkpoint).resolve()
+        if Path(self.checkpoint).is_absolute() or not path.is_relative_to(folder):
+            raise DataError(self.location or "<record>", f"checkpoint {self.checkpoint!r} is outside the run folder; "
+                                                         "a record names its checkpoint relative to itself: rerun")
+        return path
+
+    def verified_checkpoint(self, override: str | os.PathLike | None = None) -> Path:
+        """The checkpoint to load (``override`` or the record's), checked to exist and to have the
+        SHA-256 the record holds; ``DataError`` naming the file and what to do otherwise."""
+        path = Path(override) if override else self.checkpoint_path()
+        where = str(self.location or f"record {self.method}/{self.run_id}")
+        if path is None:
+            raise DataError(where, "names no checkpoint; rerun `lengthbench run`")
+        if not path.is_file():
+            raise DataError(path, f"the checkpoint of {where} is missing; copy the whole run folder or rerun")
+        if not self.checkpoint_sha256:
+            raise DataError(where, "holds no checkpoint digest (written by an older lengthbench); rerun the run")
+        actual = file_sha256(path)
+        if actual != self.checkpoint_sha256:
+            raise DataError(path, f"SHA-256 {actual[:12]}… is not the {self.checkpoint_sha256[:12]}… that {where} "
+                                  "recorded: not this run's checkpoint; rerun or restore the run folder")
+        return path
+
     def to_json(self) -> str:
         data = asdict(self)
+        data.pop("location")
         data["metrics"] = {str(k): v for k, v in sorted(self.metrics.items())}
         data["backfill_metrics"] = {str(k): v for k, v in sorted(self.backfill_metrics.items())}
         return json.dumps(data, indent=2, sort_keys=True) + "\n"
@@ -171,7 +220,8 @@ class RunRecord:
 _FIELD_TYPES: dict[str, tuple[type, ...]] = {
     "method": (str,), "dataset": (str,), "protocol": (dict,), "config": (dict,), "seed": (int,),
     "metrics": (dict,), "backfill_metrics": (dict,), "config_hash": (str,), "git_revision": (str,),
-    "versions": (dict,), "timings": (dict,), "checkpoint": (str, type(None)), "notes": (dict,),
+    "versions": (dict,), "timings": (dict,), "checkpoint": (str, type(None)),
+    "checkpoint_sha256": (str, type(None)), "notes": (dict,),
     "status": (str,), "created_at": (str,), "schema_version": (int,),
 }
 _REQUIRED = ("method", "dataset", "protocol", "config", "seed", "metrics", "config_hash", "schema_version")
@@ -214,6 +264,7 @@ class ResultStore:
 
     def save(self, record: RunRecord) -> Path:
         path = self.record_path(record.dataset, record.method, record.config_hash, record.seed)
+        record.location = path
         return atomic_write_text(path, record.to_json())
 
     def load(self, path: str | os.PathLike) -> RunRecord:
@@ -222,7 +273,9 @@ class ResultStore:
             text = path.read_text(encoding="utf-8")
         except OSError as error:
             raise DataError(path, f"cannot be read ({error.strerror})") from None
-        return RunRecord.from_json(text, str(path))
+        record = RunRecord.from_json(text, str(path))
+        record.location = path
+        return record
 
     def find(self, method: str | None = None, dataset: str | None = None, hash_: str | None = None,
              seed: int | None = None, complete_only: bool = True) -> list[RunRecord]:

@@ -8,6 +8,8 @@ and seed is reused, never retrained.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import os
 import time
 from dataclasses import dataclass
@@ -18,14 +20,14 @@ import numpy as np
 import torch
 from tabulate import tabulate
 
-from lengthbench.errors import UserError
+from lengthbench.errors import DataError, UserError
 from lengthbench.locks import run_lock
 from lengthbench.evaluate import evaluate
 from lengthbench.methods import Method, MethodContext, parse_set_options
 from lengthbench.presets import Preset, default_preset_name, get_preset
 from lengthbench.protocol import TruncationProtocol, parse_lengths
 from lengthbench.registry import BACKBONES, DATASETS, METHODS
-from lengthbench.results import ResultStore, RunRecord, config_hash
+from lengthbench.results import ResultStore, RunRecord, config_hash, file_sha256
 from lengthbench.train import (CHECKPOINT_VERSION, Trainer, atomic_torch_save, dist_info, init_distributed_from_env,
                                load_checkpoint, seed_everything)
 
@@ -62,13 +64,18 @@ class RunSpec:
     resume: bool = False
 
 
-def _parse_lengths(text: Optional[str], protocol: TruncationProtocol, flag: str) -> Optional[tuple[int, ...]]:
+def _parse_lengths(text: Optional[str], protocol: TruncationProtocol, flag: str,
+                   min_obs_len: int = 1) -> Optional[tuple[int, ...]]:
     if text is None:
         return None
     try:
-        return parse_lengths(text, protocol)
+        lengths = parse_lengths(text, protocol)
     except ValueError as error:
         raise UserError(str(error).replace("--lengths", flag)) from None
+    if lengths[0] < min_obs_len:
+        raise UserError(f"{flag}: length {lengths[0]} is too short for this dataset: its velocities and headings are "
+                        f"derived from positions, which needs {min_obs_len} visible steps; give lengths >= {min_obs_len}")
+    return lengths
 
 
 def _split_overrides(pairs: Sequence[str]) -> tuple[dict[str, str], dict[str, str]]:
@@ -89,15 +96,43 @@ def resolve_device(name: Optional[str]) -> torch.device:
     return torch.device(name)
 
 
-def build_method(spec: RunSpec) -> tuple[Method, Any, Preset, dict[str, Any]]:
-    """Resolve names and options into (method, dataset spec, preset, config dict)."""
+def model_configs(method: Method) -> dict[str, Any]:
+    """The full configuration of every model a method builds (``{module path: dataclass fields}``):
+    a change inside a backbone (its width, its initialisation, a flag) changes the config hash."""
+    configs: dict[str, Any] = {}
+    for name, root in method.modules().items():
+        for path, module in root.named_modules(prefix=name):
+            config = getattr(module, "config", None)
+            if dataclasses.is_dataclass(config) and not isinstance(config, type):
+                configs[path] = json.loads(json.dumps(dataclasses.asdict(config), default=str))
+    return configs
+
+
+def data_identity(spec: RunSpec, dataset: Any, preset: Preset, trained: bool) -> dict[str, Any]:
+    """The identity of the data a run trains and is scored on (``cache.split_identity`` per split)."""
+    from lengthbench.data.cache import split_identity
+
+    identity = {"val": split_identity(spec.dataset, "val", spec.data_root, "end", preset.val_size)}
+    if trained:
+        identity["train"] = split_identity(spec.dataset, "train", spec.data_root, spec.windows, preset.train_size)
+    return identity
+
+
+def build_method(spec: RunSpec, data: Optional[dict[str, Any]] = None) -> tuple[Method, Any, Preset, dict[str, Any]]:
+    """Resolve names and options into (method, dataset spec, preset, config dict).
+
+    The config holds everything that shapes a result and is hashed into the run's identity: the
+    method, its options, the preset, the backbone name, size and full model configs, the training
+    lengths and windows, and the data's identity (``data_identity``; pass ``data`` to take it from
+    a record instead of the files, e.g. to re-evaluate where the training split is absent).
+    """
     method_cls = METHODS.get(spec.method)
     dataset = DATASETS.get(spec.dataset)
     BACKBONES.get(spec.backbone)
     protocol = dataset.protocol
     preset_over, method_over = _split_overrides(spec.set_options)
     preset = get_preset(spec.preset or default_preset_name(dataset.kind)).with_overrides(preset_over)
-    train_lengths = _parse_lengths(spec.train_lengths, protocol, "--train-lengths") or protocol.lengths
+    train_lengths = _parse_lengths(spec.train_lengths, protocol, "--train-lengths", dataset.min_obs_len) or protocol.lengths
     context = MethodContext(protocol=protocol, dataset=spec.dataset, backbone=spec.backbone,
                             backbone_size=preset.backbone_size, options=method_over,
                             train_lengths=tuple(train_lengths), seed=spec.seed)
@@ -108,13 +143,15 @@ def build_method(spec: RunSpec) -> tuple[Method, Any, Preset, dict[str, Any]]:
         "dataset": spec.dataset,
         "backbone": spec.backbone,
         "backbone_size": preset.backbone_size,
+        "models": model_configs(method),
         "preset": preset.to_dict(),
         "options": dict(method.options),
         "train_lengths": list(context.train_lengths),
         "windows": spec.windows,
     }
-    if not method.needs_training:  # nothing is trained: only the options shape the result
+    if not method.needs_training:  # nothing is trained: only the options (and the data) shape the result
         config = {k: config[k] for k in ("method", "dataset", "options")}
+    config["data"] = data if data is not None else data_identity(spec, dataset, preset, method.needs_training)
     return method, dataset, preset, config
 
 
@@ -126,7 +163,7 @@ def run_method(spec: RunSpec, log=print) -> RunRecord:
     """
     method, dataset, preset, config = build_method(spec)
     protocol = dataset.protocol
-    lengths = _parse_lengths(spec.lengths, protocol, "--lengths") or protocol.lengths
+    lengths = _parse_lengths(spec.lengths, protocol, "--lengths", dataset.min_obs_len) or protocol.lengths
     device = resolve_device(spec.device)
     init_distributed_from_env(device)  # before the lock: only rank 0 takes it
     store = ResultStore(spec.runs_dir)
@@ -144,15 +181,18 @@ def run_method(spec: RunSpec, log=print) -> RunRecord:
         return _train_and_evaluate(spec, method, dataset, preset, config, hash_, lengths, device, store, log)
 
 
-def _load_trained(method: Method, record: RunRecord) -> None:
-    """Load a record's checkpoint into ``method`` (checked to be this method and config)."""
+def _load_trained(method: Method, record: RunRecord, checkpoint: Optional[str] = None) -> None:
+    """Load a record's checkpoint (or ``checkpoint``, which must be the same file by digest) into
+    ``method``, checked to be this method and config."""
     if not method.needs_training:
         return
-    if not record.checkpoint:
-        raise UserError(f"record {record.method}/{record.run_id} names no checkpoint; rerun `lengthbench run`")
-    state = load_checkpoint(Path(record.checkpoint))
+    try:
+        path = record.verified_checkpoint(checkpoint)
+    except DataError as error:
+        raise UserError(str(error)) from None
+    state = load_checkpoint(path)
     if state.get("method") != record.method or state.get("config_hash") != record.config_hash:
-        raise UserError(f"{record.checkpoint}: checkpoint of {state.get('method')} / {state.get('config_hash')}, "
+        raise UserError(f"{path}: checkpoint of {state.get('method')} / {state.get('config_hash')}, "
                         f"not of this run ({record.method} / {record.config_hash})")
     method.load_state_dict(state["modules"])
 
@@ -192,6 +232,7 @@ def _train_and_evaluate(spec: RunSpec, method: Method, dataset, preset: Preset, 
     trainer = Trainer(preset, run_dir, device, seed=spec.seed, resume=spec.resume, protocol_name=protocol.name,
                       identity={"method": spec.method, "config_hash": hash_}, log=log)
     checkpoint: Optional[Path] = None
+    checkpoint_sha256: Optional[str] = None
     if method.needs_training:
         train = load_split(spec.dataset, "train", data_root=spec.data_root, cache_dir=spec.cache_dir,
                            windows=spec.windows, size=preset.train_size, workers=workers)
@@ -202,6 +243,7 @@ def _train_and_evaluate(spec: RunSpec, method: Method, dataset, preset: Preset, 
         if trainer.rank == 0:
             atomic_torch_save({"checkpoint_version": CHECKPOINT_VERSION, "method": spec.method,
                                "config_hash": hash_, "modules": method.state_dict()}, checkpoint)
+            checkpoint_sha256 = file_sha256(checkpoint)
     method.to(device)
     rank, world = dist_info()
     result = evaluate(method, val, protocol, lengths, batch_size=preset.eval_batch_size, device=device,
@@ -212,7 +254,8 @@ def _train_and_evaluate(spec: RunSpec, method: Method, dataset, preset: Preset, 
     record = RunRecord(method=spec.method, dataset=spec.dataset, protocol=_protocol_dict(protocol),
                        config=config, seed=spec.seed, metrics=result.metrics, backfill_metrics=result.backfill,
                        config_hash=hash_, timings=timings,
-                       checkpoint=str(checkpoint) if checkpoint else None,
+                       checkpoint=checkpoint.name if checkpoint else None,  # relative to the record's folder
+                       checkpoint_sha256=checkpoint_sha256,
                        notes={**method.record_notes(), "world_size": world, "device": str(device),
                               "eval_split": "val", "lengths_evaluated": list(lengths)})
     if rank == 0:
@@ -289,14 +332,15 @@ def _option_text(value: Any) -> str:
 def load_trained_method(record: RunRecord, record_path: str | os.PathLike = "<record>",
                         checkpoint: Optional[str] = None, data_root: Optional[str] = None,
                         cache_dir: Optional[str] = None) -> tuple[Method, Any, Preset]:
-    """``(method, dataset spec, preset)`` rebuilt from a record, weights loaded from its checkpoint."""
-    method, dataset, preset, config = build_method(spec_from_record(record, data_root, cache_dir))
+    """``(method, dataset spec, preset)`` rebuilt from a record, weights loaded from its checkpoint
+    (or ``checkpoint``, which must have the record's digest). The data identity is the record's:
+    re-evaluating needs neither the training split nor the original paths."""
+    spec = spec_from_record(record, data_root, cache_dir)
+    method, dataset, preset, config = build_method(spec, data=record.config.get("data"))
     if config_hash(config) != record.config_hash:
         raise UserError(f"{record_path}: its config does not rebuild to hash {record.config_hash}; "
                         "it was written by another lengthbench version")
-    if checkpoint:
-        record.checkpoint = checkpoint
-    _load_trained(method, record)
+    _load_trained(method, record, checkpoint)
     return method, dataset, preset
 
 
@@ -310,7 +354,7 @@ def eval_from_args(args: argparse.Namespace) -> None:
     from lengthbench.data.cache import load_split
 
     protocol = dataset.protocol
-    lengths = _parse_lengths(args.lengths, protocol, "--lengths") or protocol.lengths
+    lengths = _parse_lengths(args.lengths, protocol, "--lengths", dataset.min_obs_len) or protocol.lengths
     device = resolve_device(args.device)
     method.to(device)
     data = load_split(record.dataset, args.split, data_root=args.data_root, cache_dir=args.cache_dir,

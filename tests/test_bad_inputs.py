@@ -180,33 +180,76 @@ def trained_ori(tmp_path_factory) -> Path:
     return next((base / "runs").glob("sim-av2/ori/*/record.json"))
 
 
-def test_corrupt_checkpoint(trained_ori, tmp_path, capsys) -> None:
+def _run_folder_with(trained_ori: Path, tmp_path: Path, checkpoint_bytes: bytes | None = None,
+                     state: dict | None = None) -> Path:
+    """A copy of the trained run folder whose record names (with its digest) a replaced checkpoint:
+    a consistent record of a bad file, so the checks beyond the digest are reached."""
+    from lengthbench.results import file_sha256
+
     folder = tmp_path / "run"
     shutil.copytree(trained_ori.parent, folder)
-    (folder / "model.pt").write_bytes(b"garbage")
+    if checkpoint_bytes is not None:
+        (folder / "model.pt").write_bytes(checkpoint_bytes)
+    if state is not None:
+        torch.save(state, folder / "model.pt")
     record = json.loads((folder / "record.json").read_text())
-    record["checkpoint"] = str(folder / "model.pt")
+    record["checkpoint_sha256"] = file_sha256(folder / "model.pt")
     (folder / "record.json").write_text(json.dumps(record))
-    assert main(["eval", "--record", str(folder / "record.json"), "--cache-dir", str(tmp_path)]) == 2
+    return folder / "record.json"
+
+
+def test_corrupt_checkpoint(trained_ori, tmp_path, capsys) -> None:
+    record = _run_folder_with(trained_ori, tmp_path, checkpoint_bytes=b"garbage")
+    assert main(["eval", "--record", str(record), "--cache-dir", str(tmp_path)]) == 2
     _one_line_error(capsys, "model.pt", "not a readable lengthbench checkpoint")
+
+
+def test_checkpoint_whose_digest_is_not_the_records(trained_ori, tmp_path, capsys) -> None:
+    other = tmp_path / "other.pt"
+    state = torch.load(trained_ori.parent / "model.pt", weights_only=True)
+    torch.save({**state, "note": "retrained elsewhere"}, other)
+    assert main(["eval", "--record", str(trained_ori), "--checkpoint", str(other), "--cache-dir", str(tmp_path)]) == 2
+    _one_line_error(capsys, "other.pt", "not this run's checkpoint")
+
+
+def test_copied_record_without_its_model_is_refused(trained_ori, tmp_path, capsys) -> None:
+    folder = tmp_path / "copy"
+    folder.mkdir()
+    shutil.copy(trained_ori, folder / "record.json")  # the record alone, not its model.pt
+    assert main(["eval", "--record", str(folder / "record.json"), "--cache-dir", str(tmp_path)]) == 2
+    _one_line_error(capsys, "model.pt", "missing")
+
+
+def test_eval_of_a_copied_run_folder_from_another_directory(trained_ori, tmp_path, capsys, monkeypatch) -> None:
+    from lengthbench.results import ResultStore
+
+    folder = tmp_path / "moved" / "run"
+    shutil.copytree(trained_ori.parent, folder)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    capsys.readouterr()
+    assert main(["eval", "--record", str(folder / "record.json"), "--lengths", "50",
+                 "--cache-dir", str(tmp_path / "cache")]) == 0
+    printed = capsys.readouterr().out
+    expected = ResultStore().load(trained_ori).metrics[50]["minFDE_6"]
+    assert f"{expected:.3f}" in printed
 
 
 def test_checkpoint_of_another_method(trained_ori, tmp_path, capsys) -> None:
     state = torch.load(trained_ori.parent / "model.pt", weights_only=True)
     state["method"] = "it"
-    torch.save(state, tmp_path / "other.pt")
-    assert main(["eval", "--record", str(trained_ori), "--checkpoint", str(tmp_path / "other.pt"),
-                 "--cache-dir", str(tmp_path)]) == 2
-    _one_line_error(capsys, "other.pt", "not of this run")
+    record = _run_folder_with(trained_ori, tmp_path, state=state)
+    assert main(["eval", "--record", str(record), "--cache-dir", str(tmp_path)]) == 2
+    _one_line_error(capsys, "model.pt", "not of this run")
 
 
 def test_checkpoint_of_another_config(trained_ori, tmp_path, capsys) -> None:
     state = torch.load(trained_ori.parent / "model.pt", weights_only=True)
     first = next(iter(state["modules"]["backbone"]))
     state["modules"]["backbone"][first] = torch.zeros(3, 3, 3)
-    torch.save(state, tmp_path / "shape.pt")
-    assert main(["eval", "--record", str(trained_ori), "--checkpoint", str(tmp_path / "shape.pt"),
-                 "--cache-dir", str(tmp_path)]) == 2
+    record = _run_folder_with(trained_ori, tmp_path, state=state)
+    assert main(["eval", "--record", str(record), "--cache-dir", str(tmp_path)]) == 2
     _one_line_error(capsys, "checkpoint does not fit")
 
 
@@ -214,3 +257,14 @@ def test_record_that_is_not_json(tmp_path, capsys) -> None:
     (tmp_path / "record.json").write_text("{oops")
     assert main(["eval", "--record", str(tmp_path / "record.json")]) == 2
     _one_line_error(capsys, "record.json", "not valid JSON")
+
+
+@pytest.mark.parametrize("name", ["../../../../etc/passwd", "/etc/passwd"], ids=["dotdot", "absolute"])
+def test_checkpoint_outside_the_run_folder_is_refused(trained_ori, tmp_path, capsys, name) -> None:
+    folder = tmp_path / "run"
+    shutil.copytree(trained_ori.parent, folder)
+    record = json.loads((folder / "record.json").read_text())
+    record["checkpoint"] = name
+    (folder / "record.json").write_text(json.dumps(record))
+    assert main(["eval", "--record", str(folder / "record.json"), "--cache-dir", str(tmp_path)]) == 2
+    _one_line_error(capsys, "outside the run folder")

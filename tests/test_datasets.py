@@ -80,7 +80,7 @@ def test_real_sources_from_written_files(tmp_path):
     scene = datasets.load_source(sources[1])
     assert scene.scenario_id == "s1"
     identity = spec.source_identity("val", sources)
-    assert identity["count"] == 3 and len(identity["names_sha256"]) == 64
+    assert identity["count"] == 3 and len(identity["files_sha256"]) == 64
     with pytest.raises(UserError, match="split 'train'"):
         spec.sources("train", tmp_path)
 

@@ -103,7 +103,7 @@ def test_fit_trains_teacher_then_student_initialised_from_it(context, tmp_path) 
 
 def test_teacher_record_auto_loads_a_matching_ori_record(tmp_path) -> None:
     from lengthbench.runner import RunSpec, build_method
-    from lengthbench.results import RunRecord, config_hash
+    from lengthbench.results import RunRecord, config_hash, file_sha256
     from lengthbench.train import CHECKPOINT_VERSION, atomic_torch_save
 
     ori, dataset, preset, config = build_method(RunSpec(method="ori", dataset="sim-av2", preset="smoke"))
@@ -113,7 +113,8 @@ def test_teacher_record_auto_loads_a_matching_ori_record(tmp_path) -> None:
     atomic_torch_save({"checkpoint_version": CHECKPOINT_VERSION, "method": "ori", "config_hash": hash_,
                        "modules": ori.state_dict()}, checkpoint)
     store.save(RunRecord(method="ori", dataset="sim-av2", protocol={}, config=config, seed=0,
-                         metrics={50: {"minADE_6": 1.0}}, config_hash=hash_, checkpoint=str(checkpoint)))
+                         metrics={50: {"minADE_6": 1.0}}, config_hash=hash_, checkpoint="model.pt",
+                         checkpoint_sha256=file_sha256(checkpoint)))
 
     dto, _, _, dto_config = build_method(RunSpec(method="dto", dataset="sim-av2", preset="smoke",
                                                  set_options=["teacher_record=auto"]))

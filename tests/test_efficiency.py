@@ -226,7 +226,7 @@ def test_efficiency_user_errors(argv, message, tmp_path, capsys) -> None:
 
 
 def test_a_trained_run_record_is_used(tmp_path) -> None:
-    from lengthbench.results import RunRecord, config_hash
+    from lengthbench.results import RunRecord, config_hash, file_sha256
     from lengthbench.runner import RunSpec, build_method
     from lengthbench.train import CHECKPOINT_VERSION, atomic_torch_save
 
@@ -237,7 +237,7 @@ def test_a_trained_run_record_is_used(tmp_path) -> None:
     atomic_torch_save({"checkpoint_version": CHECKPOINT_VERSION, "method": "ori", "config_hash": hash_,
                        "modules": method.state_dict()}, checkpoint)
     runs.save(RunRecord(method="ori", dataset="sim-av2", protocol={"name": "av2"}, config=config, seed=0,
-                        checkpoint=str(checkpoint)))
+                        checkpoint=checkpoint.name, checkpoint_sha256=file_sha256(checkpoint)))
     argv = ["efficiency", "--methods", "ori", "--lengths", "50", "--preset", "smoke", "--scenes", "1", "--repeats", "1",
             "--warmup", "0", "--runs-dir", str(runs.root), "--cache-dir", str(tmp_path / "cache")]
     assert main(argv) == 0

@@ -73,6 +73,7 @@ __all__ = [
     "prepare_split",
     "load_split",
     "split_cache_dir",
+    "split_identity",
 ]
 
 SCHEMA_VERSION: Final = 1
@@ -674,6 +675,17 @@ def _choose_part_count(key_dir: Path) -> int:
     if sets:
         return max(sets, key=lambda n: (len(sets[n]) / n, -n))
     return 1
+
+
+def split_identity(dataset_name: str, split: str, data_root: Optional[os.PathLike | str] = None,
+                   windows: str = "end", size: Optional[int] = None,
+                   feature_config: Optional[FeatureConfig] = None) -> dict[str, Any]:
+    """What identifies the Samples of a split without reading them: the cache key and the settings it
+    covers (sources, feature config and version). Run configs hold it, so a record made on other
+    data, features or generator is never reused."""
+    job = _job(dataset_name, split, data_root, None, feature_config, windows, size)
+    keep = ("sources", "feature_config", "feature_version", "window_ends")
+    return {"cache_key": _settings_hash(job.settings), **{k: job.settings[k] for k in keep}}
 
 
 def load_split(dataset_name: str, split: str, data_root: Optional[os.PathLike | str] = None,

@@ -232,12 +232,27 @@ class DatasetSpec:
                        lane_margin_m=margin, expected_steps=steps) for p in paths]
 
     def source_identity(self, split: str, sources: list[Source]) -> dict:
-        """What identifies a split's content in cache keys: sim seed/count, real relative names."""
+        """What identifies a split's content in cache keys and run configs: sim seed, count and
+        generator digest; real: a digest of every source's relative name and size in bytes (and of
+        the AV1 city maps), so another copy of the same files matches and other files never do."""
         if self.kind == "sim":
             return {"kind": "sim", "seed": self.seed(split), "count": len(sources),
                     "generator": _sim_generator_version()}
-        digest = hashlib.sha256("\n".join(s.name for s in sources).encode()).hexdigest()
-        return {"kind": "real", "count": len(sources), "names_sha256": digest}
+        lines = [f"{s.name}\t{_size_on_disk(Path(s.path))}" for s in sources]
+        for map_dir in sorted({s.map_dir for s in sources if s.map_dir}):
+            lines += [f"map:{p.name}\t{p.stat().st_size}" for p in sorted(Path(map_dir).glob("*.xml"))]
+        digest = hashlib.sha256("\n".join(lines).encode()).hexdigest()
+        return {"kind": "real", "count": len(sources), "files_sha256": digest}
+
+
+def _size_on_disk(path: Path) -> int:
+    """Bytes of a file, or of the files directly inside a folder (an AV2 scenario); 0 if missing."""
+    try:
+        if path.is_dir():
+            return sum(entry.stat().st_size for entry in os.scandir(path) if entry.is_file())
+        return path.stat().st_size
+    except OSError:
+        return 0
 
 
 def get_dataset(name: str) -> DatasetSpec:
