@@ -31,11 +31,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lengthbench.errors import UserError
-from lengthbench.methods import Method, Prediction, backbone_prediction, build_backbone
-from lengthbench.multilength import truncated_views
-from lengthbench.registry import register_method
-from lengthbench.train import TrainTask, dist_info
+from lengthbench.core.errors import UserError
+from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone
+from lengthbench.backbones.multilength import truncated_views
+from lengthbench.core.registry import register_method
+from lengthbench.engine.trainer import TrainTask, dist_info
 
 __all__ = ["CLLS", "ProjectionHead", "gather_views", "nt_xent_pair", "multi_view_nt_xent", "draw_view_lengths"]
 

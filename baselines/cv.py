@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import torch
 
-from lengthbench.methods import Method, Prediction
-from lengthbench.registry import register_method
+from lengthbench.core.method import Method, Prediction
+from lengthbench.core.registry import register_method
 
 
 @register_method("cv")

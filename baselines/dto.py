@@ -43,12 +43,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from baselines.fln import masked_token_mse, prob_kl
-from lengthbench.errors import DataError, UserError
-from lengthbench.methods import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
-from lengthbench.multilength import lengths_grid, truncated_views
-from lengthbench.protocol import truncate_batch
-from lengthbench.registry import register_method
-from lengthbench.train import TrainTask, load_checkpoint
+from lengthbench.core.errors import DataError, UserError
+from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
+from lengthbench.backbones.multilength import lengths_grid, truncated_views
+from lengthbench.core.protocol import truncate_batch
+from lengthbench.core.registry import register_method
+from lengthbench.engine.trainer import TrainTask, load_checkpoint
 
 __all__ = ["DTO", "attention_kl", "attention_dropout_off", "find_ori_record"]
 
@@ -90,8 +90,8 @@ def find_ori_record(dataset: str, backbone: str, preset: Any, train_lengths: tup
     Ori's config is rebuilt through the runner (so its hash is the one ``lengthbench run --method
     ori`` would write), with the given preset values and training lengths.
     """
-    from lengthbench.results import ResultStore, config_hash
-    from lengthbench.runner import RunSpec, build_method
+    from lengthbench.engine.records import ResultStore, config_hash
+    from lengthbench.engine.runner import RunSpec, build_method
 
     preset_sets = [f"preset.{k}={v}" for k, v in preset.to_dict().items() if k != "name"]
     spec = RunSpec(method="ori", dataset=dataset, seed=seed, preset=preset.name, backbone=backbone,
@@ -146,7 +146,7 @@ class DTO(Method):
 
     def load_teacher_from_record(self, record_path: Path) -> None:
         """Load the teacher's weights from an Ori record's checkpoint (``model.pt``)."""
-        from lengthbench.results import ResultStore
+        from lengthbench.engine.records import ResultStore
 
         record = ResultStore(record_path.parent).load(record_path)
         if record.method != "ori" or not record.checkpoint:

@@ -30,7 +30,7 @@ Choices where the paper is silent or does not apply ([P] in the spec):
   embedding uses the same rule (``nearest_length_index``).
 
 This module also holds the distillation losses DTO shares (``masked_token_mse``, ``prob_kl``); stacking
-the lengths of a window in one batch is ``lengthbench.multilength``.
+the lengths of a window in one batch is ``lengthbench.backbones.multilength``.
 """
 
 from __future__ import annotations
@@ -44,10 +44,10 @@ from torch import Tensor, nn
 
 from lengthbench.backbones.base import DecoderOutput, LaneEncoding, ObsLen, SceneEncoding, obs_len_tensor
 from lengthbench.backbones.layers.norms import nearest_length_index
-from lengthbench.methods import Method, Prediction, backbone_prediction, build_backbone
-from lengthbench.multilength import lengths_grid, truncated_views, unstack
-from lengthbench.registry import register_method
-from lengthbench.train import TrainTask
+from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone
+from lengthbench.backbones.multilength import lengths_grid, truncated_views, unstack
+from lengthbench.core.registry import register_method
+from lengthbench.engine.trainer import TrainTask
 
 __all__ = ["FLN", "LengthEmbeddedBackbone", "masked_token_mse", "prob_kl", "per_view_loss_sum"]
 

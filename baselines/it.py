@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from torch import nn
 
-from lengthbench.methods import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
-from lengthbench.registry import register_method
-from lengthbench.train import TrainTask
+from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
+from lengthbench.core.registry import register_method
+from lengthbench.engine.trainer import TrainTask
 
 
 @register_method("it")

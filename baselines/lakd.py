@@ -70,11 +70,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lengthbench.errors import UserError
-from lengthbench.methods import Method, Prediction, backbone_prediction, build_backbone
-from lengthbench.protocol import truncate_batch
-from lengthbench.registry import register_method
-from lengthbench.train import TrainTask, dist_info
+from lengthbench.core.errors import UserError
+from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone
+from lengthbench.core.protocol import truncate_batch
+from lengthbench.core.registry import register_method
+from lengthbench.engine.trainer import TrainTask, dist_info
 
 __all__ = ["LaKD", "VirtualGates", "SoftMask", "normalise_importance", "soft_mask_xi", "focal_min_error",
            "latent_kl", "dataset_gamma", "regression_key", "per_epoch_means"]

@@ -8,9 +8,9 @@ by truncating the oldest steps (``protocol.truncate``), exactly as for every oth
 
 from __future__ import annotations
 
-from lengthbench.methods import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
-from lengthbench.registry import register_method
-from lengthbench.train import TrainTask
+from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
+from lengthbench.core.registry import register_method
+from lengthbench.engine.trainer import TrainTask
 
 
 @register_method("ori")

@@ -120,7 +120,7 @@ def test_cache_open_time(benchmark, cached_split):
 
 def test_sim_scene_to_sample(benchmark):
     """Generating one built-in scene (sim-av2) and extracting its Sample: the prepare cost per scene."""
-    pytest.importorskip("lengthbench.data.sim")
+    pytest.importorskip("lengthbench.data.sim.generate")
     spec = datasets.get_dataset("sim-av2")
     source = spec.sources("val", size=1)[0]
 

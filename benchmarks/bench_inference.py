@@ -2,7 +2,7 @@
 
     OMP_NUM_THREADS=1 python -m pytest benchmarks/bench_inference.py --benchmark-enable -s -p no:cacheprovider
 
-The efficiency probe's own machinery (``lengthbench.efficiency.probe_methods``) on the first
+The efficiency probe's own machinery (``lengthbench.reporting.efficiency.probe_methods``) on the first
 ``SCENES`` val scenes of ``sim-av2``, batch 1, untrained weights: every (method, length) case is
 timed interleaved under ``torch.inference_mode``, FLOPs counted per scene. Per length it prints
 the TaPD/IT latency ratio and FLOPs ratio. Targets: latency ratio ≤ 2.0 at the shortest length
@@ -19,9 +19,9 @@ import os
 import torch
 
 from _bench import report, timed_only
-from lengthbench.efficiency import load_scene_set, probe_methods
-from lengthbench.protocol import truncate_batch
-from lengthbench.runner import RunSpec, build_method
+from lengthbench.reporting.efficiency import load_scene_set, probe_methods
+from lengthbench.core.protocol import truncate_batch
+from lengthbench.engine.runner import RunSpec, build_method
 
 PRESET = os.environ.get("LENGTHBENCH_BENCH_PRESET", "quick")
 LENGTHS = (10, 20, 30, 40, 50)
@@ -117,7 +117,7 @@ def sweep(preset: str, repeats: int, length: int = 10) -> None:
     """Print FLOPs and latency of IT and TaPD at ``length`` vs agents and lanes, and the FLOPs of
     TaPD's stage-1 forward vs the number of stacked lengths. Latency here is the *minimum* of the
     interleaved runs: on a shared machine it is the estimate least disturbed by other jobs."""
-    from lengthbench.efficiency import count_flops, time_interleaved
+    from lengthbench.reporting.efficiency import count_flops, time_interleaved
 
     torch.set_num_threads(1)
     it, tapd = _methods(preset)

@@ -16,7 +16,7 @@ import torch
 from av2.datasets.motion_forecasting.eval import metrics as av2_metrics
 
 from _bench import interleaved, report, timed_only
-from lengthbench.metrics import forecast_metrics
+from lengthbench.core.metrics import forecast_metrics
 
 SAMPLES = 10_000
 MODES, STEPS = 6, 60

@@ -20,7 +20,7 @@ import pytest
 
 from _bench import av2_sample_dir, interleaved, report, timed_only
 from lengthbench.data.features import FeatureConfig, extract_sample, sample_windows
-from lengthbench.protocol import AV2
+from lengthbench.core.protocol import AV2
 
 CONFIG = FeatureConfig(max_agents=64, max_lanes=256)  # the real-AV2 feature config
 TARGET = 2.0

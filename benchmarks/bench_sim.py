@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from lengthbench.data import sim
-from lengthbench.data.sim import SIM_AV1, SIM_AV2, generate_scene, scene_seed, scene_summary, simulate_scene
+from lengthbench.data.sim.generate import SIM_AV1, SIM_AV2, generate_scene, scene_seed, scene_summary, simulate_scene
 
 
 @pytest.mark.parametrize("config", [SIM_AV2, SIM_AV1], ids=["av2-110-steps", "av1-50-steps"])

@@ -25,9 +25,9 @@ import torch
 from _bench import interleaved, report, timed_only
 from lengthbench.data.cache import load_split
 from lengthbench.data.sample import collate
-from lengthbench.methods import truncated_loss
-from lengthbench.presets import get_preset
-from lengthbench.runner import RunSpec, build_method
+from lengthbench.core.method import truncated_loss
+from lengthbench.core.presets import get_preset
+from lengthbench.engine.runner import RunSpec, build_method
 from tapd.schedule import alpha_schedule
 
 TARGET = 3.5

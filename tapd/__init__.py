@@ -4,7 +4,7 @@ Importing this package registers the methods ``tapd``, ``tapd-oaf`` and ``tapd-p
 (``tapd.method``). Modules: ``oaf`` (the shared backbone, batched multi-length forward),
 ``pkd`` (adjacent-length feature distillation), ``schedule`` (the PKD weight α), ``tbm``
 (the backfilling network and its loss), ``completion`` (completed histories).
-Stacking several lengths of one window in a batch lives in ``lengthbench.multilength``.
+Stacking several lengths of one window in a batch lives in ``lengthbench.backbones.multilength``.
 """
 
 from tapd import completion, oaf, pkd, schedule, tbm  # noqa: F401

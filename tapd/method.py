@@ -50,12 +50,12 @@ import torch
 from torch import Tensor, nn
 
 from lengthbench.backbones.base import DecoderOutput
-from lengthbench.errors import UserError
-from lengthbench.methods import Method, MethodContext, Prediction
-from lengthbench.multilength import lengths_grid, repeat_batch, repeat_lanes
-from lengthbench.protocol import truncate_batch
-from lengthbench.registry import register_method
-from lengthbench.train import TrainTask
+from lengthbench.core.errors import UserError
+from lengthbench.core.method import Method, MethodContext, Prediction
+from lengthbench.backbones.multilength import lengths_grid, repeat_batch, repeat_lanes
+from lengthbench.core.protocol import truncate_batch
+from lengthbench.core.registry import register_method
+from lengthbench.engine.trainer import TrainTask
 
 from .completion import complete_history, focal_backfill
 from .oaf import OAF

@@ -15,7 +15,7 @@ What follows the paper exactly:
 Choices where the paper is silent:
 
 * Several lengths of one window run in **one batched forward pass** (``forward_lengths``): the
-  batch is repeated once per length (length-major, ``lengthbench.multilength``), each copy truncated by
+  batch is repeated once per length (length-major, ``lengthbench.backbones.multilength``), each copy truncated by
   ``truncate_batch`` with a per-sample ``obs_len`` LongTensor, and the lane encoding — which does
   not depend on the length — is computed once on the un-repeated batch and shared by all copies.
   Because masking equals truncation in the backbone, this equals separate forwards per length
@@ -38,9 +38,9 @@ from torch import Tensor, nn
 
 from lengthbench.backbones.base import DecoderOutput, LaneEncoding, ObsLen, SceneEncoding
 from lengthbench.backbones.layers.norms import LengthNorm
-from lengthbench.methods import MethodContext, Prediction, build_backbone
-from lengthbench.multilength import lengths_grid, repeat_lanes, truncated_views
-from lengthbench.protocol import TruncationProtocol
+from lengthbench.core.method import MethodContext, Prediction, build_backbone
+from lengthbench.backbones.multilength import lengths_grid, repeat_lanes, truncated_views
+from lengthbench.core.protocol import TruncationProtocol
 
 __all__ = ["OAF", "StackedForward", "norm_length_override"]
 

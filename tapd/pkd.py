@@ -29,7 +29,7 @@ def pkd_loss(features: Tensor, mask: Tensor, num_lengths: int) -> Tensor:
 
     Args:
         features: ``[L·B, N, D]`` all-agent features, length-major with lengths ascending
-            (``lengthbench.multilength``).
+            (``lengthbench.backbones.multilength``).
         mask: ``[L·B, N]`` bool, real agents of each row (``SceneEncoding.agent_mask``).
         num_lengths: L.
     Returns:

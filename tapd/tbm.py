@@ -57,9 +57,9 @@ from lengthbench.backbones.demo import DeMoSceneEncoder
 from lengthbench.backbones.layers.attention import SelfAttentionBlock
 from lengthbench.backbones.layers.mamba import Mamba
 from lengthbench.backbones.layers.mlp import mlp
-from lengthbench.protocol import keep_mask
+from lengthbench.core.protocol import keep_mask
 
-from lengthbench.multilength import unstack
+from lengthbench.backbones.multilength import unstack
 
 __all__ = ["TBMConfig", "TBMOutput", "TBM", "prefix_targets", "tbm_loss", "offsets_to_window"]
 

@@ -26,7 +26,7 @@ from lengthbench.data.av1 import (
     write_av1_scene,
 )
 from lengthbench.data.scene import Kinematics, LaneSegment, Scene, Track, TrackCategory
-from lengthbench.errors import DataError, UserError
+from lengthbench.core.errors import DataError, UserError
 
 T0 = 315969629.019741  # AV1 timestamps are seconds
 AGENT_ID = "00000000-0000-0000-0000-000000008206"

@@ -24,7 +24,7 @@ from lengthbench.data.av2 import (
     write_av2_scene,
 )
 from lengthbench.data.scene import DrivableArea, LaneSegment, PedestrianCrossing, Scene, Track, TrackCategory
-from lengthbench.errors import DataError, UserError
+from lengthbench.core.errors import DataError, UserError
 
 SAMPLE_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 SCENARIO_ID = "11111111-2222-3333-4444-555555555555"  # 36 characters, like real ids

@@ -184,7 +184,7 @@ def _run_folder_with(trained_ori: Path, tmp_path: Path, checkpoint_bytes: bytes 
                      state: dict | None = None) -> Path:
     """A copy of the trained run folder whose record names (with its digest) a replaced checkpoint:
     a consistent record of a bad file, so the checks beyond the digest are reached."""
-    from lengthbench.results import file_sha256
+    from lengthbench.engine.records import file_sha256
 
     folder = tmp_path / "run"
     shutil.copytree(trained_ori.parent, folder)
@@ -221,7 +221,7 @@ def test_copied_record_without_its_model_is_refused(trained_ori, tmp_path, capsy
 
 
 def test_eval_of_a_copied_run_folder_from_another_directory(trained_ori, tmp_path, capsys, monkeypatch) -> None:
-    from lengthbench.results import ResultStore
+    from lengthbench.engine.records import ResultStore
 
     folder = tmp_path / "moved" / "run"
     shutil.copytree(trained_ori.parent, folder)

@@ -13,7 +13,7 @@ from lengthbench.data import cache as cache_module
 from lengthbench.data import datasets
 from lengthbench.data.cache import CachedSplit, load_split, parse_shard, prepare_split
 from lengthbench.data.sample import META_KEYS, TENSOR_KEYS, collate
-from lengthbench.errors import UserError
+from lengthbench.core.errors import UserError
 
 from test_features import av2_sample_root, make_scene
 
@@ -205,7 +205,7 @@ def test_real_av2_sample_loads(tmp_path):
 def _data_parser():
     import argparse
 
-    from lengthbench.data.commands import add_data_commands
+    from lengthbench.cli.data import add_data_commands
 
     parser = argparse.ArgumentParser(prog="lengthbench data")
     add_data_commands(parser.add_subparsers(dest="data_command", required=True))

@@ -6,10 +6,10 @@ import argparse
 
 import pytest
 
-import lengthbench.compare as compare_module
-from lengthbench.cli import build_parser, main
-from lengthbench.registry import UnknownNameError
-from lengthbench.results import ResultStore, RunRecord
+import lengthbench.engine.compare as compare_module
+from lengthbench.cli.main import build_parser, main
+from lengthbench.core.registry import UnknownNameError
+from lengthbench.engine.records import ResultStore, RunRecord
 from tests.fake_samples import FakeSamples
 
 

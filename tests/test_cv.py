@@ -5,10 +5,10 @@ from __future__ import annotations
 import torch
 
 from baselines.cv import ConstantVelocity
-from lengthbench.evaluate import pad_modes
-from lengthbench.methods import MethodContext
-from lengthbench.metrics import forecast_metrics
-from lengthbench.protocol import AV2, truncate_batch
+from lengthbench.engine.evaluate import pad_modes
+from lengthbench.core.method import MethodContext
+from lengthbench.core.metrics import forecast_metrics
+from lengthbench.core.protocol import AV2, truncate_batch
 
 
 def _batch(velocity=(2.0, 0.5), steps=50):

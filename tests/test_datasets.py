@@ -8,9 +8,9 @@ import pytest
 
 from lengthbench.data import datasets
 from lengthbench.data.datasets import DatasetSpec, Source, get_dataset, scene_seed
-from lengthbench.errors import UserError
-from lengthbench.protocol import AV1, AV2
-from lengthbench.registry import DATASETS
+from lengthbench.core.errors import UserError
+from lengthbench.core.protocol import AV1, AV2
+from lengthbench.core.registry import DATASETS
 
 
 def test_registered():
@@ -118,7 +118,7 @@ def test_stats_beside_real_sample(monkeypatch):
 
 
 def test_sim_sources_generate_when_the_generator_exists():
-    pytest.importorskip("lengthbench.data.sim", reason="lengthbench.data.sim not written yet")
+    pytest.importorskip("lengthbench.data.sim.generate", reason="lengthbench.data.sim.generate not written yet")
     from lengthbench.data.features import extract_sample
 
     for name in ("sim-av2", "sim-av1"):

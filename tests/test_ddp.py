@@ -10,9 +10,9 @@ import sys
 
 import pytest
 
-from lengthbench.evaluate import evaluate
-from lengthbench.results import ResultStore
-from lengthbench.runner import load_trained_method
+from lengthbench.engine.evaluate import evaluate
+from lengthbench.engine.records import ResultStore
+from lengthbench.engine.runner import load_trained_method
 
 
 @pytest.mark.slow  # about a minute on 2 idle cores: two processes each import torch and train

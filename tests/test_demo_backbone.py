@@ -312,7 +312,7 @@ def test_impossible_lengths_are_refused(small_model, bad):
 
 
 def test_registered_as_demo():
-    from lengthbench.registry import BACKBONES
+    from lengthbench.core.registry import BACKBONES
 
     factory = BACKBONES.get("demo")
     assert factory is build_demo

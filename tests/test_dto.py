@@ -12,13 +12,13 @@ from baselines.dto import DTO, attention_kl
 from fake_samples import FakeSamples
 from helpers_batch import random_batch
 from lengthbench.backbones.demo import CONFIGS, DeMoConfig
-from lengthbench.methods import MethodContext
-from lengthbench.presets import PRESETS
-from lengthbench.protocol import AV2, TruncationProtocol
-from lengthbench.registry import DATASETS
-from lengthbench.results import ResultStore
-from lengthbench.runner import TrainData
-from lengthbench.train import Trainer
+from lengthbench.core.method import MethodContext
+from lengthbench.core.presets import PRESETS
+from lengthbench.core.protocol import AV2, TruncationProtocol
+from lengthbench.core.registry import DATASETS
+from lengthbench.engine.records import ResultStore
+from lengthbench.engine.runner import TrainData
+from lengthbench.engine.trainer import Trainer
 
 TINY_PROTOCOL = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
 TINY = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
@@ -102,9 +102,9 @@ def test_fit_trains_teacher_then_student_initialised_from_it(context, tmp_path) 
 
 
 def test_teacher_record_auto_loads_a_matching_ori_record(tmp_path) -> None:
-    from lengthbench.runner import RunSpec, build_method
-    from lengthbench.results import RunRecord, config_hash, file_sha256
-    from lengthbench.train import CHECKPOINT_VERSION, atomic_torch_save
+    from lengthbench.engine.runner import RunSpec, build_method
+    from lengthbench.engine.records import RunRecord, config_hash, file_sha256
+    from lengthbench.engine.trainer import CHECKPOINT_VERSION, atomic_torch_save
 
     ori, dataset, preset, config = build_method(RunSpec(method="ori", dataset="sim-av2", preset="smoke"))
     store = ResultStore(tmp_path / "runs")
@@ -130,8 +130,8 @@ def test_teacher_record_auto_loads_a_matching_ori_record(tmp_path) -> None:
 def _sim_missing() -> str:
     if "sim-av2" not in DATASETS:
         return "dataset sim-av2 is not registered yet"
-    if importlib.util.find_spec("lengthbench.data.sim") is None:
-        return "sim-av2's generator (lengthbench.data.sim) is not written yet"
+    if importlib.util.find_spec("lengthbench.data.sim.generate") is None:
+        return "sim-av2's generator (lengthbench.data.sim.generate) is not written yet"
     return ""
 
 

@@ -16,16 +16,16 @@ from torch import nn
 
 from helpers_batch import random_batch
 from lengthbench.cli import main
-from lengthbench.efficiency import (RECORD_SCHEMA, SCENES_VERSION, SceneSet, count_flops, count_parameters,
+from lengthbench.reporting.efficiency import (RECORD_SCHEMA, SCENES_VERSION, SceneSet, count_flops, count_parameters,
                                     measure_latency, parameter_usage, probe_methods, summarise, write_record)
-from lengthbench.errors import UserError
-from lengthbench.methods import MethodContext
-from lengthbench.protocol import TruncationProtocol, truncate_batch
-from lengthbench.registry import METHODS
-from lengthbench.results import ResultStore
-from lengthbench.tables import build_tables
-from lengthbench.tables_efficiency import load_efficiency
-from lengthbench.tables_render import render
+from lengthbench.core.errors import UserError
+from lengthbench.core.method import MethodContext
+from lengthbench.core.protocol import TruncationProtocol, truncate_batch
+from lengthbench.core.registry import METHODS
+from lengthbench.engine.records import ResultStore
+from lengthbench.reporting.tables.kinds import build_tables
+from lengthbench.reporting.tables.efficiency import load_efficiency
+from lengthbench.reporting.tables.render import render
 
 TINY = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
 
@@ -226,9 +226,9 @@ def test_efficiency_user_errors(argv, message, tmp_path, capsys) -> None:
 
 
 def test_a_trained_run_record_is_used(tmp_path) -> None:
-    from lengthbench.results import RunRecord, config_hash, file_sha256
-    from lengthbench.runner import RunSpec, build_method
-    from lengthbench.train import CHECKPOINT_VERSION, atomic_torch_save
+    from lengthbench.engine.records import RunRecord, config_hash, file_sha256
+    from lengthbench.engine.runner import RunSpec, build_method
+    from lengthbench.engine.trainer import CHECKPOINT_VERSION, atomic_torch_save
 
     runs = ResultStore(tmp_path / "runs")
     method, _, _, config = build_method(RunSpec(method="ori", dataset="sim-av2", preset="smoke"))

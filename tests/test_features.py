@@ -21,8 +21,8 @@ from lengthbench.data.features import (
 )
 from lengthbench.data.sample import TENSOR_KEYS, collate
 from lengthbench.data.scene import LaneSegment, Scene, Track, TrackCategory
-from lengthbench.errors import DataError
-from lengthbench.protocol import AV1, AV2
+from lengthbench.core.errors import DataError
+from lengthbench.core.protocol import AV1, AV2
 
 FRAME_KEYS = tuple(k for k in TENSOR_KEYS if k not in ("origin", "theta"))
 

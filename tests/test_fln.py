@@ -9,18 +9,18 @@ import pytest
 import torch
 
 from baselines.fln import FLN, masked_token_mse, per_view_loss_sum, prob_kl
-from lengthbench.multilength import lengths_grid, truncated_views
+from lengthbench.backbones.multilength import lengths_grid, truncated_views
 from fake_samples import FakeSamples
 from helpers_batch import random_batch
 from lengthbench.backbones.demo import CONFIGS, DeMoConfig
 from lengthbench.backbones.layers.norms import LengthNorm
-from lengthbench.methods import MethodContext
-from lengthbench.presets import PRESETS
-from lengthbench.protocol import AV2, TruncationProtocol, truncate_batch
-from lengthbench.registry import DATASETS
-from lengthbench.results import ResultStore
-from lengthbench.runner import TrainData
-from lengthbench.train import Trainer
+from lengthbench.core.method import MethodContext
+from lengthbench.core.presets import PRESETS
+from lengthbench.core.protocol import AV2, TruncationProtocol, truncate_batch
+from lengthbench.core.registry import DATASETS
+from lengthbench.engine.records import ResultStore
+from lengthbench.engine.runner import TrainData
+from lengthbench.engine.trainer import Trainer
 
 TINY_PROTOCOL = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
 TINY = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
@@ -166,8 +166,8 @@ def test_fit_then_predict_every_length(context, tmp_path) -> None:
 def _sim_missing() -> str:
     if "sim-av2" not in DATASETS:
         return "dataset sim-av2 is not registered yet"
-    if importlib.util.find_spec("lengthbench.data.sim") is None:
-        return "sim-av2's generator (lengthbench.data.sim) is not written yet"
+    if importlib.util.find_spec("lengthbench.data.sim.generate") is None:
+        return "sim-av2's generator (lengthbench.data.sim.generate) is not written yet"
     return ""
 
 

@@ -56,7 +56,7 @@ def test_paper_sizes_match_hivt(size: str, dim: int) -> None:
 
 
 def test_registered_as_hivt() -> None:
-    from lengthbench.registry import BACKBONES
+    from lengthbench.core.registry import BACKBONES
 
     assert BACKBONES.get("hivt") is build_hivt
     model = BACKBONES.get("hivt")("small", t_fut=30, norm_lengths=(5, 10, 15, 20))

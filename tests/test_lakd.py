@@ -20,14 +20,14 @@ from baselines.lakd import (LaKD, SoftMask, VirtualGates, dataset_gamma, focal_m
 from fake_samples import FakeSamples
 from helpers_batch import random_batch
 from lengthbench.backbones.demo import CONFIGS, DeMoConfig
-from lengthbench.errors import UserError
-from lengthbench.methods import MethodContext, truncated_loss
-from lengthbench.presets import PRESETS
-from lengthbench.protocol import AV2, TruncationProtocol
-from lengthbench.registry import DATASETS
-from lengthbench.results import ResultStore
-from lengthbench.runner import TrainData
-from lengthbench.train import Trainer
+from lengthbench.core.errors import UserError
+from lengthbench.core.method import MethodContext, truncated_loss
+from lengthbench.core.presets import PRESETS
+from lengthbench.core.protocol import AV2, TruncationProtocol
+from lengthbench.core.registry import DATASETS
+from lengthbench.engine.records import ResultStore
+from lengthbench.engine.runner import TrainData
+from lengthbench.engine.trainer import Trainer
 
 TINY_PROTOCOL = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
 TINY = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
@@ -301,8 +301,8 @@ def test_xi_history_survives_a_resume(context, tmp_path, monkeypatch) -> None:
 def _sim_missing() -> str:
     if "sim-av2" not in DATASETS:
         return "dataset sim-av2 is not registered yet"
-    if importlib.util.find_spec("lengthbench.data.sim") is None:
-        return "sim-av2's generator (lengthbench.data.sim) is not written yet"
+    if importlib.util.find_spec("lengthbench.data.sim.generate") is None:
+        return "sim-av2's generator (lengthbench.data.sim.generate) is not written yet"
     return ""
 
 

@@ -11,13 +11,13 @@ from torch import nn
 from fake_samples import FakeSamples
 from lengthbench.backbones import CONFIGS as DEMO_CONFIGS
 from lengthbench.backbones import HIVT_CONFIGS, DeMo, DeMoConfig, HiVT, HiVTConfig
-from lengthbench.evaluate import evaluate
-from lengthbench.methods import MethodContext
-from lengthbench.presets import PRESETS
-from lengthbench.protocol import TruncationProtocol
-from lengthbench.registry import BACKBONES, METHODS
-from lengthbench.runner import TrainData
-from lengthbench.train import Trainer
+from lengthbench.engine.evaluate import evaluate
+from lengthbench.core.method import MethodContext
+from lengthbench.core.presets import PRESETS
+from lengthbench.core.protocol import TruncationProtocol
+from lengthbench.core.registry import BACKBONES, METHODS
+from lengthbench.engine.runner import TrainData
+from lengthbench.engine.trainer import Trainer
 
 TINY = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
 SHAPE = dict(agents=4, lanes=6, t_obs=TINY.t_obs, t_fut=TINY.t_fut)

@@ -7,7 +7,7 @@ import pytest
 import torch
 from av2.datasets.motion_forecasting.eval import metrics as av2_metrics
 
-from lengthbench.metrics import (INDEPENDENT, OFFICIAL, MetricAccumulator, ade_convention, forecast_metrics,
+from lengthbench.core.metrics import (INDEPENDENT, OFFICIAL, MetricAccumulator, ade_convention, forecast_metrics,
                                  metric_keys, paper_key)
 
 

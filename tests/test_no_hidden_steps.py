@@ -26,10 +26,10 @@ from lengthbench.data.features import extract_sample
 from lengthbench.data.datasets import get_dataset
 from lengthbench.data.sample import collate
 from lengthbench.data.scene import Scene
-from lengthbench.data.sim import generate_scene, get_sim_config
-from lengthbench.methods import MethodContext
-from lengthbench.protocol import AV1, AV2, TruncationProtocol, truncate_batch
-from lengthbench.registry import METHODS
+from lengthbench.data.sim.generate import generate_scene, get_sim_config
+from lengthbench.core.method import MethodContext
+from lengthbench.core.protocol import AV1, AV2, TruncationProtocol, truncate_batch
+from lengthbench.core.registry import METHODS
 
 TARGET_KEYS = ("agent_fut_pos", "agent_fut_valid")  # what a method is scored against, never fed
 DEMO_TINY = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import torch
 
-import lengthbench.plots as plots
+import lengthbench.reporting.plots as plots
 from lengthbench.cli import main
 from lengthbench.data.sample import collate
-from lengthbench.methods import Prediction
-from lengthbench.results import ResultStore, RunRecord
-from lengthbench.runner import RunSpec, build_method
-from lengthbench.tables import group_records
+from lengthbench.core.method import Prediction
+from lengthbench.engine.records import ResultStore, RunRecord
+from lengthbench.engine.runner import RunSpec, build_method
+from lengthbench.reporting.tables.kinds import group_records
 from tests.fake_samples import FakeSamples
 
 PROTOCOL = {"name": "av2", "t_obs": 50, "t_fut": 60, "lengths": [10, 20, 30, 40, 50]}

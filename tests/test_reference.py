@@ -271,7 +271,7 @@ def test_every_reference_value_equals_the_paper(paper) -> None:
 
 
 def test_reference_reader_loads_every_file() -> None:
-    from lengthbench.tables_reference import load_reference
+    from lengthbench.reporting.tables.reference import load_reference
 
     rows = load_reference()
     assert {r.source for r in rows} >= {"tab:av2_av1_compare", "tab:av2_single", "tab:table_av1"}
@@ -294,6 +294,6 @@ def test_paper_defines_minade_as_the_independent_minimum() -> None:
     ids=["paper-minADE-is-reference-minADE", "official-minADE-is-unpublished", "K1-minADE", "minFDE", "MR"],
 )
 def test_reference_metric_maps_our_keys_to_the_papers(ours, reference) -> None:
-    from lengthbench.tables_reference import reference_metric
+    from lengthbench.reporting.tables.reference import reference_metric
 
     assert reference_metric(ours) == reference

@@ -7,8 +7,8 @@ import os
 
 import pytest
 
-from lengthbench.errors import DataError
-from lengthbench.results import ResultStore, RunRecord, atomic_write_text, config_hash
+from lengthbench.core.errors import DataError
+from lengthbench.engine.records import ResultStore, RunRecord, atomic_write_text, config_hash
 
 
 def _record(**overrides) -> RunRecord:

@@ -14,10 +14,10 @@ import pytest
 
 from lengthbench.backbones import CONFIGS as DEMO_CONFIGS
 from lengthbench.data import datasets as datasets_module
-from lengthbench.data.sim import write_sim_dataset
-from lengthbench.registry import DATASETS
-from lengthbench.results import config_hash
-from lengthbench.runner import RunSpec, build_method
+from lengthbench.data.sim.generate import write_sim_dataset
+from lengthbench.core.registry import DATASETS
+from lengthbench.engine.records import config_hash
+from lengthbench.engine.runner import RunSpec, build_method
 
 
 def _hash(**changes) -> str:

@@ -1,4 +1,4 @@
-"""The built-in procedural scenes (``lengthbench.data.sim``): determinism, validity, physics, maneuvers."""
+"""The built-in procedural scenes (``lengthbench.data.sim.generate``): determinism, validity, physics, maneuvers."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from lengthbench.data.scene import OBJECT_TYPES, Scene, TrackCategory
-from lengthbench.data.sim import (
+from lengthbench.data.sim.generate import (
     AV1_CITIES,
     AV2_CITIES,
     SIM_AV1,

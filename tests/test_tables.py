@@ -14,11 +14,11 @@ import pytest
 import torch
 
 from lengthbench.cli import main
-from lengthbench.errors import DataError, UserError
-from lengthbench.results import ResultStore, RunRecord
-from lengthbench.stats_tests import load_per_sample, paired_comparison, pool_seeds, PerSample
-from lengthbench.tables import KINDS, build_tables, parse_metrics
-from lengthbench.tables_render import render, render_csv
+from lengthbench.core.errors import DataError, UserError
+from lengthbench.engine.records import ResultStore, RunRecord
+from lengthbench.reporting.statistics import load_per_sample, paired_comparison, pool_seeds, PerSample
+from lengthbench.reporting.tables.kinds import KINDS, build_tables, parse_metrics
+from lengthbench.reporting.tables.render import render, render_csv
 
 AV2 = {"name": "av2", "hz": 10, "step": 10, "t_obs": 50, "t_fut": 60, "lengths": [10, 20, 30, 40, 50]}
 AV1 = {"name": "av1", "hz": 10, "step": 5, "t_obs": 20, "t_fut": 30, "lengths": [5, 10, 15, 20]}

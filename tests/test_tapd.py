@@ -12,10 +12,10 @@ import pytest
 import torch
 
 from helpers_batch import random_batch
-from lengthbench.methods import MethodContext
-from lengthbench.protocol import TruncationProtocol, truncate_batch
-from lengthbench.registry import METHODS
-from lengthbench.multilength import lengths_grid, repeat_batch, unstack
+from lengthbench.core.method import MethodContext
+from lengthbench.core.protocol import TruncationProtocol, truncate_batch
+from lengthbench.core.registry import METHODS
+from lengthbench.backbones.multilength import lengths_grid, repeat_batch, unstack
 from tapd.completion import complete_history, finite_difference_velocity, focal_backfill
 from tapd.oaf import OAF, norm_length_override
 from tapd.pkd import pkd_loss
@@ -300,7 +300,7 @@ def test_bad_options_and_lengths_are_user_errors() -> None:
 def test_stage_epochs_stretch_the_lr_schedule_then_restore_it() -> None:
     from types import SimpleNamespace
 
-    from lengthbench.presets import PRESETS
+    from lengthbench.core.presets import PRESETS
     from tapd.method import _stage_schedule
 
     trainer = SimpleNamespace(preset=PRESETS["paper"])

@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from fake_samples import FakeSamples
-from lengthbench.evaluate import evaluate
-from lengthbench.presets import PRESETS
-from lengthbench.runner import TrainData
-from lengthbench.train import Trainer
+from lengthbench.engine.evaluate import evaluate
+from lengthbench.core.presets import PRESETS
+from lengthbench.engine.runner import TrainData
+from lengthbench.engine.trainer import Trainer
 from test_tapd import TINY, tiny_method
 
 PRESET = PRESETS["smoke"].with_overrides({"batch_size": "4", "eval_batch_size": "4"})
@@ -53,13 +53,13 @@ def test_fit_evaluate_and_resume(tmp_path, name, stages) -> None:
 
 def _sim_ready() -> bool:
     try:
-        return importlib.util.find_spec("lengthbench.data.sim") is not None
+        return importlib.util.find_spec("lengthbench.data.sim.generate") is not None
     except ModuleNotFoundError:
         return False
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not _sim_ready(), reason="the sim-av2 generator (lengthbench.data.sim) is not available yet")
+@pytest.mark.skipif(not _sim_ready(), reason="the sim-av2 generator (lengthbench.data.sim.generate) is not available yet")
 @pytest.mark.parametrize("name", ["tapd", "tapd-oaf", "tapd-ps"])
 def test_cli_smoke_run_writes_a_record(tmp_path, name) -> None:
     from lengthbench.cli import main

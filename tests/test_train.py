@@ -6,8 +6,8 @@ import pytest
 import torch
 from torch import nn
 
-from lengthbench.presets import PRESETS
-from lengthbench.train import (TrainTask, Trainer, TrainingDivergedError, load_checkpoint, param_groups,
+from lengthbench.core.presets import PRESETS
+from lengthbench.engine.trainer import (TrainTask, Trainer, TrainingDivergedError, load_checkpoint, param_groups,
                                warmup_cosine_lr)
 from fake_samples import FakeSamples
 

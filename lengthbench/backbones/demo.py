@@ -38,8 +38,8 @@ import torch
 from torch import Tensor, nn
 
 from ..data.sample import AGENT_TYPE_IDS
-from ..protocol import keep_mask, truncate
-from ..registry import register_backbone
+from ..core.protocol import keep_mask, truncate
+from ..core.registry import register_backbone
 from . import losses
 from .base import (Backbone, DecoderOutput, LaneEncoding, ObsLen, SceneEncoding, init_linear_and_norms_,
                    obs_len_tensor, sized_config)

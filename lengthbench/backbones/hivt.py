@@ -113,8 +113,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..protocol import truncate
-from ..registry import register_backbone
+from ..core.protocol import truncate
+from ..core.registry import register_backbone
 from . import losses
 from .base import (Backbone, DecoderOutput, LaneEncoding, ObsLen, SceneEncoding, init_linear_and_norms_,
                    obs_len_tensor, sized_config)

@@ -28,7 +28,7 @@ Choices:
   HiVT's AV1 convention: the last displacement; 0 where it is exactly zero). Nothing is carried
   over from older steps and nothing comes from later ones: the value at t depends on steps
   t − 1 and t only. A step without a *visible* predecessor (such an onset, or the oldest step of a
-  truncated window) gets its values from ``lengthbench.protocol.truncate_batch``, which knows the
+  truncated window) gets its values from ``lengthbench.core.protocol.truncate_batch``, which knows the
   window (Scenes read here have ``kinematics = DERIVED``). The cost: a stopped vehicle's heading
   follows its centimetre jitter, as in HiVT's AV1 pipeline.
 - **Map.** Each ``<way>`` becomes a LaneSegment with its centerline (the ``nd`` nodes in order;
@@ -66,7 +66,7 @@ import numpy as np
 import pandas as pd
 
 from lengthbench.data.scene import Kinematics, LaneSegment, Scene, Track, TrackCategory
-from lengthbench.errors import DataError, UserError
+from lengthbench.core.errors import DataError, UserError
 
 __all__ = [
     "AV1_NUM_STEPS",

@@ -55,7 +55,7 @@ from lengthbench.data.scene import (
     Track,
     TrackCategory,
 )
-from lengthbench.errors import DataError, UserError
+from lengthbench.core.errors import DataError, UserError
 
 __all__ = [
     "AV2_NUM_STEPS",

@@ -59,8 +59,8 @@ from lengthbench.data.features import (
     window_ends,
 )
 from lengthbench.data.sample import META_KEYS, TENSOR_KEYS
-from lengthbench.errors import DataError, UserError
-from lengthbench.protocol import TruncationProtocol
+from lengthbench.core.errors import DataError, UserError
+from lengthbench.core.protocol import TruncationProtocol
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -282,7 +282,7 @@ def _pool_context():
         context = get_context("forkserver")
         # Modules that fail to import are skipped by the forkserver (e.g. a reader not installed).
         context.set_forkserver_preload([__name__, "lengthbench.data.datasets", "lengthbench.data.av2",
-                                        "lengthbench.data.av1", "lengthbench.data.sim"])
+                                        "lengthbench.data.av1", "lengthbench.data.sim.generate"])
         return context
     return get_context("spawn")
 

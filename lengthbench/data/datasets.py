@@ -1,6 +1,6 @@
 """The built-in datasets: ``av2``, ``av1`` (real files) and ``sim-av2``, ``sim-av1`` (procedural).
 
-Each is a frozen ``DatasetSpec`` registered under its name in ``lengthbench.registry.DATASETS``.
+Each is a frozen ``DatasetSpec`` registered under its name in ``lengthbench.core.registry.DATASETS``.
 A spec turns ``(split, data_root, size)`` into a list of picklable ``Source`` descriptors, and the
 top-level ``load_source(source) -> Scene`` reads (real) or generates (sim) one of them, so a
 process pool can run it without the spec or the registry.
@@ -31,9 +31,9 @@ from typing import Final, Literal, Optional
 
 from lengthbench.data.features import FeatureConfig
 from lengthbench.data.scene import Scene
-from lengthbench.errors import UserError
-from lengthbench.protocol import AV1, AV2, MIN_DERIVED_OBS_LEN, TruncationProtocol
-from lengthbench.registry import register_dataset
+from lengthbench.core.errors import UserError
+from lengthbench.core.protocol import AV1, AV2, MIN_DERIVED_OBS_LEN, TruncationProtocol
+from lengthbench.core.registry import register_dataset
 
 __all__ = [
     "DatasetSpec",
@@ -81,7 +81,7 @@ class Source:
 def scene_seed(split_seed: int, index: int) -> int:
     """The generator seed of scene ``index`` of a sim split: ``sim.scene_seed``, so scene i of a
     split equals the i-th scene of ``sim.generate_scenes(count, split_seed, config)``."""
-    from lengthbench.data.sim import scene_seed as sim_scene_seed
+    from lengthbench.data.sim.generate import scene_seed as sim_scene_seed
 
     return sim_scene_seed(split_seed, index)
 
@@ -93,7 +93,7 @@ def load_source(source: Source) -> Scene:
         DataError: a real file is missing, corrupt or incomplete.
     """
     if source.reader.startswith("sim-"):
-        from lengthbench.data.sim import generate_scene, get_sim_config
+        from lengthbench.data.sim.generate import generate_scene, get_sim_config
 
         config = get_sim_config(source.reader.removeprefix("sim-"))
         return generate_scene(scene_seed(source.seed, source.index), config)
@@ -110,9 +110,9 @@ def load_source(source: Source) -> Scene:
 
 
 def _sim_generator_version() -> str:
-    """A digest of the generator's source files (``sim*.py``): sim caches rebuild when it changes."""
+    """A digest of the generator's source files (``data/sim/*.py``): sim caches and runs rebuild when it changes."""
     digest = hashlib.sha256()
-    for path in sorted(Path(__file__).parent.glob("sim*.py")):
+    for path in sorted((Path(__file__).parent / "sim").glob("*.py")):
         digest.update(path.name.encode() + b"\0" + path.read_bytes())
     return digest.hexdigest()[:16]
 
@@ -134,7 +134,7 @@ class DatasetSpec:
         seeds: sim: fixed seed per split, ``((split, seed), ...)``.
         feature_config: default Scene → Sample settings (slot counts suited to the data).
         min_obs_len: the shortest observation length whose inputs use visible steps only (AV1
-            derives headings from two positions, so 2; see ``lengthbench.protocol``).
+            derives headings from two positions, so 2; see ``lengthbench.core.protocol``).
     """
 
     name: str
@@ -257,7 +257,7 @@ def _size_on_disk(path: Path) -> int:
 
 def get_dataset(name: str) -> DatasetSpec:
     """The registered spec of ``name``; an unknown name is a UserError listing the known ones."""
-    from lengthbench.registry import DATASETS, UnknownNameError
+    from lengthbench.core.registry import DATASETS, UnknownNameError
 
     try:
         return DATASETS.get(name)

@@ -5,7 +5,7 @@ window end ``e`` (TaPD trains on several):
 
 - **Frame**: origin at the focal agent's position at step ``e − 1``, x-axis along its heading
   there (the source's heading: measured in AV2 and the built-in scenes, derived from steps
-  ``e − 2`` and ``e − 1`` in AV1; never from a later step, see ``lengthbench.protocol``). Positions and lane points are translated and rotated, velocities rotated, headings
+  ``e − 2`` and ``e − 1`` in AV1; never from a later step, see ``lengthbench.core.protocol``). Positions and lane points are translated and rotated, velocities rotated, headings
   shifted by ``−theta`` and wrapped to (−π, π].
 - **Agents**: valid at step ``e − 1`` and within ``radius_m`` (L2) of the origin; agents whose
   nearest in-range lane point is ``drop_agents_far_from_lanes_m`` or more away are dropped (the
@@ -32,8 +32,8 @@ import torch
 
 from lengthbench.data.sample import AGENT_TYPE_IDS, LANE_TYPE_IDS
 from lengthbench.data.scene import Kinematics, Scene, TrackCategory
-from lengthbench.errors import DataError
-from lengthbench.protocol import TruncationProtocol
+from lengthbench.core.errors import DataError
+from lengthbench.core.protocol import TruncationProtocol
 
 __all__ = [
     "FEATURE_VERSION",

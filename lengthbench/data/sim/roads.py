@@ -1,4 +1,4 @@
-"""Procedural road layouts for the built-in scenes (see ``lengthbench.data.sim`` for the numbers).
+"""Procedural road layouts for the built-in scenes (see ``lengthbench.data.sim.generate`` for the numbers).
 
 Everything here is in a *local* frame (metres, the layout's centre near the origin); ``sim.py``
 rotates and translates the finished scene into city coordinates.

@@ -10,17 +10,17 @@ Kinds (``KINDS``), each a function ``build_<kind>`` returning a ``Table``:
 - ``combination``: ``it`` and ``tapd`` trained on different ``train_lengths`` × lengths.
 - ``backfill``: ``RunRecord.backfill_metrics`` (the reconstructed hidden past) per short length.
 - ``efficiency``: params (M), FLOPs (G), latency (ms) from ``<runs>/<dataset>/efficiency/*.json``
-  (``lengthbench.tables_efficiency``).
+  (``lengthbench.reporting.tables.efficiency``).
 - ``fixed-length``: minFDE_6 / minADE_6 / MR_6 at the full history, our rows above the paper's
   published rows (``leaderboards/reference``), which are marked as numbers on other data. Both use
-  the paper's minADE convention (min over modes, our ``minADE_6_indep``; see ``lengthbench.metrics``).
+  the paper's minADE convention (min over modes, our ``minADE_6_indep``; see ``lengthbench.core.metrics``).
 - ``plugplay``: methods on the ``hivt`` backbone beside the same methods on ``demo``.
 
 Choices: when a dataset holds several configs of one method for a table, the one with the most
 seeds (then the newest) is shown and a note names the others. Cells are ``mean ± std`` over
 seeds (sample std). Best is bold and second underlined per column, metric and section (lower is
 better, compared at the printed precision; ties share a mark). Where both have per-sample files
-(``lengthbench.stats_tests``), the best's lead over the second is tested and a ``†`` marks a
+(``lengthbench.reporting.statistics``), the best's lead over the second is tested and a ``†`` marks a
 lead that is not significant (p ≥ 0.05).
 
 Footnotes (``add_footnotes``, every kind built from run records): each minADE column's convention
@@ -39,14 +39,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Final, Iterable, Mapping, Optional, Sequence
 
-from lengthbench.errors import UserError
-from lengthbench.metrics import INDEPENDENT, OFFICIAL, ade_convention, metric_keys, paper_key
-from lengthbench.results import ResultStore, RunRecord, atomic_write_text
-from lengthbench.stats_tests import DEFAULT_ALPHA, PerSample, compare_runs, load_per_sample, per_sample_key
-from lengthbench.tables_efficiency import EfficiencyRow, efficiency_dir, load_efficiency
-from lengthbench.tables_model import Caveat, Column, Entry, Row, Stat, Table, rank_table
-from lengthbench.tables_reference import load_reference, reference_metric
-from lengthbench.tables_render import FORMATS, UNAVAILABLE, render, render_csv
+from lengthbench.core.errors import UserError
+from lengthbench.core.metrics import INDEPENDENT, OFFICIAL, ade_convention, metric_keys, paper_key
+from lengthbench.engine.records import ResultStore, RunRecord, atomic_write_text
+from lengthbench.reporting.statistics import DEFAULT_ALPHA, PerSample, compare_runs, load_per_sample, per_sample_key
+from lengthbench.reporting.tables.efficiency import EfficiencyRow, efficiency_dir, load_efficiency
+from lengthbench.reporting.tables.model import Caveat, Column, Entry, Row, Stat, Table, rank_table
+from lengthbench.reporting.tables.reference import load_reference, reference_metric
+from lengthbench.reporting.tables.render import FORMATS, UNAVAILABLE, render, render_csv
 
 __all__ = [
     "KINDS", "DEFAULT_METRICS", "NoRecords", "RunGroup", "group_records", "parse_metrics", "method_label",

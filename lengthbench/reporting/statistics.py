@@ -41,7 +41,7 @@ from typing import Final, Mapping, Optional, Sequence
 import numpy as np
 from scipy import stats
 
-from lengthbench.errors import DataError
+from lengthbench.core.errors import DataError
 
 __all__ = [
     "PER_SAMPLE_NAMES",

@@ -20,7 +20,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from lengthbench.stats_tests import PairedResult
+from lengthbench.reporting.statistics import PairedResult
 
 __all__ = ["Stat", "Entry", "Caveat", "Column", "Row", "Table", "rank_table", "rank_cells"]
 

@@ -21,7 +21,7 @@ import math
 import unicodedata
 from typing import Callable, Final, Sequence
 
-from lengthbench.tables_model import Column, Entry, Row, Table
+from lengthbench.reporting.tables.model import Column, Entry, Row, Table
 
 __all__ = ["FORMATS", "CSV_COLUMNS", "render", "render_markdown", "render_latex", "render_csv", "latex_escape",
            "format_stat"]

@@ -2,7 +2,7 @@
 
 ``lengthbench efficiency --methods it,tapd --lengths 10,20,30,40`` writes one efficiency record
 (``<runs>/<dataset>/efficiency/<backbone>-<size>-<device>-b<batch>.json``) that the
-``efficiency`` table reads (``lengthbench.tables_efficiency``).
+``efficiency`` table reads (``lengthbench.reporting.tables.efficiency``).
 
 - **Scenes.** A fixed, versioned set: the first ``--scenes`` samples (windows ending at
   ``t_obs``) of the dataset's ``val`` split (``SCENES_VERSION``). Built-in datasets fix them by
@@ -63,8 +63,8 @@ from torch import Tensor, nn
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
-from lengthbench.errors import UserError
-from lengthbench.protocol import truncate_batch
+from lengthbench.core.errors import UserError
+from lengthbench.core.protocol import truncate_batch
 
 __all__ = [
     "EfficiencyRow", "FlopCount", "ParamCount", "SceneSet", "count_parameters", "count_flops",
@@ -73,7 +73,7 @@ __all__ = [
 ]
 
 SCENES_VERSION: Final = "val-head-v1"  # the first N windows (ending at t_obs) of the val split
-RECORD_SCHEMA: Final = "lengthbench.efficiency/1"
+RECORD_SCHEMA: Final = "lengthbench.reporting.efficiency/1"
 UNCOUNTED_LIMIT: Final = 0.01  # largest share of (lower-bound) FLOPs allowed in ops without a rule
 DEFAULT_SCENES: Final = 8
 
@@ -220,7 +220,7 @@ def count_flops(forward: Callable[[], Any], limit: float = UNCOUNTED_LIMIT) -> F
         worst = ", ".join(f"{k} ({v:,} elements)" for k, v in elementwise.uncounted.most_common(6))
         why = (f"op(s) {', '.join(sorted(hidden))} look like matrix products without a FLOP rule" if hidden else
                f"ops without a FLOP rule are at least {share:.1%} of the work (limit {limit:.0%})")
-        raise UserError(f"FLOP count incomplete: {why}: {worst}; give them a rule in lengthbench.efficiency "
+        raise UserError(f"FLOP count incomplete: {why}: {worst}; give them a rule in lengthbench.reporting.efficiency "
                         "(_ELEMENTWISE, _REDUCTIONS, _MOVEMENT or FlopCounterMode's custom_mapping)")
     return FlopCount(total=total, matmul=matmul, elementwise=elementwise.flops, uncounted_share=share,
                      uncounted_ops=dict(elementwise.uncounted.most_common(10)), by_op=dict(by_op.most_common()))
@@ -375,7 +375,7 @@ def load_scene_set(dataset: str, count: int = DEFAULT_SCENES, batch_size: int = 
     """The first ``count`` val windows of ``dataset`` in batches of ``batch_size`` (``SCENES_VERSION``)."""
     from lengthbench.data.cache import load_split
     from lengthbench.data.sample import collate
-    from lengthbench.registry import DATASETS
+    from lengthbench.core.registry import DATASETS
 
     if count < 1 or batch_size < 1:
         raise UserError("efficiency: --scenes and --batch-size must be at least 1")
@@ -511,7 +511,7 @@ def environment(device: torch.device) -> dict[str, Any]:
 def write_record(path: Path, rows: Sequence[EfficiencyRow], scenes: SceneSet, settings: dict[str, Any],
                  device: torch.device) -> Path:
     """Write the efficiency record (``{"schema", "created", "settings", "environment", "scenes", "rows"}``)."""
-    from lengthbench.results import atomic_write_text
+    from lengthbench.engine.records import atomic_write_text
 
     record = {"schema": RECORD_SCHEMA, "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
               "settings": settings, "environment": environment(device), "scenes": scenes.info,
@@ -539,10 +539,10 @@ def _ratio_lines(rows: Sequence[EfficiencyRow]) -> list[str]:
 def efficiency_from_args(args: argparse.Namespace) -> int:
     from tabulate import tabulate
 
-    from lengthbench.protocol import parse_lengths
-    from lengthbench.registry import DATASETS
-    from lengthbench.results import ResultStore, config_hash
-    from lengthbench.runner import RunSpec, build_method, load_trained_method, resolve_device
+    from lengthbench.core.protocol import parse_lengths
+    from lengthbench.core.registry import DATASETS
+    from lengthbench.engine.records import ResultStore, config_hash
+    from lengthbench.engine.runner import RunSpec, build_method, load_trained_method, resolve_device
 
     if args.repeats < 1 or args.warmup < 0:
         raise UserError("efficiency: --repeats must be at least 1 and --warmup at least 0")

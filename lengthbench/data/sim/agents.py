@@ -28,10 +28,10 @@ from typing import TYPE_CHECKING, Final, Optional
 
 import numpy as np
 
-from lengthbench.data.sim_roads import SIDEWALK_OFFSET_M, STOP_BACK_M, RoadMap, signal_red
+from lengthbench.data.sim.roads import SIDEWALK_OFFSET_M, STOP_BACK_M, RoadMap, signal_red
 
 if TYPE_CHECKING:  # pragma: no cover
-    from lengthbench.data.sim import SimConfig
+    from lengthbench.data.sim.generate import SimConfig
 
 __all__ = ["DS", "KIND_NAMES", "AgentPlan", "Agents", "spawn_agents", "stack_agents", "simulate", "Stationary",
            "spawn_stationary", "SIM_STEP_S", "SimTrace"]

@@ -20,8 +20,8 @@ from typing import Any, ClassVar, Mapping, Optional
 import torch
 from torch import nn
 
-from lengthbench.errors import UserError
-from lengthbench.protocol import TruncationProtocol
+from lengthbench.core.errors import UserError
+from lengthbench.core.protocol import TruncationProtocol
 
 __all__ = [
     "Prediction", "MethodContext", "Method", "resolve_options", "parse_set_options",
@@ -201,7 +201,7 @@ def parse_set_options(pairs: list[str] | None) -> dict[str, str]:
 
 def build_backbone(context: MethodContext, norm_lengths: tuple[int, ...] = ()) -> nn.Module:
     """The context's backbone, sized by its preset, with length-specific norms for ``norm_lengths``."""
-    from lengthbench.registry import BACKBONES
+    from lengthbench.core.registry import BACKBONES
 
     factory = BACKBONES.get(context.backbone)
     return factory(context.backbone_size, t_fut=context.protocol.t_fut, norm_lengths=tuple(norm_lengths))
@@ -216,7 +216,7 @@ def backbone_prediction(backbone: nn.Module, batch: dict, obs_len: "int | torch.
 def truncated_loss(backbone: nn.Module, batch: dict, obs_len: "int | torch.Tensor",
                    protocol: TruncationProtocol) -> dict[str, torch.Tensor]:
     """The backbone's own training loss on ``batch`` truncated to ``obs_len``."""
-    from lengthbench.protocol import truncate_batch
+    from lengthbench.core.protocol import truncate_batch
 
     truncated = truncate_batch(batch, obs_len, protocol)
     return backbone.loss(truncated, backbone(truncated, obs_len))

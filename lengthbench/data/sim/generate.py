@@ -111,7 +111,7 @@ from typing import Final, Iterator, Literal, Optional
 import numpy as np
 
 from lengthbench.data.scene import DrivableArea, LaneSegment, PedestrianCrossing, Scene, Track, TrackCategory
-from lengthbench.data.sim_agents import (
+from lengthbench.data.sim.agents import (
     KIND_NAMES,
     SIM_STEP_S,
     Agents,
@@ -121,7 +121,7 @@ from lengthbench.data.sim_agents import (
     spawn_stationary,
     stack_agents,
 )
-from lengthbench.data.sim_roads import LAYOUTS, RoadMap, build_road_map, midpoint_line, signal_red
+from lengthbench.data.sim.roads import LAYOUTS, RoadMap, build_road_map, midpoint_line, signal_red
 
 __all__ = [
     "AV2_CITIES",

@@ -28,15 +28,15 @@ from typing import TYPE_CHECKING, Mapping, Optional, Sequence
 import numpy as np
 import torch
 
-from lengthbench.errors import UserError
-from lengthbench.results import ResultStore, RunRecord
-from lengthbench.tables import DEFAULT_METRICS, RunGroup, compare_groups, group_records, method_label, method_sort_key
+from lengthbench.core.errors import UserError
+from lengthbench.engine.records import ResultStore, RunRecord
+from lengthbench.reporting.tables.kinds import DEFAULT_METRICS, RunGroup, compare_groups, group_records, method_label, method_sort_key
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-    from lengthbench.methods import Method, Prediction
+    from lengthbench.core.method import Method, Prediction
 
 __all__ = ["save_figure", "plot_error_vs_length", "plot_gap", "plot_scenes", "scene_predictions",
            "load_trained_method", "plot_from_args", "SCENE_COUNT"]
@@ -232,7 +232,7 @@ def plot_scenes(batch: Mapping, predictions: Mapping[str, "Prediction"], obs_len
 
 def scene_predictions(methods: Mapping[str, "Method"], batch: Mapping, obs_len: int, protocol) -> dict[str, "Prediction"]:
     """Each method's prediction on ``batch`` truncated to ``obs_len`` (the evaluator's one truncation)."""
-    from lengthbench.protocol import truncate_batch
+    from lengthbench.core.protocol import truncate_batch
 
     truncated = truncate_batch(dict(batch), obs_len, protocol)
     out = {}
@@ -250,7 +250,7 @@ def scene_predictions(methods: Mapping[str, "Method"], batch: Mapping, obs_len: 
 def load_trained_method(record: RunRecord, record_path: str | Path = "<record>", data_root: Optional[str] = None,
                         cache_dir: Optional[str] = None):
     """``(method, preset)`` rebuilt from a record, weights loaded from its checkpoint when it trains."""
-    from lengthbench.runner import load_trained_method as rebuild
+    from lengthbench.engine.runner import load_trained_method as rebuild
 
     method, _, preset = rebuild(record, record_path, data_root=data_root, cache_dir=cache_dir)
     return method, preset
@@ -271,7 +271,7 @@ def _validation_batch(dataset: str, count: int, size: Optional[int], data_root: 
 def _scene_figure(groups: Sequence[RunGroup], store: ResultStore, out: Path, obs_len: Optional[int] = None,
                   scenes: int = SCENE_COUNT, data_root: Optional[str] = None,
                   cache_dir: Optional[str] = None) -> list[Path]:
-    from lengthbench.registry import DATASETS
+    from lengthbench.core.registry import DATASETS
 
     protocol = DATASETS.get(groups[0].dataset).protocol
     methods, size = {}, None

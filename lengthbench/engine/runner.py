@@ -20,15 +20,15 @@ import numpy as np
 import torch
 from tabulate import tabulate
 
-from lengthbench.errors import DataError, UserError
-from lengthbench.locks import run_lock
-from lengthbench.evaluate import evaluate
-from lengthbench.methods import Method, MethodContext, parse_set_options
-from lengthbench.presets import Preset, default_preset_name, get_preset
-from lengthbench.protocol import TruncationProtocol, parse_lengths
-from lengthbench.registry import BACKBONES, DATASETS, METHODS
-from lengthbench.results import ResultStore, RunRecord, config_hash, file_sha256
-from lengthbench.train import (CHECKPOINT_VERSION, Trainer, atomic_torch_save, dist_info, init_distributed_from_env,
+from lengthbench.core.errors import DataError, UserError
+from lengthbench.engine.locks import run_lock
+from lengthbench.engine.evaluate import evaluate
+from lengthbench.core.method import Method, MethodContext, parse_set_options
+from lengthbench.core.presets import Preset, default_preset_name, get_preset
+from lengthbench.core.protocol import TruncationProtocol, parse_lengths
+from lengthbench.core.registry import BACKBONES, DATASETS, METHODS
+from lengthbench.engine.records import ResultStore, RunRecord, config_hash, file_sha256
+from lengthbench.engine.trainer import (CHECKPOINT_VERSION, Trainer, atomic_torch_save, dist_info, init_distributed_from_env,
                                load_checkpoint, seed_everything)
 
 __all__ = ["RunSpec", "TrainData", "run_method", "run_from_args", "eval_from_args", "format_record", "build_method",

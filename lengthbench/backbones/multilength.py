@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from lengthbench.backbones.base import LaneEncoding
-from lengthbench.protocol import TruncationProtocol, truncate_batch
+from lengthbench.core.protocol import TruncationProtocol, truncate_batch
 
 __all__ = ["lengths_grid", "repeat_batch", "repeat_lanes", "truncated_views", "unstack"]
 

@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Optional
 
-from lengthbench.errors import DataError
+from lengthbench.core.errors import DataError
 
 __all__ = [
     "SCHEMA_VERSION",

@@ -11,7 +11,7 @@ import argparse
 import importlib
 from pathlib import Path
 
-from lengthbench.errors import UserError
+from lengthbench.core.errors import UserError
 
 __all__ = ["add_data_commands", "cmd_sim", "cmd_prepare", "cmd_stats"]
 
@@ -72,11 +72,11 @@ def add_data_commands(subparsers: argparse._SubParsersAction) -> None:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     try:
-        sim = importlib.import_module("lengthbench.data.sim")
+        sim = importlib.import_module("lengthbench.data.sim.generate")
     except ModuleNotFoundError as error:
-        if error.name != "lengthbench.data.sim":
+        if error.name != "lengthbench.data.sim.generate":
             raise
-        raise UserError("`lengthbench data sim` needs lengthbench.data.sim, which this install lacks") from None
+        raise UserError("`lengthbench data sim` needs lengthbench.data.sim.generate, which this install lacks") from None
     sim.write_sim_dataset(args.out, args.format, args.count, args.seed, args.split)
     print(f"wrote {args.count} {args.format} scenes (split {args.split}, seed {args.seed}) under {args.out}")
     return 0

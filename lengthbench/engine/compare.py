@@ -1,6 +1,6 @@
 """``lengthbench compare``: train or reuse every dataset × method × seed, then the comparison table.
 
-Each run goes through ``lengthbench.runner.run_method``, which reuses a complete record with the
+Each run goes through ``lengthbench.engine.runner.run_method``, which reuses a complete record with the
 same config hash and seed, so re-running ``compare`` trains nothing it already has. The table is
 built from exactly the records this call produced or reused (every length they were evaluated
 at), never from other records in the store. Progress lines go to stderr, the table to stdout.
@@ -12,13 +12,13 @@ import argparse
 import sys
 from typing import Callable, Mapping, Optional, Sequence
 
-from lengthbench.errors import UserError
-from lengthbench.protocol import parse_lengths
-from lengthbench.registry import DATASETS, METHODS
-from lengthbench.results import ResultStore, RunRecord
-from lengthbench.runner import RunSpec, run_method
-from lengthbench.tables import DEFAULT_METRICS, build_compare, group_records, parse_metrics, write_tables
-from lengthbench.tables_model import Table
+from lengthbench.core.errors import UserError
+from lengthbench.core.protocol import parse_lengths
+from lengthbench.core.registry import DATASETS, METHODS
+from lengthbench.engine.records import ResultStore, RunRecord
+from lengthbench.engine.runner import RunSpec, run_method
+from lengthbench.reporting.tables.kinds import DEFAULT_METRICS, build_compare, group_records, parse_metrics, write_tables
+from lengthbench.reporting.tables.model import Table
 
 __all__ = ["parse_names", "parse_seeds", "compare_specs", "run_compare", "compare_table", "requested_lengths", "compare_from_args"]
 

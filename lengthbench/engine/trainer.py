@@ -38,9 +38,9 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from lengthbench.data.sample import collate, to_device
-from lengthbench.errors import UserError
-from lengthbench.presets import Preset
-from lengthbench.results import atomic_write_text
+from lengthbench.core.errors import UserError
+from lengthbench.core.presets import Preset
+from lengthbench.engine.records import atomic_write_text
 
 __all__ = [
     "TrainTask",

@@ -12,8 +12,8 @@ import sys
 from typing import Callable, Optional, Sequence
 
 from lengthbench import __version__
-from lengthbench.errors import UserError
-from lengthbench.registry import UnknownNameError
+from lengthbench.core.errors import UserError
+from lengthbench.core.registry import UnknownNameError
 
 __all__ = ["main", "build_parser"]
 
@@ -139,16 +139,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_data_commands(data_sub) -> None:
     try:
-        from lengthbench.data.commands import add_data_commands
+        from lengthbench.cli.data import add_data_commands
     except ModuleNotFoundError as error:
-        if error.name != "lengthbench.data.commands":
+        if error.name != "lengthbench.cli.data":
             raise
         return
     add_data_commands(data_sub)
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
-    from lengthbench.registry import BACKBONES, DATASETS, METHODS
+    from lengthbench.core.registry import BACKBONES, DATASETS, METHODS
 
     for title, registry in (("methods", METHODS), ("backbones", BACKBONES), ("datasets", DATASETS)):
         print(f"{title}: {', '.join(registry.names()) or '(none)'}")
@@ -156,14 +156,14 @@ def _cmd_list(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from lengthbench.runner import run_from_args
+    from lengthbench.engine.runner import run_from_args
 
     run_from_args(args)
     return 0
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from lengthbench.runner import eval_from_args
+    from lengthbench.engine.runner import eval_from_args
 
     eval_from_args(args)
     return 0
@@ -193,10 +193,10 @@ def _dispatch(module: str, function: str, name: str, issue: int) -> Callable[[ar
     return command
 
 
-_cmd_compare = _dispatch("lengthbench.compare", "compare_from_args", "compare", 7)
-_cmd_tables = _dispatch("lengthbench.tables", "tables_from_args", "tables", 7)
-_cmd_plot = _dispatch("lengthbench.plots", "plot_from_args", "plot", 7)
-_cmd_efficiency = _dispatch("lengthbench.efficiency", "efficiency_from_args", "efficiency", 8)
+_cmd_compare = _dispatch("lengthbench.engine.compare", "compare_from_args", "compare", 7)
+_cmd_tables = _dispatch("lengthbench.reporting.tables.kinds", "tables_from_args", "tables", 7)
+_cmd_plot = _dispatch("lengthbench.reporting.plots", "plot_from_args", "plot", 7)
+_cmd_efficiency = _dispatch("lengthbench.reporting.efficiency", "efficiency_from_args", "efficiency", 8)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

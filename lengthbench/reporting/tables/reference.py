@@ -28,8 +28,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Final, Optional
 
-from lengthbench.errors import DataError, UserError
-from lengthbench.metrics import INDEPENDENT, OFFICIAL, ade_convention
+from lengthbench.core.errors import DataError, UserError
+from lengthbench.core.metrics import INDEPENDENT, OFFICIAL, ade_convention
 
 __all__ = ["REFERENCE_COLUMNS", "ReferenceRow", "reference_dir", "load_reference", "reference_metric"]
 
@@ -66,7 +66,7 @@ def reference_metric(key: str) -> Optional[str]:
 
 def reference_dir() -> Path:
     """``leaderboards/reference`` of this checkout (the CSVs ship with the repository, not the wheel)."""
-    return Path(__file__).resolve().parents[1] / "leaderboards" / "reference"
+    return Path(__file__).resolve().parents[3] / "leaderboards" / "reference"
 
 
 def _parse(row: dict[str, str], path: Path, line: int) -> ReferenceRow:

@@ -20,9 +20,9 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from lengthbench.data.sample import collate, to_device
-from lengthbench.methods import Method, Prediction
-from lengthbench.metrics import MetricAccumulator, forecast_metrics
-from lengthbench.protocol import TruncationProtocol, truncate_batch
+from lengthbench.core.method import Method, Prediction
+from lengthbench.core.metrics import MetricAccumulator, forecast_metrics
+from lengthbench.core.protocol import TruncationProtocol, truncate_batch
 
 __all__ = ["EvalResult", "evaluate", "pad_modes", "backfill_metrics"]
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Mapping, Optional
 
-from lengthbench.errors import UserError
+from lengthbench.core.errors import UserError
 
 __all__ = ["Preset", "PRESETS", "get_preset", "default_preset_name"]
 

@@ -1,8 +1,8 @@
 """Efficiency records: parameters, FLOPs and latency per method and observation length.
 
-Written by ``lengthbench efficiency`` (``lengthbench.efficiency``) to
+Written by ``lengthbench efficiency`` (``lengthbench.reporting.efficiency``) to
 ``<runs>/<dataset>/efficiency/*.json``. A file is either the probe's record, an object
-``{"schema": "lengthbench.efficiency/1", "created": ISO time, "settings", "environment",
+``{"schema": "lengthbench.reporting.efficiency/1", "created": ISO time, "settings", "environment",
 "scenes", "rows": [...]}``, or a bare JSON list of rows (hand-written or older files). The
 fields read here, per row::
 
@@ -12,7 +12,7 @@ fields read here, per row::
 ``params``: parameters on the inference path; ``flops``: floating-point operations of one
 forward pass (the batch size the probe used; FLOPs, not MACs); latencies in milliseconds.
 ``latency_ms_p90``, ``device``, ``params_effective`` and ``batch_size`` are optional; the probe
-writes many more fields (see ``lengthbench.efficiency``), which the table does not need.
+writes many more fields (see ``lengthbench.reporting.efficiency``), which the table does not need.
 When several files hold the same (method, obs_len, device), the newest wins: files are read in
 the order of their ``created`` time (bare lists, which have none, first), then by name.
 """
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final, Optional
 
-from lengthbench.errors import DataError
+from lengthbench.core.errors import DataError
 
 __all__ = ["EfficiencyRow", "efficiency_dir", "load_efficiency"]
 
