@@ -117,6 +117,8 @@ class CLLS(Method):
     """CLLS on the shared backbone; see the module docstring."""
 
     name = "clls"
+    label = "CLLS"
+    order = 60
     default_options = {"truncated_views": 2, "tau": 0.1, "lambda_contrast": 0.1}
 
     def __init__(self, context) -> None:

@@ -22,6 +22,8 @@ from lengthbench.core.registry import register_method
 @register_method("cv")
 class ConstantVelocity(Method):
     name = "cv"
+    label = "CV"
+    order = 0
     needs_training = False
     default_options = {"window_steps": 10}
 

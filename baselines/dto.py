@@ -112,6 +112,8 @@ class DTO(Method):
     """DTO on the shared backbone; see the module docstring."""
 
     name = "dto"
+    label = "DTO"
+    order = 30
     default_options = {"lambda_enc": 1.0, "lambda_dec": 1.0, "teacher_record": "", "init_from_teacher": True}
 
     def __init__(self, context) -> None:

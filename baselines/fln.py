@@ -158,6 +158,8 @@ class FLN(Method):
     """FLN on the shared backbone; see the module docstring."""
 
     name = "fln"
+    label = "FLN"
+    order = 40
     default_options = {"lambda_distill": 1.0, "length_embedding": True}
 
     def __init__(self, context) -> None:

@@ -17,6 +17,8 @@ from lengthbench.engine.trainer import TrainTask
 @register_method("it")
 class IsolatedTraining(Method):
     name = "it"
+    label = "IT"
+    order = 20
 
     def __init__(self, context) -> None:
         super().__init__(context)

@@ -269,6 +269,8 @@ class LaKD(Method):
     """LaKD on the shared backbone; see the module docstring."""
 
     name = "lakd"
+    label = "LaKD"
+    order = 50
     default_options = {"copies": 3, "length_pool": "protocol", "alpha": 1.0, "beta": 1.0, "gamma": "auto",
                        "reg_key": "auto", "soft_mask": True}
 

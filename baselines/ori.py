@@ -16,6 +16,8 @@ from lengthbench.engine.trainer import TrainTask
 @register_method("ori")
 class Ori(Method):
     name = "ori"
+    label = "Ori"
+    order = 10
 
     def __init__(self, context) -> None:
         super().__init__(context)

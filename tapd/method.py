@@ -309,6 +309,8 @@ class TaPD(_TaPDBase):
     """PS + PKD + TBM, three stages."""
 
     name = "tapd"
+    label = "TaPD"
+    order = 90
     use_pkd = True
     use_tbm = True
     default_options = {**_COMMON_OPTIONS, "alpha_schedule": "paper", "finetune_norm": "observed",
@@ -320,6 +322,8 @@ class TaPDOAF(_TaPDBase):
     """PS + PKD (stage 1 only)."""
 
     name = "tapd-oaf"
+    label = "TaPD-OAF"
+    order = 80
     use_pkd = True
     use_tbm = False
     default_options = {**_COMMON_OPTIONS, "alpha_schedule": "paper"}
@@ -330,6 +334,8 @@ class TaPDPS(_TaPDBase):
     """Parameter sharing + length-specific norms only (stage 1 without PKD)."""
 
     name = "tapd-ps"
+    label = "TaPD-PS"
+    order = 70
     use_pkd = False
     use_tbm = False
     default_options = dict(_COMMON_OPTIONS)

@@ -84,11 +84,23 @@ class MethodContext:
 
 
 class Method(abc.ABC):
-    """Base class: subclasses set ``name``, ``default_options``, and implement the hooks."""
+    """Base class: subclasses set ``name``, ``default_options``, and implement the hooks.
+
+    Metadata that reporting reads through the registry (never from a list of names): ``label``,
+    the name a table prints (``"TaPD"``; the backbone is prefixed there), and ``order``, the
+    method's row position in tables (lower first; ties by name).
+    """
 
     name: ClassVar[str] = ""
+    label: ClassVar[str] = ""
+    order: ClassVar[int] = 100
     needs_training: ClassVar[bool] = True
     default_options: ClassVar[Mapping[str, Any]] = {}
+
+    @classmethod
+    def display_name(cls) -> str:
+        """``label``, or ``name`` when a method sets none."""
+        return cls.label or cls.name
 
     def __init__(self, context: MethodContext) -> None:
         self.context = context
