@@ -16,9 +16,9 @@ import time
 import numpy as np
 import pytest
 import torch
+from _bench import report, skip_unless_timing, timed_only
 from torch.utils.data import DataLoader
 
-from _bench import report, skip_unless_timing, timed_only
 from lengthbench.data import datasets
 from lengthbench.data.cache import load_split
 from lengthbench.data.features import extract_sample
@@ -102,7 +102,8 @@ def test_loader_samples_per_second(benchmark, cached_split):
     rate = count / sorted(times)[len(times) // 2]
     benchmark.extra_info["samples_per_s_one_core"] = round(rate)
     report(benchmark, f"cached DataLoader + collate, batch {BATCH}, 1 core: {rate:,.0f} samples/s "
-                      f"(samples/s over the target)", rate / TARGET_PER_CORE, f">= 1 ({TARGET_PER_CORE:,} samples/s per core)",
+                      f"(samples/s over the target)", rate / TARGET_PER_CORE,
+           f">= 1 ({TARGET_PER_CORE:,} samples/s per core)",
            rate >= TARGET_PER_CORE)
 
 

@@ -17,10 +17,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from _bench import av2_sample_dir, interleaved, report, timed_only
-from lengthbench.data.features import FeatureConfig, extract_sample, sample_windows
+
 from lengthbench.core.protocol import AV2
+from lengthbench.data.features import FeatureConfig, extract_sample, sample_windows
 
 CONFIG = FeatureConfig(max_agents=64, max_lanes=256)  # the real-AV2 feature config
 TARGET = 2.0

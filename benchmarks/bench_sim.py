@@ -16,8 +16,8 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from lengthbench.data import sim
-from lengthbench.data.sim.generate import SIM_AV1, SIM_AV2, generate_scene, scene_seed, scene_summary, simulate_scene
+from lengthbench.data.sim import SIM_AV1, SIM_AV2, generate_scene, scene_seed, scene_summary, simulate_scene
+from lengthbench.data.sim import generate as sim  # the pipeline's stages are looked up here
 
 
 @pytest.mark.parametrize("config", [SIM_AV2, SIM_AV1], ids=["av2-110-steps", "av1-50-steps"])
@@ -28,7 +28,7 @@ def test_generate_scene(benchmark, config):
 
 def _stage_times(count: int, config) -> dict[str, float]:
     """CPU milliseconds per scene spent in each stage of the pipeline."""
-    stages = ["build_road_map", "spawn_agents", "spawn_stationary", "stack_agents", "simulate", "_observe"]
+    stages = ["build_road_map", "spawn_agents", "spawn_stationary", "stack_agents", "simulate", "observe_scene"]
     totals = dict.fromkeys(stages, 0.0)
     originals = {name: getattr(sim, name) for name in stages}
 

@@ -10,6 +10,7 @@ from typing import Callable
 import numpy as np
 import pytest
 
+from lengthbench.core.errors import DataError, UserError
 from lengthbench.data.av1 import (
     AV1_AV_TRACK_ID,
     AV1_DOWNLOAD_URL,
@@ -26,7 +27,6 @@ from lengthbench.data.av1 import (
     write_av1_scene,
 )
 from lengthbench.data.scene import Kinematics, LaneSegment, Scene, Track, TrackCategory
-from lengthbench.core.errors import DataError, UserError
 
 T0 = 315969629.019741  # AV1 timestamps are seconds
 AGENT_ID = "00000000-0000-0000-0000-000000008206"
@@ -95,7 +95,8 @@ def csv_rows(agent_frames: range = range(50)) -> list[str]:
     return rows
 
 
-def write_fixture(root: Path, rows: list[str] | None = None, header: str = "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME",
+def write_fixture(root: Path, rows: list[str] | None = None,
+                  header: str = "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME",
                   name: str = "7", map_xml: str | None = MAP_XML) -> Path:
     data = root / "val" / "data"
     data.mkdir(parents=True, exist_ok=True)
@@ -158,7 +159,8 @@ def test_reads_lanes_near_the_focal_track(fixture_csv: Path) -> None:
     assert lane7.left_boundary is None and lane7.right_boundary is None
     assert (lane7.has_traffic_control, lane7.turn_direction, lane7.is_intersection) == (True, "NONE", False)
     assert (lane7.predecessors, lane7.successors, lane7.left_neighbor, lane7.right_neighbor) == ((3, 4), (8,), None, 12)
-    assert (lane8.turn_direction, lane8.is_intersection, lane8.successors, lane8.lane_type) == ("LEFT", True, (), "VEHICLE")
+    tags = (lane8.turn_direction, lane8.is_intersection, lane8.successors, lane8.lane_type)
+    assert tags == ("LEFT", True, (), "VEHICLE")
 
 
 def test_radius_controls_the_lane_box(fixture_csv: Path) -> None:
@@ -246,7 +248,8 @@ def assert_scenes_equal(actual: Scene, expected: Scene) -> None:
     assert (actual.scenario_id, actual.city, actual.num_steps, actual.focal_track_id) == (
         expected.scenario_id, expected.city, expected.num_steps, expected.focal_track_id)
     np.testing.assert_allclose(actual.timestamps_ns, expected.timestamps_ns, rtol=0, atol=1e3)
-    assert [t.track_id for t in actual.tracks] == [t.track_id for t in sorted(expected.tracks, key=lambda t: t.track_id)]
+    by_id = sorted(expected.tracks, key=lambda t: t.track_id)
+    assert [t.track_id for t in actual.tracks] == [t.track_id for t in by_id]
     for a in actual.tracks:
         b = expected.track(a.track_id)
         assert (a.object_type, a.category) == (b.object_type, b.category), a.track_id
@@ -255,7 +258,7 @@ def assert_scenes_equal(actual: Scene, expected: Scene) -> None:
         np.testing.assert_allclose(a.velocities, b.velocities, atol=1e-9)
         np.testing.assert_allclose(a.headings, b.headings, atol=1e-9)
     assert len(actual.lanes) == len(expected.lanes)
-    for a, b in zip(actual.lanes, expected.lanes):
+    for a, b in zip(actual.lanes, expected.lanes, strict=True):
         for name in ("id", "is_intersection", "lane_type", "successors", "predecessors", "left_neighbor",
                      "right_neighbor", "turn_direction", "has_traffic_control", "left_boundary", "right_boundary"):
             assert getattr(a, name) == getattr(b, name), f"lane {b.id}.{name}"
@@ -307,7 +310,7 @@ def test_many_scenes_one_map_write(tmp_path: Path) -> None:
     assert not maps.exists()
     mappings = write_av1_lane_groups([s.lanes for s in scenes], "PIT", maps)
     assert mappings == [{1: 1, 2: 2}, {1: 3, 2: 4}, {1: 5, 2: 6}]
-    for scene, mapping in zip(scenes, mappings):
+    for scene, mapping in zip(scenes, mappings, strict=True):
         lanes = read_av1_scene(tmp_path / "data" / f"{scene.scenario_id}.csv", maps).lanes
         assert [lane.id for lane in lanes] == list(mapping.values())
         assert lanes[1].predecessors == (mapping[1], 555)

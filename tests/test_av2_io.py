@@ -14,6 +14,7 @@ from av2.datasets.motion_forecasting.scenario_serialization import load_argovers
 from av2.geometry.interpolate import compute_midpoint_line
 from av2.map.map_api import ArgoverseStaticMap
 
+from lengthbench.core.errors import DataError, UserError
 from lengthbench.data.av2 import (
     AV2_DOWNLOAD_URL,
     AV2_ROOT_ENV,
@@ -24,7 +25,6 @@ from lengthbench.data.av2 import (
     write_av2_scene,
 )
 from lengthbench.data.scene import DrivableArea, LaneSegment, PedestrianCrossing, Scene, Track, TrackCategory
-from lengthbench.core.errors import DataError, UserError
 
 SAMPLE_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 SCENARIO_ID = "11111111-2222-3333-4444-555555555555"  # 36 characters, like real ids
@@ -90,23 +90,23 @@ def assert_scenes_equal(actual: Scene, expected: Scene) -> None:
     got = sorted(actual.tracks, key=lambda t: t.track_id)
     want = sorted(expected.tracks, key=lambda t: t.track_id)
     assert [t.track_id for t in got] == [t.track_id for t in want]
-    for a, b in zip(got, want):
+    for a, b in zip(got, want, strict=True):
         assert (a.object_type, a.category) == (b.object_type, b.category), a.track_id
         for name in ("positions", "headings", "velocities", "valid"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{a.track_id}.{name}")
     assert len(actual.lanes) == len(expected.lanes)
-    for a, b in zip(actual.lanes, expected.lanes):
+    for a, b in zip(actual.lanes, expected.lanes, strict=True):
         for name in ("id", "is_intersection", "lane_type", "successors", "predecessors", "left_neighbor",
                      "right_neighbor", "turn_direction", "has_traffic_control"):
             assert getattr(a, name) == getattr(b, name), f"lane {b.id}.{name}"
         for name in ("centerline", "left_boundary", "right_boundary"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"lane {b.id}.{name}")
     assert [(c.id) for c in actual.ped_crossings] == [c.id for c in expected.ped_crossings]
-    for a, b in zip(actual.ped_crossings, expected.ped_crossings):
+    for a, b in zip(actual.ped_crossings, expected.ped_crossings, strict=True):
         np.testing.assert_array_equal(a.edge1, b.edge1)
         np.testing.assert_array_equal(a.edge2, b.edge2)
     assert [d.id for d in actual.drivable_areas] == [d.id for d in expected.drivable_areas]
-    for a, b in zip(actual.drivable_areas, expected.drivable_areas):
+    for a, b in zip(actual.drivable_areas, expected.drivable_areas, strict=True):
         np.testing.assert_array_equal(a.boundary, b.boundary)
 
 
@@ -142,7 +142,8 @@ def test_sample_matches_av2_api(sample_dir: Path) -> None:
     for lane in scene.lanes:
         source = av2_lanes[lane.id]
         np.testing.assert_array_equal(lane.left_boundary, source.left_lane_boundary.xyz[:, :2])
-        midpoint, _ = compute_midpoint_line(source.left_lane_boundary.xyz[:, :2], source.right_lane_boundary.xyz[:, :2], 20)
+        left, right = source.left_lane_boundary.xyz[:, :2], source.right_lane_boundary.xyz[:, :2]
+        midpoint, _ = compute_midpoint_line(left, right, 20)
         np.testing.assert_array_equal(lane.centerline, midpoint)
         assert lane.successors == tuple(source.successors)
         assert lane.left_neighbor == source.left_neighbor_id
@@ -307,7 +308,8 @@ def _is_focal(table: pd.DataFrame) -> pd.Series:
 BROKEN = [
     pytest.param(lambda d: scenario_files(d)[0].unlink(), 0, "missing scenario file", id="missing-parquet"),
     pytest.param(_write_bytes(0, b"PAR1 this is not parquet"), 0, "not a readable parquet", id="corrupt-parquet"),
-    pytest.param(_edit_table(lambda t: t.drop(columns=["heading"])), 0, "missing column 'heading'", id="missing-column"),
+    pytest.param(_edit_table(lambda t: t.drop(columns=["heading"])), 0, "missing column 'heading'",
+                 id="missing-column"),
     pytest.param(lambda d: scenario_files(d)[1].unlink(), 1, "missing map file", id="missing-map"),
     pytest.param(_truncate_map, 1, "malformed or truncated map JSON", id="truncated-map"),
     pytest.param(_write_bytes(1, b"\xff\xfe\x00garbage"), 1, "map", id="binary-map"),

@@ -6,16 +6,17 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
+from test_features import av2_sample_root, make_scene
 
-from lengthbench.data import cache as cache_module
+from lengthbench.core.errors import UserError
+from lengthbench.core.io import atomic_write_bytes, atomic_write_json, atomic_write_text, atomic_write_with
 from lengthbench.data import datasets
 from lengthbench.data.cache import CachedSplit, load_split, parse_shard, prepare_split
+from lengthbench.data.cache import prepare as cache_prepare
 from lengthbench.data.sample import META_KEYS, TENSOR_KEYS, collate
-from lengthbench.core.errors import UserError
-
-from test_features import av2_sample_root, make_scene
 
 av2_io = pytest.importorskip("lengthbench.data.av2", reason="lengthbench.data.av2 not written yet")
 
@@ -36,7 +37,7 @@ def fake_sim(monkeypatch):
 
 @pytest.fixture
 def small_shards(monkeypatch):
-    monkeypatch.setattr(cache_module, "SAMPLES_PER_SHARD", 4)
+    monkeypatch.setattr(cache_prepare, "SAMPLES_PER_SHARD", 4)  # read where shards are planned
 
 
 @pytest.fixture
@@ -58,7 +59,7 @@ def _items(dataset) -> list[dict]:
 
 def _assert_same_items(a: list[dict], b: list[dict]) -> None:
     assert len(a) == len(b)
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         for key in TENSOR_KEYS:
             assert torch.equal(x[key], y[key]), key
         for key in META_KEYS:
@@ -220,3 +221,38 @@ def test_prepare_command(fake_sim, tmp_path, capsys):
     bad = _data_parser().parse_args(["prepare", "--dataset", "sim-av1", "--split", "val", "--shard", "2/2"])
     with pytest.raises(UserError, match="--shard 2/2"):
         bad.func(bad)
+
+
+# ---------------------------------------------------------------------------------------------
+# The atomic writer every cache file goes through (lengthbench.core.io)
+
+
+def test_atomic_write_replaces_whole_files(tmp_path):
+    target = tmp_path / "new" / "settings.json"
+    assert atomic_write_json(target, {"b": 1, "a": [1, 2]}, indent=1, sort_keys=True) == target
+    assert target.read_text() == '{\n "a": [\n  1,\n  2\n ],\n "b": 1\n}\n'
+    atomic_write_bytes(target, b"second")
+    assert target.read_bytes() == b"second" and [p.name for p in target.parent.iterdir()] == ["settings.json"]
+    plain = tmp_path / "plain"
+    plain.write_bytes(b"")
+    assert target.stat().st_mode & 0o777 == plain.stat().st_mode & 0o777, "the mode a plain open() gives"
+
+
+def test_atomic_write_failure_keeps_the_old_file(tmp_path):
+    target = tmp_path / "manifest.json"
+    atomic_write_text(target, "old")
+
+    def broken(tmp: Path) -> None:
+        tmp.write_text("half")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write_with(target, broken)
+    assert target.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["manifest.json"]
+
+
+def test_atomic_write_with_keeps_the_suffix(tmp_path):
+    """Writers that append a missing suffix (``np.savez``) still write the temporary file."""
+    target = tmp_path / "per_sample.npz"
+    atomic_write_with(target, lambda tmp: np.savez_compressed(tmp, values=np.arange(3)))
+    assert np.load(target)["values"].tolist() == [0, 1, 2] and len(list(tmp_path.iterdir())) == 1

@@ -6,11 +6,11 @@ import pickle
 
 import pytest
 
-from lengthbench.data import datasets
-from lengthbench.data.datasets import DatasetSpec, Source, get_dataset, scene_seed
 from lengthbench.core.errors import UserError
 from lengthbench.core.protocol import AV1, AV2
 from lengthbench.core.registry import DATASETS
+from lengthbench.data import datasets
+from lengthbench.data.datasets import DatasetSpec, Source, get_dataset, scene_seed
 
 
 def test_registered():

@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 import torch
 
+from lengthbench.core.errors import DataError
+from lengthbench.core.protocol import AV1, AV2
 from lengthbench.data.features import (
     FEATURE_VERSION,
     FeatureConfig,
@@ -21,8 +23,6 @@ from lengthbench.data.features import (
 )
 from lengthbench.data.sample import TENSOR_KEYS, collate
 from lengthbench.data.scene import LaneSegment, Scene, Track, TrackCategory
-from lengthbench.core.errors import DataError
-from lengthbench.core.protocol import AV1, AV2
 
 FRAME_KEYS = tuple(k for k in TENSOR_KEYS if k not in ("origin", "theta"))
 
@@ -67,7 +67,8 @@ def make_scene(seed: int = 0, num_steps: int = 110, num_agents: int = 12, num_la
         start = base + rng.uniform(-120, 120, size=2)
         steps = rng.normal(0, 1, size=(count - 1, 2)) + rng.uniform(-8, 8, size=2)
         centerline = np.concatenate([[start], start + np.cumsum(steps, axis=0)])
-        lanes.append(_lane(100 + i, centerline, lane_type=("VEHICLE", "BIKE", "BUS")[i % 3], is_intersection=bool(i % 2)))
+        lane_type = ("VEHICLE", "BIKE", "BUS")[i % 3]
+        lanes.append(_lane(100 + i, centerline, lane_type=lane_type, is_intersection=bool(i % 2)))
     # A lane through the focal's path keeps near-lane agents around.
     lanes.append(_lane(99, base + np.array([[-200.0, 0.0], [0.0, 1.0], [200.0, 3.0]])))
     tracks = [make_track("focal", base + [-40, 0.5], rng.uniform(3, 12, size=2) * [1, 0.05], num_steps,
@@ -103,8 +104,8 @@ def transform_scene(scene: Scene, angle: float, shift) -> Scene:
               t.velocities @ rot, t.valid)
         for t in scene.tracks
     )
-    lanes = tuple(LaneSegment(id=l.id, centerline=point(l.centerline), lane_type=l.lane_type,
-                              is_intersection=l.is_intersection) for l in scene.lanes)
+    lanes = tuple(LaneSegment(id=lane.id, centerline=point(lane.centerline), lane_type=lane.lane_type,
+                              is_intersection=lane.is_intersection) for lane in scene.lanes)
     return Scene(scene.scenario_id, scene.city, scene.num_steps, tracks, scene.focal_track_id, lanes)
 
 
@@ -306,7 +307,7 @@ def test_sample_windows():
     assert window_ends(AV1, "all-ends") == (5, 10, 15, 20)
     samples = sample_windows(scene, AV2, CONFIG, "all-ends")
     assert len(samples) == 5
-    for end, sample in zip((10, 20, 30, 40, 50), samples):
+    for end, sample in zip((10, 20, 30, 40, 50), samples, strict=True):
         assert_same_frame(sample, extract_sample(scene, AV2, CONFIG, end_step=end), atol=0)
     assert len(sample_windows(scene, AV2, CONFIG, "end")) == 1
     with pytest.raises(ValueError, match="all-ends"):
@@ -362,9 +363,9 @@ def test_real_av2_sample_invariant_and_focal_frame():
 
 def test_collate_crops_padding_without_changing_real_slots() -> None:
     import torch
+    from fake_samples import random_sample
 
     from lengthbench.data.sample import collate
-    from fake_samples import random_sample
 
     generator = torch.Generator().manual_seed(0)
     first, second = random_sample(generator, agents=6, lanes=8), random_sample(generator, agents=6, lanes=8)

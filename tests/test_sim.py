@@ -1,8 +1,9 @@
-"""The built-in procedural scenes (``lengthbench.data.sim.generate``): determinism, validity, physics, maneuvers."""
+"""The built-in procedural scenes (``lengthbench.data.sim``): determinism, validity, physics, maneuvers."""
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import importlib.util
 import math
 import uuid
@@ -10,10 +11,13 @@ import uuid
 import numpy as np
 import pytest
 
+from lengthbench.core.protocol import AV1, AV2
+from lengthbench.data.features import FeatureConfig, extract_sample
 from lengthbench.data.scene import OBJECT_TYPES, Scene, TrackCategory
-from lengthbench.data.sim.generate import (
+from lengthbench.data.sim import (
     AV1_CITIES,
     AV2_CITIES,
+    GENERATOR_VERSION,
     SIM_AV1,
     SIM_AV2,
     SimResult,
@@ -40,18 +44,18 @@ def _same_scene(a: Scene, b: Scene) -> bool:
         return False
     if [t.track_id for t in a.tracks] != [t.track_id for t in b.tracks] or len(a.lanes) != len(b.lanes):
         return False
-    for ta, tb in zip(a.tracks, b.tracks):
+    for ta, tb in zip(a.tracks, b.tracks, strict=True):
         for name in ("positions", "headings", "velocities", "valid"):
             if not np.array_equal(getattr(ta, name), getattr(tb, name)):
                 return False
     return all(np.array_equal(la.centerline, lb.centerline) and la.successors == lb.successors
-               for la, lb in zip(a.lanes, b.lanes))
+               for la, lb in zip(a.lanes, b.lanes, strict=True))
 
 
 def _point_to_polylines(points: np.ndarray, lines: list[np.ndarray]) -> np.ndarray:
     """Distance ``[P]`` from each point ``[P, 2]`` to the nearest of the polylines."""
-    a = np.concatenate([l[:-1] for l in lines])
-    b = np.concatenate([l[1:] for l in lines])
+    a = np.concatenate([line[:-1] for line in lines])
+    b = np.concatenate([line[1:] for line in lines])
     ab = b - a
     t = np.clip(((points[:, None] - a[None]) * ab[None]).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0, 1)
     nearest = a[None] + t[..., None] * ab[None]
@@ -70,6 +74,72 @@ def test_different_seeds_differ():
     a, b = generate_scene(11), generate_scene(12)
     assert a.scenario_id != b.scenario_id
     assert not np.allclose(a.focal_track.positions, b.focal_track.positions)
+
+
+# Digests of scenes 0-2 of the stream 2024 of each preset (and of their Samples), computed before
+# the generator was split into modules (issue 14). Floats are hashed at 1e-5 so that a numpy or
+# libm update that moves last bits does not trip them; any change to what is drawn, in what order,
+# or to the model moves them by far more. If one changes on purpose, say why in the commit.
+GOLDEN_VERSION = 2  # the GENERATOR_VERSION these digests are of
+GOLDEN_DIGESTS = {
+    "av2": [("a7f13e4157d836ab", "944952f78f5f9596"), ("3edddde075a29f1a", "9d6264bc287a54f5"),
+            ("8576ac86a74a8f38", "bd9b644401549c48")],
+    "av1": [("0a08bcff48ad2779", "8af2446a66ff5db6"), ("bee577c2d80139c3", "3a61fa4edd67fbdc"),
+            ("0ccbbd9f5d8afa1d", "c44a7fa777954089")],
+}
+
+
+def _update(hasher, value) -> None:
+    if isinstance(value, np.ndarray) and value.dtype.kind == "f":
+        value = np.round(value.astype(np.float64), 5) + 0.0  # + 0.0: -0.0 -> 0.0
+    if isinstance(value, np.ndarray):
+        hasher.update(f"{value.dtype}{value.shape}".encode() + np.ascontiguousarray(value).tobytes())
+    else:
+        hasher.update(repr(value).encode())
+
+
+def _scene_digest(scene: Scene) -> str:
+    hasher = hashlib.sha256()
+    for value in (scene.scenario_id, scene.city, scene.map_id, scene.focal_track_id, scene.timestamps_ns):
+        _update(hasher, value)
+    for track in scene.tracks:
+        for value in (track.track_id, track.object_type, int(track.category), track.valid, track.positions,
+                      track.velocities, track.headings):
+            _update(hasher, value)
+    for lane in scene.lanes:
+        for value in (lane.id, lane.centerline, lane.left_boundary, lane.right_boundary, lane.successors,
+                      lane.predecessors, lane.left_neighbor, lane.right_neighbor, lane.is_intersection,
+                      lane.lane_type, lane.turn_direction, lane.has_traffic_control):
+            _update(hasher, value)
+    for crossing in scene.ped_crossings:
+        _update(hasher, crossing.edge1)
+        _update(hasher, crossing.edge2)
+    for area in scene.drivable_areas:
+        _update(hasher, area.boundary)
+    return hasher.hexdigest()[:16]
+
+
+def _sample_digest(sample: dict) -> str:
+    hasher = hashlib.sha256()
+    for key in sorted(sample):
+        _update(hasher, key)
+        _update(hasher, sample[key].numpy() if hasattr(sample[key], "numpy") else sample[key])
+    return hasher.hexdigest()[:16]
+
+
+@pytest.mark.parametrize("preset", ["av2", "av1"])
+def test_golden_scenes_and_samples(preset):
+    """The generator and the Samples made from its scenes are those of the reference code."""
+    config, protocol = (SIM_AV2, AV2) if preset == "av2" else (SIM_AV1, AV1)
+    features = FeatureConfig(max_agents=32, max_lanes=96)  # the sim datasets' feature config
+    got = []
+    for index in range(3):
+        scene = generate_scene(scene_seed(2024, index), config)
+        got.append((_scene_digest(scene), _sample_digest(extract_sample(scene, protocol, features))))
+    assert got == GOLDEN_DIGESTS[preset], (
+        "the generator's output changed: if on purpose, bump GENERATOR_VERSION in lengthbench/data/sim/config.py "
+        "(records and caches of the old scenes must not be reused) and update GOLDEN_DIGESTS")
+    assert GENERATOR_VERSION == GOLDEN_VERSION, "GENERATOR_VERSION was bumped: update GOLDEN_DIGESTS and GOLDEN_VERSION"
 
 
 def test_stream_uses_per_index_seeds():
@@ -233,7 +303,8 @@ def _inside(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     x, y = points[:, :1], points[:, 1:]
     straddle = (a[None, :, 1] > y) != (b[None, :, 1] > y)
     with np.errstate(divide="ignore", invalid="ignore"):
-        cross_x = a[None, :, 0] + (y - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / (b[None, :, 1] - a[None, :, 1])
+        dx, dy = b[None, :, 0] - a[None, :, 0], b[None, :, 1] - a[None, :, 1]
+        cross_x = a[None, :, 0] + (y - a[None, :, 1]) * dx / dy
     return (straddle & (x < cross_x)).sum(1) % 2 == 1
 
 
@@ -340,12 +411,13 @@ def test_unknown_preset():
 _HAS_AV2_IO = importlib.util.find_spec("lengthbench.data.av2") is not None
 
 
-@pytest.mark.skipif(not _HAS_AV2_IO, reason="lengthbench.data.av2 (write_av2_scene / read_av2_scene) is not available yet")
+@pytest.mark.skipif(not _HAS_AV2_IO,
+                    reason="lengthbench.data.av2 (write_av2_scene / read_av2_scene) is not available yet")
 def test_av2_round_trip(tmp_path):
     from lengthbench.data.av2 import read_av2_scene
 
     paths = write_sim_dataset(tmp_path, "av2", 2, seed=9, split="val")
-    for path, scene in zip(paths, generate_scenes(2, seed=9)):
+    for path, scene in zip(paths, generate_scenes(2, seed=9), strict=True):
         back = read_av2_scene(path)
         assert back.scenario_id == scene.scenario_id and back.focal_track_id == scene.focal_track_id
         assert back.city == scene.city
@@ -360,7 +432,8 @@ def test_av2_round_trip(tmp_path):
         lanes = {lane.id: lane for lane in back.lanes}
         for lane in scene.lanes:
             assert np.allclose(lane.centerline, lanes[lane.id].centerline, atol=1e-6)
-            assert lane.successors == lanes[lane.id].successors and lane.is_intersection == lanes[lane.id].is_intersection
+            assert lane.successors == lanes[lane.id].successors
+            assert lane.is_intersection == lanes[lane.id].is_intersection
         assert len(back.ped_crossings) == len(scene.ped_crossings)
 
 
@@ -370,7 +443,7 @@ def test_av1_round_trip(tmp_path):
     from lengthbench.data.av1 import read_av1_scene
 
     paths = write_sim_dataset(tmp_path, "av1", 2, seed=9)
-    for path, scene in zip(paths, generate_scenes(2, seed=9, config=SIM_AV1)):
+    for path, scene in zip(paths, generate_scenes(2, seed=9, config=SIM_AV1), strict=True):
         back = read_av1_scene(path, tmp_path / "map_files")
         ours = {t.track_id: t for t in scene.tracks}
         theirs = {t.track_id: t for t in back.tracks}

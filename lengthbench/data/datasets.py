@@ -29,11 +29,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final, Literal, Optional
 
-from lengthbench.data.features import FeatureConfig
-from lengthbench.data.scene import Scene
 from lengthbench.core.errors import UserError
 from lengthbench.core.protocol import AV1, AV2, MIN_DERIVED_OBS_LEN, TruncationProtocol
 from lengthbench.core.registry import register_dataset
+from lengthbench.data.features import FeatureConfig
+from lengthbench.data.scene import Scene
 
 __all__ = [
     "DatasetSpec",
@@ -81,7 +81,7 @@ class Source:
 def scene_seed(split_seed: int, index: int) -> int:
     """The generator seed of scene ``index`` of a sim split: ``sim.scene_seed``, so scene i of a
     split equals the i-th scene of ``sim.generate_scenes(count, split_seed, config)``."""
-    from lengthbench.data.sim.generate import scene_seed as sim_scene_seed
+    from lengthbench.data.sim import scene_seed as sim_scene_seed
 
     return sim_scene_seed(split_seed, index)
 
@@ -93,7 +93,7 @@ def load_source(source: Source) -> Scene:
         DataError: a real file is missing, corrupt or incomplete.
     """
     if source.reader.startswith("sim-"):
-        from lengthbench.data.sim.generate import generate_scene, get_sim_config
+        from lengthbench.data.sim import generate_scene, get_sim_config
 
         config = get_sim_config(source.reader.removeprefix("sim-"))
         return generate_scene(scene_seed(source.seed, source.index), config)
@@ -110,11 +110,16 @@ def load_source(source: Source) -> Scene:
 
 
 def _sim_generator_version() -> str:
-    """A digest of the generator's source files (``data/sim/*.py``): sim caches and runs rebuild when it changes."""
-    digest = hashlib.sha256()
-    for path in sorted((Path(__file__).parent / "sim").glob("*.py")):
-        digest.update(path.name.encode() + b"\0" + path.read_bytes())
-    return digest.hexdigest()[:16]
+    """What identifies the generator's output: its ``GENERATOR_VERSION`` (bumped whenever a scene
+    changes, enforced by the golden test) and a digest of the split's ``SimConfig`` values."""
+    import dataclasses
+    import json
+
+    from lengthbench.data.sim import GENERATOR_VERSION, SIM_CONFIGS
+
+    configs = json.dumps({k: dataclasses.asdict(v) for k, v in sorted(SIM_CONFIGS.items())}, sort_keys=True,
+                         default=str)
+    return f"v{GENERATOR_VERSION}-{hashlib.sha256(configs.encode()).hexdigest()[:12]}"
 
 
 @dataclass(frozen=True)
@@ -182,7 +187,8 @@ class DatasetSpec:
         """The real data root (``data_root`` or ``$root_env``); UserError if missing or empty."""
         if self.kind != "real":
             raise ValueError(f"dataset {self.name} is built in and has no data root")
-        hint = f"download it from {self.download}, unpack it ({self.layout}) and pass --data-root DIR or set {self.root_env}"
+        hint = (f"download it from {self.download}, unpack it ({self.layout}) and pass --data-root DIR or set "
+                f"{self.root_env}")
         text = str(data_root) if data_root not in (None, "") else os.environ.get(self.root_env or "", "")
         if not text:
             raise UserError(f"dataset {self.name} needs its data: {hint}")

@@ -5,8 +5,9 @@ window end ``e`` (TaPD trains on several):
 
 - **Frame**: origin at the focal agent's position at step ``e − 1``, x-axis along its heading
   there (the source's heading: measured in AV2 and the built-in scenes, derived from steps
-  ``e − 2`` and ``e − 1`` in AV1; never from a later step, see ``lengthbench.core.protocol``). Positions and lane points are translated and rotated, velocities rotated, headings
-  shifted by ``−theta`` and wrapped to (−π, π].
+  ``e − 2`` and ``e − 1`` in AV1; never from a later step, see ``lengthbench.core.protocol``).
+  Positions and lane points are translated and rotated, velocities rotated, headings shifted by
+  ``−theta`` and wrapped to (−π, π].
 - **Agents**: valid at step ``e − 1`` and within ``radius_m`` (L2) of the origin; agents whose
   nearest in-range lane point is ``drop_agents_far_from_lanes_m`` or more away are dropped (the
   focal agent is always kept; the filter is skipped when no lane point is in range). Slot 0 is the
@@ -30,10 +31,10 @@ from typing import Final, Literal, Optional, Sequence
 import numpy as np
 import torch
 
-from lengthbench.data.sample import AGENT_TYPE_IDS, LANE_TYPE_IDS
-from lengthbench.data.scene import Kinematics, Scene, TrackCategory
 from lengthbench.core.errors import DataError
 from lengthbench.core.protocol import TruncationProtocol
+from lengthbench.data.sample import AGENT_TYPE_IDS, LANE_TYPE_IDS
+from lengthbench.data.scene import Kinematics, Scene, TrackCategory
 
 __all__ = [
     "FEATURE_VERSION",

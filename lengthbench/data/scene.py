@@ -145,7 +145,8 @@ class LaneSegment:
     has_traffic_control: bool = False
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "centerline", _as_array(self.centerline, (2,), np.float64, f"lane {self.id} centerline"))
+        centerline = _as_array(self.centerline, (2,), np.float64, f"lane {self.id} centerline")
+        object.__setattr__(self, "centerline", centerline)
         for name in ("left_boundary", "right_boundary"):
             value = getattr(self, name)
             if value is not None:
@@ -219,7 +220,8 @@ class Scene:
         where = f"scenario {self.scenario_id}" + (f" ({self.source})" if self.source else "")
         for track in self.tracks:
             if track.num_steps != self.num_steps:
-                raise ValueError(f"{where}: track {track.track_id} has {track.num_steps} steps, expected {self.num_steps}")
+                raise ValueError(f"{where}: track {track.track_id} has {track.num_steps} steps, "
+                                 f"expected {self.num_steps}")
         focal = [t for t in self.tracks if t.category == TrackCategory.FOCAL_TRACK]
         if len(focal) != 1 or focal[0].track_id != self.focal_track_id:
             raise ValueError(

@@ -1,0 +1,336 @@
+"""What a generated scene depends on besides its seed: ``SimConfig``, the presets, and the numbers.
+
+A number a user might want to change (a probability, a count, a range of the scene's make-up) is
+a ``SimConfig`` field; a number that stands for a fact about roads, vehicles or people is a named
+constant here, with the fact beside it. ``SIM_AV2`` / ``SIM_AV1`` are the defaults every sim
+dataset uses: changing a default changes every sim cache (their keys digest these files).
+
+Per-agent parameters are drawn once; z ~ Beta(2, 2) is a driver's aggressiveness. Sources: IDM
+values from Treiber, Hennecke & Helbing (2000) and Treiber & Kesting, *Traffic Flow Dynamics*
+(2013) (T 1-2 s, a 1-2.5 m/s², b 1.5-3 m/s², s0 2 m for city traffic); urban speed limits
+25-40 mph; comfortable lateral acceleration in curves 1.8-3.2 m/s² (drivers in the field stay
+below ~3-4 m/s²); walking speeds 1.0-1.6 m/s (mean ~1.3 m/s); urban cycling 3.5-6.5 m/s.
+The whole table of values, with why, is in ``generate``'s docstring.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Final, Literal
+
+import numpy as np
+
+__all__ = ["GENERATOR_VERSION", "AV2_CITIES", "AV1_CITIES", "LAYOUTS", "MANEUVERS", "SIM_STEP_S", "SimConfig",
+           "SIM_AV2", "SIM_AV1",
+           "SIM_CONFIGS", "get_sim_config", "draw_count"]
+
+# The version of what the generator draws. Bump it whenever a scene of a given seed and SimConfig
+# changes (tests/test_sim.py's golden digests fail until it is bumped and they are updated): run
+# identities and caches hold it, so old records and caches are never reused for new scenes, while
+# refactors that keep every scene bit-identical keep every record valid.
+# 1: the first generator; 2: velocities are the simulator's state plus AR(1) noise (issue 13).
+GENERATOR_VERSION: Final = 2
+
+AV2_CITIES: Final = ("austin", "dearborn", "miami", "palo-alto", "pittsburgh", "washington-dc")
+AV1_CITIES: Final = ("PIT", "MIA")
+LAYOUTS: Final = ("straight", "curved", "four_way", "t_junction")
+TURNS: Final = ("LEFT", "STRAIGHT", "RIGHT")  # order of SimConfig.turn_weights
+MANEUVERS: Final = ("left", "right", "lane_change", "stop", "slow_down", "follow")
+SIM_STEP_S: Final = 0.2  # integration step; 10 Hz output is sampled exactly from the ballistic update
+
+# --- the datasets' conventions (ids, timestamps, maps) -----------------------------------------
+AV1_MAP_IDS: Final = {"PIT": 10314, "MIA": 10316}  # the official city vector maps
+AV1_EGO_ID: Final = "00000000-0000-0000-0000-000000000000"  # AV1's track id of the AV
+AV2_EGO_ID: Final = "AV"  # AV2's track id of the ego vehicle
+AV1_TILE_M: Final = 1000.0  # AV1 files share one city map: each written scene gets its own tile
+AV1_SCENARIO_IDS: Final = (1, 2**31 - 1)  # AV1 sequence ids are positive integers
+AV2_MAP_IDS: Final = (10_000, 100_000)  # AV2 log map ids are 5-digit integers
+START_TIME_S: Final = (315_000_000, 320_000_000)  # first timestamp, seconds: the datasets' ~3.16e8 s epoch
+TRACK_ID_RANGE: Final = (1_000, 200_000)  # AV2 track ids are integers in the thousands to 100,000s
+TRACK_ID_SPREAD: Final = 3  # ids are drawn without repeats from 3x as many numbers as tracks
+LANE_ID_RANGE: Final = (10_000_000, 900_000_000)  # AV2 lane segment ids are 8-9 digit integers
+CENTERLINE_POINTS: Final = 20  # what the AV2 reader rebuilds (compute_midpoint_line, 20 points)
+BOUNDARY_POINTS: Final = 10  # points per lane boundary (uniform in station), like AV2 map files
+DEFAULT_STEP_S: Final = 0.1  # 10 Hz, both datasets (scene_summary when a scene has no timestamps)
+
+# --- roads (metres, seconds) ---------------------------------------------------------------------
+SPEED_LIMITS_MPS: Final = (11.2, 13.4, 15.6, 17.9)  # 25, 30, 35, 40 mph: urban arterials
+SPEED_LIMIT_P: Final = (0.3, 0.35, 0.25, 0.1)
+LANE_WIDTH_M: Final = (3.3, 3.8)  # US urban travel lanes 10-12.5 ft
+MEDIAN_WIDTH_M: Final = (1.0, 3.0)  # painted or raised urban medians
+BIKE_LANE_WIDTH_M: Final = (1.5, 1.9)  # 5-6 ft bike lanes
+PARKING_WIDTH_M: Final = 2.4  # an 8 ft parallel-parking strip
+LANE_SEGMENT_M: Final = (30.0, 60.0)  # AV2 lane segments are tens of metres long
+MIN_LAST_SEGMENT_M: Final = 10.0  # no stub segment at a road's end
+DRIVABLE_STEP_M: Final = 10.0  # drivable-area polygon points along a road
+S_CURVE_PIECES: Final = (0.2, 0.35, 0.45)  # an S-curve: straight, one arc, the opposite arc (of the length)
+MAX_ARC_SHARE: Final = 0.7  # a single curve takes at most 70 % of the road ...
+MAX_ARC_DEG: Final = 110.0  # ... and turns it by at most 110°
+MIDBLOCK_CROSSING_AT: Final = (0.35, 0.65)  # a mid-block crosswalk lies near the middle of the road
+MIDBLOCK_GREEN_S: Final = (15.0, 30.0)  # pedestrian-signal phases: cars green, then red
+MIDBLOCK_RED_S: Final = (8.0, 15.0)
+MIDBLOCK_CYCLE_OFFSET_S: Final = (0.0, 60.0)
+ARM_ANGLE_JITTER_DEG: Final = 8.0  # intersection arms are within 8° of square
+CORNER_CLEARANCE_M: Final = (3.0, 7.0)  # arms start this far beyond the crossing road's curb
+STRAIGHT_TOLERANCE_DEG: Final = 40.0  # a movement within 40° of straight on is STRAIGHT
+MAJOR_GREEN_S: Final = (14.0, 28.0)  # protected phases: major road straight + right
+LEFT_GREEN_S: Final = (5.0, 10.0)  # protected left turns
+MINOR_GREEN_S: Final = (10.0, 22.0)  # minor road straight + right
+STEM_GREEN_S: Final = (8.0, 18.0)  # the stem of a T
+ALL_RED_S: Final = (2.0, 3.0)  # all-red clearance between phases
+CROSSING_WIDTH_M: Final = 3.0  # a zebra crosswalk is ~3 m wide
+ARM_CROSSING_STATION_M: Final = 2.0  # crosswalk centre on an arm, metres from the intersection edge
+STOP_BACK_M: Final = 5.0  # stop line: metres from the intersection edge (before the crosswalk)
+SIDEWALK_OFFSET_M: Final = 2.0  # sidewalk centre beyond the curb
+
+# --- vehicles and drivers (IDM), as (value at z = 0, slope in z) where they vary with z ----------
+AGGRESSION_BETA: Final = (2.0, 2.0)  # z ~ Beta(2, 2): most drivers near the middle
+DESIRED_SPEED_OF_LIMIT: Final = (0.85, 0.3)  # v0 = limit × (0.85 + 0.3 z): drivers ±15 % of the limit
+DESIRED_SPEED_NOISE: Final = 0.03  # × N(1, 0.03) on top
+IDM_HEADWAY_S: Final = (1.9, -0.9)  # T 1.0-1.9 s (Treiber: 1-2 s in cities)
+IDM_ACCEL_MPS2: Final = (1.0, 1.5)  # a 1.0-2.5 m/s² (cars)
+IDM_DECEL_MPS2: Final = (1.5, 1.5)  # b 1.5-3.0 m/s², also the curve-braking rate
+IDM_JAM_GAP_M: Final = (2.5, -1.0)  # s0 1.5-2.5 m
+CURVE_LAT_ACCEL_MPS2: Final = (1.8, 1.4)  # 1.8-3.2 m/s²: turn speed sqrt(a_lat·R), ~4-6 m/s for R ≈ 10 m
+CAR_LENGTH_M: Final = (4.2, 5.2)
+BUS_LENGTH_M: Final = (11.0, 13.0)  # a 40 ft city bus
+BUS_SPEED_FACTOR: Final = 0.85  # buses keep below the traffic's speed
+BUS_ACCEL_MPS2: Final = (0.8, 0.4)
+BUS_MAX_LAT_ACCEL_MPS2: Final = 2.0  # standing passengers
+MOTORCYCLE_LENGTH_M: Final = (2.0, 2.4)
+MOTORCYCLE_ACCEL_FACTOR: Final = 1.3  # motorcycles pull away faster
+B_STOP_MPS2: Final = 4.0  # beyond this deceleration a driver runs a just-turned-red light (dilemma zone)
+B_MAX_MPS2: Final = 8.0  # physical braking limit (dry asphalt, ~0.8 g)
+FREE_RELAX_S: Final = 0.5  # relaxation time towards a lower desired speed (envelope tracking)
+FREE_DECEL_FACTOR: Final = 1.2  # ... braking at most 1.2 × b to do so
+ENVELOPE_LOOKAHEAD_S: Final = 0.5  # drivers read the curve speed half a second ahead
+CURVATURE_FLOOR: Final = 1e-4  # 1/m: straighter than a 10 km radius counts as straight
+OBSTACLE_COMMIT_M: Final = 1.0  # a stop line closer than braking distance - 1 m is driven through
+OBSTACLE_PAST_M: Final = 0.5  # a stop line 0.5 m behind the front bumper is passed
+IDM_MIN_GAP_M: Final = 0.1  # gaps below 10 cm count as 10 cm (IDM's interaction term stays finite)
+MOVING_MPS: Final = 0.5  # faster than this, an agent is moving
+
+# --- routes and lane changes ---------------------------------------------------------------------
+PATH_STEP_M: Final = 0.5  # spacing of path points along roads and sidewalks
+EXTENSION_STEP_M: Final = 5.0  # straight runs beyond the map need fewer points
+PATH_BACK_M: Final = 5.0  # a path starts 5 m behind its agent
+ROUTE_BEYOND_MAP_M: Final = 300.0  # vehicles drive on beyond the map (never reach a path end)
+CYCLIST_BEYOND_MAP_M: Final = 120.0
+CYCLIST_UPSTREAM_M: Final = 20.0  # cyclists may start this far before an entry lane
+LC_DURATION_S: Final = (3.5, 6.0)  # lane changes take 3-7 s (peak lateral speed ≈ 1-1.6 m/s) ...
+LC_LENGTH_M: Final = (20.0, 70.0)  # ... and 20-70 m of road
+LC_END_MARGIN_M: Final = 5.0  # a lane change ends 5 m before the stop line or the road's end
+LC_MIN_ROOM_SHARE: Final = 0.7  # a needed lane change goes ahead with room for 70 % of its blend
+LC_UNDERWAY_SHARE: Final = 0.3  # ... and may be up to 30 % done at spawn
+LC_EARLY_S: Final = 1.0  # a discretionary change starts up to 1 s before ...
+LC_LATE_S: Final = 10.0  # ... or 10 s of travel after the earliest point
+AFTER_TURN_LC_M: Final = 10.0  # a change after a turn starts 10 m into the exit road at the earliest
+LATERAL_BIAS_M: Final = 0.08  # drivers are not on the centreline: bias N(0, 0.08) m ...
+LATERAL_BIAS_MAX_M: Final = 0.2  # ... |bias| <= 0.2 m ...
+LATERAL_SWAY_M: Final = (0.0, 0.12)  # ... plus a sine of 0-0.12 m ...
+SWAY_WAVELENGTH_M: Final = (40.0, 120.0)  # ... with a 40-120 m wavelength
+CROSSWALK_STOP_M: Final = 3.0  # vehicles stop 3 m before a crosswalk's centre (1.5 m before its edge)
+MIDBLOCK_STOP_M: Final = 3.5  # the stop line of a mid-block signal
+CROSSWALK_CLEAR_M: Final = 2.0  # a car within 2 m past a crosswalk still blocks it for walkers
+PED_YIELD_GAP_M: Final = 10.0  # walkers wait while a car is < max(10 m, 4 s) away
+PED_YIELD_GAP_S: Final = 4.0
+
+# --- cyclists and pedestrians ----------------------------------------------------------------------
+CYCLIST_LENGTH_M: Final = 1.8
+CYCLIST_SPEED_MPS: Final = (3.5, 3.0)  # urban cycling 3.5-6.5 m/s
+CYCLIST_ACCEL_MPS2: Final = (0.8, 0.5)  # 0.8-1.3 m/s²
+CYCLIST_DECEL_MPS2: Final = 1.5
+CYCLIST_HEADWAY_S: Final = 1.0
+CYCLIST_JAM_GAP_M: Final = 1.5
+CYCLIST_LAT_ACCEL_MPS2: Final = 2.0
+PED_LENGTH_M: Final = 0.6  # body depth plus stride
+PED_SPEED_MPS: Final = (1.0, 0.6)  # walking 1.0-1.6 m/s (mean ~1.3 m/s)
+PED_ACCEL_MPS2: Final = 1.0
+PED_DECEL_MPS2: Final = 1.5
+PED_HEADWAY_S: Final = 0.5
+PED_JAM_GAP_M: Final = 0.4
+PED_LAT_ACCEL_MPS2: Final = 5.0  # walkers turn on the spot
+PED_STOP_DECEL_MPS2: Final = 10.0  # walkers stop within a step: they never "run" a red
+PED_APPROACH_M: Final = (6.0, 30.0)  # a crossing walk starts 6-30 m before the crosswalk ...
+PED_EXIT_M: Final = (20.0, 40.0)  # ... and goes on 20-40 m on the other side
+PED_WALK_M: Final = (30.0, 60.0)  # a sidewalk walk
+PED_TAIL_M: Final = 40.0  # walks are extended so they never end inside the scenario
+PED_SWAY_M: Final = (0.0, 0.1)  # walkers sway up to 10 cm ...
+PED_SWAY_WAVELENGTH_M: Final = (8.0, 20.0)  # ... every 8-20 m
+PED_CURB_WAIT_M: Final = 0.3  # walkers wait 0.3 m before the curb
+PED_START_M: Final = 10.0  # a sidewalk walker starts within the first 10 m of its walk
+CORNER_WINDOW: Final = 5  # walkers round corners: a 2 m moving average at PATH_STEP_M spacing
+
+# --- spawning and stationary objects ---------------------------------------------------------------
+SPAWN_GAP_M: Final = 6.0  # new agents start at least 6 m (plus half a length) from the others
+SPAWN_TRIES_PER_VEHICLE: Final = 4
+EGO_ATTEMPTS: Final = 20
+QUEUE_STOP_GAP_M: Final = 0.5  # the first queued car stops 0.5 m behind the stop line
+QUEUE_SPACING_M: Final = 1.0  # queued cars need 1 m (plus half a length) of free lane
+QUEUE_EXTRA_GAP_M: Final = (0.3, 1.5)  # queued cars stand s0 + 0.3-1.5 m apart
+PARKED_FROM_M: Final = (12.0, 5.0)  # parked cars keep 12 m from a road's start and 5 m from its end ...
+PARKED_CROSSING_GAP_M: Final = 6.0  # ... 6 m from a crosswalk ...
+PARKED_CURB_M: Final = 6.5  # ... and need 6.5 m of curb each
+PARKED_HEADING_NOISE_RAD: Final = 0.03
+STATIC_CURB_M: Final = (0.5, 3.0)  # static objects stand 0.5-3 m beyond the curb
+
+# --- observation and focal selection ---------------------------------------------------------------
+VRU_HEADING_NOISE_FACTOR: Final = 2.0  # pedestrians' and cyclists' headings are twice as noisy
+CUT_AT_START_P: Final = 0.5  # a cut track starts late or ends early, equally often
+MAX_ATTEMPTS: Final = 20  # draws before a seed is declared unusable (never reached in practice)
+TURN_MIN_RAD: Final = 0.5  # "left"/"right": > 0.5 rad of the turn inside the scenario
+STOP_BELOW_MPS: Final = 0.3  # "stop": below 0.3 m/s ...
+STOP_FROM_MPS: Final = 2.0  # ... and above 2 m/s
+SLOW_DOWN_MPS: Final = 4.0  # "slow_down": a speed range > 4 m/s
+FOLLOW_GAP_M: Final = 30.0  # "follow": a leader within 30 m ...
+FOLLOW_SHARE: Final = 0.3  # ... for > 30 % of the steps
+
+_REAL_RANGE_SUFFIXES: Final = ("_m", "_s", "_mps", "_rad", "_frac", "_factor", "_depth")
+_INT_RANGES: Final = ("num_vehicles", "num_cyclists", "num_pedestrians", "num_parked", "num_static", "num_scored",
+                      "queue_length", "dropouts_per_track", "dropout_steps")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything a generated scene depends on besides its seed (see ``generate``'s docstring).
+
+    Ranges ``(lo, hi)`` are inclusive for counts and uniform for reals; ``*_prob`` fields are
+    probabilities per road, agent or track."""
+
+    name: str = "av2"
+    num_steps: int = 110
+    num_observed: int = 50
+    step_s: float = 0.1
+    cities: tuple[str, ...] = AV2_CITIES
+    map_style: Literal["av2", "av1"] = "av2"
+    warmup_s: float = 4.0
+    layout_weights: tuple[float, float, float, float] = (0.2, 0.15, 0.4, 0.25)  # LAYOUTS order
+    num_vehicles: tuple[int, int] = (6, 18)
+    num_cyclists: tuple[int, int] = (0, 2)
+    num_pedestrians: tuple[int, int] = (0, 8)
+    num_parked: tuple[int, int] = (0, 5)
+    num_static: tuple[int, int] = (0, 4)
+    num_scored: tuple[int, int] = (1, 4)
+    max_tracks: int = 40
+    sensor_range_m: float = 80.0
+    upstream_m: float = 80.0  # vehicles may start this far before an entry lane (they drive in)
+    mandatory_lc_prob: float = 0.7
+    discretionary_lc_prob: float = 0.25
+    periodic_braker_prob: float = 0.1
+    queue_prob: float = 0.6
+    ped_cross_prob: float = 0.5
+    ped_standing_prob: float = 0.2
+    pos_noise_m: tuple[float, float] = (0.01, 0.03)
+    heading_noise_rad: tuple[float, float] = (0.01, 0.02)
+    noise_rho: float = 0.8
+    vel_noise_mps: tuple[float, float] = (0.1, 0.3)
+    vel_noise_rho: float = 0.9
+    dropout_prob: float = 0.4
+    partial_prob: float = 0.3
+    city_offset_m: tuple[float, float] = (1000.0, 8000.0)
+    # road layouts
+    lanes_per_direction_p: tuple[float, float, float] = (0.35, 0.5, 0.15)  # 1, 2, 3 lanes
+    symmetric_lanes_prob: float = 0.85  # a corridor has as many lanes each way (else one fewer back)
+    median_prob: float = 0.2
+    parking_prob: float = 0.4  # a road with parking strips
+    corridor_length_m: tuple[float, float] = (170.0, 280.0)
+    corridor_bike_prob: float = 0.35
+    curve_radius_m: tuple[float, float] = (60.0, 250.0)
+    s_curve_prob: float = 0.4  # a curved corridor is an S (else one arc)
+    midblock_crossing_prob: float = 0.6
+    midblock_signal_prob: float = 0.5
+    intersection_bike_prob: float = 0.3
+    arm_length_m: tuple[float, float] = (55.0, 110.0)
+    arm_crossing_prob: float = 0.85
+    # traffic
+    bus_prob: float = 0.05
+    motorcycle_prob: float = 0.02
+    slow_leader_prob: float = 0.08  # cautious / heavy vehicles others queue behind ...
+    slow_leader_factor: tuple[float, float] = (0.55, 0.75)  # ... at this share of their desired speed
+    turn_weights: tuple[float, float, float] = (0.25, 0.5, 0.25)  # TURNS order, over the turns a lane allows
+    approach_lc_prob: float = 0.6  # a discretionary change is planned before the turn (else after it)
+    ego_approach_m: tuple[float, float] = (15.0, 80.0)  # the ego starts this far before the intersection
+    ego_corridor_m: tuple[float, float] = (30.0, 110.0)  # ... or before a corridor's middle
+    queue_length: tuple[int, int] = (1, 4)  # cars already stopped per queued approach lane
+    braker_period_s: tuple[float, float] = (4.0, 8.0)  # periodic brakers slow down every 4-8 s ...
+    braker_depth: tuple[float, float] = (0.3, 0.7)  # ... to 30-70 % of their speed ...
+    braker_duration_s: tuple[float, float] = (1.5, 3.0)  # ... for 1.5-3 s
+    ped_pause_prob: float = 0.5
+    ped_pause_s: tuple[float, float] = (1.0, 5.0)
+    ped_pause_every_s: float = 12.0  # mean time between pauses (exponential)
+    initial_speed_frac: tuple[float, float] = (0.7, 1.0)  # of the curve-limited desired speed at warm-up
+    riderless_bicycle_prob: float = 0.3  # a static object is a parked bicycle
+    # observation and focal selection
+    dropouts_per_track: tuple[int, int] = (1, 3)
+    dropout_steps: tuple[int, int] = (1, 8)
+    scored_radius_m: float = 40.0
+    focal_weights: tuple[tuple[str, float], ...] = (("left", 5.0), ("right", 5.0), ("lane_change", 5.0),
+                                                    ("stop", 1.5), ("slow_down", 1.0), ("follow", 0.5))
+    focal_idle_speed_mps: float = 1.0  # a candidate never faster than this ...
+    focal_idle_weight: float = 0.05  # ... has its weight multiplied by this
+
+    def __post_init__(self) -> None:
+        where = f"SimConfig {self.name!r}"
+        if not 0 < self.num_observed < self.num_steps:
+            raise ValueError(f"{where}: need 0 < num_observed < num_steps, got "
+                             f"{self.num_observed} and {self.num_steps}")
+        if self.map_style not in ("av2", "av1"):
+            raise ValueError(f"{where}: map_style must be 'av2' or 'av1', got {self.map_style!r}")
+        _check_weights(where, "layout_weights", self.layout_weights, LAYOUTS)
+        _check_weights(where, "lanes_per_direction_p", self.lanes_per_direction_p, (1, 2, 3))
+        _check_weights(where, "turn_weights", self.turn_weights, TURNS)
+        for key in _INT_RANGES:
+            lo, hi = getattr(self, key)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"{where}: {key} must be (lo, hi) with 0 <= lo <= hi, got {(lo, hi)}")
+        for spec in fields(self):
+            value = getattr(self, spec.name)
+            if spec.name.endswith("_prob") and not 0.0 <= value <= 1.0:
+                raise ValueError(f"{where}: {spec.name} is a probability, got {value!r}")
+            is_range = spec.name.endswith(_REAL_RANGE_SUFFIXES) and isinstance(value, tuple)
+            if is_range and not value[0] <= value[1]:
+                raise ValueError(f"{where}: {spec.name} must be (lo, hi) with lo <= hi, got {value}")
+        if self.num_vehicles[0] < 2:
+            raise ValueError(f"{where}: num_vehicles must allow a focal vehicle besides the ego (lo >= 2)")
+        if self.bus_prob + self.motorcycle_prob > 1.0:
+            raise ValueError(f"{where}: bus_prob + motorcycle_prob must be at most 1")
+        unknown = sorted({label for label, _ in self.focal_weights} - set(MANEUVERS))
+        if unknown:
+            raise ValueError(f"{where}: focal_weights name unknown maneuvers {unknown}; choose from {MANEUVERS}")
+        if not self.cities:
+            raise ValueError(f"{where}: cities must not be empty")
+
+    def sim_times(self) -> np.ndarray:
+        """Simulation times (s): every ``SIM_STEP_S`` from ``-warmup_s`` until the last scenario step."""
+        end = (self.num_steps - 1) * self.step_s
+        count = int(math.ceil((end + self.warmup_s) / SIM_STEP_S - 1e-9)) + 1
+        return -self.warmup_s + np.arange(count) * SIM_STEP_S
+
+    def times(self) -> np.ndarray:
+        """Scenario times ``[T]`` (s), step 0 at 0."""
+        return np.arange(self.num_steps) * self.step_s
+
+
+def draw_count(rng: np.random.Generator, bounds: tuple[int, int]) -> int:
+    """A count drawn uniformly from a ``SimConfig`` count range ``(lo, hi)``, both ends included."""
+    return int(rng.integers(bounds[0], bounds[1] + 1))
+
+
+def _check_weights(where: str, key: str, weights: tuple, names: tuple) -> None:
+    if len(weights) != len(names) or min(weights) < 0 or sum(weights) <= 0:
+        raise ValueError(f"{where}: {key} needs {len(names)} non-negative weights for {names}, got {weights}")
+
+
+SIM_AV2: Final = SimConfig()
+SIM_AV1: Final = SimConfig(name="av1", num_steps=50, num_observed=20, cities=AV1_CITIES, map_style="av1",
+                           num_scored=(0, 0))
+SIM_CONFIGS: Final = {"av2": SIM_AV2, "av1": SIM_AV1}
+
+
+def get_sim_config(name: str) -> SimConfig:
+    """The preset ``"av2"`` (110 steps, 50 + 60) or ``"av1"`` (50 steps, 20 + 30)."""
+    try:
+        return SIM_CONFIGS[name]
+    except KeyError:
+        raise ValueError(f"unknown sim preset {name!r}; choose one of {sorted(SIM_CONFIGS)}") from None
