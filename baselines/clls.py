@@ -7,7 +7,8 @@ makes the backbone extract length-invariant features; no architectural change at
 Everything else is a choice ([P] in specs/baselines.md §4):
 
 * Views: per scenario the full window (``t_obs`` steps) plus ``truncated_views`` (default 2)
-  truncated windows with the same end, their lengths drawn per sample, distinct, from the run's
+  truncated windows (stacked by ``lengthbench.backbones.multilength.stack_views``) with the same
+  end, their lengths drawn per sample, distinct, from the run's
   training lengths shorter than ``t_obs``; all views in one forward (per-sample ``obs_len``).
 * Embedding: ``z = normalize(g(h_focal))`` with h_focal the focal token after the scene encoder and
   g a 2-layer projection head D → 2D → D with GELU (128 → 256 → 128 at DeMo's paper size), used in
@@ -31,11 +32,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lengthbench.backbones.multilength import stack_views
 from lengthbench.core.errors import UserError
 from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone
-from lengthbench.backbones.multilength import truncated_views
 from lengthbench.core.registry import register_method
-from lengthbench.engine.trainer import TrainTask, dist_info
+from lengthbench.engine.distributed import dist_info
+from lengthbench.engine.trainer_protocol import Trainer, TrainTask
 
 __all__ = ["CLLS", "ProjectionHead", "gather_views", "nt_xent_pair", "multi_view_nt_xent", "draw_view_lengths"]
 
@@ -144,16 +146,16 @@ class CLLS(Method):
         """All views in one forward: the backbone's terms (mean over views), ``contrast`` and ``total``."""
         size = int(batch["agent_hist_pos"].shape[0])
         grid = draw_view_lengths(self.protocol.t_obs, self.pool, self.views, size, batch["agent_hist_pos"].device)
-        truncated, obs_len = truncated_views(batch, grid, self.protocol)
-        encoding = self.backbone.encode(truncated, obs_len)
-        terms = dict(self.backbone.loss(truncated, self.backbone.decode(encoding)))
-        z = self.head(encoding.focal).view(grid.shape[0], size, -1)  # [1 + views, B, D]
+        views = stack_views(batch, grid, self.protocol)
+        encoding = self.backbone.encode(views.batch, views.obs_len)
+        terms = dict(self.backbone.loss(views.batch, self.backbone.decode(encoding)))
+        z = views.split(self.head(encoding.focal))  # [1 + views, B, D]
         contrast = multi_view_nt_xent(z, float(self.options["tau"]))
         terms["contrast"] = contrast
         terms["total"] = terms["total"] + float(self.options["lambda_contrast"]) * contrast
         return terms
 
-    def fit(self, data: Any, trainer: Any) -> None:
+    def fit(self, data: Any, trainer: Trainer) -> None:
         task = TrainTask(modules=self.modules(), loss=lambda batch, epoch, step: self.training_losses(batch))
         trainer.fit(task, data.train, stage="main")
 

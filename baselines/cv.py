@@ -42,7 +42,8 @@ class ConstantVelocity(Method):
         oldest = torch.where(in_window, index, steps).min(dim=1).values
         has_two = newest > oldest
         newest_c, oldest_c = newest.clamp_min(0), oldest.clamp_max(steps - 1)
-        gather = lambda i: pos.gather(1, i.view(-1, 1, 1).expand(-1, 1, 2)).squeeze(1)
+        def gather(i: torch.Tensor) -> torch.Tensor:
+            return pos.gather(1, i.view(-1, 1, 1).expand(-1, 1, 2)).squeeze(1)
         span = (newest_c - oldest_c).clamp_min(1).to(pos.dtype)[:, None]
         velocity = torch.where(has_two[:, None], (gather(newest_c) - gather(oldest_c)) / span, torch.zeros_like(span))
         t_fut = self.protocol.t_fut

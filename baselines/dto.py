@@ -12,9 +12,10 @@ Choices where the paper is silent ([P] in the spec):
 
 * Teacher = Ori (the backbone trained on ``t_obs`` steps), trained here as stage ``teacher`` with
   the run's preset, or — ``teacher_record=auto`` — loaded from an existing complete Ori record of
-  the same dataset / backbone / preset / train lengths / windows / seed (found by rebuilding Ori's
-  config hash); ``teacher_record=<path to record.json>`` names one explicitly. Without a match,
-  ``auto`` trains the teacher and says so.
+  the same dataset / backbone / preset / windows / seed, trained on this run's training lengths or
+  the protocol's (asked of the context's ``find_record``, which the runner supplies);
+  ``teacher_record=<path to record.json>`` names one explicitly. Without a match (or without a
+  finder), ``auto`` trains the teacher and says so.
 * The student is **initialised from the teacher** (option ``init_from_teacher``), so its modes
   correspond to the teacher's by index and outputs can be matched mode by mode.
 * Student lengths: every training length, the full one included; each batch is stacked once per
@@ -43,14 +44,15 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from baselines.fln import masked_token_mse, prob_kl
+from lengthbench.backbones.multilength import stack_views
 from lengthbench.core.errors import DataError, UserError
 from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
-from lengthbench.backbones.multilength import lengths_grid, truncated_views
 from lengthbench.core.protocol import truncate_batch
 from lengthbench.core.registry import register_method
-from lengthbench.engine.trainer import TrainTask, load_checkpoint
+from lengthbench.engine.checkpoint import load_checkpoint
+from lengthbench.engine.trainer_protocol import Trainer, TrainTask
 
-__all__ = ["DTO", "attention_kl", "attention_dropout_off", "find_ori_record"]
+__all__ = ["DTO", "attention_kl", "attention_dropout_off"]
 
 
 def attention_kl(teacher: Tensor, student: Tensor, key_mask: Tensor, eps: float = 1e-8) -> Tensor:
@@ -83,30 +85,6 @@ def attention_dropout_off(module: nn.Module) -> Iterator[None]:
             m.dropout = p
 
 
-def find_ori_record(dataset: str, backbone: str, preset: Any, train_lengths: tuple[int, ...], windows: str,
-                    seed: int, runs_root: Path) -> Optional[Path]:
-    """The record.json of a complete Ori run with exactly these settings under ``runs_root``, if any.
-
-    Ori's config is rebuilt through the runner (so its hash is the one ``lengthbench run --method
-    ori`` would write), with the given preset values and training lengths.
-    """
-    from lengthbench.engine.records import ResultStore, config_hash
-    from lengthbench.engine.runner import RunSpec, build_method
-
-    preset_sets = [f"preset.{k}={v}" for k, v in preset.to_dict().items() if k != "name"]
-    spec = RunSpec(method="ori", dataset=dataset, seed=seed, preset=preset.name, backbone=backbone,
-                   train_lengths=",".join(str(v) for v in train_lengths), windows=windows, set_options=preset_sets)
-    try:
-        _, _, _, config = build_method(spec)
-    except UserError:  # e.g. real data whose root only the DTO run was given: no teacher found
-        return None
-    store = ResultStore(runs_root)
-    record = store.get("ori", dataset, config_hash(config), seed)
-    if record is None or record.status != "complete" or not record.checkpoint:
-        return None
-    return store.record_path(dataset, "ori", record.config_hash, seed)
-
-
 @register_method("dto")
 class DTO(Method):
     """DTO on the shared backbone; see the module docstring."""
@@ -128,20 +106,19 @@ class DTO(Method):
         return {"student": self.student}
 
     # ------------------------------------------------------------------ teacher
-    def _teacher_record_path(self, trainer: Any, windows: str) -> Optional[Path]:
+    def teacher_record_path(self) -> Optional[Path]:
+        """The Ori record to take the teacher from: the option's path, or (``auto``) the context's
+        answer for this run's training lengths, then the protocol's; None: train the teacher."""
         choice = str(self.options["teacher_record"]).strip()
         if not choice:
             return None
         if choice != "auto":
             return Path(choice)
-        run_dir = Path(trainer.run_dir)
-        if len(run_dir.parents) < 3:
+        find = self.context.find_record
+        if find is None:
             return None
-        root = run_dir.parents[2]  # <root>/<dataset>/<method>/<hash>-s<seed> (ResultStore.run_dir)
-        candidates = dict.fromkeys([tuple(self.context.train_lengths), tuple(self.protocol.lengths)])
-        for lengths in candidates:
-            path = find_ori_record(self.context.dataset, self.context.backbone, trainer.preset, lengths, windows,
-                                   self.context.seed, root)
+        for lengths in dict.fromkeys([tuple(self.context.train_lengths), tuple(self.protocol.lengths)]):
+            path = find("ori", train_lengths=lengths)
             if path is not None:
                 return path
         return None
@@ -169,15 +146,16 @@ class DTO(Method):
                             "use a record with the same backbone and size") from None
         self.teacher_source = f"ori record {record_path}"
 
-    def fit_teacher(self, data: Any, trainer: Any) -> None:
-        windows = getattr(data.train, "settings", {}).get("windows", "end")
-        path = self._teacher_record_path(trainer, windows)
+    def fit_teacher(self, data: Any, trainer: Trainer) -> None:
+        path = self.teacher_record_path()
         if path is not None:
             self.load_teacher_from_record(path)
             trainer.log(f"[teacher] loaded from {path}")
             return
         if str(self.options["teacher_record"]).strip() == "auto":
-            trainer.log("[teacher] teacher_record=auto: no complete Ori record with this config; training the teacher")
+            why = ("no complete Ori record with this config" if self.context.find_record is not None
+                   else "no runs folder to look in")
+            trainer.log(f"[teacher] teacher_record=auto: {why}; training the teacher")
         full = self.protocol.t_obs
         task = TrainTask(modules={"teacher": self.teacher},
                          loss=lambda batch, epoch, step: truncated_loss(self.teacher, batch, full, self.protocol))
@@ -191,29 +169,26 @@ class DTO(Method):
         Returns the backbone's terms (averaged over copies), ``enc_mse``, ``dec_traj``,
         ``dec_prob_kl``, ``dec_attn_kl`` and ``total``.
         """
-        size = int(batch["agent_hist_pos"].shape[0])
-        views = len(self.lengths)
         full = self.protocol.t_obs
         with torch.no_grad():
             teacher_batch = truncate_batch(batch, full, self.protocol)
             t_enc = self.teacher.encode(teacher_batch, full)
             t_out = self.teacher.decode(t_enc, return_attention=True)
 
-        grid = lengths_grid(self.lengths, size, batch["agent_hist_pos"].device)
-        truncated, obs_len = truncated_views(batch, grid, self.protocol)
-        s_enc = self.student.encode(truncated, obs_len)
+        views = stack_views(batch, self.lengths, self.protocol)
+        s_enc = self.student.encode(views.batch, views.obs_len)
         with attention_dropout_off(self.student):
             s_out = self.student.decode(s_enc, return_attention=True)
-        terms = dict(self.student.loss(truncated, s_out))
+        terms = dict(self.student.loss(views.batch, s_out))
 
-        def per_view(x: Tensor) -> Tensor:  # [V·B, ...] -> [V, B, ...]
-            return x.view(views, size, *x.shape[1:])
-
+        per_view = views.split  # [V·B, ...] -> [V, B, ...]
         enc = masked_token_mse(per_view(s_enc.agent_tokens), t_enc.agent_tokens[None], per_view(s_enc.agent_mask))
-        traj = F.smooth_l1_loss(per_view(s_out.traj).float(), t_out.traj[None].float().expand(views, *t_out.traj.shape))
+        traj = F.smooth_l1_loss(per_view(s_out.traj).float(),
+                                t_out.traj[None].float().expand(views.num_views, *t_out.traj.shape))
         prob = prob_kl(t_out.logits[None], per_view(s_out.logits))
         keys = per_view(s_enc.key_mask)
-        attn = sum(attention_kl(t[None], per_view(s), keys) for t, s in zip(t_out.attention, s_out.attention))
+        maps = zip(t_out.attention, s_out.attention, strict=True)
+        attn = sum(attention_kl(t[None], per_view(s), keys) for t, s in maps)
         terms.update(enc_mse=enc, dec_traj=traj, dec_prob_kl=prob, dec_attn_kl=attn)
         terms["total"] = (terms["total"] + float(self.options["lambda_enc"]) * enc
                           + float(self.options["lambda_dec"]) * (traj + prob + attn))
@@ -223,7 +198,7 @@ class DTO(Method):
         return TrainTask(modules={"student": self.student}, frozen={"teacher": self.teacher},
                          loss=lambda batch, epoch, step: self.distillation_losses(batch))
 
-    def fit(self, data: Any, trainer: Any) -> None:
+    def fit(self, data: Any, trainer: Trainer) -> None:
         self.fit_teacher(data, trainer)
         if self.options["init_from_teacher"]:
             self.student.load_state_dict(self.teacher.state_dict())
@@ -239,7 +214,8 @@ class DTO(Method):
             "student_lengths": list(self.lengths),
             "teacher_length": self.protocol.t_obs,
             "distilled": "agent tokens after the scene encoder (MSE); final trajectories (SmoothL1) and mode "
-                         "probabilities (KL); every decoder cross-attention map (KL over scene tokens, summed over layers)",
+                         "probabilities (KL); every decoder cross-attention map (KL over scene tokens, summed over "
+                         "layers)",
             "student_attention_dropout": "off in the decoder while distilling (weights are returned after dropout)",
             "inference": "student only",
         }

@@ -30,7 +30,7 @@ Choices where the paper is silent or does not apply ([P] in the spec):
   embedding uses the same rule (``nearest_length_index``).
 
 This module also holds the distillation losses DTO shares (``masked_token_mse``, ``prob_kl``); stacking
-the lengths of a window in one batch is ``lengthbench.backbones.multilength``.
+the lengths of a window in one batch is ``lengthbench.backbones.multilength.stack_views``.
 """
 
 from __future__ import annotations
@@ -44,12 +44,12 @@ from torch import Tensor, nn
 
 from lengthbench.backbones.base import DecoderOutput, LaneEncoding, ObsLen, SceneEncoding, obs_len_tensor
 from lengthbench.backbones.layers.norms import nearest_length_index
+from lengthbench.backbones.multilength import stack_views, sum_terms
 from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone
-from lengthbench.backbones.multilength import lengths_grid, truncated_views, unstack
 from lengthbench.core.registry import register_method
-from lengthbench.engine.trainer import TrainTask
+from lengthbench.engine.trainer_protocol import Trainer, TrainTask
 
-__all__ = ["FLN", "LengthEmbeddedBackbone", "masked_token_mse", "prob_kl", "per_view_loss_sum"]
+__all__ = ["FLN", "LengthEmbeddedBackbone", "masked_token_mse", "prob_kl"]
 
 
 # ----------------------------------------------------------------------------- shared helpers
@@ -77,33 +77,6 @@ def prob_kl(teacher_logits: Tensor, student_logits: Tensor) -> Tensor:
     teacher_log = F.log_softmax(teacher_logits.detach().float(), dim=-1).expand_as(student_log)
     kl = (teacher_log.exp() * (teacher_log - student_log)).sum(-1)
     return kl.mean()
-
-
-def _batch_rows(batch: dict, rows: slice) -> dict:
-    return {k: (v[rows] if (isinstance(v, Tensor) and v.dim()) or isinstance(v, list) else v) for k, v in batch.items()}
-
-
-def _output_rows(output: DecoderOutput, rows: slice) -> DecoderOutput:
-    values = {}
-    for item in dataclasses.fields(output):
-        value = getattr(output, item.name)
-        if isinstance(value, Tensor):
-            value = value[rows]
-        elif isinstance(value, list):
-            value = [v[rows] for v in value]
-        values[item.name] = value
-    return DecoderOutput(**values)
-
-
-def per_view_loss_sum(net: nn.Module, batch: dict, output: DecoderOutput, views: int) -> dict[str, Tensor]:
-    """``Σ_v net.loss(rows of view v)``, key by key, for a view-major stacked batch of ``views`` views."""
-    size = int(batch["agent_hist_pos"].shape[0]) // views
-    total: dict[str, Tensor] = {}
-    for v in range(views):
-        rows = slice(v * size, (v + 1) * size)
-        for key, value in net.loss(_batch_rows(batch, rows), _output_rows(output, rows)).items():
-            total[key] = total[key] + value if key in total else value
-    return total
 
 
 # ----------------------------------------------------------------------------- the network
@@ -136,11 +109,13 @@ class LengthEmbeddedBackbone(nn.Module):
         extra = extra[:, None, :] * encoding.agent_mask[..., None].to(extra.dtype)  # [B, N, D]
         return dataclasses.replace(encoding, agent_tokens=encoding.agent_tokens + extra.to(encoding.agent_tokens.dtype))
 
-    def encode_raw(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None) -> SceneEncoding:
-        return self.backbone.encode(batch, obs_len, lanes)
+    def encode_raw(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None,
+                   norm_len: ObsLen | None = None) -> SceneEncoding:
+        return self.backbone.encode(batch, obs_len, lanes, norm_len=norm_len)
 
-    def encode(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None) -> SceneEncoding:
-        return self.embed(self.encode_raw(batch, obs_len, lanes))
+    def encode(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None,
+               norm_len: ObsLen | None = None) -> SceneEncoding:
+        return self.embed(self.encode_raw(batch, obs_len, lanes, norm_len))
 
     def decode(self, encoding: SceneEncoding, return_attention: bool = False) -> DecoderOutput:
         return self.backbone.decode(encoding, return_attention=return_attention)
@@ -177,17 +152,15 @@ class FLN(Method):
         Returns the backbone's terms (each summed over the lengths), ``distill_feat`` and
         ``distill_kl`` (each summed over the shorter lengths) and ``total``.
         """
-        size = int(batch["agent_hist_pos"].shape[0])
-        views = len(self.lengths)
-        device = batch["agent_hist_pos"].device
-        truncated, obs_len = truncated_views(batch, lengths_grid(self.lengths, size, device), self.protocol)
-        raw = self.net.encode_raw(truncated, obs_len)
+        stacked = stack_views(batch, self.lengths, self.protocol)
+        views = stacked.num_views
+        raw = self.net.encode_raw(stacked.batch, stacked.obs_len)
         output = self.net.decode(self.net.embed(raw))
-        terms = per_view_loss_sum(self.net, truncated, output, views)
+        terms = sum_terms(stacked.per_view_losses(self.net.loss, output))  # Σ_v of each backbone term
         if views > 1:  # view views-1 is the longest length (lengths ascend)
-            tokens = unstack(raw.agent_tokens, views)  # [V, B, N, D]
-            mask = unstack(raw.agent_mask, views)  # [V, B, N]
-            logits = unstack(output.logits, views)  # [V, B, K]
+            tokens = stacked.split(raw.agent_tokens)  # [V, B, N, D]
+            mask = stacked.split(raw.agent_mask)  # [V, B, N]
+            logits = stacked.split(output.logits)  # [V, B, K]
             feat = sum(masked_token_mse(tokens[v], tokens[-1], mask[v] & mask[-1]) for v in range(views - 1))
             kl = sum(prob_kl(logits[-1], logits[v]) for v in range(views - 1))
         else:
@@ -196,7 +169,7 @@ class FLN(Method):
         terms["total"] = terms["total"] + float(self.options["lambda_distill"]) * (feat + kl)
         return terms
 
-    def fit(self, data: Any, trainer: Any) -> None:
+    def fit(self, data: Any, trainer: Trainer) -> None:
         task = TrainTask(modules=self.modules(), loss=lambda batch, epoch, step: self.training_losses(batch))
         trainer.fit(task, data.train, stage="main")
 

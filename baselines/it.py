@@ -11,7 +11,7 @@ from torch import nn
 
 from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
 from lengthbench.core.registry import register_method
-from lengthbench.engine.trainer import TrainTask
+from lengthbench.engine.trainer_protocol import Trainer, TrainTask
 
 
 @register_method("it")
@@ -30,11 +30,12 @@ class IsolatedTraining(Method):
     def serving_length(self, obs_len: int) -> int:
         return self.protocol.nearest_length(obs_len, self.context.train_lengths)
 
-    def fit(self, data, trainer) -> None:
+    def fit(self, data, trainer: Trainer) -> None:
         for length in self.context.train_lengths:
             model = self.backbones[str(length)]
             task = TrainTask(modules={f"len{length}": model},
-                             loss=lambda batch, epoch, step, m=model, n=length: truncated_loss(m, batch, n, self.protocol))
+                             loss=lambda batch, epoch, step, m=model, n=length: truncated_loss(m, batch, n,
+                                                                                                self.protocol))
             trainer.fit(task, data.train, stage=f"len{length}")
 
     def predict(self, batch: dict, obs_len: int) -> Prediction:

@@ -42,8 +42,8 @@ Choices where the paper is silent or does not fit DeMo ([P] in the spec):
   (``lakd_xi_per_epoch``), the per-epoch mean L_reg (``lakd_l_reg_per_epoch``) and
   ``lakd_mask_activated`` (ξ > 0 at some step); a run whose mask never activated gets a sentence in
   the notes' ``caveats``. The history is read back from the trainer's step log
-  (``logs/main.csv``), which a resumed run truncates to its checkpoint and then extends, so the
-  epochs finished before a resume are kept.
+  (``Trainer.log_rows("main")``), which a resumed run truncates to its checkpoint and then
+  extends, so the epochs finished before a resume are kept.
 * Units: the output channels of every ``nn.Linear`` whose forward runs inside ``encode`` (agent
   MLP, Mamba ``in_proj``/``x_proj``/``dt_proj``/``out_proj``, lane pose MLP, the scene blocks' FFN)
   and the output channels of every encoder ``nn.MultiheadAttention`` (its ``out_proj``; the fused
@@ -54,30 +54,32 @@ Choices where the paper is silent or does not fit DeMo ([P] in the spec):
   scaled. Î is reset at every batch; the importance of copy m comes from the backward of copy m.
 * Under ``torch.distributed`` the importances and L_reg are averaged across ranks before use, so
   every replica applies the same mask (the mask is applied after the gradient average, before
-  clipping, via ``Trainer.backward_and_step(grad_hook=...)``).
+  clipping, via ``StepControl.backward_and_step(grad_hook=...)``). The gates and the mask are in
+  ``baselines.lakd_soft_mask``.
 * Same epochs and lr schedule as Ori: M optimiser steps per batch at the batch's lr.
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
 import random
-from pathlib import Path
-from typing import Any, Callable, Iterator, Optional
+from enum import unique
+from typing import Any, Callable, Mapping, Optional, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from baselines.lakd_soft_mask import SoftMask, VirtualGates, average_across_ranks, normalise_importance
 from lengthbench.core.errors import UserError
-from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone
+from lengthbench.core.method import Choice, Method, Prediction, backbone_prediction, build_backbone
 from lengthbench.core.protocol import truncate_batch
 from lengthbench.core.registry import register_method
-from lengthbench.engine.trainer import TrainTask, dist_info
+from lengthbench.engine.distributed import dist_info
+from lengthbench.engine.trainer_protocol import StepControl, Trainer, TrainTask
 
-__all__ = ["LaKD", "VirtualGates", "SoftMask", "normalise_importance", "soft_mask_xi", "focal_min_error",
-           "latent_kl", "dataset_gamma", "regression_key", "per_epoch_means"]
+__all__ = ["LaKD", "LengthPool", "VirtualGates", "SoftMask", "normalise_importance", "soft_mask_xi",
+           "focal_min_error", "latent_kl", "dataset_gamma", "regression_key", "per_epoch_means"]
 
 _GAMMA_BY_FAMILY = {"av2": -1.35, "av1": -1.0}
 # The backbone loss key holding a pure Laplace NLL of the focal regression (LaKD's L_reg).
@@ -108,16 +110,21 @@ def regression_key(value: Any, backbone: str) -> str:
     return _REG_KEY_BY_BACKBONE[backbone]
 
 
-def per_epoch_means(log_path: Path, columns: tuple[str, ...]) -> Optional[dict[str, list[float]]]:
-    """Per-epoch means of ``columns`` from a trainer step log (CSV with an ``epoch`` column), epochs
-    in order; None when the log is missing or lacks a column."""
-    if not log_path.is_file():
-        return None
-    with log_path.open(newline="") as handle:
-        rows = list(csv.DictReader(handle))
+@unique
+class LengthPool(Choice):
+    """The option ``length_pool``: draw the M lengths from the run's training lengths (``protocol``,
+    the protocol's by default) or from ``uniform`` 2..t_obs."""
+
+    PROTOCOL = "protocol"
+    UNIFORM = "uniform"
+
+
+def per_epoch_means(rows: Sequence[Mapping[str, Any]], columns: tuple[str, ...]) -> Optional[dict[str, list[float]]]:
+    """Per-epoch means of ``columns`` from a trainer's step log rows (``Trainer.log_rows``, each with
+    an ``epoch``), epochs in order; None when there are no rows or they lack a column."""
     if not rows or any(c not in rows[0] for c in ("epoch", *columns)):
         return None
-    by_epoch: dict[int, list[dict[str, str]]] = {}
+    by_epoch: dict[int, list[Mapping[str, Any]]] = {}
     for row in rows:
         by_epoch.setdefault(int(row["epoch"]), []).append(row)
     return {c: [sum(float(r[c]) for r in by_epoch[e]) / len(by_epoch[e]) for e in sorted(by_epoch)]
@@ -129,13 +136,6 @@ def soft_mask_xi(l_reg: float, gamma: float) -> float:
     if not l_reg < 0:
         return 0.0
     return max(0.0, min(gamma * l_reg, 1.0))
-
-
-def normalise_importance(importance: Tensor, eps: float = 1e-12) -> Tensor:
-    """Eq. 5 per layer: ``(tanh((I − μ)/σ) + 1) / 2`` over the layer's units ``[C]`` → ``[C]`` in (0, 1)."""
-    mean = importance.mean()
-    std = importance.std(unbiased=False) if importance.numel() > 1 else importance.new_zeros(())
-    return (torch.tanh((importance - mean) / (std + eps)) + 1.0) / 2.0
 
 
 def focal_min_error(traj: Tensor, target: Tensor, valid: Tensor) -> Tensor:
@@ -158,112 +158,6 @@ def latent_kl(good: Tensor, current: Tensor, select: Tensor) -> Tensor:
     return (kl * weight).sum() / weight.sum().clamp(min=1.0)
 
 
-class VirtualGates:
-    """Virtual gates (fixed at 1) on the output units of a model's ``nn.Linear`` and
-    ``nn.MultiheadAttention`` modules; while ``recording()`` is on, each forward output ``y`` gets a
-    gradient hook that adds ``I_u = mean_lead |Σ_tokens ∂L/∂y ⊙ y|`` (``[C]`` per module) to the
-    module's importance. Modules that never record are not gated.
-    """
-
-    def __init__(self, model: nn.Module) -> None:
-        self.units: dict[str, tuple[Tensor, Optional[Tensor]]] = {}
-        self._raw: dict[str, Tensor] = {}
-        self._active = False
-        self._handles = []
-        inside_attention = {id(m.out_proj) for m in model.modules() if isinstance(m, nn.MultiheadAttention)}
-        for name, module in model.named_modules():
-            if isinstance(module, nn.MultiheadAttention):
-                params = (module.out_proj.weight, module.out_proj.bias)
-            elif isinstance(module, nn.Linear) and id(module) not in inside_attention:
-                params = (module.weight, module.bias)
-            else:
-                continue
-            self.units[name] = params
-            self._handles.append(module.register_forward_hook(self._hook(name)))
-        self.seen: set[str] = set()
-
-    @contextlib.contextmanager
-    def recording(self, enabled: bool = True) -> Iterator[None]:
-        previous, self._active = self._active, enabled
-        try:
-            yield
-        finally:
-            self._active = previous
-
-    def _hook(self, name: str) -> Callable:
-        def hook(module: nn.Module, inputs: Any, output: Any) -> None:
-            y = output[0] if isinstance(output, tuple) else output
-            if not self._active or not isinstance(y, Tensor) or not y.requires_grad:
-                return
-            y_value = y.detach()
-            y.register_hook(lambda grad: self._accumulate(name, grad, y_value))
-            self.seen.add(name)
-
-        return hook
-
-    def _accumulate(self, name: str, grad: Tensor, y: Tensor) -> None:
-        channels = y.shape[-1]
-        gate_grad = (grad.float() * y.float()).reshape(y.shape[0], -1, channels).sum(1)  # [lead, C]
-        value = gate_grad.abs().mean(0)
-        self._raw[name] = self._raw[name] + value if name in self._raw else value
-
-    def take(self) -> dict[str, Tensor]:
-        """The importances accumulated since the last call (``{module name: [C]}``), then cleared."""
-        raw, self._raw = self._raw, {}
-        return raw
-
-    def remove(self) -> None:
-        for handle in self._handles:
-            handle.remove()
-        self._handles = []
-
-
-class SoftMask:
-    """Eqs. 6-7: keeps ``Î^(≤m−1)`` per gated module and scales gradient rows by ``1 − Î·ξ``."""
-
-    def __init__(self, gates: VirtualGates) -> None:
-        self.gates = gates
-        self.accumulated: dict[str, Tensor] = {}
-
-    def reset(self) -> None:
-        self.accumulated = {}
-
-    def update(self, normalised: dict[str, Tensor]) -> None:
-        """Element-wise running max with this copy's normalised importances."""
-        for name, value in normalised.items():
-            old = self.accumulated.get(name)
-            self.accumulated[name] = value.detach() if old is None else torch.maximum(old, value.detach())
-
-    @torch.no_grad()
-    def apply(self, xi: float) -> None:
-        """Scale the gradient of each gated unit's weight row and bias entry by ``1 − Î_u·ξ``."""
-        if xi == 0.0:
-            return
-        for name, importance in self.accumulated.items():
-            weight, bias = self.gates.units[name]
-            scale = 1.0 - importance.to(weight.device) * xi  # [C]
-            if weight.grad is not None:
-                weight.grad.mul_(scale.to(weight.grad.dtype).view(-1, *([1] * (weight.grad.dim() - 1))))
-            if bias is not None and bias.grad is not None:
-                bias.grad.mul_(scale.to(bias.grad.dtype))
-
-
-def _average_across_ranks(values: dict[str, Tensor], names: list[str], extra: float,
-                          sizes: dict[str, int], device: torch.device) -> tuple[dict[str, Tensor], float]:
-    """Average the importances (every rank sends every gated module, zeros if unseen) and ``extra``."""
-    import torch.distributed as dist
-
-    flat = torch.cat([values[n].float().to(device) if n in values else torch.zeros(sizes[n], device=device)
-                      for n in names] + [torch.tensor([extra], device=device)])
-    dist.all_reduce(flat)
-    flat /= dist.get_world_size()
-    out, offset = {}, 0
-    for name in names:
-        out[name] = flat[offset:offset + sizes[name]]
-        offset += sizes[name]
-    return out, float(flat[-1])
-
-
 @register_method("lakd")
 class LaKD(Method):
     """LaKD on the shared backbone; see the module docstring."""
@@ -271,7 +165,7 @@ class LaKD(Method):
     name = "lakd"
     label = "LaKD"
     order = 50
-    default_options = {"copies": 3, "length_pool": "protocol", "alpha": 1.0, "beta": 1.0, "gamma": "auto",
+    default_options = {"copies": 3, "length_pool": LengthPool.PROTOCOL, "alpha": 1.0, "beta": 1.0, "gamma": "auto",
                        "reg_key": "auto", "soft_mask": True}
 
     def __init__(self, context) -> None:
@@ -279,13 +173,10 @@ class LaKD(Method):
         self.backbone = build_backbone(context)
         self.gamma = dataset_gamma(self.options["gamma"], context.protocol.name)
         self.reg_key = regression_key(self.options["reg_key"], context.backbone)
-        pool = str(self.options["length_pool"])
-        if pool == "protocol":
+        if self.options["length_pool"] == LengthPool.PROTOCOL:
             self.pool = tuple(sorted(context.train_lengths))
-        elif pool == "uniform":
-            self.pool = tuple(range(min(2, self.protocol.t_obs), self.protocol.t_obs + 1))
         else:
-            raise UserError(f"--set length_pool={pool}: lakd expects 'protocol' or 'uniform'")
+            self.pool = tuple(range(min(2, self.protocol.t_obs), self.protocol.t_obs + 1))
         if int(self.options["copies"]) < 1:
             raise UserError(f"--set copies={self.options['copies']}: lakd needs at least 1 copy")
         self.copies = min(int(self.options["copies"]), len(self.pool))
@@ -311,7 +202,8 @@ class LaKD(Method):
             raise UserError(f"--set reg_key={key}: the backbone's loss has no term {key!r}; its terms: "
                             f"{', '.join(k for k in terms if k != 'total')}")
         focal = encoding.focal  # [B, D]
-        error = focal_min_error(output.traj.detach(), batch["agent_fut_pos"][:, 0], batch["agent_fut_valid"][:, 0].bool())
+        error = focal_min_error(output.traj.detach(), batch["agent_fut_pos"][:, 0],
+                                batch["agent_fut_valid"][:, 0].bool())
         if good is None:
             kl = focal.sum() * 0.0
             worse = torch.zeros_like(error, dtype=torch.bool)
@@ -338,7 +230,7 @@ class LaKD(Method):
             if world > 1:
                 names = sorted(gates.units)
                 sizes = {n: int(gates.units[n][0].shape[0]) for n in names}
-                raw, value = _average_across_ranks(raw, names, l_reg, sizes, gates.units[names[0]][0].device)
+                raw, value = average_across_ranks(raw, names, l_reg, sizes, gates.units[names[0]][0].device)
                 raw = {n: v for n, v in raw.items() if n in gates.seen}
             xi = soft_mask_xi(value, self.gamma) if self.options["soft_mask"] else 0.0
             xi_out.append(xi)
@@ -348,8 +240,7 @@ class LaKD(Method):
 
         return hook
 
-    def train_step(self, batch: dict, epoch: int, step: int, optimizer: torch.optim.Optimizer,
-                   trainer: Any) -> dict[str, float]:
+    def train_step(self, batch: dict, epoch: int, step: int, control: StepControl) -> dict[str, float]:
         """Alg. 1 for one batch: M copies, each with its own backward and optimiser step."""
         assert self.mask is not None
         self.mask.reset()
@@ -358,13 +249,11 @@ class LaKD(Method):
         sums: dict[str, float] = {}
         for m, length in enumerate(lengths):
             last = m == len(lengths) - 1
-            with torch.autocast(device_type=trainer.device.type, dtype=torch.bfloat16,
-                                enabled=getattr(trainer, "scaler", None) is not None):
+            with control.autocast():
                 terms, error, focal = self.copy_losses(batch, length, good, record=not last)
             l_reg = float(terms[self.reg_key].detach())
             xi: list[float] = []
-            trainer.backward_and_step(terms["total"], optimizer, "main", step,
-                                      grad_hook=self._grad_hook(l_reg, not last, xi))
+            control.backward_and_step(terms["total"], grad_hook=self._grad_hook(l_reg, not last, xi))
             if good is None:
                 good = (error, focal)
             else:
@@ -375,7 +264,7 @@ class LaKD(Method):
             sums["xi"] = sums.get("xi", 0.0) + (xi[0] if xi else 0.0)
         return {k: v / len(lengths) for k, v in sums.items()}
 
-    def fit(self, data: Any, trainer: Any) -> None:
+    def fit(self, data: Any, trainer: Trainer) -> None:
         self.gates = VirtualGates(self.backbone)
         self.mask = SoftMask(self.gates)
         try:
@@ -387,9 +276,7 @@ class LaKD(Method):
             self.mask = None
         # The trainer's step log is the durable record: a resumed run truncates it to its
         # checkpoint and appends, and a stage found already trained leaves it as it was.
-        run_dir = getattr(trainer, "run_dir", None)
-        if run_dir is not None:
-            self.history = per_epoch_means(Path(run_dir) / "logs" / "main.csv", ("xi", self.reg_key))
+        self.history = per_epoch_means(trainer.log_rows("main"), ("xi", self.reg_key))
 
     def predict(self, batch: dict, obs_len: int) -> Prediction:
         return backbone_prediction(self.backbone, batch, obs_len)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
 from lengthbench.core.registry import register_method
-from lengthbench.engine.trainer import TrainTask
+from lengthbench.engine.trainer_protocol import Trainer, TrainTask
 
 
 @register_method("ori")
@@ -26,7 +26,7 @@ class Ori(Method):
     def modules(self):
         return {"backbone": self.backbone}
 
-    def fit(self, data, trainer) -> None:
+    def fit(self, data, trainer: Trainer) -> None:
         full = self.protocol.t_obs
         task = TrainTask(modules=self.modules(),
                          loss=lambda batch, epoch, step: truncated_loss(self.backbone, batch, full, self.protocol))

@@ -30,9 +30,10 @@ Stages (``Trainer.fit`` stage names; a finished stage is loaded on ``--resume``)
    silent, the public code keeps the observed length's norms) or ``full`` (the norms of H). The
    same choice is used at inference.
 
-Epochs: ``stage1_epochs``/``stage2_epochs``/``stage3_epochs`` (0 = the preset's ``epochs``;
-α's E is the stage-1 epoch count). Every stage uses the preset's optimiser and LR schedule
-(warm-up + cosine, restarted per stage and stretched to the stage's epochs; the paper gives no
+Epochs: ``stage1_epochs``/``stage2_epochs``/``stage3_epochs`` (0 = the trainer's default, the
+preset's ``epochs``; α's E is the stage-1 epoch count), each stage's budget in ``Trainer.fit``.
+Every stage uses the preset's optimiser and LR schedule (warm-up + cosine, restarted per stage
+and spanning the stage's epochs, which the trainer does for any budget; the paper gives no
 fine-tuning schedule).
 
 Known limitation: with ``--windows all-ends`` a window ending at e < t_obs is also trained at
@@ -42,63 +43,33 @@ code only builds windows with τ ≤ e.
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
-from typing import Any, Iterator, Sequence
+import itertools
+from typing import Any, Sequence
 
 import torch
 from torch import Tensor, nn
 
-from lengthbench.backbones.base import DecoderOutput
+from lengthbench.backbones.multilength import (
+    StackedViews,
+    concat_batches,
+    per_view_losses,
+    repeat_lanes,
+    slice_batch,
+    stack_views,
+)
 from lengthbench.core.errors import UserError
-from lengthbench.core.method import Method, MethodContext, Prediction
-from lengthbench.backbones.multilength import lengths_grid, repeat_batch, repeat_lanes
-from lengthbench.core.protocol import truncate_batch
+from lengthbench.core.method import Method, MethodContext, Prediction, output_prediction
 from lengthbench.core.registry import register_method
-from lengthbench.engine.trainer import TrainTask
+from lengthbench.engine.trainer_protocol import Trainer, TrainTask
 
 from .completion import complete_history, focal_backfill
+from .modes import FinetuneNorm, LengthReduction
 from .oaf import OAF
 from .pkd import pkd_loss
-from .schedule import ALPHA_SCHEDULES, alpha_schedule
-from .tbm import TBM, TBMConfig, prefix_targets, tbm_loss
+from .schedule import AlphaSchedule, alpha_schedule
+from .tbm import TBM, TBMConfig, TBMOutput, prefix_targets, tbm_loss
 
-__all__ = ["TaPD", "TaPDPS", "TaPDOAF", "slice_output"]
-
-_REDUCTIONS = ("sum", "mean")
-_FINETUNE_NORMS = ("observed", "full")
-
-
-def slice_output(output: DecoderOutput, rows: slice) -> DecoderOutput:
-    """The decoder output of a block of rows (every batch-leading tensor sliced)."""
-    values = {}
-    for field in dataclasses.fields(output):
-        value = getattr(output, field.name)
-        if isinstance(value, Tensor):
-            value = value[rows]
-        elif isinstance(value, list):
-            value = [v[rows] for v in value]
-        values[field.name] = value
-    return DecoderOutput(**values)
-
-
-@contextlib.contextmanager
-def _stage_schedule(trainer: Any, epochs: int) -> Iterator[None]:
-    """Within the block the trainer's LR schedule spans ``epochs`` (warm-up capped to it), so a
-    stage with its own epoch count still gets a full warm-up + cosine decay."""
-    preset = trainer.preset
-    if epochs == preset.epochs:
-        yield
-        return
-    trainer.preset = dataclasses.replace(preset, epochs=epochs, warmup_epochs=min(preset.warmup_epochs, epochs))
-    try:
-        yield
-    finally:
-        trainer.preset = preset
-
-
-def _slice_batch(batch: dict, rows: slice) -> dict:
-    return {k: (v[rows] if isinstance(v, (Tensor, list)) else v) for k, v in batch.items()}
+__all__ = ["TaPD", "TaPDPS", "TaPDOAF"]
 
 
 class _TaPDBase(Method):
@@ -127,11 +98,6 @@ class _TaPDBase(Method):
         self.stage_epochs: dict[str, int] = {}
 
     def _check_options(self) -> None:
-        checks = {"alpha_schedule": tuple(ALPHA_SCHEDULES), "length_reduction": _REDUCTIONS,
-                  "finetune_norm": _FINETUNE_NORMS}
-        for key, allowed in checks.items():
-            if key in self.options and self.options[key] not in allowed:
-                raise UserError(f"--set {key}={self.options[key]}: {self.name} expects one of {', '.join(allowed)}")
         for key in ("stage1_epochs", "stage2_epochs", "stage3_epochs"):
             if key in self.options and int(self.options[key]) < 0:
                 raise UserError(f"--set {key}={self.options[key]}: give 0 (the preset's epochs) or more")
@@ -143,35 +109,32 @@ class _TaPDBase(Method):
             parts["tbm"] = self.tbm
         return parts
 
-    def fit(self, data: Any, trainer: Any) -> None:
-        epochs = trainer.preset.epochs
+    def fit(self, data: Any, trainer: Trainer) -> None:
+        epochs = trainer.default_epochs
         self.stage1_epochs = int(self.options.get("stage1_epochs", 0)) or epochs
-        self._alpha = alpha_schedule(self.options.get("alpha_schedule", "paper"), self.stage1_epochs)
+        self._alpha = alpha_schedule(self.options.get("alpha_schedule", AlphaSchedule.PAPER), self.stage1_epochs)
         self.stage_epochs = {"oaf_pretrain": self.stage1_epochs}
-        with _stage_schedule(trainer, self.stage1_epochs):
-            trainer.fit(TrainTask(modules={"oaf": self.oaf}, loss=self.stage1_loss), data.train,
-                        stage="oaf_pretrain", epochs=self.stage1_epochs)
+        trainer.fit(TrainTask(modules={"oaf": self.oaf}, loss=self.stage1_loss), data.train,
+                    stage="oaf_pretrain", epochs=self.stage1_epochs)
         if self.tbm is None:
             return
         self.stage_epochs["tbm"] = int(self.options["stage2_epochs"]) or epochs
         self.stage_epochs["oaf_finetune"] = int(self.options["stage3_epochs"]) or epochs
-        with _stage_schedule(trainer, self.stage_epochs["tbm"]):
-            trainer.fit(TrainTask(modules={"tbm": self.tbm}, loss=self.stage2_loss), data.train,
-                        stage="tbm", epochs=self.stage_epochs["tbm"])
-        with _stage_schedule(trainer, self.stage_epochs["oaf_finetune"]):
-            trainer.fit(TrainTask(modules={"oaf": self.oaf}, loss=self.stage3_loss, frozen={"tbm": self.tbm}),
-                        data.train, stage="oaf_finetune", epochs=self.stage_epochs["oaf_finetune"])
+        trainer.fit(TrainTask(modules={"tbm": self.tbm}, loss=self.stage2_loss), data.train,
+                    stage="tbm", epochs=self.stage_epochs["tbm"])
+        trainer.fit(TrainTask(modules={"oaf": self.oaf}, loss=self.stage3_loss, frozen={"tbm": self.tbm}),
+                    data.train, stage="oaf_finetune", epochs=self.stage_epochs["oaf_finetune"])
 
     def predict(self, batch: dict, obs_len: int) -> Prediction:
         """``obs_len < H`` (full method): TBM → completed history → OAF; else OAF alone."""
         if self.tbm is None or obs_len >= self.full:
             output, _ = self.oaf(batch, obs_len)
-            return OAF.prediction(output)
+            return output_prediction(output)
         tbm_out = self.tbm(batch, obs_len)
         completed = complete_history(batch, tbm_out, float(self.protocol.hz))
         output, _ = self.oaf(completed, self.full, norm_len=self._finetune_norm_len(obs_len))
         backfill, backfill_prob = focal_backfill(batch, tbm_out)
-        prediction = OAF.prediction(output)
+        prediction = output_prediction(output)
         prediction.backfill, prediction.backfill_prob = backfill, backfill_prob
         return prediction
 
@@ -200,46 +163,41 @@ class _TaPDBase(Method):
             "length_specific_norms": "OAF encoder norms per trained length (backbone LengthNorm); decoder shared",
             "stage1_loss": ("alpha*L_f + " if self.use_pkd else "") + f"{self.options['length_reduction']} over "
                            "lengths of the backbone's prediction loss; all lengths of a window in one batched pass",
-            "length_reduction": self.options["length_reduction"],
+            "length_reduction": str(self.options["length_reduction"]),
         }
         if self.use_pkd:
-            notes["pkd"] = {"pairs": [[a, b] for a, b in zip(self.lengths, self.lengths[1:])],
+            notes["pkd"] = {"pairs": [[a, b] for a, b in itertools.pairwise(self.lengths)],
                             "features": "all agents after the scene encoder, teacher detached",
-                            "distance": "mean |diff| over channels, averaged over real agents observed in the student window",
-                            "alpha_schedule": self.options["alpha_schedule"],
+                            "distance": "mean |diff| over channels, averaged over real agents observed in the "
+                                        "student window",
+                            "alpha_schedule": str(self.options["alpha_schedule"]),
                             "alpha_epochs": self.stage1_epochs or None}
         if self.use_tbm:
             notes["tbm"] = {"lengths": list(self.tbm_lengths), "modes": int(self.options["tbm_modes"]),
                             "decoder": "one head for all lengths: T_h-1 reversed-time offsets from each agent's oldest "
                                        "observed step, masked to the missing part",
                             "loss": f"WTA smooth-L1 + CE (label smoothing 0.2), all agents + focal x "
-                                    f"{self.options['tbm_focal_weight']}, {self.options['length_reduction']} over lengths",
+                                    f"{self.options['tbm_focal_weight']}, {self.options['length_reduction']} "
+                                    "over lengths",
                             "completion": "top hypothesis per agent; agents observed at the oldest kept step are "
                                           "backfilled; velocity/heading by finite differences"}
             notes["finetune"] = {"loss": "prediction only (no PKD), mean over trained lengths",
-                                 "norm": self.options["finetune_norm"],
-                                 "inference_norm": self.options["finetune_norm"]}
+                                 "norm": str(self.options["finetune_norm"]),
+                                 "inference_norm": str(self.options["finetune_norm"])}
         return notes
 
     # ------------------------------------------------------------------ stage losses
     def _finetune_norm_len(self, obs_len: int) -> int | None:
-        return int(obs_len) if self.options.get("finetune_norm") == "observed" else None
+        return int(obs_len) if self.options.get("finetune_norm") == FinetuneNorm.OBSERVED else None
 
     def _reduce_lengths(self, values: Sequence[Tensor]) -> Tensor:
-        stacked = torch.stack(list(values))
-        return stacked.sum() if self.options["length_reduction"] == "sum" else stacked.mean()
+        return self.options["length_reduction"].reduce(values)
 
     def stage1_loss(self, batch: dict, epoch: int, step: int) -> dict[str, Tensor]:
         """``α·L_f + Σ_τ L_pred^τ`` from one batched forward over all trained lengths."""
         fwd = self.oaf.forward_lengths(batch, self.lengths)
-        size = batch["agent_hist_pos"].shape[0]
-        per_length = []
-        terms: dict[str, Tensor] = {}
-        for i, length in enumerate(fwd.lengths):
-            rows = slice(i * size, (i + 1) * size)
-            value = self.oaf.loss(_slice_batch(fwd.batch, rows), slice_output(fwd.output, rows))["total"]
-            per_length.append(value)
-            terms[f"pred_L{length}"] = value.detach()
+        per_length = [terms["total"] for terms in fwd.views.per_view_losses(self.oaf.loss, fwd.output)]
+        terms = _per_length_terms(fwd.lengths, per_length)
         pred = self._reduce_lengths(per_length)
         terms["pred"] = pred.detach()
         total = pred
@@ -252,56 +210,53 @@ class _TaPDBase(Method):
         terms["total"] = total
         return terms
 
-    def _tbm_on_lengths(self, batch: dict, lengths: Sequence[int]):
-        """TBM on every short length of every window at once: (full stacked batch, truncated, output)."""
-        num = len(lengths)
-        size = batch["agent_hist_pos"].shape[0]
-        obs_len = lengths_grid(lengths, size, batch["agent_hist_pos"].device).reshape(-1)
-        full = repeat_batch(batch, num)  # stacked once: the truncated rows and the targets both come from it
-        truncated = truncate_batch(full, obs_len, self.protocol)
-        output = self.tbm(truncated, obs_len, lanes=repeat_lanes(self.tbm.encode_lanes(batch), num))
-        return full, truncated, output
+    def _tbm_on_lengths(self, batch: dict, lengths: Sequence[int]) -> tuple[StackedViews, TBMOutput]:
+        """TBM on every short length of every window at once: the stacked views (``views.full``
+        holds the targets) and the TBM's output on their truncated rows."""
+        views = stack_views(batch, lengths, self.protocol)
+        lanes = repeat_lanes(self.tbm.encode_lanes(batch), views.num_views)
+        return views, self.tbm(views.batch, views.obs_len, lanes=lanes)
 
     def stage2_loss(self, batch: dict, epoch: int, step: int) -> dict[str, Tensor]:
         """``Σ_{τ<H} (L_reg^τ + L_cls^τ)`` of the TBM on the short trained lengths."""
-        full, _, output = self._tbm_on_lengths(batch, self.tbm_lengths)
-        targets, valid = prefix_targets(full, output)
+        views, output = self._tbm_on_lengths(batch, self.tbm_lengths)
+        targets, valid = prefix_targets(views.full, output)
         return tbm_loss(output, targets, valid, len(self.tbm_lengths), reduction=self.options["length_reduction"],
                         focal_weight=float(self.options["tbm_focal_weight"]))
 
     def stage3_loss(self, batch: dict, epoch: int, step: int) -> dict[str, Tensor]:
         """Prediction loss of the OAF on TBM-completed (τ < H) and native (τ = H) full histories."""
-        size = batch["agent_hist_pos"].shape[0]
-        short = self.tbm_lengths
         self.tbm.eval()  # frozen: no dropout, no BatchNorm statistics update (the trainer does this too)
         with torch.no_grad():
-            _, truncated, tbm_out = self._tbm_on_lengths(batch, short)
-            completed = complete_history(truncated, tbm_out, float(self.protocol.hz))
-        blocks = [(length, _slice_batch(completed, slice(i * size, (i + 1) * size))) for i, length in enumerate(short)]
+            views, tbm_out = self._tbm_on_lengths(batch, self.tbm_lengths)
+            completed = complete_history(views.batch, tbm_out, float(self.protocol.hz))
+        lengths = list(self.tbm_lengths)
+        blocks = [slice_batch(completed, views.rows(i)) for i in range(views.num_views)]
         if self.full in self.lengths:
-            blocks.append((self.full, batch))
+            lengths.append(self.full)
+            blocks.append(batch)
         lanes = self.oaf.backbone.encode_lanes(batch)
-        terms: dict[str, Tensor] = {}
-        per_length: list[Tensor] = []
-        if self.options["finetune_norm"] == "full":  # one pass: every block is a full-length input
-            stacked = {k: (torch.cat([b[k] for _, b in blocks]) if isinstance(v, Tensor) else
-                           sum((b[k] for _, b in blocks), [])) for k, v in batch.items()}
+        if self.options["finetune_norm"] == FinetuneNorm.FULL:  # one pass: every block is a full-length input
+            stacked = concat_batches(blocks)
             output, _ = self.oaf(stacked, self.full, lanes=repeat_lanes(lanes, len(blocks)))
-            for i, (length, block) in enumerate(blocks):
-                rows = slice(i * size, (i + 1) * size)
-                per_length.append(self.oaf.loss(block, slice_output(output, rows))["total"])
+            per_length = [terms["total"] for terms in per_view_losses(self.oaf.loss, stacked, output, len(blocks))]
         else:  # one pass per observed length, each with that length's norms
-            for length, block in blocks:
+            per_length = []
+            for length, block in zip(lengths, blocks, strict=True):
                 norm_len = length if length < self.full else None
                 output, _ = self.oaf(block, self.full, lanes=lanes, norm_len=norm_len)
                 per_length.append(self.oaf.loss(block, output)["total"])
-        for (length, _), value in zip(blocks, per_length):
-            terms[f"pred_L{length}"] = value.detach()
+        terms = _per_length_terms(lengths, per_length)
         terms["total"] = torch.stack(per_length).mean()
         return terms
 
 
-_COMMON_OPTIONS = {"length_reduction": "sum", "stage1_epochs": 0}
+def _per_length_terms(lengths: Sequence[int], values: Sequence[Tensor]) -> dict[str, Tensor]:
+    """``{"pred_L<τ>": value}`` for the step log (detached)."""
+    return {f"pred_L{length}": value.detach() for length, value in zip(lengths, values, strict=True)}
+
+
+_COMMON_OPTIONS = {"length_reduction": LengthReduction.SUM, "stage1_epochs": 0}
 
 
 @register_method("tapd")
@@ -313,7 +268,7 @@ class TaPD(_TaPDBase):
     order = 90
     use_pkd = True
     use_tbm = True
-    default_options = {**_COMMON_OPTIONS, "alpha_schedule": "paper", "finetune_norm": "observed",
+    default_options = {**_COMMON_OPTIONS, "alpha_schedule": AlphaSchedule.PAPER, "finetune_norm": FinetuneNorm.OBSERVED,
                        "stage2_epochs": 0, "stage3_epochs": 0, "tbm_modes": 6, "tbm_focal_weight": 1.0}
 
 
@@ -326,7 +281,7 @@ class TaPDOAF(_TaPDBase):
     order = 80
     use_pkd = True
     use_tbm = False
-    default_options = {**_COMMON_OPTIONS, "alpha_schedule": "paper"}
+    default_options = {**_COMMON_OPTIONS, "alpha_schedule": AlphaSchedule.PAPER}
 
 
 @register_method("tapd-ps")

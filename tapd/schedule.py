@@ -14,9 +14,21 @@ epoch (the paper's schedule is per epoch).
 from __future__ import annotations
 
 import math
+from enum import unique
 from typing import Callable, Final
 
-__all__ = ["paper_alpha", "code_alpha", "ALPHA_SCHEDULES", "alpha_schedule"]
+from lengthbench.core.method import Choice
+
+__all__ = ["AlphaSchedule", "paper_alpha", "code_alpha", "ALPHA_SCHEDULES", "alpha_schedule"]
+
+
+@unique
+class AlphaSchedule(Choice):
+    """The option ``alpha_schedule``: ``paper`` (the paper's cosine over E) or ``code`` (the public code's ramp)."""
+
+    PAPER = "paper"
+    CODE = "code"
+
 
 CODE_ALPHA_START: Final = 0.05
 CODE_ALPHA_END: Final = 0.5
@@ -40,12 +52,11 @@ def code_alpha(epoch: float, total_epochs: int | None = None) -> float:
     return CODE_ALPHA_START + (CODE_ALPHA_END - CODE_ALPHA_START) * ramp
 
 
-ALPHA_SCHEDULES: Final[dict[str, Callable[..., float]]] = {"paper": paper_alpha, "code": code_alpha}
+ALPHA_SCHEDULES: Final[dict[AlphaSchedule, Callable[..., float]]] = {
+    AlphaSchedule.PAPER: paper_alpha, AlphaSchedule.CODE: code_alpha}
 
 
-def alpha_schedule(name: str, total_epochs: int) -> Callable[[int], float]:
-    """``epoch -> α`` for a named schedule (``paper`` | ``code``) over ``total_epochs`` stage-1 epochs."""
-    if name not in ALPHA_SCHEDULES:
-        raise ValueError(f"alpha_schedule {name!r}: choose one of {', '.join(ALPHA_SCHEDULES)}")
-    fn = ALPHA_SCHEDULES[name]
+def alpha_schedule(name: "AlphaSchedule | str", total_epochs: int) -> Callable[[int], float]:
+    """``epoch -> α`` for a schedule (``paper`` | ``code``) over ``total_epochs`` stage-1 epochs."""
+    fn = ALPHA_SCHEDULES[AlphaSchedule.parse(name, "alpha_schedule")]
     return lambda epoch: fn(epoch, total_epochs)

@@ -31,7 +31,8 @@ Choices where the paper is silent (all documented here):
   hidden step where its true past is valid — also agents that first appear after the window's
   oldest step (their own earlier steps are the missing part). Completion only fills agents
   observed at the oldest kept step (``tapd.completion``); the extra supervision is kept because
-  the paper reconstructs "the missing past of all agents" and it costs nothing at inference. The focal agent (the AOI, the one scored) also gets
+  the paper reconstructs "the missing past of all agents" and it costs nothing at inference. The
+  focal agent (the AOI, the one scored) also gets
   its own copy of both terms with weight ``focal_weight`` (default 1), mirroring how DeMo's loss
   and the public TBM supervise the focal agent separately from the others.
 * Within one τ, the regression term is the mean over valid (agent, step, coordinate) elements
@@ -53,52 +54,35 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from lengthbench.backbones.base import LaneEncoding, ObsLen, init_linear_and_norms_, obs_len_tensor
-from lengthbench.backbones.demo import DeMoSceneEncoder
 from lengthbench.backbones.layers.attention import SelfAttentionBlock
-from lengthbench.backbones.layers.mamba import Mamba
+from lengthbench.backbones.layers.mamba import SSMInit, apply_ssm_init
 from lengthbench.backbones.layers.mlp import mlp
+from lengthbench.backbones.modules.demo_encoder import DeMoSceneEncoder, EncoderSizes
+from lengthbench.backbones.multilength import unstack
 from lengthbench.core.protocol import keep_mask
 
-from lengthbench.backbones.multilength import unstack
+from .modes import LengthReduction
 
 __all__ = ["TBMConfig", "TBMOutput", "TBM", "prefix_targets", "tbm_loss", "offsets_to_window"]
 
 
 @dataclass(frozen=True)
-class TBMConfig:
-    """Sizes of the TBM. ``t_hist`` = T_h (the standard history length); ``norm_lengths`` = the
-    short training lengths (each gets its own encoder norms)."""
+class TBMConfig(EncoderSizes):
+    """Sizes of the TBM: its scene encoder's (``EncoderSizes``, DeMo's fields; ``norm_lengths`` = the
+    short training lengths, each with its own encoder norms) and its decoder's. ``t_hist`` = T_h
+    (the standard history length)."""
 
     t_hist: int = 50
-    hidden: int = 128
-    num_heads: int = 8
-    agent_blocks: int = 4
-    scene_blocks: int = 5
     mode_blocks: int = 1
-    d_state: int = 16
-    d_conv: int = 4
-    expand: int = 2
-    embed_hidden: int = 64
-    lane_hidden: tuple[int, int] = (128, 256)
     head_hidden: int = 256
-    dropout: float = 0.2
-    attn_dropout: float = 0.2
-    drop_path: float = 0.2
-    mlp_ratio: float = 4.0
-    qkv_bias: bool = False
     num_modes: int = 6
-    num_actor_types: int = 4
-    num_lane_types: int = 3
-    norm_lengths: tuple[int, ...] = ()
-    ssm_init: str = "demo"  # as DeMoConfig.ssm_init: "demo" (DeMo's/TaPD's Xavier Δ, short memory) or "mamba"
+    ssm_init: SSMInit = SSMInit.DEMO  # as DeMoConfig.ssm_init: DeMo's/TaPD's Xavier Δ (short memory) or Mamba's
 
     def __post_init__(self) -> None:
-        if self.ssm_init not in ("demo", "mamba"):
-            raise ValueError(f"TBMConfig: ssm_init must be 'demo' or 'mamba', got {self.ssm_init!r}")
+        super().__post_init__()
+        object.__setattr__(self, "ssm_init", SSMInit.parse(self.ssm_init, "TBMConfig: ssm_init"))
         if self.t_hist < 2:
             raise ValueError(f"TBMConfig: t_hist must be at least 2, got {self.t_hist}")
-        if self.hidden % self.num_heads:
-            raise ValueError(f"TBMConfig: hidden {self.hidden} must be divisible by num_heads {self.num_heads}")
 
     @classmethod
     def for_backbone(cls, backbone: nn.Module, size: str, **overrides) -> "TBMConfig":
@@ -112,9 +96,8 @@ class TBMConfig:
         source = getattr(backbone, "config", None)
         if not isinstance(source, DeMoConfig):
             source = CONFIGS.get(size, CONFIGS["paper"])
-        names = {f.name for f in dataclasses.fields(cls)} - {"t_hist", "num_modes", "norm_lengths"}
-        values = {name: getattr(source, name) for name in names if hasattr(source, name)}
-        values.update(overrides)
+        values = {f.name: getattr(source, f.name) for f in dataclasses.fields(EncoderSizes) if f.name != "norm_lengths"}
+        values.update(head_hidden=source.head_hidden, ssm_init=source.ssm_init, **overrides)
         return cls(**values)
 
     @property
@@ -149,21 +132,6 @@ class TBMOutput:
         return self.logits.float().softmax(dim=-1)
 
 
-class TBMEncoder(DeMoSceneEncoder, nn.Module):
-    """DeMo's scene encoder (``DeMoSceneEncoder``: agent Mamba, lanes, scene transformer) with the
-    short lengths' norms, unidirectional agent Mamba. ``→ agent tokens [B, N, D]``."""
-
-    def __init__(self, c: TBMConfig) -> None:
-        super().__init__()
-        self._build_scene_encoder(c, c.norm_lengths, bimamba=False)
-
-    def forward(self, batch: dict, lengths: Tensor, lanes: LaneEncoding | None = None) -> tuple[Tensor, Tensor]:
-        """``lengths`` ``[B]``; returns agent tokens ``[B, N, D]`` and mask ``[B, N]`` (masking equals
-        truncation, as in the backbone)."""
-        encoding = self._encode_scene(batch, lengths, lanes)
-        return encoding.agent_tokens, encoding.agent_mask
-
-
 class PrefixDecoder(nn.Module):
     """Per agent: K mode queries → self-attention across modes → offsets ``[S, 2]`` and a score."""
 
@@ -190,12 +158,14 @@ class PrefixDecoder(nn.Module):
 
 
 class TBM(nn.Module):
-    """Encoder + prefix decoder. ``forward(batch, obs_len)`` on a batch truncated to ``obs_len``."""
+    """Encoder (DeMo's scene encoder with the short lengths' norms, unidirectional agent Mamba:
+    agent tokens ``[B, N, D]``) + prefix decoder. ``forward(batch, obs_len)`` on a batch truncated
+    to ``obs_len``."""
 
     def __init__(self, config: TBMConfig) -> None:
         super().__init__()
         self.config = config
-        self.encoder = TBMEncoder(config)
+        self.encoder = DeMoSceneEncoder(config.encoder_config())
         self.decoder = PrefixDecoder(config)
         self.reset_parameters()
 
@@ -204,12 +174,8 @@ class TBM(nn.Module):
         """DeMo's initialisation (Xavier Linear with zero bias, ``dt_proj`` included; unit norms), as
         TaPD's public TBM does; with ``ssm_init="mamba"`` Mamba's own Δ init is re-applied."""
         init_linear_and_norms_(self)
-        if self.config.ssm_init == "mamba":
-            for module in self.modules():
-                if isinstance(module, Mamba):
-                    module.reset_ssm_parameters()
-        nn.init.normal_(self.encoder.actor_type_embed, std=0.02)
-        nn.init.normal_(self.encoder.lane_type_embed, std=0.02)
+        apply_ssm_init(self, self.config.ssm_init)
+        self.encoder.reset_type_embeddings()
 
     def encode_lanes(self, batch: dict) -> LaneEncoding:
         return self.encoder.encode_lanes(batch)
@@ -218,8 +184,9 @@ class TBM(nn.Module):
         pos, valid = batch["agent_hist_pos"], batch["agent_hist_valid"].bool()
         size, _, steps, _ = pos.shape
         lengths = obs_len_tensor(obs_len, size, steps, pos.device)
-        tokens, agent_mask = self.encoder(batch, lengths, lanes)
-        offsets, logits = self.decoder(tokens)
+        encoding = self.encoder(batch, lengths, lanes)
+        agent_mask = encoding.agent_mask
+        offsets, logits = self.decoder(encoding.agent_tokens)
         kept = valid & keep_mask(lengths, steps, device=pos.device)[:, None, :]
         anchor = kept.to(torch.int8).argmax(dim=-1)  # first observed kept step (0 when none)
         anchor_pos = pos.gather(2, anchor[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
@@ -273,8 +240,9 @@ def _per_length_mean(values: Tensor, weight: Tensor, num_lengths: int) -> Tensor
     return v / w.clamp(min=1.0)
 
 
-def tbm_loss(output: TBMOutput, targets: Tensor, valid: Tensor, num_lengths: int, reduction: str = "sum",
-             focal_weight: float = 1.0, label_smoothing: float = 0.2) -> dict[str, Tensor]:
+def tbm_loss(output: TBMOutput, targets: Tensor, valid: Tensor, num_lengths: int,
+             reduction: LengthReduction | str = LengthReduction.SUM, focal_weight: float = 1.0,
+             label_smoothing: float = 0.2) -> dict[str, Tensor]:
     """WTA Smooth-L1 + hypothesis cross-entropy per length, reduced over lengths.
 
     Args:
@@ -299,8 +267,7 @@ def tbm_loss(output: TBMOutput, targets: Tensor, valid: Tensor, num_lengths: int
         "focal_reg": _per_length_mean(reg[:, :1], reg_w[:, :1], num_lengths),
         "focal_cls": _per_length_mean(cls[:, :1], supervised[:, :1], num_lengths),
     }
-    if reduction not in ("sum", "mean"):
-        raise ValueError(f"tbm_loss reduction {reduction!r}: choose sum or mean")
-    reduced = {k: v.sum() if reduction == "sum" else v.mean() for k, v in terms.items()}
+    reduce = LengthReduction.parse(reduction, "tbm_loss reduction").reduce
+    reduced = {k: reduce(v) for k, v in terms.items()}
     reduced["total"] = reduced["reg"] + reduced["cls"] + focal_weight * (reduced["focal_reg"] + reduced["focal_cls"])
     return reduced

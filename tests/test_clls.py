@@ -12,10 +12,10 @@ import socket
 import pytest
 import torch
 import torch.nn.functional as F
-
-from baselines.clls import CLLS, draw_view_lengths, multi_view_nt_xent, nt_xent_pair
 from fake_samples import FakeSamples
 from helpers_batch import random_batch
+
+from baselines.clls import CLLS, draw_view_lengths, multi_view_nt_xent, nt_xent_pair
 from lengthbench.backbones.demo import CONFIGS, DeMoConfig
 from lengthbench.core.method import MethodContext
 from lengthbench.core.presets import PRESETS
@@ -23,7 +23,7 @@ from lengthbench.core.protocol import AV2, TruncationProtocol
 from lengthbench.core.registry import DATASETS
 from lengthbench.engine.records import ResultStore
 from lengthbench.engine.runner import TrainData
-from lengthbench.engine.trainer import Trainer
+from lengthbench.engine.trainer import EpochTrainer
 
 TINY_PROTOCOL = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
 TINY = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
@@ -134,7 +134,7 @@ def test_gathered_loss_equals_the_single_process_loss() -> None:
 def test_fit_then_predict_and_the_head_stays_out_of_inference(context, tmp_path) -> None:
     method = CLLS(context)
     assert method.views == 2 and method.pool == (2, 4, 6)
-    run = Trainer(PRESET, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2", log=lambda s: None)
+    run = EpochTrainer(PRESET, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2", log=lambda s: None)
     method.fit(TrainData(train=FakeSamples(4, t_obs=8, t_fut=6, lanes=5, points=10), val=None), run)
     assert set(method.state_dict()) == {"backbone", "head"}
     inference = method.inference_module(4)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import torch
 
 from baselines.cv import ConstantVelocity
-from lengthbench.engine.evaluate import pad_modes
 from lengthbench.core.method import MethodContext
 from lengthbench.core.metrics import forecast_metrics
 from lengthbench.core.protocol import AV2, truncate_batch
+from lengthbench.engine.evaluate import pad_modes
 
 
 def _batch(velocity=(2.0, 0.5), steps=50):
@@ -16,7 +16,8 @@ def _batch(velocity=(2.0, 0.5), steps=50):
     pos = torch.stack([t * velocity[0], t * velocity[1]], dim=-1)  # [T, 2]
     hist = pos.view(1, 1, steps, 2).repeat(2, 3, 1, 1)
     return {"agent_hist_pos": hist, "agent_hist_vel": torch.zeros_like(hist),
-            "agent_hist_heading": torch.zeros(2, 3, steps), "agent_hist_valid": torch.ones(2, 3, steps, dtype=torch.bool)}
+            "agent_hist_heading": torch.zeros(2, 3, steps),
+            "agent_hist_valid": torch.ones(2, 3, steps, dtype=torch.bool)}
 
 
 def test_constant_velocity_extrapolates_exactly() -> None:

@@ -7,9 +7,16 @@ from dataclasses import replace as dataclasses_replace
 
 import pytest
 import torch
+from helpers_batch import (
+    OUTPUT_FIELDS,
+    assert_outputs_close,
+    check_lane_encoding_reuse,
+    check_masking_equals_truncation,
+    random_batch,
+    select_samples,
+    slice_history,
+)
 
-from helpers_batch import (OUTPUT_FIELDS, assert_outputs_close, check_lane_encoding_reuse,
-                           check_masking_equals_truncation, random_batch, select_samples, slice_history)
 from lengthbench.backbones import CONFIGS, DeMo, build_demo, load_demo_state_dict
 from lengthbench.backbones.base import DecoderOutput
 from lengthbench.backbones.layers.mamba import Mamba
@@ -125,7 +132,7 @@ def paper_model() -> DeMo:
 def test_paper_size_matches_demo(paper_model):
     assert sum(p.numel() for p in paper_model.parameters()) == 5_902_448
     assert sum(p.numel() for p in paper_model.time_decoder.parameters()) == 4_146_744
-    assert sum(p.numel() for p in paper_model.lane_embed.parameters()) == 198_528
+    assert sum(p.numel() for p in paper_model.encoder.lane_embed.parameters()) == 198_528
 
 
 def test_state_dict_keys_and_shapes_equal_demo(paper_model):
@@ -140,7 +147,44 @@ def test_official_checkpoint_loads_strictly(paper_model):
     model.load_state_dict(bare, strict=True)
     result = load_demo_state_dict(model, state)
     assert not result.missing_keys and not result.unexpected_keys
-    torch.testing.assert_close(model.blocks[0].norm1.weight, bare["blocks.0.norm1.weight"])
+    torch.testing.assert_close(model.encoder.blocks[0].norm1.weight, bare["blocks.0.norm1.weight"])
+
+
+def _nested_keys(state: dict, model: DeMo) -> dict:
+    """``state`` with the encoder's keys under the module path (``encoder.…``)."""
+    encoder = model.encoder
+    heads = {n for n, _ in encoder.named_children()} | {n for n, _ in encoder.named_parameters(recurse=False)}
+    return {(f"encoder.{k}" if k.split(".", 1)[0] in heads else k): v for k, v in state.items()}
+
+
+def test_state_dict_names_are_demos_whatever_the_module_path():
+    """The encoder is a submodule (``encoder``), but state dicts keep DeMo's flat names, in order, so
+    checkpoints written before the split load; keys under the module path load too, also nested."""
+    torch.manual_seed(0)
+    source = build_demo("small", norm_lengths=LENGTHS).eval()
+    state = source.state_dict()
+    assert "norm_f.weight" in state and not any(k.startswith("encoder.") for k in state)
+    assert next(iter(state)) == "actor_type_embed"  # the encoder's keys first, as DeMo's model writes them
+    assert [n for n, _ in source.named_parameters()][0] == "encoder.actor_type_embed"
+    batch = random_batch(batch_size=2, seed=4)
+    lengths = torch.tensor([10, 50])
+    with torch.no_grad():
+        reference = source(batch, lengths).traj
+    for variant in (state, _nested_keys(state, source)):
+        torch.manual_seed(1)
+        target = build_demo("small", norm_lengths=LENGTHS).eval()
+        result = target.load_state_dict(variant, strict=True)
+        assert not result.missing_keys and not result.unexpected_keys
+        with torch.no_grad():
+            assert torch.equal(target(batch, lengths).traj, reference)
+    parent = torch.nn.ModuleDict({"backbone": source})  # inside a method's module: same names under the prefix
+    nested = parent.state_dict()
+    assert set(nested) == {f"backbone.{k}" for k in state}
+    torch.manual_seed(2)
+    again = torch.nn.ModuleDict({"backbone": build_demo("small", norm_lengths=LENGTHS).eval()})
+    again.load_state_dict(nested, strict=True)
+    with torch.no_grad():
+        assert torch.equal(again["backbone"](batch, lengths).traj, reference)
 
 
 def test_checkpoint_spreads_over_length_norms_and_matches_shared_model():
@@ -148,7 +192,7 @@ def test_checkpoint_spreads_over_length_norms_and_matches_shared_model():
     shared, specific = build_demo("paper").eval(), build_demo("paper", norm_lengths=LENGTHS).eval()
     load_demo_state_dict(shared, state)
     load_demo_state_dict(specific, state)
-    assert specific.norm_f.weight.shape == (5, 128)
+    assert specific.encoder.norm_f.weight.shape == (5, 128)
     batch = random_batch(batch_size=2, seed=3)
     lengths = torch.tensor([50, 13])
     with torch.no_grad():
@@ -270,7 +314,7 @@ def test_masking_equals_truncation(small_model, obs_len):
 @pytest.mark.parametrize("grouped", [True, False], ids=["one-pass-per-length", "one-masked-pass"])
 def test_mixed_length_batch_equals_separate_forwards(small_model, monkeypatch, grouped):
     if not grouped:  # more distinct lengths than groups: the single masked pass over the longest window
-        monkeypatch.setattr(small_model, "MAX_LENGTH_GROUPS", 1)
+        monkeypatch.setattr(small_model.encoder, "MAX_LENGTH_GROUPS", 1)
     batch = random_batch(seed=11)
     lengths = torch.tensor([3, 50, 18])
     with torch.no_grad():
@@ -333,7 +377,8 @@ def test_default_ssm_init_is_demos_blanket_xavier_init():
     torch.manual_seed(0)
     model = build_demo("small")
     mixers = _mixers(model)
-    assert any(m is model.hist_embed_mamba[0].mixer for m in mixers) and len(mixers) > len(model.hist_embed_mamba)
+    agent_blocks = model.encoder.hist_embed_mamba
+    assert any(m is agent_blocks[0].mixer for m in mixers) and len(mixers) > len(agent_blocks)
     assert any(m.bimamba for m in mixers)  # the decoder's bidirectional blocks: dt_proj_b too
     for mixer in mixers:
         mixer.requires_grad_(False)

@@ -1,24 +1,27 @@
 """DTO: the frozen teacher gets no gradient and does not move; the student starts as the teacher;
-distillation terms vanish when student equals teacher at full length; auto teacher lookup; smoke run."""
+distillation terms vanish when student equals teacher at full length; ``teacher_record=auto`` asks
+the context's record finder (and trains the teacher without one); smoke run."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 
 import pytest
 import torch
-
-from baselines.dto import DTO, attention_kl
 from fake_samples import FakeSamples
 from helpers_batch import random_batch
+
+from baselines.dto import DTO, attention_kl
 from lengthbench.backbones.demo import CONFIGS, DeMoConfig
 from lengthbench.core.method import MethodContext
 from lengthbench.core.presets import PRESETS
 from lengthbench.core.protocol import AV2, TruncationProtocol
-from lengthbench.core.registry import DATASETS
-from lengthbench.engine.records import ResultStore
+from lengthbench.core.registry import DATASETS, METHODS
+from lengthbench.engine.checkpoint import CHECKPOINT_VERSION, atomic_torch_save
+from lengthbench.engine.records import ResultStore, RunRecord, file_sha256
 from lengthbench.engine.runner import TrainData
-from lengthbench.engine.trainer import Trainer
+from lengthbench.engine.trainer import EpochTrainer
 
 TINY_PROTOCOL = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
 TINY = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
@@ -43,8 +46,8 @@ def tiny_batch(seed: int = 0) -> dict:
     return random_batch(batch_size=4, agents=5, lanes=6, points=10, t_hist=8, t_fut=6, seed=seed)
 
 
-def trainer(tmp_path) -> Trainer:
-    return Trainer(PRESET, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2", log=lambda s: None)
+def trainer(tmp_path, log=lambda s: None) -> EpochTrainer:
+    return EpochTrainer(PRESET, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2", log=log)
 
 
 def test_teacher_gets_no_gradient_and_is_unchanged_by_a_student_step(context, tmp_path) -> None:
@@ -55,7 +58,7 @@ def test_teacher_gets_no_gradient_and_is_unchanged_by_a_student_step(context, tm
     trainer(tmp_path).fit(task, FakeSamples(4, t_obs=8, t_fut=6, lanes=5, points=10), stage="student")
     assert all(not p.requires_grad and p.grad is None for p in method.teacher.parameters())
     assert all(torch.equal(before[k], v) for k, v in method.teacher.state_dict().items())
-    assert any(not torch.equal(a, b) for a, b in zip(student_before, method.student.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(student_before, method.student.parameters(), strict=True))
 
     # a direct backward of the distillation loss reaches the student only
     losses = method.distillation_losses(tiny_batch())
@@ -101,30 +104,52 @@ def test_fit_trains_teacher_then_student_initialised_from_it(context, tmp_path) 
     assert prediction.traj.shape == (4, 6, 6, 2)
 
 
-def test_teacher_record_auto_loads_a_matching_ori_record(tmp_path) -> None:
-    from lengthbench.engine.runner import RunSpec, build_method
-    from lengthbench.engine.records import RunRecord, config_hash, file_sha256
-    from lengthbench.engine.trainer import CHECKPOINT_VERSION, atomic_torch_save
-
-    ori, dataset, preset, config = build_method(RunSpec(method="ori", dataset="sim-av2", preset="smoke"))
-    store = ResultStore(tmp_path / "runs")
-    hash_ = config_hash(config)
+def _ori_record(store: ResultStore, context: MethodContext) -> tuple[object, object]:
+    """A complete Ori record (with its checkpoint) in ``store``: (the Ori method, the record path)."""
+    torch.manual_seed(3)
+    ori = METHODS.get("ori")(context)
+    config, hash_ = {"method": "ori", "stands_for": "the config the runner would build"}, "0123456789ab"
     checkpoint = store.run_dir("sim-av2", "ori", hash_, 0) / "model.pt"
     atomic_torch_save({"checkpoint_version": CHECKPOINT_VERSION, "method": "ori", "config_hash": hash_,
                        "modules": ori.state_dict()}, checkpoint)
     store.save(RunRecord(method="ori", dataset="sim-av2", protocol={}, config=config, seed=0,
-                         metrics={50: {"minADE_6": 1.0}}, config_hash=hash_, checkpoint="model.pt",
+                         metrics={8: {"minADE_6": 1.0}}, config_hash=hash_, checkpoint="model.pt",
                          checkpoint_sha256=file_sha256(checkpoint)))
+    return ori, store.record_path("sim-av2", "ori", hash_, 0)
 
-    dto, _, _, dto_config = build_method(RunSpec(method="dto", dataset="sim-av2", preset="smoke",
-                                                 set_options=["teacher_record=auto"]))
-    run = Trainer(preset, store.run_dir("sim-av2", "dto", config_hash(dto_config), 0), torch.device("cpu"),
-                  log=lambda s: None)
-    path = dto._teacher_record_path(run, "end")
-    assert path == store.record_path("sim-av2", "ori", hash_, 0)
-    dto.load_teacher_from_record(path)
-    assert all(torch.equal(a, b) for a, b in zip(ori.backbone.state_dict().values(), dto.teacher.state_dict().values()))
-    assert dto._teacher_record_path(run, "all-ends") is None  # other windows: no match, teacher is trained
+
+def test_teacher_record_auto_asks_the_context_and_loads_the_record(context, tmp_path) -> None:
+    store = ResultStore(tmp_path / "runs")
+    ori, path = _ori_record(store, context)
+    asked = []
+
+    def find_record(method, *, train_lengths, windows=None):
+        asked.append((method, train_lengths, windows))
+        return path if train_lengths == TINY_PROTOCOL.lengths else None
+
+    dto = DTO(dataclasses.replace(context, options={"teacher_record": "auto"}, train_lengths=(4, 8),
+                                  find_record=find_record))
+    assert dto.teacher_record_path() == path
+    assert asked == [("ori", (4, 8), None), ("ori", TINY_PROTOCOL.lengths, None)]  # its lengths, then the protocol's
+    lines = []
+    dto.fit_teacher(TrainData(train=None, val=None), trainer(tmp_path / "dto", log=lines.append))
+    assert lines == [f"[teacher] loaded from {path}"] and dto.teacher_source == f"ori record {path}"
+    teacher = zip(ori.backbone.state_dict().values(), dto.teacher.state_dict().values(), strict=True)
+    assert all(torch.equal(a, b) for a, b in teacher)
+
+    explicit = DTO(dataclasses.replace(context, options={"teacher_record": str(path)}))
+    assert explicit.teacher_record_path() == path  # a named record needs no finder
+
+
+@pytest.mark.parametrize("finder", [None, lambda method, **kw: None], ids=["no-finder", "no-match"])
+def test_teacher_record_auto_without_a_record_trains_the_teacher(context, tmp_path, finder) -> None:
+    dto = DTO(dataclasses.replace(context, options={"teacher_record": "auto"}, find_record=finder))
+    assert dto.teacher_record_path() is None
+    lines = []
+    run = trainer(tmp_path, log=lines.append)
+    dto.fit_teacher(TrainData(train=FakeSamples(4, t_obs=8, t_fut=6, lanes=5, points=10), val=None), run)
+    assert "training the teacher" in lines[0] and run.final_checkpoint("teacher").exists()
+    assert "stage 'teacher'" in dto.teacher_source
 
 
 def _sim_missing() -> str:

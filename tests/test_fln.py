@@ -7,20 +7,20 @@ import importlib.util
 
 import pytest
 import torch
-
-from baselines.fln import FLN, masked_token_mse, per_view_loss_sum, prob_kl
-from lengthbench.backbones.multilength import lengths_grid, truncated_views
 from fake_samples import FakeSamples
 from helpers_batch import random_batch
+
+from baselines.fln import FLN, masked_token_mse, prob_kl
 from lengthbench.backbones.demo import CONFIGS, DeMoConfig
 from lengthbench.backbones.layers.norms import LengthNorm
+from lengthbench.backbones.multilength import stack_views
 from lengthbench.core.method import MethodContext
 from lengthbench.core.presets import PRESETS
 from lengthbench.core.protocol import AV2, TruncationProtocol, truncate_batch
 from lengthbench.core.registry import DATASETS
 from lengthbench.engine.records import ResultStore
 from lengthbench.engine.runner import TrainData
-from lengthbench.engine.trainer import Trainer
+from lengthbench.engine.trainer import EpochTrainer
 
 TINY_PROTOCOL = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
 TINY = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
@@ -70,7 +70,8 @@ def test_only_the_nearest_lengths_norm_and_embedding_act(context) -> None:
 
     base = predict()
     for row, should_change in ((0, False), (1, True), (2, False), (3, False)):
-        for name, param in (("embedding", method.net.embedding.weight), ("final norm", method.net.backbone.norm.weight)):
+        final_norm = method.net.backbone.encoder.norm.weight
+        for name, param in (("embedding", method.net.embedding.weight), ("final norm", final_norm)):
             saved = param.detach().clone()
             with torch.no_grad():
                 param[row] += 0.5
@@ -108,23 +109,6 @@ def test_loss_is_the_sum_over_lengths_of_the_per_length_losses(context) -> None:
                                atol=1e-4, rtol=1e-4)
 
 
-def test_per_view_loss_sum_adds_each_views_loss() -> None:
-    class Net(torch.nn.Module):
-        def loss(self, batch, output):
-            return {"total": batch["x"].sum() * output.traj.sum(), "rows": torch.tensor(float(batch["x"].shape[0]))}
-
-    from lengthbench.backbones.base import DecoderOutput
-
-    z = torch.zeros(6, 1, 1, 1)
-    output = DecoderOutput(traj=torch.arange(6.0).view(6, 1, 1, 1), logits=z[..., 0, 0], scale=z, mode_traj=z,
-                           mode_logits=z[..., 0, 0], mode_scale=z, dense_traj=z[:, 0], others_traj=z)
-    batch = {"agent_hist_pos": torch.zeros(6, 1, 1, 2), "x": torch.ones(6), "ids": list("abcdef"),
-             "scalar": torch.tensor(1.0)}
-    terms = per_view_loss_sum(Net(), batch, output, views=3)
-    # views of 2 rows: (0+1)·2 + (2+3)·2 + (4+5)·2
-    assert float(terms["total"]) == 30.0 and float(terms["rows"]) == 6.0
-
-
 def test_long_branch_gets_no_distillation_gradient(context) -> None:
     method = FLN(context)
     losses = method.training_losses(tiny_batch())
@@ -141,12 +125,14 @@ def test_long_branch_gets_no_distillation_gradient(context) -> None:
 
 def test_helpers_stack_views_and_losses() -> None:
     batch = tiny_batch()
-    stacked, obs_len = truncated_views(batch, lengths_grid((2, 8), 4), TINY_PROTOCOL)
+    views = stack_views(batch, (2, 8), TINY_PROTOCOL)
+    stacked, obs_len = views.batch, views.obs_len
     assert stacked["agent_hist_pos"].shape[0] == 8 and obs_len.tolist() == [2] * 4 + [8] * 4
     assert not stacked["agent_hist_valid"][:4, :, :-2].any()
     assert torch.equal(stacked["lane_points"][4:], batch["lane_points"]) and len(stacked["scenario_id"]) == 8
     x = torch.randn(2, 3, 4)
-    assert float(masked_token_mse(x, x + 1, torch.tensor([[True, False, True], [False, False, False]]))) == pytest.approx(1.0)
+    mask = torch.tensor([[True, False, True], [False, False, False]])
+    assert float(masked_token_mse(x, x + 1, mask)) == pytest.approx(1.0)
     logits = torch.randn(5, 6)
     assert float(prob_kl(logits, logits)) == pytest.approx(0.0, abs=1e-6)
     assert float(prob_kl(logits, torch.zeros(5, 6))) > 0
@@ -154,7 +140,7 @@ def test_helpers_stack_views_and_losses() -> None:
 
 def test_fit_then_predict_every_length(context, tmp_path) -> None:
     method = FLN(context)
-    run = Trainer(PRESET, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2", log=lambda s: None)
+    run = EpochTrainer(PRESET, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2", log=lambda s: None)
     method.fit(TrainData(train=FakeSamples(4, t_obs=8, t_fut=6, lanes=5, points=10), val=None), run)
     method.train_mode(False)
     for length in range(1, 9):

@@ -6,9 +6,16 @@ import math
 
 import pytest
 import torch
+from helpers_batch import (
+    OUTPUT_FIELDS,
+    assert_outputs_close,
+    check_lane_encoding_reuse,
+    check_masking_equals_truncation,
+    random_batch,
+    select_samples,
+    slice_history,
+)
 
-from helpers_batch import (OUTPUT_FIELDS, assert_outputs_close, check_lane_encoding_reuse,
-                           check_masking_equals_truncation, random_batch, select_samples, slice_history)
 from lengthbench.backbones import HIVT_CONFIGS, HiVT, build_hivt
 from lengthbench.backbones.base import DecoderOutput
 from lengthbench.backbones.layers.hivt_temporal import temporal_attention_mask
@@ -130,7 +137,7 @@ def test_mixed_length_batch_equals_separate_forwards(small_model) -> None:
             for name in OUTPUT_FIELDS:
                 torch.testing.assert_close(getattr(mixed, name)[i:i + 1], getattr(alone, name), atol=1e-5,
                                            rtol=1e-5, msg=name)
-            for a, b in zip(mixed.attention, alone.attention):
+            for a, b in zip(mixed.attention, alone.attention, strict=True):
                 torch.testing.assert_close(a[i:i + 1], b, atol=1e-6, rtol=1e-5)
 
 

@@ -6,19 +6,30 @@ CLI smoke run."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib.util
 import math
 
 import pytest
 import torch
+from fake_samples import FakeSamples
+from helpers_batch import random_batch
 from torch import nn
 
 import baselines.lakd as lakd_module
-from baselines.lakd import (LaKD, SoftMask, VirtualGates, dataset_gamma, focal_min_error, latent_kl,
-                            normalise_importance, regression_key, soft_mask_xi)
-from fake_samples import FakeSamples
-from helpers_batch import random_batch
+from baselines.lakd import (
+    LaKD,
+    LengthPool,
+    SoftMask,
+    VirtualGates,
+    dataset_gamma,
+    focal_min_error,
+    latent_kl,
+    normalise_importance,
+    regression_key,
+    soft_mask_xi,
+)
 from lengthbench.backbones.demo import CONFIGS, DeMoConfig
 from lengthbench.core.errors import UserError
 from lengthbench.core.method import MethodContext, truncated_loss
@@ -27,7 +38,7 @@ from lengthbench.core.protocol import AV2, TruncationProtocol
 from lengthbench.core.registry import DATASETS
 from lengthbench.engine.records import ResultStore
 from lengthbench.engine.runner import TrainData
-from lengthbench.engine.trainer import Trainer
+from lengthbench.engine.trainer import EpochTrainer
 
 TINY_PROTOCOL = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
 TINY = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
@@ -107,9 +118,8 @@ def test_xi_switches_on_in_train_step_once_the_nll_is_negative(context, monkeypa
     batch = tiny_batch()
     monkeypatch.setattr(method.backbone, "decode", lambda encoding, **kw: _confident_output(
         decode(encoding, **kw), batch["agent_fut_pos"][:, 0], 0.25))
-    optimizer = torch.optim.SGD(method.backbone.parameters(), lr=1e-3)
-    trainer = RecordingTrainer(method)
-    values = method.train_step(batch, 0, 0, optimizer, trainer)
+    trainer = RecordingControl(method)
+    values = method.train_step(batch, 0, 0, trainer)
     expected = min(-1.35 * math.log(0.5), 1.0)
     assert values["final_nll"] == pytest.approx(math.log(0.5), abs=1e-5)
     assert values["xi"] == pytest.approx(expected, abs=1e-5)
@@ -163,7 +173,7 @@ def test_soft_mask_scales_exactly_the_rows_of_important_units(context) -> None:
     raw = gates.take()
     assert raw and set(raw) == gates.seen
     assert not any(name.startswith(("time_decoder", "dense_predictor", "time_embedding")) for name in raw)
-    assert "blocks.0.attn" in raw and "hist_embed_mamba.0.mixer.in_proj" in raw
+    assert "encoder.blocks.0.attn" in raw and "encoder.hist_embed_mamba.0.mixer.in_proj" in raw
 
     before = {name: p.grad.clone() for name, p in method.backbone.named_parameters() if p.grad is not None}
     mask = SoftMask(gates)
@@ -193,17 +203,22 @@ def _param_name(method: LaKD, param: torch.Tensor) -> str:
     return next(n for n, p in method.backbone.named_parameters() if p is param)
 
 
-class RecordingTrainer:
-    """Stands in for ``Trainer``: backward, grad hook, step; remembers gradients around the hook."""
+class RecordingControl:
+    """Stands in for the trainer's ``StepControl``: backward, grad hook, step; remembers gradients
+    around the hook."""
 
-    device = torch.device("cpu")
-    scaler = None
+    stage, step = "main", 0
 
     def __init__(self, method: LaKD) -> None:
         self.method = method
+        self.optimizer = torch.optim.SGD(method.backbone.parameters(), lr=1e-3)
         self.calls: list[dict] = []
 
-    def backward_and_step(self, loss, optimizer, stage, step, grad_hook=None) -> None:
+    def autocast(self):
+        return contextlib.nullcontext()
+
+    def backward_and_step(self, loss, grad_hook=None) -> None:
+        optimizer = self.optimizer
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         params = dict(self.method.backbone.named_parameters())
@@ -220,9 +235,8 @@ def test_m_steps_per_batch_and_the_mask_comes_from_earlier_copies(context, monke
     method = LaKD(context)
     method.gates = VirtualGates(method.backbone)
     method.mask = SoftMask(method.gates)
-    optimizer = torch.optim.SGD(method.backbone.parameters(), lr=1e-3)
-    trainer = RecordingTrainer(method)
-    values = method.train_step(tiny_batch(), 0, 0, optimizer, trainer)
+    trainer = RecordingControl(method)
+    values = method.train_step(tiny_batch(), 0, 0, trainer)
     assert len(trainer.calls) == 3 and values["xi"] == 0.5
     first, second = trainer.calls[0], trainer.calls[1]
     assert not first["accumulated"] and all(torch.equal(first["after"][n], g) for n, g in first["before"].items())
@@ -244,12 +258,12 @@ def test_focal_error_and_latent_kl() -> None:
     assert float(latent_kl(v, torch.zeros(3, 8), torch.zeros(3, dtype=torch.bool))) == 0.0
 
 
-def test_fit_takes_m_optimizer_steps_per_batch(context, tmp_path) -> None:
+def test_fit_takes_m_optimizer_steps_per_batch(context, tmp_path, monkeypatch) -> None:
     method = LaKD(context)
-    run = Trainer(PRESET, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2", log=lambda s: None)
+    run = EpochTrainer(PRESET, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2", log=lambda s: None)
     steps = []
-    original = run.backward_and_step
-    run.backward_and_step = lambda *a, **k: (steps.append(1), original(*a, **k))[1]
+    original = torch.optim.AdamW.step
+    monkeypatch.setattr(torch.optim.AdamW, "step", lambda self, *a, **k: (steps.append(1), original(self, *a, **k))[1])
     method.fit(TrainData(train=FakeSamples(8, t_obs=8, t_fut=6, lanes=5, points=10), val=None), run)
     assert len(steps) == 2 * 3  # 2 batches x M = 3 copies
     assert method.gates is None  # hooks removed after training
@@ -258,7 +272,8 @@ def test_fit_takes_m_optimizer_steps_per_batch(context, tmp_path) -> None:
 
 def test_record_notes_hold_xi_per_epoch_and_a_caveat_when_the_mask_never_activates(context, tmp_path) -> None:
     method = LaKD(context)
-    run = Trainer(PRESET.with_overrides({"epochs": "2"}), tmp_path, torch.device("cpu"), seed=0, protocol_name="av2",
+    run = EpochTrainer(PRESET.with_overrides({"epochs": "2"}), tmp_path, torch.device("cpu"), seed=0,
+                       protocol_name="av2",
                   log=lambda s: None)
     method.fit(TrainData(train=FakeSamples(8, t_obs=8, t_fut=6, lanes=5, points=10), val=None), run)
     notes = method.record_notes()
@@ -288,10 +303,11 @@ def test_xi_history_survives_a_resume(context, tmp_path, monkeypatch) -> None:
 
     first.train_step = dies_in_epoch_2
     with pytest.raises(_Killed):
-        first.fit(data, Trainer(preset, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2", log=lambda s: None))
+        first.fit(data, EpochTrainer(preset, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2",
+                                     log=lambda s: None))
     monkeypatch.setattr(lakd_module, "soft_mask_xi", lambda l_reg, gamma: 0.5)
     resumed = LaKD(context)
-    resumed.fit(data, Trainer(preset, tmp_path, torch.device("cpu"), seed=0, resume=True, protocol_name="av2",
+    resumed.fit(data, EpochTrainer(preset, tmp_path, torch.device("cpu"), seed=0, resume=True, protocol_name="av2",
                               log=lambda s: None))
     notes = resumed.record_notes()
     assert notes["lakd_xi_per_epoch"] == pytest.approx([0.25, 0.5])
@@ -315,3 +331,40 @@ def test_smoke_run_writes_a_record_with_every_length(tmp_path) -> None:
     assert code == 0
     records = ResultStore(tmp_path / "runs").find(method="lakd")
     assert len(records) == 1 and set(records[0].metrics) == set(AV2.lengths)
+
+
+def test_length_pool_is_a_choice(context) -> None:
+    uniform = LaKD(dataclasses.replace(context, options={"length_pool": "uniform"}))
+    assert uniform.options["length_pool"] is LengthPool.UNIFORM and uniform.pool == tuple(range(2, 9))
+    with pytest.raises(UserError, match="length_pool=window: choose one of protocol, uniform"):
+        LaKD(dataclasses.replace(context, options={"length_pool": "window"}))
+
+
+def test_the_xi_history_comes_from_the_trainers_step_log(context) -> None:
+    """LaKD asks the trainer for its step log (``log_rows``), never for its folder."""
+
+    class StubTrainer:
+        default_epochs = 1
+
+        def __init__(self, rows):
+            self.rows = rows
+
+        def fit(self, task, data, stage="main", epochs=None):
+            assert task.custom_step is not None and stage == "main"
+
+        def log(self, message):
+            pass
+
+        def log_rows(self, stage):
+            return self.rows
+
+    method = LaKD(context)
+    rows = [{"epoch": "0", "step": "1", "xi": "0.5", "final_nll": "-0.4"},
+            {"epoch": "0", "step": "2", "xi": "0.0", "final_nll": "0.2"},
+            {"epoch": "1", "step": "3", "xi": "0.25", "final_nll": "-0.1"}]
+    data = TrainData(train=None, val=None)
+    method.fit(data, StubTrainer(rows))
+    notes = method.record_notes()
+    assert notes["lakd_xi_per_epoch"] == pytest.approx([0.25, 0.25]) and notes["lakd_mask_activated"] is True
+    method.fit(data, StubTrainer([]))
+    assert method.record_notes()["lakd_xi_per_epoch"] is None

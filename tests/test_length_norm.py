@@ -75,8 +75,10 @@ def test_demo_encoder_norms_are_length_specific_and_decoder_is_shared():
     model = build_demo("small", norm_lengths=LENGTHS)
     specific = {name for name, m in model.named_modules() if isinstance(m, LengthNorm) and m.is_length_specific}
     blocks = model.config.scene_blocks
-    assert specific == ({"norm_f", "norm"} | {f"blocks.{i}.norm{j}" for i in range(blocks) for j in (1, 2)})
-    assert model.norm_f.weight.shape == (5, 64) and model.norm_f.bias is None
-    assert model.blocks[0].norm1.weight.shape == (5, 64)
+    expected = {"norm_f", "norm"} | {f"blocks.{i}.norm{j}" for i in range(blocks) for j in (1, 2)}
+    assert specific == {f"encoder.{name}" for name in expected}
+    encoder = model.encoder
+    assert encoder.norm_f.weight.shape == (5, 64) and encoder.norm_f.bias is None
+    assert encoder.blocks[0].norm1.weight.shape == (5, 64)
     assert model.time_decoder.cross_block_time[0].norm1.weight.shape == (64,)
-    assert model.hist_embed_mamba[0].norm.weight.shape == (64,)
+    assert encoder.hist_embed_mamba[0].norm.weight.shape == (64,)

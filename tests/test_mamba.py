@@ -8,10 +8,15 @@ import pytest
 import torch
 
 from lengthbench.backbones.layers.mamba import (
-    Mamba, MambaBlock, _SelectiveScan, causal_depthwise_conv, has_cuda_kernel, run_mamba_stack,
+    Mamba,
+    MambaBlock,
+    _SelectiveScan,
+    causal_depthwise_conv,
+    has_cuda_kernel,
+    run_mamba_stack,
 )
-from lengthbench.backbones.layers.norms import LengthNorm
 from lengthbench.backbones.layers.mlp import DropPath
+from lengthbench.backbones.layers.norms import LengthNorm
 
 UNI_KEYS = {
     "mixer.in_proj.weight", "mixer.conv1d.weight", "mixer.conv1d.bias", "mixer.x_proj.weight",

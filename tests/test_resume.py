@@ -87,7 +87,8 @@ def test_kill_in_a_later_stage_of_a_multi_stage_method(tmp_path, cache, method, 
 
 def test_concurrent_runs_of_one_config_train_once(tmp_path, cache) -> None:
     argv = _cli("run", "--method", "ori", *TINY, "--runs-dir", str(tmp_path / "runs"), "--cache-dir", str(cache))
-    procs = [subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV) for _ in range(2)]
+    procs = [subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+             for _ in range(2)]
     outputs = [p.communicate(timeout=900) for p in procs]
     assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outputs]
     records = list((tmp_path / "runs").glob("sim-av2/ori/*/record.json"))

@@ -1,5 +1,6 @@
 """TaPD units: α schedule, PKD (teacher detached, padding excluded), the stacked-lengths forward,
-the norm override, the TBM's completion (observed steps kept, continuous junction), stage losses.
+the norm routing (``norm_len``), the TBM (DeMo's encoder module, its state-dict names), its
+completion (observed steps kept, continuous junction), stage losses, options as enums.
 
 A tiny protocol (8 history, 6 future steps) and the ``small`` DeMo keep every test fast.
 """
@@ -10,16 +11,17 @@ import math
 
 import pytest
 import torch
-
 from helpers_batch import random_batch
+
+from lengthbench.backbones.multilength import lengths_grid, repeat_batch, unstack
 from lengthbench.core.method import MethodContext
 from lengthbench.core.protocol import TruncationProtocol, truncate_batch
 from lengthbench.core.registry import METHODS
-from lengthbench.backbones.multilength import lengths_grid, repeat_batch, unstack
 from tapd.completion import complete_history, finite_difference_velocity, focal_backfill
-from tapd.oaf import OAF, norm_length_override
+from tapd.modes import FinetuneNorm, LengthReduction
+from tapd.oaf import OAF
 from tapd.pkd import pkd_loss
-from tapd.schedule import alpha_schedule, code_alpha, paper_alpha
+from tapd.schedule import AlphaSchedule, alpha_schedule, code_alpha, paper_alpha
 from tapd.tbm import TBMOutput, prefix_targets, tbm_loss
 
 TINY = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
@@ -35,7 +37,8 @@ def tiny_method(name: str = "tapd", **options):
 
 
 def tiny_batch(batch_size: int = 2, agents: int = 5, lanes: int = 4, seed: int = 0) -> dict:
-    return random_batch(batch_size, agents=agents, lanes=lanes, points=20, t_hist=TINY.t_obs, t_fut=TINY.t_fut, seed=seed)
+    return random_batch(batch_size, agents=agents, lanes=lanes, points=20, t_hist=TINY.t_obs, t_fut=TINY.t_fut,
+                        seed=seed)
 
 
 # ---------------------------------------------------------------- α schedule
@@ -113,7 +116,7 @@ def test_stacked_rows_are_length_major() -> None:
     assert batch["x"].tolist() == [0, 1, 2, 0, 1, 2] and batch["id"] == ["a", "b", "c"] * 2
 
 
-def test_norm_override_uses_the_named_lengths_norms() -> None:
+def test_norm_len_uses_the_named_lengths_norms() -> None:
     torch.manual_seed(0)
     oaf = OAF(tiny_context(), TINY.lengths).eval()
     with torch.no_grad():  # make the norms of different lengths differ
@@ -132,8 +135,7 @@ def test_norm_override_uses_the_named_lengths_norms() -> None:
                     module.bias[3] = module.bias[1]
         reference, _ = oaf(batch, 8)
     torch.testing.assert_close(overridden.traj, reference.traj)
-    # the hooks are gone after the call
-    assert all(not m._forward_pre_hooks for m in oaf.modules())
+    assert all(not m._forward_pre_hooks for m in oaf.modules())  # an argument, not hooks
 
 
 # ---------------------------------------------------------------- TBM and completion
@@ -193,7 +195,8 @@ def test_true_offsets_reconstruct_the_true_past() -> None:
     completed = complete_history(truncated, output, hz=10.0)
     truth = batch["agent_hist_valid"][:, :, :start] & completed["agent_hist_valid"][:, :, :start]
     assert truth.any()
-    torch.testing.assert_close(completed["agent_hist_pos"][:, :, :start][truth], batch["agent_hist_pos"][:, :, :start][truth])
+    torch.testing.assert_close(completed["agent_hist_pos"][:, :, :start][truth],
+                               batch["agent_hist_pos"][:, :, :start][truth])
     losses = tbm_loss(output, targets, valid, 1)
     assert float(losses["reg"]) == 0.0 and float(losses["focal_reg"]) == 0.0
 
@@ -275,7 +278,8 @@ def test_predict_backfills_below_t_obs_only() -> None:
 def test_inference_module_holds_what_the_path_uses() -> None:
     method = tiny_method("tapd")
     short, full = method.inference_module(2), method.inference_module(8)
-    count = lambda m: sum(p.numel() for p in m.parameters())
+    def count(module: torch.nn.Module) -> int:
+        return sum(p.numel() for p in module.parameters())
     assert count(short) == count(method.oaf) + count(method.tbm)
     assert count(full) == count(method.oaf)
 
@@ -285,7 +289,7 @@ def test_train_lengths_set_the_norms_and_pkd_pairs() -> None:
     method = METHODS.get("tapd")(context)
     notes = method.record_notes()
     assert notes["trained_lengths"] == [4, 6, 8] and notes["pkd"]["pairs"] == [[4, 6], [6, 8]]
-    assert notes["tbm"]["lengths"] == [4, 6] and method.oaf.backbone.norm.lengths == (4, 6, 8)
+    assert notes["tbm"]["lengths"] == [4, 6] and method.oaf.backbone.encoder.norm.lengths == (4, 6, 8)
 
 
 def test_bad_options_and_lengths_are_user_errors() -> None:
@@ -297,13 +301,33 @@ def test_bad_options_and_lengths_are_user_errors() -> None:
         METHODS.get("tapd")(MethodContext(protocol=TINY, backbone_size="small", train_lengths=(8,)))
 
 
-def test_stage_epochs_stretch_the_lr_schedule_then_restore_it() -> None:
-    from types import SimpleNamespace
+def test_modes_are_enums_and_the_cli_strings_still_work() -> None:
+    method = tiny_method("tapd", alpha_schedule="code", length_reduction="mean", finetune_norm="full")
+    assert method.options["alpha_schedule"] is AlphaSchedule.CODE and method.options["alpha_schedule"] == "code"
+    assert method.options["length_reduction"] is LengthReduction.MEAN
+    assert method.options["finetune_norm"] is FinetuneNorm.FULL
+    notes = method.record_notes()
+    assert notes["length_reduction"] == "mean" and type(notes["finetune"]["norm"]) is str
+    with pytest.raises(ValueError, match="alpha_schedule=linear: choose one of paper, code"):
+        tiny_method("tapd", alpha_schedule="linear")
+    with pytest.raises(ValueError, match="length_reduction=median: choose one of sum, mean"):
+        tiny_method("tapd-ps", length_reduction="median")
+    assert float(LengthReduction.SUM.reduce(torch.tensor([1.0, 2.0]))) == 3.0
+    assert float(LengthReduction.MEAN.reduce([torch.tensor(1.0), torch.tensor(2.0)])) == 1.5
 
-    from lengthbench.core.presets import PRESETS
-    from tapd.method import _stage_schedule
 
-    trainer = SimpleNamespace(preset=PRESETS["paper"])
-    with _stage_schedule(trainer, 5):
-        assert trainer.preset.epochs == 5 and trainer.preset.warmup_epochs == 5
-    assert trainer.preset is PRESETS["paper"]
+def test_tbm_composes_demos_encoder_module_under_the_same_names() -> None:
+    """The TBM's encoder is ``DeMoSceneEncoder`` with the short lengths' norms and a unidirectional
+    agent Mamba; its state-dict names are what they were when it was a mixin (``encoder.<DeMo name>``)."""
+    from lengthbench.backbones.modules.demo_encoder import DeMoSceneEncoder
+
+    method = tiny_method("tapd")
+    encoder = method.tbm.encoder
+    assert type(encoder) is DeMoSceneEncoder and encoder.encoder_config.norm_lengths == (2, 4, 6)
+    assert not encoder.encoder_config.agent_bimamba and encoder.norm.lengths == (2, 4, 6)
+    heads = {key.split(".")[1] for key in method.tbm.state_dict() if key.startswith("encoder.")}
+    assert heads == {"hist_embed_mlp", "hist_embed_mamba", "norm_f", "lane_embed", "pos_embed", "blocks", "norm",
+                     "actor_type_embed", "lane_type_embed"}
+    oaf_encoder = method.oaf.backbone.encoder.encoder_config
+    assert (oaf_encoder.hidden, oaf_encoder.scene_blocks) == (encoder.encoder_config.hidden,
+                                                               encoder.encoder_config.scene_blocks)

@@ -9,13 +9,13 @@ from pathlib import Path
 
 import pytest
 import torch
-
 from fake_samples import FakeSamples
-from lengthbench.engine.evaluate import evaluate
-from lengthbench.core.presets import PRESETS
-from lengthbench.engine.runner import TrainData
-from lengthbench.engine.trainer import Trainer
 from test_tapd import TINY, tiny_method
+
+from lengthbench.core.presets import PRESETS
+from lengthbench.engine.evaluate import evaluate
+from lengthbench.engine.runner import TrainData
+from lengthbench.engine.trainer import EpochTrainer
 
 PRESET = PRESETS["smoke"].with_overrides({"batch_size": "4", "eval_batch_size": "4"})
 SHAPE = dict(agents=4, lanes=6, t_obs=TINY.t_obs, t_fut=TINY.t_fut)
@@ -23,7 +23,7 @@ SHAPE = dict(agents=4, lanes=6, t_obs=TINY.t_obs, t_fut=TINY.t_fut)
 
 def _fit(name: str, run_dir: Path, resume: bool = False):
     method = tiny_method(name)
-    trainer = Trainer(PRESET, run_dir, torch.device("cpu"), seed=0, resume=resume, protocol_name="av2",
+    trainer = EpochTrainer(PRESET, run_dir, torch.device("cpu"), seed=0, resume=resume, protocol_name="av2",
                       identity={"method": name}, log=lambda s: None)
     method.fit(TrainData(train=FakeSamples(4, seed=1, **SHAPE), val=None), trainer)
     return method, trainer
@@ -46,7 +46,7 @@ def test_fit_evaluate_and_resume(tmp_path, name, stages) -> None:
         logs = {p.name: p.read_text() for p in (tmp_path / "logs").iterdir()}
         again, _ = _fit(name, tmp_path, resume=True)
         for part, module in method.modules().items():
-            for a, b in zip(module.state_dict().values(), again.modules()[part].state_dict().values()):
+            for a, b in zip(module.state_dict().values(), again.modules()[part].state_dict().values(), strict=True):
                 assert torch.equal(a, b)
         assert {p.name: p.read_text() for p in (tmp_path / "logs").iterdir()} == logs
 
@@ -59,7 +59,8 @@ def _sim_ready() -> bool:
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not _sim_ready(), reason="the sim-av2 generator (lengthbench.data.sim.generate) is not available yet")
+@pytest.mark.skipif(not _sim_ready(),
+                    reason="the sim-av2 generator (lengthbench.data.sim.generate) is not available yet")
 @pytest.mark.parametrize("name", ["tapd", "tapd-oaf", "tapd-ps"])
 def test_cli_smoke_run_writes_a_record(tmp_path, name) -> None:
     from lengthbench.cli import main

@@ -1,15 +1,20 @@
-"""The trainer on a toy task: determinism, exact resume, NaN stop, weight-decay grouping, schedule."""
+"""The trainer on a toy task: determinism, exact resume, NaN stop, weight-decay grouping, schedule,
+a stage's epoch budget, and the seam methods use (the ``Trainer`` protocol, ``StepControl``)."""
 
 from __future__ import annotations
 
+import functools
+
 import pytest
 import torch
+from fake_samples import FakeSamples
 from torch import nn
 
 from lengthbench.core.presets import PRESETS
-from lengthbench.engine.trainer import (TrainTask, Trainer, TrainingDivergedError, load_checkpoint, param_groups,
-                               warmup_cosine_lr)
-from fake_samples import FakeSamples
+from lengthbench.engine.checkpoint import load_checkpoint
+from lengthbench.engine.optim import LRSchedule, param_groups, warmup_cosine_lr
+from lengthbench.engine.trainer import EpochTrainer, TrainingDivergedError
+from lengthbench.engine.trainer_protocol import StepControl, Trainer, TrainTask
 
 PRESET = PRESETS["smoke"].with_overrides({"epochs": "3", "batch_size": "4", "warmup_epochs": "1"})
 
@@ -28,12 +33,25 @@ class Toy(nn.Module):
         return {"total": nn.functional.smooth_l1_loss(self.net(self.norm(hist)), target)}
 
 
-def _train(tmp_path, resume=False, epochs=None, data=None):
+class _Killed(Exception):
+    pass
+
+
+def _trainer(tmp_path, resume=False, preset=PRESET) -> EpochTrainer:
+    return EpochTrainer(preset, tmp_path, torch.device("cpu"), seed=5, resume=resume, protocol_name="av2",
+                        identity={"method": "toy"}, log=lambda s: None)
+
+
+def _train(tmp_path, resume=False, epochs=None, data=None, killed_at_epoch=None):
     torch.manual_seed(123)  # identical initial weights for every call
+
+    def on_epoch_start(epoch: int) -> None:
+        if epoch == killed_at_epoch:
+            raise _Killed
+
     model = Toy()
-    trainer = Trainer(PRESET, tmp_path, torch.device("cpu"), seed=5, resume=resume, protocol_name="av2",
-                      identity={"method": "toy"}, log=lambda s: None)
-    trainer.fit(TrainTask(modules={"toy": model}, loss=model.loss), data or FakeSamples(24), stage="main", epochs=epochs)
+    task = TrainTask(modules={"toy": model}, loss=model.loss, on_epoch_start=on_epoch_start)
+    _trainer(tmp_path, resume).fit(task, data or FakeSamples(24), stage="main", epochs=epochs)
     return model
 
 
@@ -49,9 +67,9 @@ def test_same_seed_same_weights(tmp_path) -> None:
 
 def test_killed_run_resumes_to_identical_weights(tmp_path) -> None:
     uninterrupted = _train(tmp_path / "full")
-    # "Kill" after one epoch: train 1 of 3 epochs, delete the final marker as a dead run would lack it.
-    _train(tmp_path / "killed", epochs=1)
-    (tmp_path / "killed" / "checkpoints" / "main" / "final.pt").unlink()
+    with pytest.raises(_Killed):  # killed as epoch 2 of 3 begins
+        _train(tmp_path / "killed", killed_at_epoch=1)
+    assert not (tmp_path / "killed" / "checkpoints" / "main" / "final.pt").exists()
     state = load_checkpoint(tmp_path / "killed" / "checkpoints" / "main" / "latest.pt")
     assert state["epoch"] == 1
     log = tmp_path / "killed" / "logs" / "main.csv"
@@ -79,7 +97,7 @@ def test_nan_loss_stops_with_step_and_keeps_checkpoint(tmp_path) -> None:
         value = model.loss(batch, epoch, step)["total"]
         return {"total": value * float("nan") if calls["n"] > 7 else value}
 
-    trainer = Trainer(PRESET, tmp_path, torch.device("cpu"), seed=0, log=lambda s: None)
+    trainer = EpochTrainer(PRESET, tmp_path, torch.device("cpu"), seed=0, log=lambda s: None)
     with pytest.raises(TrainingDivergedError, match="at step 7"):
         trainer.fit(TrainTask(modules={"toy": model}, loss=loss), FakeSamples(24), stage="main")
     assert (tmp_path / "checkpoints" / "main" / "latest.pt").exists()
@@ -87,9 +105,9 @@ def test_nan_loss_stops_with_step_and_keeps_checkpoint(tmp_path) -> None:
 
 
 def test_checkpoint_of_another_run_is_refused(tmp_path) -> None:
-    _train(tmp_path, epochs=1)
-    (tmp_path / "checkpoints" / "main" / "final.pt").unlink()
-    other = Trainer(PRESET, tmp_path, torch.device("cpu"), resume=True, protocol_name="av2",
+    with pytest.raises(_Killed):
+        _train(tmp_path, killed_at_epoch=1)
+    other = EpochTrainer(PRESET, tmp_path, torch.device("cpu"), resume=True, protocol_name="av2",
                     identity={"method": "other"}, log=lambda s: None)
     model = Toy()
     with pytest.raises(ValueError, match="belongs to"):
@@ -132,3 +150,62 @@ def test_step_log_is_csv_and_tensorboard_when_installed(tmp_path) -> None:
     events.Reload()
     assert {"lr", "total"} <= set(events.Tags()["scalars"])
     assert [e.step for e in events.Scalars("total")] == list(range(1, 19))
+
+
+def _logged_lrs(tmp_path) -> list[float]:
+    return [float(row["lr"]) for row in _trainer(tmp_path).log_rows("main")]
+
+
+@pytest.mark.parametrize("epochs", [2, 3, 5], ids=["shorter", "preset", "longer"])
+def test_a_stage_budget_spans_the_whole_schedule(tmp_path, epochs) -> None:
+    """A stage of its own length gets the preset's warm-up (capped) and a cosine decay ending at its epochs."""
+    _train(tmp_path, epochs=epochs)
+    lrs = _logged_lrs(tmp_path)
+    steps = 24 // 4
+    assert len(lrs) == epochs * steps
+    schedule = LRSchedule.for_stage(PRESET, epochs)
+    assert schedule.warmup_epochs == min(PRESET.warmup_epochs, epochs) and schedule.epochs == epochs
+    assert lrs == pytest.approx([schedule.at(e + s / steps) for e in range(epochs) for s in range(steps)])
+    if epochs == PRESET.epochs:  # the preset's own schedule, unchanged
+        assert lrs == pytest.approx([warmup_cosine_lr(i / steps, PRESET) for i in range(len(lrs))])
+    assert warmup_cosine_lr(epochs, schedule) == pytest.approx(PRESET.min_lr)
+
+
+def test_the_trainer_is_what_methods_see(tmp_path) -> None:
+    trainer = _trainer(tmp_path)
+    assert isinstance(trainer, Trainer) and trainer.default_epochs == PRESET.epochs
+    assert trainer.log_rows("main") == []
+    _train(tmp_path, epochs=1)
+    rows = trainer.log_rows("main")
+    assert [int(r["step"]) for r in rows] == list(range(1, 7)) and {"epoch", "lr", "total"} <= set(rows[0])
+
+
+def test_a_custom_step_steps_through_the_control(tmp_path) -> None:
+    """``custom_step`` gets a ``StepControl``: autocast, then one update per ``backward_and_step``."""
+    torch.manual_seed(0)
+    model = Toy()
+    seen = []
+
+    def two_updates(batch, epoch, step, control):
+        assert isinstance(control, StepControl) and control.stage == "main" and control.step == step
+        before = [p.detach().clone() for p in model.parameters()]
+        for _ in range(2):
+            with control.autocast():
+                loss = model.loss(batch, epoch, step)["total"]
+            hooked: list[bool] = []
+            control.backward_and_step(loss, grad_hook=functools.partial(hooked.append, True))
+            assert hooked == [True]
+        seen.append(step)
+        assert any(not torch.equal(a, b) for a, b in zip(before, model.parameters(), strict=True))
+        return {"total": float(loss.detach())}
+
+    _trainer(tmp_path).fit(TrainTask(modules={"toy": model}, custom_step=two_updates), FakeSamples(24), epochs=1)
+    assert seen == list(range(6))
+
+
+def test_a_task_has_one_way_to_step() -> None:
+    model = Toy()
+    with pytest.raises(ValueError, match="exactly one"):
+        TrainTask(modules={"toy": model})
+    with pytest.raises(ValueError, match="exactly one"):
+        TrainTask(modules={"toy": model}, loss=model.loss, custom_step=lambda *a: {})

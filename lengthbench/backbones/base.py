@@ -8,6 +8,10 @@ newest ``obs_len`` steps.
 
 The lane encoding does not depend on ``obs_len``; a method that evaluates several lengths on one
 batch computes it once with ``encode_lanes`` and passes it to every ``encode``.
+
+``encode``'s ``norm_len`` (int or ``[B]``, default ``obs_len``) routes the length-specific norms
+(``LengthNorm``) separately from what is seen: TaPD normalises a TBM-completed full history with
+the norms of the length that was observed. It changes no masking.
 """
 
 from __future__ import annotations
@@ -138,8 +142,10 @@ class Backbone(nn.Module, ABC):
         """Lane tokens ``[B, M, D]`` and mask; independent of the observation length."""
 
     @abstractmethod
-    def encode(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None) -> SceneEncoding:
-        """Encode the scene seeing only the newest ``obs_len`` history steps (int or ``[B]``)."""
+    def encode(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None,
+               norm_len: ObsLen | None = None) -> SceneEncoding:
+        """Encode the scene seeing only the newest ``obs_len`` history steps (int or ``[B]``),
+        normalised with the length-specific norms of ``norm_len`` (default: ``obs_len``)."""
 
     @abstractmethod
     def decode(self, encoding: SceneEncoding, return_attention: bool = False) -> DecoderOutput:

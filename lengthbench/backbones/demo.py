@@ -1,10 +1,14 @@
 """DeMo (Zhang et al., NeurIPS 2024; fudan-zvg/DeMo) as a lengthbench backbone, in pure PyTorch.
 
-Module names follow DeMo's ``ModelForecast`` (``hist_embed_mlp``, ``hist_embed_mamba``, ``norm_f``,
-``lane_embed``, ``pos_embed``, ``blocks``, ``norm``, ``actor_type_embed``, ``lane_type_embed``,
-``dense_predictor``, ``time_embedding_mlp``, ``time_decoder``), so an official checkpoint loads
-with ``strict=True`` into the ``paper`` size (``load_demo_state_dict`` also strips ``net.`` and
-spreads single norms over length-specific ones).
+The model composes the scene encoder ``DeMoSceneEncoder`` (``modules/demo_encoder.py``, shared
+with TaPD's TBM) as ``encoder`` and adds the decoder. State-dict names are DeMo's
+``ModelForecast`` names (``hist_embed_mlp``, ``hist_embed_mamba``, ``norm_f``, ``lane_embed``,
+``pos_embed``, ``blocks``, ``norm``, ``actor_type_embed``, ``lane_type_embed``, ``dense_predictor``,
+``time_embedding_mlp``, ``time_decoder``): the encoder's keys are written without the ``encoder.``
+of the module path and read back under it (state-dict hooks), so an official checkpoint loads
+with ``strict=True`` into the ``paper`` size, and so does every checkpoint written before the
+encoder became a module (``load_demo_state_dict`` also strips ``net.`` and spreads single norms
+over length-specific ones).
 
 Length-specific norms (``DeMoConfig.norm_lengths``, TaPD's OAF): the encoder's norms become
 ``LengthNorm`` — ``norm_f`` (RMSNorm after the agent Mamba), ``norm1``/``norm2`` of each scene
@@ -32,40 +36,45 @@ Deliberate choices, documented:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, Mapping, Sequence, get_args
+from typing import Mapping, Sequence
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from ..data.sample import AGENT_TYPE_IDS
-from ..core.protocol import keep_mask, truncate
 from ..core.registry import register_backbone
+from ..data.sample import AGENT_TYPE_IDS
 from . import losses
-from .base import (Backbone, DecoderOutput, LaneEncoding, ObsLen, SceneEncoding, init_linear_and_norms_,
-                   obs_len_tensor, sized_config)
-from .layers.attention import SelfAttentionBlock
-from .layers.lane_encoder import LaneEncoder
-from .layers.mamba import Mamba, MambaBlock, run_mamba_stack
-from .layers.mlp import DropPath, mlp
-from .layers.norms import LengthNorm
+from .base import (
+    Backbone,
+    DecoderOutput,
+    LaneEncoding,
+    ObsLen,
+    SceneEncoding,
+    init_linear_and_norms_,
+    obs_len_tensor,
+    sized_config,
+)
+from .layers.mamba import SSMInit, apply_ssm_init
+from .layers.mlp import mlp
 from .layers.time_decoder import TimeDecoder
+from .modules.demo_encoder import DeMoEncoderConfig, DeMoSceneEncoder, history_features
 
-__all__ = ["DeMoConfig", "SSMInit", "CONFIGS", "DeMo", "DeMoSceneEncoder", "build_demo", "history_features",
-           "load_demo_state_dict", "OTHER_AGENT_TYPE"]
+__all__ = ["DeMoConfig", "SSMInit", "CONFIGS", "DeMo", "DeMoSceneEncoder", "DeMoEncoderConfig", "build_demo",
+           "history_features", "load_demo_state_dict", "OTHER_AGENT_TYPE"]
 
-
-SSMInit = Literal["demo", "mamba"]
 
 # DeMo's combined actor type "other" (static, background, construction, riderless bicycle, unknown).
 OTHER_AGENT_TYPE = AGENT_TYPE_IDS["unknown"]
 
 
 @dataclass(frozen=True)
-class DeMoConfig:
+class DeMoConfig(DeMoEncoderConfig):
     """Sizes of a DeMo backbone. ``paper`` = DeMo's released model (5,902,448 parameters).
 
-    ``norm_lengths``: the training lengths that get their own encoder norms (empty or one length =
-    ordinary norms). ``hz`` sets the state queries' times t = 1/hz … T_f/hz seconds.
+    The scene encoder's fields come from ``DeMoEncoderConfig`` (``encoder_config()`` gives that
+    part); the rest sizes the decoder. ``norm_lengths``: the training lengths that get their own
+    encoder norms (empty or one length = ordinary norms). ``hz`` sets the state queries' times
+    t = 1/hz … T_f/hz seconds.
 
     ``ssm_init`` — how every Mamba's Δ projection (``dt_proj``) starts; the selective scan updates
     ``h_t = exp(Δ_t·A)·h_{t−1} + Δ_t·B_t·x_t`` with A = −1 … −S and Δ = softplus(dt_proj(·)), so
@@ -83,16 +92,6 @@ class DeMoConfig:
       than the 50-step history) and ≈ 0.85 for A = −16 (≈ 6 steps): **long memory** at init.
     """
 
-    hidden: int = 128
-    num_heads: int = 8
-    mlp_ratio: float = 4.0
-    qkv_bias: bool = False
-    dropout: float = 0.2
-    attn_dropout: float = 0.2
-    drop_path: float = 0.2
-    agent_blocks: int = 4
-    agent_bimamba: bool = False
-    scene_blocks: int = 5
     state_cross: int = 2
     state_mamba: int = 2
     mode_cross: int = 3
@@ -101,34 +100,19 @@ class DeMoConfig:
     hybrid_self: int = 3
     hybrid_mode_self: int = 3
     hybrid_mamba: int = 2
-    d_state: int = 16
-    d_conv: int = 4
-    expand: int = 2
-    dt_rank: int | None = None
-    embed_hidden: int = 64
-    lane_hidden: tuple[int, int] = (128, 256)
     head_hidden: int = 256
     dense_hidden: int = 64
     t_fut: int = 60
     num_modes: int = 6
     hz: int = 10
-    num_actor_types: int = 4
-    num_lane_types: int = 3
-    norm_lengths: tuple[int, ...] = ()
-    ssm_init: SSMInit = "demo"
+    ssm_init: SSMInit = SSMInit.DEMO
 
     def __post_init__(self) -> None:
-        if self.hidden % self.num_heads:
-            raise ValueError(f"DeMoConfig: hidden {self.hidden} must be divisible by num_heads {self.num_heads}")
+        super().__post_init__()
         for name in ("hidden", "t_fut", "num_modes", "hz", "d_state", "d_conv", "expand"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DeMoConfig: {name} must be positive, got {getattr(self, name)}")
-        object.__setattr__(self, "norm_lengths", tuple(sorted(set(int(v) for v in self.norm_lengths))))
-        if any(v < 1 for v in self.norm_lengths):
-            raise ValueError(f"DeMoConfig: norm_lengths must be positive, got {self.norm_lengths}")
-        if self.ssm_init not in get_args(SSMInit):
-            raise ValueError(f"DeMoConfig: ssm_init must be one of {', '.join(get_args(SSMInit))}, "
-                             f"got {self.ssm_init!r}")
+        object.__setattr__(self, "ssm_init", SSMInit.parse(self.ssm_init, "DeMoConfig: ssm_init"))
 
 
 CONFIGS: dict[str, DeMoConfig] = {
@@ -145,132 +129,9 @@ CONFIGS: dict[str, DeMoConfig] = {
 }
 
 
-def history_features(pos: Tensor, vel: Tensor, valid: Tensor) -> Tensor:
-    """DeMo's per-step agent input ``[dx, dy, d|v|, valid]``: ``[B, N, T, 4]``.
-
-    pos, vel ``[B, N, T, 2]`` and valid ``[B, N, T]`` are already truncated (hidden steps zero and
-    invalid). A difference is zero when either endpoint is invalid; the first step's is zero.
-    """
-    pair = valid[..., 1:] & valid[..., :-1]  # [B, N, T-1]
-    speed = torch.linalg.vector_norm(vel, dim=-1) * valid.to(vel.dtype)
-    dpos = (pos[..., 1:, :] - pos[..., :-1, :]) * pair.unsqueeze(-1).to(pos.dtype)
-    dspeed = (speed[..., 1:] - speed[..., :-1]) * pair.to(pos.dtype)
-    dpos = torch.cat([torch.zeros_like(pos[..., :1, :]), dpos], dim=-2)
-    dspeed = torch.cat([torch.zeros_like(speed[..., :1]), dspeed], dim=-1)
-    return torch.cat([dpos, dspeed.unsqueeze(-1), valid.unsqueeze(-1).to(pos.dtype)], dim=-1)
-
-
-class DeMoSceneEncoder:
-    """DeMo's scene encoder, shared by the ``DeMo`` backbone and TaPD's TBM (``tapd.tbm``).
-
-    A mixin for an ``nn.Module``: ``_build_scene_encoder`` creates DeMo's encoder modules under
-    DeMo's names (agent MLP + Mamba blocks + ``norm_f``, PointNet lanes, pose and type
-    embeddings, scene transformer + final ``norm``; the type embeddings are left uninitialised for
-    the owner's ``reset_parameters``); ``encode_lanes``, ``_encode_agents`` and ``_encode_scene``
-    run them. ``c`` needs the DeMo config's encoder fields (``hidden``, ``num_heads``,
-    ``mlp_ratio``, ``qkv_bias``, ``dropout``, ``attn_dropout``, ``drop_path``, ``agent_blocks``,
-    ``scene_blocks``, ``d_state``, ``d_conv``, ``expand``, ``embed_hidden``, ``lane_hidden``,
-    ``num_actor_types``, ``num_lane_types``; ``dt_rank`` optional).
-    """
-
-    MAX_LENGTH_GROUPS = 8  # more distinct lengths in one batch: a single masked pass instead
-
-    def _build_scene_encoder(self, c, lengths: Sequence[int], bimamba: bool) -> None:
-        dim = c.hidden
-        ssm = dict(d_state=c.d_state, d_conv=c.d_conv, expand=c.expand, dt_rank=getattr(c, "dt_rank", None))
-        self.hist_embed_mlp = mlp(4, c.embed_hidden, dim)
-        self.hist_embed_mamba = nn.ModuleList(
-            MambaBlock(dim, bimamba=bimamba, drop_path=c.drop_path, **ssm) for _ in range(c.agent_blocks)
-        )
-        self.norm_f = LengthNorm(dim, lengths, kind="rms")
-        self.drop_path = DropPath(c.drop_path)
-        self.lane_embed = LaneEncoder(3, dim, hidden=c.lane_hidden)
-        self.pos_embed = mlp(4, dim, dim)
-        self.blocks = nn.ModuleList(
-            SelfAttentionBlock(dim, c.num_heads, c.mlp_ratio, c.qkv_bias, c.dropout, c.attn_dropout, c.drop_path,
-                               norm_lengths=lengths)
-            for _ in range(c.scene_blocks)
-        )
-        self.norm = LengthNorm(dim, lengths, kind="layer")
-        self.actor_type_embed = nn.Parameter(torch.empty(c.num_actor_types, dim))
-        self.lane_type_embed = nn.Parameter(torch.empty(c.num_lane_types, dim))
-
-    def encode_lanes(self, batch: dict) -> LaneEncoding:
-        """Lane tokens ``[B, M, D]`` (PointNet feature + type + pose embedding) and mask ``[B, M]``."""
-        points, valid = batch["lane_points"], batch["lane_valid"]  # [B, M, P, 2], [B, M, P]
-        batch_size, lanes, num_points, _ = points.shape
-        mid = num_points // 2
-        center = points[:, :, mid - 1: mid + 1].mean(dim=2)  # DeMo: mean of points 9 and 10 (P = 20)
-        direction = points[:, :, mid] - points[:, :, mid - 1]
-        angle = torch.atan2(direction[..., 1], direction[..., 0])
-        # As in DeMo: invalid points are zeroed *before* centring (they become -center) and flagged 0.
-        local = points * valid.unsqueeze(-1).to(points.dtype) - center.unsqueeze(2)
-        local = torch.cat([local, valid.unsqueeze(-1).to(points.dtype)], dim=-1)
-        feat = self.lane_embed(local.view(batch_size * lanes, num_points, 3)).view(batch_size, lanes, -1)
-        pose = torch.cat([center, angle.cos().unsqueeze(-1), angle.sin().unsqueeze(-1)], dim=-1)
-        tokens = feat + self.lane_type_embed[batch["lane_type"].long()] + self.pos_embed(pose)
-        mask = batch["lane_mask"].bool() & valid.any(dim=-1)
-        return LaneEncoding(tokens=tokens, mask=mask)
-
-    def _encode_agents(self, batch: dict, lengths: Tensor) -> tuple[Tensor, Tensor]:
-        """Agent history tokens ``[B, N, D]`` (zero for agents without a kept valid step) and their mask."""
-        pos, vel, valid = batch["agent_hist_pos"], batch["agent_hist_vel"], batch["agent_hist_valid"].bool()
-        batch_size, agents, steps, _ = pos.shape
-        # Steps older than the longest obs_len are hidden for every sample, so dropping them is exact
-        # and saves scan steps; the rest is masked per sample (masking equals truncation).
-        start = steps - int(lengths.max())
-        pos, vel, valid = pos[:, :, start:], vel[:, :, start:], valid[:, :, start:]
-        pos, valid = truncate(pos, valid, lengths)
-        vel = vel * valid.unsqueeze(-1).to(vel.dtype)
-        feat = history_features(pos, vel, valid)  # [B, N, T', 4]
-
-        agent_mask = batch["agent_mask"].bool() & valid.any(dim=-1)  # [B, N]
-        feat = feat.reshape(batch_size * agents, -1, 4)
-        row_len_all = lengths.repeat_interleave(agents)  # [B·N]
-        distinct = torch.unique(lengths).tolist()
-        if len(distinct) <= self.MAX_LENGTH_GROUPS:
-            # One pass per distinct length, each on its own newest steps only: with several lengths
-            # in a batch (TaPD, FLN, DTO, CLLS stack them) short rows do not scan the masked steps.
-            # Exact, because masking equals truncation; the tokens are scattered back in row order.
-            groups = [(agent_mask.reshape(-1) & (row_len_all == n)).nonzero().squeeze(-1) for n in distinct]
-            groups = [(rows, n) for rows, n in zip(groups, distinct) if rows.numel()]
-            parts = [self._agent_tokens(feat[rows, -n:], row_len_all[rows], None) for rows, n in groups]
-        else:  # many lengths: one masked pass over the longest window
-            rows = agent_mask.reshape(-1).nonzero().squeeze(-1)
-            keep = keep_mask(row_len_all[rows], feat.shape[1], device=pos.device)  # [R, T']
-            groups, parts = [(rows, None)], [self._agent_tokens(feat[rows], row_len_all[rows], keep)]
-        tokens = feat.new_zeros(batch_size * agents, self.actor_type_embed.shape[-1])
-        for (rows, _), part in zip(groups, parts):
-            tokens = tokens.index_copy(0, rows, part.to(tokens.dtype))
-        return tokens.view(batch_size, agents, -1), agent_mask
-
-    def _agent_tokens(self, feat: Tensor, row_len: Tensor, keep: Tensor | None) -> Tensor:
-        """``[R, T, 4]`` step features → ``[R, D]`` last-step tokens (MLP, Mamba blocks, ``norm_f``)."""
-        return run_mamba_stack(self.hist_embed_mamba, self.hist_embed_mlp(feat), self.norm_f, self.drop_path,
-                               keep=keep, obs_len=row_len, last_only=True)
-
-    def _encode_scene(self, batch: dict, lengths: Tensor, lanes: LaneEncoding | None = None) -> SceneEncoding:
-        """Encode the scene from the newest ``lengths`` ``[B]`` history steps of each sample."""
-        pos = batch["agent_hist_pos"]
-        agents = pos.shape[1]
-        history, agent_mask = self._encode_agents(batch, lengths)
-
-        heading = batch["agent_hist_heading"][:, :, -1]  # the last step is always kept
-        pose = torch.cat([pos[:, :, -1], heading.cos().unsqueeze(-1), heading.sin().unsqueeze(-1)], dim=-1)
-        agent_tokens = history + self.actor_type_embed[batch["agent_type"].long()] + self.pos_embed(pose)
-        lanes = self.encode_lanes(batch) if lanes is None else lanes
-
-        tokens = torch.cat([agent_tokens, lanes.tokens], dim=1)
-        padding = ~torch.cat([agent_mask, lanes.mask], dim=1)
-        for block in self.blocks:
-            tokens = block(tokens, key_padding_mask=padding, obs_len=lengths)
-        tokens = self.norm(tokens, lengths)
-        return SceneEncoding(agent_tokens=tokens[:, :agents], lane_tokens=tokens[:, agents:], agent_mask=agent_mask,
-                             lane_mask=lanes.mask, obs_len=lengths, agent_history=history)
-
-
-class DeMo(DeMoSceneEncoder, Backbone):
-    """DeMo: Mamba agent encoder + PointNet lanes + transformer scene encoder + decoupled-query decoder."""
+class DeMo(Backbone):
+    """DeMo: Mamba agent encoder + PointNet lanes + transformer scene encoder (``encoder``) +
+    decoupled-query decoder."""
 
     def __init__(self, config: DeMoConfig) -> None:
         super().__init__()
@@ -278,7 +139,10 @@ class DeMo(DeMoSceneEncoder, Backbone):
         self.hidden_dim, self.num_modes, self.t_fut = c.hidden, c.num_modes, c.t_fut
         dim = c.hidden
         ssm = dict(d_state=c.d_state, d_conv=c.d_conv, expand=c.expand, dt_rank=c.dt_rank)
-        self._build_scene_encoder(c, c.norm_lengths, bimamba=c.agent_bimamba)
+        self.encoder = DeMoSceneEncoder(c.encoder_config())
+        self._encoder_names = frozenset(key.split(".", 1)[0] for key in self.encoder.state_dict())
+        self.register_state_dict_post_hook(_flatten_encoder_keys)
+        self.register_load_state_dict_pre_hook(_nest_encoder_keys)
         self.dense_predictor = mlp(dim, c.head_hidden, 2 * c.t_fut)
         self.time_embedding_mlp = mlp(1, c.embed_hidden, dim)
         self.time_decoder = TimeDecoder(
@@ -293,19 +157,22 @@ class DeMo(DeMoSceneEncoder, Backbone):
 
     @torch.no_grad()
     def reset_parameters(self) -> None:
-        nn.init.normal_(self.actor_type_embed, std=0.02)
-        nn.init.normal_(self.lane_type_embed, std=0.02)
+        self.encoder.reset_type_embeddings()
         init_linear_and_norms_(self)  # DeMo's blanket Xavier pass: every Linear, dt_proj included
-        if self.config.ssm_init == "mamba":
-            for module in self.modules():
-                if isinstance(module, Mamba):
-                    module.reset_ssm_parameters()
+        apply_ssm_init(self, self.config.ssm_init)
 
-    def encode(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None) -> SceneEncoding:
-        """Encode the scene from the newest ``obs_len`` history steps (int or LongTensor ``[B]``)."""
+    # ------------------------------------------------------------------ encoder
+    def encode_lanes(self, batch: dict) -> LaneEncoding:
+        return self.encoder.encode_lanes(batch)
+
+    def encode(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None,
+               norm_len: ObsLen | None = None) -> SceneEncoding:
+        """Encode the scene from the newest ``obs_len`` history steps (int or LongTensor ``[B]``),
+        normalised with the norms of ``norm_len`` (default: ``obs_len``)."""
         pos = batch["agent_hist_pos"]
         lengths = obs_len_tensor(obs_len, pos.shape[0], pos.shape[2], pos.device)
-        return self._encode_scene(batch, lengths, lanes)
+        norms = None if norm_len is None else obs_len_tensor(norm_len, pos.shape[0], pos.shape[2], pos.device)
+        return self.encoder(batch, lengths, lanes, norm_len=norms)
 
     # ------------------------------------------------------------------ decoder
     def decode(self, encoding: SceneEncoding, return_attention: bool = False) -> DecoderOutput:
@@ -362,6 +229,24 @@ class DeMo(DeMoSceneEncoder, Backbone):
             terms["final_nll"] = losses.laplace_nll(output.traj, output.scale, output.logits, target, valid,
                                                     soft_weight=0.0)
         return terms
+
+
+def _flatten_encoder_keys(module: DeMo, state_dict: dict, prefix: str, local_metadata: dict) -> None:
+    """State-dict post hook: ``<prefix>encoder.<key>`` is written as ``<prefix><key>`` (DeMo's names),
+    in the same order. This module's keys are the newest entries of ``state_dict`` when it runs."""
+    nested = prefix + "encoder."
+    own = [(key, state_dict.pop(key)) for key in [k for k in state_dict if k.startswith(prefix)]]
+    for key, value in own:
+        state_dict[prefix + key[len(nested):] if key.startswith(nested) else key] = value
+
+
+def _nest_encoder_keys(module: DeMo, state_dict: dict, prefix: str, local_metadata: dict, strict: bool,
+                       missing_keys: list, unexpected_keys: list, error_msgs: list) -> None:
+    """Load-state-dict pre hook: DeMo's flat encoder keys are read into ``encoder`` (keys already
+    under ``encoder.`` are taken as they are)."""
+    for key in [k for k in state_dict if k.startswith(prefix)]:
+        if key[len(prefix):].split(".", 1)[0] in module._encoder_names:
+            state_dict[prefix + "encoder." + key[len(prefix):]] = state_dict.pop(key)
 
 
 def load_demo_state_dict(backbone: DeMo, state_dict: Mapping[str, Tensor], strict: bool = True):

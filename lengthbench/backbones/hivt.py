@@ -116,12 +116,20 @@ from torch import Tensor, nn
 from ..core.protocol import truncate
 from ..core.registry import register_backbone
 from . import losses
-from .base import (Backbone, DecoderOutput, LaneEncoding, ObsLen, SceneEncoding, init_linear_and_norms_,
-                   obs_len_tensor, sized_config)
-from .layers.hivt_attention import GatedGraphAttention, dense_attention, edges_from_mask
-from .layers.hivt_embedding import MultipleInputEmbedding, SingleInputEmbedding, rotate_to_local, rotate_to_scene
-from .layers.hivt_temporal import TemporalEncoder
-from .layers.norms import LengthNorm
+from .base import (
+    Backbone,
+    DecoderOutput,
+    LaneEncoding,
+    ObsLen,
+    SceneEncoding,
+    init_linear_and_norms_,
+    obs_len_tensor,
+    sized_config,
+)
+from .layers.hivt_attention import dense_attention
+from .layers.hivt_embedding import rotate_to_local, rotate_to_scene
+from .modules.hivt_decoder import MLPDecoder
+from .modules.hivt_encoder import GlobalInteractor, LocalEncoder, agent_frames
 
 __all__ = ["HiVTConfig", "CONFIGS", "HiVT", "HiVTEncoding", "build_hivt", "agent_frames"]
 
@@ -191,148 +199,6 @@ class HiVTEncoding(SceneEncoding):
     attention_edges: list | None = None
 
 
-def agent_frames(pos: Tensor, heading: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Each agent's local frame from its newest observed step.
-
-    pos ``[B, N, T, 2]``, heading ``[B, N, T]``, valid ``[B, N, T]`` (already truncated). Returns the
-    position at the current (last) step ``[B, N, 2]`` (zero if unobserved there), and cos, sin
-    ``[B, N]`` of the heading at the newest observed step (angle 0 for an agent never observed).
-    """
-    steps = valid.shape[-1]
-    order = torch.arange(steps, device=valid.device)
-    newest = torch.where(valid, order, -1).amax(dim=-1).clamp(min=0)  # [B, N]
-    theta = heading.gather(-1, newest.unsqueeze(-1)).squeeze(-1) * valid.any(dim=-1).to(heading.dtype)
-    return pos[:, :, -1], torch.cos(theta), torch.sin(theta)
-
-
-class LocalEncoder(nn.Module):
-    """Agent–agent per step → temporal transformer → agent–lane. See the module docstring."""
-
-    def __init__(self, c: HiVTConfig) -> None:
-        super().__init__()
-        dim, lengths = c.hidden, c.norm_lengths
-        self.t_hist, self.radius = c.t_hist, c.local_radius
-        # agent–agent, per step (HiVT's AAEncoder): shared norms
-        self.center_embed = SingleInputEmbedding(2, dim)
-        self.nbr_embed = MultipleInputEmbedding([2, 2], dim)
-        self.bos_token = nn.Parameter(torch.empty(c.t_hist, dim))
-        self.aa_layer = GatedGraphAttention(dim, c.num_heads, c.dropout)
-        # temporal
-        self.temporal_encoder = TemporalEncoder(dim, c.num_heads, c.t_hist, c.num_temporal_layers, c.dropout, lengths)
-        # agent–lane (HiVT's ALEncoder)
-        self.lane_embed = MultipleInputEmbedding([2, 2], dim)
-        self.al_layer = GatedGraphAttention(dim, c.num_heads, c.dropout, norm_lengths=lengths)
-
-    def agent_agent(self, pos: Tensor, disp: Tensor, valid: Tensor, bos: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-        """Per-step interaction. pos, disp ``[B, N, T, 2]``; valid, bos ``[B, N, T]``; cos, sin ``[B, N]``.
-        Returns ``[B, N, T, D]`` step tokens (zero at unobserved steps)."""
-        size, agents, steps, _ = pos.shape
-        dim = self.bos_token.shape[-1]
-        nodes = torch.nonzero(valid, as_tuple=True)  # (b, i, s) of observed steps
-        node_id = torch.full(valid.shape, -1, dtype=torch.long, device=pos.device)
-        node_id[nodes] = torch.arange(nodes[0].numel(), device=pos.device)
-        b, i, s = nodes
-        center = self.center_embed(rotate_to_local(disp[nodes], cos[b, i], sin[b, i]))
-        ages_row = self.t_hist - steps + s
-        center = torch.where(bos[nodes].unsqueeze(-1), self.bos_token[ages_row], center)  # [C, D]
-
-        pos_t = pos.transpose(1, 2)  # [B, T, N, 2]
-        valid_t = valid.transpose(1, 2)  # [B, T, N]
-        rel = pos_t.unsqueeze(2) - pos_t.unsqueeze(3)  # [B, T, i, j, 2]: pos_j - pos_i
-        near = torch.linalg.vector_norm(rel, dim=-1) < self.radius
-        not_self = ~torch.eye(agents, dtype=torch.bool, device=pos.device)
-        mask = valid_t.unsqueeze(3) & valid_t.unsqueeze(2) & near & not_self  # [B, T, i, j]
-        ids = node_id.transpose(1, 2)  # [B, T, N]
-        edges = edges_from_mask(mask, query=ids.unsqueeze(3), key=ids.unsqueeze(2))
-        eb, es, ei, ej = edges.index
-        ci, si = cos[eb, ei], sin[eb, ei]
-        feat = self.nbr_embed([rotate_to_local(disp[eb, ej, es], ci, si), rotate_to_local(rel[eb, es, ei, ej], ci, si)])
-        out, _ = self.aa_layer(center, edges, feat)
-        tokens = out.new_zeros(size, agents, steps, dim)
-        tokens[nodes] = out
-        return tokens
-
-    def agent_lane(self, local: Tensor, batch: dict, lanes: LaneEncoding, position: Tensor, cos: Tensor,
-                   sin: Tensor, queries: Tensor, row_len: Tensor) -> tuple[Tensor, tuple]:
-        """Agents observed now (``queries`` ``[B, N]``) attend to lane vectors within the radius.
-        Returns the updated ``[B, N, D]`` and the attention edges (lane columns)."""
-        size, agents, dim = local.shape
-        points, point_valid = batch["lane_points"], batch["lane_valid"].bool()
-        num_points = points.shape[2]
-        start = points[:, :, :-1]  # [B, M, P-1, 2]
-        vectors = points[:, :, 1:] - start
-        vec_valid = point_valid[:, :, :-1] & point_valid[:, :, 1:] & lanes.mask.unsqueeze(-1)
-        start, vectors, vec_valid = start.flatten(1, 2), vectors.flatten(1, 2), vec_valid.flatten(1, 2)  # [B, V, …]
-        dist = torch.cdist(position, start)  # [B, N, V]
-        mask = queries.unsqueeze(-1) & vec_valid.unsqueeze(1) & (dist < self.radius)  # [B, N, V]
-        rows = torch.arange(size * agents, device=mask.device).view(size, agents, 1)
-        edges = edges_from_mask(mask, query=rows)  # key: the lane vector's index
-        eb, ei, ev = edges.index
-        ci, si = cos[eb, ei], sin[eb, ei]
-        lane_of = torch.div(ev, num_points - 1, rounding_mode="floor")
-        feat = self.lane_embed([rotate_to_local(vectors[eb, ev], ci, si),
-                                rotate_to_local(start[eb, ev] - position[eb, ei], ci, si)],
-                               [lanes.tokens[eb, lane_of]])
-        out, alpha = self.al_layer(local.reshape(size * agents, dim), edges, feat, row_len)
-        return out.view(size, agents, dim), (eb, ei, agents + lane_of, alpha, True)
-
-
-class GlobalInteractor(nn.Module):
-    """Agents observed at the current step attend to each other with relative-pose embeddings."""
-
-    def __init__(self, c: HiVTConfig) -> None:
-        super().__init__()
-        self.rel_embed = MultipleInputEmbedding([2, 2], c.hidden)
-        self.global_interactor_layers = nn.ModuleList(
-            GatedGraphAttention(c.hidden, c.num_heads, c.dropout, node_kv=True, norm_lengths=c.norm_lengths)
-            for _ in range(c.num_global_layers))
-        self.norm = LengthNorm(c.hidden, c.norm_lengths)
-
-    def forward(self, x: Tensor, position: Tensor, cos: Tensor, sin: Tensor, theta: Tensor, nodes: Tensor,
-                row_len: Tensor) -> tuple[Tensor, list[tuple]]:
-        size, agents, dim = x.shape
-        not_self = ~torch.eye(agents, dtype=torch.bool, device=x.device)
-        mask = nodes.unsqueeze(2) & nodes.unsqueeze(1) & not_self  # [B, i, j]
-        rows = torch.arange(size * agents, device=x.device).view(size, agents)
-        edges = edges_from_mask(mask, query=rows.unsqueeze(2), key=rows.unsqueeze(1))
-        eb, ei, ej = edges.index
-        ci, si = cos[eb, ei], sin[eb, ei]
-        rel_theta = theta[eb, ej] - theta[eb, ei]
-        rel = self.rel_embed([rotate_to_local(position[eb, ej] - position[eb, ei], ci, si),
-                              torch.stack([torch.cos(rel_theta), torch.sin(rel_theta)], dim=-1)])
-        out = x.reshape(size * agents, dim)
-        attention = []
-        for layer in self.global_interactor_layers:
-            out, alpha = layer(out, edges, rel, row_len)
-            attention.append((eb, ei, ej, alpha, False))
-        return self.norm(out, row_len).view(size, agents, dim), attention
-
-
-class MLPDecoder(nn.Module):
-    """HiVT's MLP decoder: ``local [R, D]``, ``global [R, K, D]`` → loc, scale ``[R, K, T_f, 2]``, pi ``[R, K]``."""
-
-    def __init__(self, c: HiVTConfig) -> None:
-        super().__init__()
-        dim, self.t_fut, self.min_scale, self.loc_scale = c.hidden, c.t_fut, c.min_scale, c.loc_scale
-        self.aggr_embed = nn.Sequential(nn.Linear(2 * dim, dim), nn.LayerNorm(dim), nn.ReLU(inplace=True))
-        self.loc = nn.Sequential(nn.Linear(dim, dim), nn.LayerNorm(dim), nn.ReLU(inplace=True),
-                                 nn.Linear(dim, 2 * c.t_fut))
-        self.scale = nn.Sequential(nn.Linear(dim, dim), nn.LayerNorm(dim), nn.ReLU(inplace=True),
-                                   nn.Linear(dim, 2 * c.t_fut))
-        self.pi = nn.Sequential(nn.Linear(2 * dim, dim), nn.LayerNorm(dim), nn.ReLU(inplace=True),
-                                nn.Linear(dim, dim), nn.LayerNorm(dim), nn.ReLU(inplace=True), nn.Linear(dim, 1))
-
-    def forward(self, local: Tensor, global_embed: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        local = local.unsqueeze(-2).expand_as(global_embed)
-        pi = self.pi(torch.cat([local, global_embed], dim=-1)).squeeze(-1)
-        out = self.aggr_embed(torch.cat([global_embed, local], dim=-1))
-        loc = self.loc(out).unflatten(-1, (self.t_fut, 2))
-        if self.loc_scale != 1.0:
-            loc = loc * self.loc_scale
-        scale = F.elu(self.scale(out), alpha=1.0).unflatten(-1, (self.t_fut, 2)) + 1.0 + self.min_scale
-        return loc, scale, pi
-
-
 class HiVT(Backbone):
     """HiVT: local encoder + global interactor + MLP decoder (see the module docstring)."""
 
@@ -376,11 +242,14 @@ class HiVT(Backbone):
         mask = batch["lane_mask"].bool() & (valid[:, :, 1:] & valid[:, :, :-1]).any(dim=-1)
         return LaneEncoding(tokens=tokens, mask=mask)
 
-    def encode(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None) -> HiVTEncoding:
-        """Encode the scene from the newest ``obs_len`` history steps (int or LongTensor ``[B]``)."""
+    def encode(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None,
+               norm_len: ObsLen | None = None) -> HiVTEncoding:
+        """Encode the scene from the newest ``obs_len`` history steps (int or LongTensor ``[B]``),
+        normalised with the norms of ``norm_len`` (default: ``obs_len``)."""
         pos, valid = batch["agent_hist_pos"], batch["agent_hist_valid"].bool()
         size, agents, steps, _ = pos.shape
         lengths = obs_len_tensor(obs_len, size, steps, pos.device)
+        norms = lengths if norm_len is None else obs_len_tensor(norm_len, size, steps, pos.device)
         start = steps - int(lengths.max()) if self.trim_hidden_steps else 0
         pos, valid = truncate(pos[:, :, start:], valid[:, :, start:], lengths)
         valid = valid & batch["agent_mask"].bool().unsqueeze(-1)
@@ -397,14 +266,14 @@ class HiVT(Backbone):
         enc = self.local_encoder
         steps_tokens = enc.agent_agent(pos, disp, valid, bos, cos, sin)  # [B, N, T', D]
         rows = agent_mask.reshape(-1).nonzero().squeeze(-1)
-        row_len_all = lengths.repeat_interleave(agents)  # [B·N]
-        cls = enc.temporal_encoder(steps_tokens.flatten(0, 1)[rows], valid.flatten(0, 1)[rows], row_len_all[rows])
+        row_norm = norms.repeat_interleave(agents)  # [B·N]: which norms each agent row uses
+        cls = enc.temporal_encoder(steps_tokens.flatten(0, 1)[rows], valid.flatten(0, 1)[rows], row_norm[rows])
         history = cls.new_zeros(size * agents, cls.shape[-1]).index_copy(0, rows, cls).view(size, agents, -1)
 
         lanes = self.encode_lanes(batch) if lanes is None else lanes
-        local, lane_attention = enc.agent_lane(history, batch, lanes, position, cos, sin, now, row_len_all)
+        local, lane_attention = enc.agent_lane(history, batch, lanes, position, cos, sin, now, row_norm)
         local = local * agent_mask.unsqueeze(-1).to(local.dtype)
-        tokens, global_attention = self.global_interactor(local, position, cos, sin, theta, now, row_len_all)
+        tokens, global_attention = self.global_interactor(local, position, cos, sin, theta, now, row_norm)
         return HiVTEncoding(agent_tokens=tokens, lane_tokens=lanes.tokens, agent_mask=agent_mask,
                             lane_mask=lanes.mask, obs_len=lengths, agent_history=local, frame_position=position,
                             frame_heading=theta, attention_edges=[lane_attention] + global_attention)

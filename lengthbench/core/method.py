@@ -1,32 +1,66 @@
-"""The ``Method`` contract every baseline and TaPD implements, and ``Prediction``.
+"""The ``Method`` contract every baseline and TaPD implements, ``Prediction``, and ``MethodContext``.
 
-A method is built from a ``MethodContext`` (protocol, backbone name and size, options), may train
-one or several models in ``fit``, and answers ``predict(batch, obs_len)`` for any observation
-length in ``1..t_obs``. The evaluator truncates the batch before calling ``predict``; a method
-must not look at steps its ``obs_len`` hides (the evaluator hands it the truncated history, so it
-cannot).
+A method is built from a ``MethodContext`` (protocol, backbone name and size, options, and a way
+to find another run's record), may train one or several models in ``fit`` through the engine's
+``Trainer`` protocol (``lengthbench.engine.trainer_protocol``: it calls the trainer with a task, a
+stage and its budget, and never reads the trainer's internals), and answers
+``predict(batch, obs_len)`` for any observation length in ``1..t_obs``. The evaluator truncates the
+batch before calling ``predict``; a method must not look at steps its ``obs_len`` hides (the
+evaluator hands it the truncated history, so it cannot).
 
 Options are the method's hyperparameters. Each method declares them with their defaults in
-``default_options``; ``--set key=value`` may only override a declared key (checked here), and the
-resolved options are part of the run's config hash.
+``default_options``; ``--set key=value`` may only override a declared key (checked here), values
+are coerced strictly to the default's type (``lengthbench.core.options.coerce``; a ``Choice``
+default makes the option a choice among its enum's values), and the resolved options are part of the
+run's config hash (an enum option hashes as its string value).
 """
 
 from __future__ import annotations
 
 import abc
+import enum
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Mapping, Optional
+from pathlib import Path
+from typing import Any, ClassVar, Mapping, Optional, Protocol, TypeVar
 
 import torch
 from torch import nn
 
 from lengthbench.core.errors import UserError
+from lengthbench.core.options import coerce, parse_set_options
 from lengthbench.core.protocol import TruncationProtocol
 
 __all__ = [
-    "Prediction", "MethodContext", "Method", "resolve_options", "parse_set_options",
-    "build_backbone", "backbone_prediction", "truncated_loss",
+    "Prediction", "MethodContext", "RecordFinder", "Method", "Choice", "resolve_options", "parse_set_options",
+    "build_backbone", "output_prediction", "backbone_prediction", "truncated_loss",
 ]
+
+C = TypeVar("C", bound="Choice")
+
+
+class Choice(str, enum.Enum):
+    """Base of the modes that options and model configs choose among (``@unique`` subclasses).
+
+    A member is a ``str`` equal to its value and prints as it (``f"{x}"``, ``str(x)``, JSON), so
+    records, config hashes and ``--set key=value`` see the plain strings; ``parse`` turns a string
+    into a member with an error that lists the choices.
+    """
+
+    def __str__(self) -> str:
+        return str(self.value)
+
+    def __format__(self, spec: str) -> str:
+        return format(str(self.value), spec)
+
+    @classmethod
+    def parse(cls: type[C], value: Any, what: str) -> C:
+        """``value`` (a member or its string value) as a member; else a ``UserError`` (a
+        ``ValueError``) naming ``what``: ``--set alpha_schedule=linear: choose one of paper, code``."""
+        try:
+            return cls(value)
+        except ValueError:
+            allowed = ", ".join(str(member.value) for member in cls)
+            raise UserError(f"{what}={value}: choose one of {allowed}") from None
 
 
 @dataclass
@@ -55,6 +89,21 @@ class Prediction:
             )
 
 
+class RecordFinder(Protocol):
+    """Answers "where is the record of run X" for a method (the runner supplies it; methods never
+    import the runner or look through the runs folder themselves).
+
+    ``find_record(method, train_lengths=..., windows=None)`` returns the ``record.json`` path of a
+    **complete** run (with a checkpoint) of ``method`` with its default options, on the same
+    dataset, backbone, preset (with the same preset overrides) and seed as the current run, trained
+    on ``train_lengths`` and on ``windows`` (None: the current run's windows), in the current
+    run's runs folder; None when there is none, or when that run's config cannot be built here.
+    """
+
+    def __call__(self, method: str, *, train_lengths: tuple[int, ...],
+                 windows: Optional[str] = None) -> Optional[Path]: ...
+
+
 @dataclass
 class MethodContext:
     """What a method is built from.
@@ -64,9 +113,11 @@ class MethodContext:
         dataset: dataset name (``sim-av2``, ``av1`` …).
         backbone: backbone name in the registry (``demo``, ``hivt``).
         backbone_size: the backbone's size preset (``small``, ``paper`` …).
-        options: the method's resolved options (defaults overridden by ``--set``).
+        options: the method's options (defaults overridden by ``--set``), resolved by the method.
         train_lengths: observation lengths the method trains on (defaults to the protocol's).
         seed: the run's seed.
+        find_record: a ``RecordFinder`` for other runs of this dataset, or None where there is no
+            runs folder to look in (a method then does without, e.g. DTO trains its own teacher).
     """
 
     protocol: TruncationProtocol
@@ -76,6 +127,7 @@ class MethodContext:
     options: dict[str, Any] = field(default_factory=dict)
     train_lengths: tuple[int, ...] = ()
     seed: int = 0
+    find_record: Optional[RecordFinder] = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not self.train_lengths:
@@ -109,7 +161,12 @@ class Method(abc.ABC):
 
     @abc.abstractmethod
     def fit(self, data: Any, trainer: Any) -> None:
-        """Train every model the method needs (``data`` holds train/val datasets)."""
+        """Train every model the method needs (``data`` holds train/val datasets).
+
+        ``trainer`` is a ``lengthbench.engine.trainer_protocol.Trainer``: the method calls
+        ``trainer.fit(task, data.train, stage=..., epochs=...)`` per stage and may use
+        ``trainer.log``, ``trainer.log_rows`` and ``trainer.default_epochs``, nothing else.
+        """
 
     @abc.abstractmethod
     def predict(self, batch: dict, obs_len: int) -> Prediction:
@@ -169,45 +226,21 @@ class Method(abc.ABC):
         return {}
 
 
-def _coerce(value: str, default: Any, key: str, method: str) -> Any:
-    if isinstance(default, bool):
-        lowered = value.lower()
-        if lowered in ("1", "true", "yes", "on"):
-            return True
-        if lowered in ("0", "false", "no", "off"):
-            return False
-        raise UserError(f"--set {key}={value}: {method} expects true or false")
-    try:
-        if isinstance(default, int):
-            return int(value)
-        if isinstance(default, float):
-            return float(value)
-        if isinstance(default, (tuple, list)):
-            return tuple(type(default[0])(v) for v in value.split(",")) if default else tuple(value.split(","))
-    except ValueError:
-        raise UserError(f"--set {key}={value}: {method} expects a {type(default).__name__}") from None
-    return value
+def _resolve_value(value: Any, default: Any, key: str) -> Any:
+    if isinstance(default, Choice):
+        return type(default).parse(value, f"--set {key}")
+    return coerce(value, default, f"--set {key}") if isinstance(value, str) else value
 
 
 def resolve_options(method: str, defaults: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
-    """Defaults updated by overrides; an unknown key is a UserError listing the known ones."""
+    """Defaults updated by overrides, each coerced to its default's type; an unknown key is a
+    UserError listing the known ones."""
     options = dict(defaults)
     for key, value in overrides.items():
         if key not in defaults:
             known = ", ".join(sorted(defaults)) or "none"
             raise UserError(f"--set {key}: method {method!r} has no option {key!r}; its options: {known}")
-        options[key] = _coerce(value, defaults[key], key, method) if isinstance(value, str) else value
-    return options
-
-
-def parse_set_options(pairs: list[str] | None) -> dict[str, str]:
-    """``["a=1", "b=x"]`` → ``{"a": "1", "b": "x"}``; malformed pairs are UserErrors."""
-    options: dict[str, str] = {}
-    for pair in pairs or []:
-        key, sep, value = pair.partition("=")
-        if not sep or not key.strip():
-            raise UserError(f"--set {pair!r}: write it as key=value")
-        options[key.strip()] = value.strip()
+        options[key] = _resolve_value(value, defaults[key], key)
     return options
 
 
@@ -219,10 +252,15 @@ def build_backbone(context: MethodContext, norm_lengths: tuple[int, ...] = ()) -
     return factory(context.backbone_size, t_fut=context.protocol.t_fut, norm_lengths=tuple(norm_lengths))
 
 
-def backbone_prediction(backbone: nn.Module, batch: dict, obs_len: "int | torch.Tensor") -> Prediction:
-    """Run a backbone and turn its final head into a Prediction (softmax over mode logits)."""
-    output = backbone(batch, obs_len)
+def output_prediction(output: Any) -> Prediction:
+    """A backbone's decoder output (``traj`` ``[B, K, T_f, 2]``, ``logits`` ``[B, K]``) as a
+    Prediction of the focal agent: the final trajectories and softmax mode probabilities."""
     return Prediction(traj=output.traj, prob=torch.softmax(output.logits.float(), dim=-1))
+
+
+def backbone_prediction(backbone: nn.Module, batch: dict, obs_len: "int | torch.Tensor") -> Prediction:
+    """Run a backbone and turn its final head into a Prediction (``output_prediction``)."""
+    return output_prediction(backbone(batch, obs_len))
 
 
 def truncated_loss(backbone: nn.Module, batch: dict, obs_len: "int | torch.Tensor",

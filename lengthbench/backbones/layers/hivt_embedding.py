@@ -63,7 +63,7 @@ class MultipleInputEmbedding(nn.Module):
         if len(continuous) != len(self.module_list):
             raise ValueError(f"MultipleInputEmbedding expects {len(self.module_list)} inputs, got {len(continuous)}")
         out = self.module_list[0](continuous[0])
-        for module, x in zip(self.module_list[1:], continuous[1:]):
+        for module, x in zip(self.module_list[1:], continuous[1:], strict=True):
             out = out + module(x)
         for extra in categorical:
             out = out + extra

@@ -21,16 +21,40 @@ older steps had been cut off; outputs *at* masked steps are meaningless and must
 from __future__ import annotations
 
 import math
+from enum import unique
 from typing import Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ...core.method import Choice
 from .mlp import DropPath
-from .norms import LengthNorm, RMSNorm, fused_add_norm
+from .norms import RMSNorm, fused_add_norm
 
-__all__ = ["Mamba", "MambaBlock", "run_mamba_stack", "selective_scan", "causal_depthwise_conv", "has_cuda_kernel"]
+__all__ = ["Mamba", "MambaBlock", "run_mamba_stack", "selective_scan", "causal_depthwise_conv", "has_cuda_kernel",
+           "SSMInit", "apply_ssm_init"]
+
+
+@unique
+class SSMInit(Choice):
+    """How a model's Mamba Δ projections (``dt_proj``) start (``DeMoConfig.ssm_init``, ``TBMConfig.ssm_init``).
+
+    ``DEMO``: as DeMo's blanket Xavier pass leaves them (zero bias: Δ ≈ 0.69, short memory).
+    ``MAMBA``: Mamba's own Δ init re-applied after that pass (``Mamba.reset_ssm_parameters``: long memory).
+    """
+
+    DEMO = "demo"
+    MAMBA = "mamba"
+
+
+@torch.no_grad()
+def apply_ssm_init(model: nn.Module, ssm_init: SSMInit) -> None:
+    """After the owner's blanket initialisation: with ``SSMInit.MAMBA`` re-apply every Mamba's Δ init."""
+    if ssm_init == SSMInit.MAMBA:
+        for module in model.modules():
+            if isinstance(module, Mamba):
+                module.reset_ssm_parameters()
 
 try:  # optional CUDA kernel (state-spaces/mamba or the VideoMamba fork)
     from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as _cuda_selective_scan

@@ -11,16 +11,26 @@ plain ``nn.LayerNorm`` / DeMo's ``RMSNorm``.
 
 from __future__ import annotations
 
-from typing import Literal, Sequence, Union
+from enum import unique
+from typing import Sequence, Union
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["rms_norm", "RMSNorm", "LengthNorm", "nearest_length_index", "fused_add_norm"]
+from ...core.method import Choice
 
-NormKind = Literal["layer", "rms"]
+__all__ = ["rms_norm", "RMSNorm", "LengthNorm", "NormKind", "nearest_length_index", "fused_add_norm"]
+
 ObsLen = Union[int, Tensor, None]
+
+
+@unique
+class NormKind(Choice):
+    """``LAYER``: LayerNorm (weight and bias); ``RMS``: RMSNorm (weight only, like DeMo's)."""
+
+    LAYER = "layer"
+    RMS = "rms"
 
 
 def rms_norm(x: Tensor, weight: Tensor, eps: float) -> Tensor:
@@ -64,25 +74,24 @@ class LengthNorm(nn.Module):
         dim: D, the normalised feature size.
         lengths: the training lengths that get their own norm; empty or one length gives an
             ordinary norm (``obs_len`` is then ignored).
-        kind: ``"layer"`` (weight and bias) or ``"rms"`` (weight only, like DeMo's RMSNorm).
+        kind: a ``NormKind`` (or its value, ``"layer"`` or ``"rms"``).
         eps: numerical epsilon.
 
     ``forward(x, obs_len)``: ``x`` ``[R, ..., D]``; ``obs_len`` an int or a LongTensor ``[R]``
     (one length per leading row; callers that flatten agents into rows repeat the sample's length).
     """
 
-    def __init__(self, dim: int, lengths: Sequence[int] = (), kind: NormKind = "layer",
+    def __init__(self, dim: int, lengths: Sequence[int] = (), kind: NormKind | str = NormKind.LAYER,
                  eps: float = 1e-5) -> None:
         super().__init__()
-        if kind not in ("layer", "rms"):
-            raise ValueError(f"LengthNorm kind must be 'layer' or 'rms', got {kind!r}")
+        kind = NormKind.parse(kind, "LengthNorm kind")
         lengths = tuple(sorted(set(int(v) for v in lengths)))
         if any(v < 1 for v in lengths):
             raise ValueError(f"LengthNorm lengths must be positive, got {lengths}")
         self.dim, self.kind, self.eps, self.lengths = dim, kind, eps, lengths
         shape = (len(lengths), dim) if len(lengths) > 1 else (dim,)
         self.weight = nn.Parameter(torch.ones(shape))
-        self.bias = nn.Parameter(torch.zeros(shape)) if kind == "layer" else None
+        self.bias = nn.Parameter(torch.zeros(shape)) if kind == NormKind.LAYER else None
         self.register_buffer("_lengths", torch.tensor(lengths or (0,), dtype=torch.long), persistent=False)
 
     @property
@@ -100,14 +109,14 @@ class LengthNorm(nn.Module):
         return nearest_length_index(obs_len.reshape(-1), self._lengths)
 
     def _normalise(self, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-        if self.kind == "rms":
+        if self.kind == NormKind.RMS:
             return rms_norm(x, weight, self.eps)
         out = F.layer_norm(x, (self.dim,), None, None, self.eps)
         return out * weight + bias
 
     def forward(self, x: Tensor, obs_len: ObsLen = None) -> Tensor:
         if not self.is_length_specific:
-            if self.kind == "rms":
+            if self.kind == NormKind.RMS:
                 return rms_norm(x, self.weight, self.eps)
             return F.layer_norm(x, (self.dim,), self.weight, self.bias, self.eps)
         idx = self.index(obs_len, x.shape[0])
