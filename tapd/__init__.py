@@ -7,7 +7,14 @@ Importing this package registers the methods ``tapd``, ``tapd-oaf`` and ``tapd-p
 Stacking several lengths of one window in a batch lives in ``lengthbench.backbones.multilength``.
 """
 
-from tapd import completion, oaf, pkd, schedule, tbm  # noqa: F401
+from tapd import (  # noqa: F401
+    completion,
+    oaf,
+    pkd,
+    schedule,
+    tables,  # noqa: F401,E402  (registers TaPD's table kinds: ablation, combination, backfill)
+    tbm,
+)
 from tapd.method import TaPD, TaPDOAF, TaPDPS  # noqa: F401
 
 __all__ = ["TaPD", "TaPDOAF", "TaPDPS"]

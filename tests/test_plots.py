@@ -6,11 +6,12 @@ import torch
 
 import lengthbench.reporting.plots as plots
 from lengthbench.cli import main
-from lengthbench.data.sample import collate
+from lengthbench.core.config import RunConfig
 from lengthbench.core.method import Prediction
+from lengthbench.data.sample import collate
 from lengthbench.engine.records import ResultStore, RunRecord
-from lengthbench.engine.runner import RunSpec, build_method
-from lengthbench.reporting.tables.kinds import group_records
+from lengthbench.engine.runner import build_method
+from lengthbench.reporting.tables.groups import group_records
 from tests.fake_samples import FakeSamples
 
 PROTOCOL = {"name": "av2", "t_obs": 50, "t_fut": 60, "lengths": [10, 20, 30, 40, 50]}
@@ -20,7 +21,8 @@ def _store(tmp_path) -> ResultStore:
     store = ResultStore(tmp_path / "runs")
     for method, base in (("ori", 0.9), ("tapd", 0.5)):
         for seed in (0, 1):
-            metrics = {n: {"minADE_6": base + 1 / n + 0.01 * seed, "minFDE_6": 2 * base + 2 / n} for n in PROTOCOL["lengths"]}
+            metrics = {n: {"minADE_6": base + 1 / n + 0.01 * seed,
+                           "minFDE_6": 2 * base + 2 / n} for n in PROTOCOL["lengths"]}
             store.save(RunRecord(method=method, dataset="sim-av2", protocol=PROTOCOL, seed=seed, metrics=metrics,
                                  config={"method": method, "backbone": "demo", "train_lengths": PROTOCOL["lengths"]}))
     return store
@@ -53,7 +55,7 @@ def test_scene_figure_with_backfill(tmp_path) -> None:
 
 def test_cli_plots_everything_for_a_cv_record(tmp_path, monkeypatch) -> None:
     """The scene path rebuilds the method from its record (cv: no checkpoint) and draws validation scenes."""
-    _, _, _, config = build_method(RunSpec(method="cv", dataset="sim-av2"))
+    _, _, _, config = build_method(RunConfig.parse(method="cv", dataset="sim-av2"))
     store = _store(tmp_path)
     store.save(RunRecord(method="cv", dataset="sim-av2", protocol=PROTOCOL, config=config, seed=0,
                          metrics={n: {"minADE_6": 2.0, "minFDE_6": 4.0} for n in PROTOCOL["lengths"]}))

@@ -153,7 +153,8 @@ def _marked_numbers(cell: str) -> Optional[list[tuple[float, str]]]:
         bare = re.sub(r"\\(?:bf|textbf|underline)(?![a-zA-Z])|[{}\s]", "", piece)
         if not _NUMBER.fullmatch(bare):
             return None
-        mark = "bold" if re.search(r"\\(?:bf|textbf)(?![a-zA-Z])", piece) else "underline" if "\\underline" in piece else ""
+        mark = "bold" if re.search(r"\\(?:bf|textbf)(?![a-zA-Z])",
+                                   piece) else "underline" if "\\underline" in piece else ""
         pieces.append((float(bare), mark))
     return pieces
 

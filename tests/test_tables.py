@@ -11,14 +11,19 @@ import subprocess
 
 import numpy as np
 import pytest
-import torch
 
+import tapd.tables  # noqa: F401  TaPD's kinds (ablation, combination, backfill) and its ablation variants
 from lengthbench.cli import main
 from lengthbench.core.errors import DataError, UserError
+from lengthbench.core.registry import METHODS, UnknownNameError
 from lengthbench.engine.records import ResultStore, RunRecord
-from lengthbench.reporting.statistics import load_per_sample, paired_comparison, pool_seeds, PerSample
-from lengthbench.reporting.tables.kinds import KINDS, build_tables, parse_metrics
+from lengthbench.reporting.statistics import load_per_sample
+from lengthbench.reporting.tables.kinds import TABLE_KINDS, TableKind, build_tables, table_kinds
+from lengthbench.reporting.tables.model import Table
 from lengthbench.reporting.tables.render import render, render_csv
+from lengthbench.reporting.tables.rows import parse_metrics
+
+KINDS = table_kinds()
 
 AV2 = {"name": "av2", "hz": 10, "step": 10, "t_obs": 50, "t_fut": 60, "lengths": [10, 20, 30, 40, 50]}
 AV1 = {"name": "av1", "hz": 10, "step": 5, "t_obs": 20, "t_fut": 30, "lengths": [5, 10, 15, 20]}
@@ -64,7 +69,7 @@ def md_rows(text: str) -> dict[str, list[str]]:
 def test_markdown_marks_best_bold_and_second_underlined(store) -> None:
     (table,) = build_tables(store, ["compare"])
     rows = md_rows(render(table, "md"))
-    assert rows["DeMo_TaPD"][1] == "**0.600**/**1.200**"      # 0.5 + 1/10
+    assert rows["DeMo_TaPD"][1] == "**0.600**°/**1.200**°"    # 0.5 + 1/10; ° untested (no per-sample files)
     assert rows["DeMo_IT"][1] == "<u>0.800</u>/<u>1.600</u>"
     assert rows["DeMo_Ori"][1] == "1.000/2.000"
     assert "DeMo_TaPD-PS" not in rows, "ablation variants belong to the ablation table"
@@ -73,7 +78,7 @@ def test_markdown_marks_best_bold_and_second_underlined(store) -> None:
 def test_latex_marks_and_escapes(store) -> None:
     (table,) = build_tables(store, ["compare"])
     lines = {line.split(" & ")[0]: line for line in render(table, "tex").splitlines() if " & " in line}
-    assert r"\textbf{0.600}/\textbf{1.200}" in lines[r"DeMo\_TaPD"]
+    assert r"\textbf{0.600}$^\circ$/\textbf{1.200}$^\circ$" in lines[r"DeMo\_TaPD"]
     assert r"\underline{0.800}/\underline{1.600}" in lines[r"DeMo\_IT"]
     assert r"\textbf" not in lines[r"DeMo\_Ori"] and r"\underline" not in lines[r"DeMo\_Ori"]
 
@@ -134,7 +139,8 @@ def _efficiency(store: ResultStore, dataset: str = "sim-av2") -> None:
     folder = store.root / dataset / "efficiency"
     folder.mkdir(parents=True, exist_ok=True)
     rows = [{"method": m, "obs_len": n, "params": p, "flops": 1e9 * (1 + n / 100), "latency_ms_median": 20.0 + n,
-             "latency_ms_p90": 25.0 + n, "device": "cpu"} for m, p in (("it", 3.4e6), ("tapd", 6.8e6)) for n in (10, 20)]
+             "latency_ms_p90": 25.0 + n, "device": "cpu"} for m, p in (("it", 3.4e6), ("tapd", 6.8e6)) for n in (10,
+                                                                                                                 20)]
     (folder / "20250101T000000.json").write_text(json.dumps(rows))
 
 
@@ -169,7 +175,8 @@ def test_latex_is_structurally_valid_for_every_kind(full_store, kind) -> None:
 def test_latex_compiles_with_pdflatex(full_store, tmp_path) -> None:
     if shutil.which("pdflatex") is None:
         pytest.skip("pdflatex is not installed")
-    bodies = "\n\n".join(r"\begin{table}" + "\n" + render(t, "tex") + r"\end{table}" for t in build_tables(full_store, KINDS))
+    bodies = "\n\n".join(r"\begin{table}" + "\n" + render(t, "tex") + r"\end{table}" for t in build_tables(full_store,
+                                                                                                           KINDS))
     document = tmp_path / "tables.tex"
     document.write_text("\\documentclass{article}\n\\usepackage[margin=5mm,paperwidth=60cm,paperheight=80cm]{geometry}\n"
                         "\\usepackage{booktabs,amssymb}\n\\begin{document}\n" + bodies + "\n\\end{document}\n")
@@ -197,21 +204,22 @@ def test_two_seeds_give_mean_plus_minus_std(tmp_path) -> None:
     save(store, "ori", 0.9)
     (table,) = build_tables(store, ["compare"], metrics=("minADE_6",))
     cell = md_rows(render(table, "md"))["DeMo_IT"][1]
-    assert cell == f"**0.700 ± {np.std([0.6, 0.8], ddof=1):.3f}**"
+    assert cell == f"**0.700 ± {np.std([0.6, 0.8], ddof=1):.3f}**°"
     rows = list(csv.DictReader(io.StringIO(render_csv([table]))))
     first = next(r for r in rows if r["method"] == "it" and r["obs_len"] == "10")
     assert first["n_seeds"] == "2" and float(first["std"]) == pytest.approx(np.std([0.6, 0.8], ddof=1))
 
 
-# --- significance ----------------------------------------------------------------------------
+# --- significance (the statistics themselves: tests/test_statistics.py) ----------------------
 
 
 def _per_sample(store: ResultStore, record: RunRecord, values: dict[int, np.ndarray], ids: np.ndarray) -> None:
-    """Write per_sample.npz and make the record's means equal the arrays' (minADE_6 only)."""
+    """Write per_sample.npz and make the record's means and counts equal the arrays' (minADE_6 only)."""
     arrays = {"scenario_id": ids}
     for length, array in values.items():
         arrays[f"{length}/minADE_6"] = array
-        record.metrics[length]["minADE_6"] = float(np.nanmean(array))
+        record.metrics[length]["minADE_6"] = float(np.mean(array))
+        record.metrics[length]["count"] = float(len(array))
     run_dir = store.run_dir(record.dataset, record.method, record.config_hash, record.seed)
     np.savez(run_dir / "per_sample.npz", **arrays)
     store.save(record)
@@ -231,62 +239,144 @@ def _significance_store(tmp_path, lead: float) -> ResultStore:
     return store
 
 
-def test_clear_lead_is_not_daggered(tmp_path) -> None:
+def _entry(table: Table, method: str, column: int = 0, metric: int = 0):
+    return table.rows[[r.method for r in table.rows].index(method)].cells[column][metric]
+
+
+def test_clear_lead_is_unmarked_and_says_it_is_about_the_trained_models(tmp_path) -> None:
     (table,) = build_tables(_significance_store(tmp_path, lead=0.2), ["compare"], metrics=("minADE_6",))
-    row = md_rows(render(table, "md"))["DeMo_TaPD"]
-    assert row[1].startswith("**") and "†" not in row[1]
-    entry = table.rows[[r.method for r in table.rows].index("tapd")].cells[0][0]
-    assert entry.test is not None and entry.test.significant and entry.test.ci_high < 0
+    text = render(table, "md")
+    row = md_rows(text)["DeMo_TaPD"]
+    assert re.fullmatch(r"\*\*0\.8\d\d\*\*", row[1]), "a significant lead carries no mark"
+    assert all(cell.endswith("°") for cell in row[2:]), "the tied bests of the other lengths are marked untested"
+    entry = _entry(table, "tapd")
+    assert entry.lead == "significant" and entry.test.test == "paired-t" and entry.test.ci_high < 0
+    assert entry.test.p_adjusted == pytest.approx(entry.test.p_value), "one test in the table: Holm changes nothing"
+    assert "about those two trained models only" in text and "Holm-adjusted" in text
+    assert "° the lead is untested (12 bests): several rows tie for best at the printed precision (12)" in text
 
 
 def test_indistinguishable_lead_is_daggered(tmp_path) -> None:
     (table,) = build_tables(_significance_store(tmp_path, lead=0.0005), ["compare"], metrics=("minADE_6",))
     text = render(table, "md")
     best = next(cells for label, cells in md_rows(text).items() if cells[1].startswith("**"))
-    assert best[1].endswith("†")
-    assert "not significant" in text and "Wilcoxon" in text
+    assert best[1].endswith("**†")
+    assert "not significant" in text and "Wilcoxon" not in text
     assert r"$^\dagger$" in render(table, "tex")
     rows = list(csv.DictReader(io.StringIO(render(table, "csv"))))
     tested = [r for r in rows if r["p_value"]]
-    assert len(tested) == 1 and float(tested[0]["p_value"]) >= 0.05 and tested[0]["test"] == "wilcoxon"
-    # lengths without per-sample values stay untested, without a dagger
-    assert all("†" not in cell for cell in best[2:])
+    assert len(tested) == 1 and float(tested[0]["p_adjusted"]) >= 0.05 and tested[0]["test"] == "paired-t"
+    assert tested[0]["lead"] == "not significant" and tested[0]["unit"] == "scenarios"
+    assert tested[0]["n_scenarios"] == "200"
+    untested = [r for r in rows if r["lead"] == "untested"]
+    assert len(untested) == 12 and all("lead untested: several rows tie" in r["notes"] for r in untested)
+    assert {r["lead"] for r in rows if r["rank"] != "1"} == {""}
 
 
-def test_paired_comparison_and_fallbacks() -> None:
-    rng = np.random.default_rng(0)
-    a = rng.normal(1.0, 0.1, 300)
-    clear = paired_comparison(a - 0.1, a + rng.normal(0, 0.01, 300))
-    assert clear.significant and clear.test == "wilcoxon" and clear.ci_low < clear.mean_diff < clear.ci_high < 0
-    same = paired_comparison(a, a.copy())
-    assert not same.significant and same.p_value == 1.0 and same.test == "ttest"
-    with_nan = a.copy()
-    with_nan[:10] = np.nan
-    assert paired_comparison(with_nan, a).n == 290
-    assert paired_comparison(a[:1], a[:1]) is None
+def test_every_best_is_in_exactly_one_marked_state(tmp_path) -> None:
+    """Significant: no mark; not significant: †; untested: ° — on every best of every column."""
+    store = _significance_store(tmp_path, lead=0.2)
+    (table,) = build_tables(store, ["compare"], metrics=("minADE_6",))
+    for row in table.rows:
+        for cell in row.cells:
+            for entry in cell:
+                assert (entry.lead != "") == (entry.rank == 1)
+                assert (entry.lead == "untested") == (entry.rank == 1 and entry.test is None)
+                assert entry.lead != "untested" or entry.untested
 
 
-def test_pool_seeds_averages_per_scenario() -> None:
-    ids = np.array(["a", "b", "c"])
-    seeds = [PerSample(ids, {"10/minFDE_6": np.array([1.0, 2.0, 3.0])}),
-             PerSample(ids[::-1], {"10/minFDE_6": np.array([5.0, 4.0, np.nan])})]
-    pooled_ids, pooled = pool_seeds(seeds, "10/minFDE_6")
-    assert list(pooled_ids) == ["a", "b", "c"]
-    np.testing.assert_allclose(pooled, [1.0, 3.0, 4.0])
-    assert pool_seeds(seeds, "20/minFDE_6") is None
+def test_stale_or_partial_per_sample_file_is_not_tested(tmp_path) -> None:
+    """A per-sample file whose count is not the record's (one process of a multi-process run) is
+    reported, never tested as if it were the whole validation set."""
+    store = _significance_store(tmp_path, lead=0.2)
+    record = store.find(method="tapd")[0]
+    record.metrics[10]["count"] = 400.0
+    store.save(record)
+    (table,) = build_tables(store, ["compare"], metrics=("minADE_6",))
+    entry = _entry(table, "tapd")
+    assert entry.lead == "untested" and "holds 200 values" in entry.untested and "counts 400" in entry.untested
+    assert "per_sample.npz" in render(table, "md")
 
 
-def test_per_sample_pt_and_malformed_files(tmp_path) -> None:
-    torch.save({"scenario_id": ["x", "y"], "10/minADE_6": torch.tensor([0.5, 0.7], dtype=torch.float64)}, tmp_path / "per_sample.pt")
-    loaded = load_per_sample(tmp_path)
-    assert list(loaded.scenario_ids) == ["x", "y"] and loaded.values["10/minADE_6"].tolist() == [0.5, 0.7]
-    np.savez(tmp_path / "per_sample.npz", **{"10/minADE_6": np.ones(2)})
-    with pytest.raises(DataError, match="scenario_id"):
-        load_per_sample(tmp_path)
-    np.savez(tmp_path / "per_sample.npz", scenario_id=np.array(["x"]), **{"10/minADE_6": np.ones(2)})
-    with pytest.raises(DataError, match="2 values for 1"):
-        load_per_sample(tmp_path)
-    assert load_per_sample(tmp_path / "nothing") is None
+def _seeded_store(tmp_path, shift: float, seeds: int = 3) -> ResultStore:
+    """ori far behind; it and tapd with ``seeds`` seeds each, tapd better by ``shift`` per seed."""
+    rng = np.random.default_rng(7)
+    ids = np.array([f"s{i}" for i in range(300)])
+    base = rng.uniform(0.5, 1.5, size=300)
+    store = ResultStore(tmp_path / "seeded")
+    for method, offset in (("ori", 1.0), ("it", 0.0), ("tapd", -shift)):
+        for seed in range(seeds if method != "ori" else 1):
+            record = save(store, method, 0.0, seed=seed)
+            values = {n: base + offset + rng.normal(0, 0.01) + rng.normal(0, 0.3, 300) for n in (10, 20)}
+            _per_sample(store, record, values, ids)
+    return store
+
+
+def test_seeds_are_the_unit_and_holm_adjusts_over_the_table(tmp_path) -> None:
+    from scipy import stats
+
+    store = _seeded_store(tmp_path, shift=0.3)
+    (table,) = build_tables(store, ["compare"], metrics=("minADE_6",))
+    text = render(table, "md")
+    tests = [e.test for row in table.rows for cell in row.cells for e in cell if e.test is not None]
+    assert len(tests) == 2 and all(t.test == "welch" and t.unit == "seeds" for t in tests)
+    raw = sorted(t.p_value for t in tests)
+    assert sorted(t.p_adjusted for t in tests) == pytest.approx([2 * raw[0], max(2 * raw[0], raw[1])])
+    per_seed = {m: [load_per_sample(store.run_dir("sim-av2", m, r.config_hash, r.seed)).values["10/minADE_6"].mean()
+                    for r in store.find(method=m)] for m in ("tapd", "it")}
+    expected = stats.ttest_ind(per_seed["tapd"], per_seed["it"], equal_var=False).pvalue
+    assert _entry(table, "tapd").test.p_value == pytest.approx(expected, rel=1e-9)
+    assert "Welch's t-test on the per-seed means" in text and "two trained models" not in text
+    rows = list(csv.DictReader(io.StringIO(render(table, "csv"))))
+    assert {r["p_adjusted"] != "" for r in rows if r["rank"] == "1" and r["obs_len"] in ("10", "20")} == {True}
+
+
+def test_one_seed_against_several_is_untested(tmp_path) -> None:
+    store = _seeded_store(tmp_path, shift=0.3)
+    for record in store.find(method="it"):
+        if record.seed:
+            shutil.rmtree(store.run_dir("sim-av2", "it", record.config_hash, record.seed))
+    (table,) = build_tables(store, ["compare"], metrics=("minADE_6",))
+    entry = _entry(table, "tapd")
+    assert entry.lead == "untested" and "3 seed(s) against 1" in entry.untested
+    assert "°" in md_rows(render(table, "md"))["DeMo_TaPD"][1]
+
+
+def test_a_cell_states_its_own_seed_count(tmp_path) -> None:
+    store = _seeded_store(tmp_path, shift=0.3)
+    record = next(r for r in store.find(method="tapd") if r.seed == 2)
+    del record.metrics[20]                              # seed 2 was not evaluated at length 20
+    store.save(record)
+    (table,) = build_tables(store, ["compare"], metrics=("minADE_6",))
+    cells = md_rows(render(table, "md"))["DeMo_TaPD"]
+    assert cells[2].endswith("(2 of 3 seeds)") and "of 3 seeds" not in cells[1]
+    assert "(2 of 3 seeds)" in render(table, "tex")
+    row = next(r for r in csv.DictReader(io.StringIO(render(table, "csv")))
+               if r["method"] == "tapd" and r["obs_len"] == "20")
+    assert row["n_seeds"] == "2" and "2 of 3 seeds (seeds 0, 1 have a value here)" in row["notes"]
+
+
+def test_non_finite_per_sample_value_is_a_data_error_naming_the_file(tmp_path) -> None:
+    store = _significance_store(tmp_path, lead=0.2)
+    record = store.find(method="it")[0]
+    path = store.run_dir("sim-av2", "it", record.config_hash, 0) / "per_sample.npz"
+    arrays = dict(np.load(path))
+    arrays["10/minADE_6"][3] = np.inf
+    np.savez(path, **arrays)
+    with pytest.raises(DataError, match=r"it/.*per_sample\.npz: key '10/minADE_6' holds 1 non-finite"):
+        build_tables(store, ["compare"], metrics=("minADE_6",))
+    assert main(["tables", "--kind", "compare", "--runs-dir", str(store.root)]) == 2
+
+
+def test_non_finite_record_value_is_never_dropped_from_a_cell(tmp_path) -> None:
+    from lengthbench.reporting.tables.groups import group_records
+
+    store = ResultStore(tmp_path)
+    records = [save(store, "it", 0.5, seed=s) for s in range(3)]
+    records[2].metrics[10]["minADE_6"] = float("nan")  # in memory: loaded records are validated
+    (group,) = group_records(records, store)
+    with pytest.raises(DataError, match=r"metrics\[10\]\[minADE_6\] is nan"):
+        group.stat(10, "minADE_6")
 
 
 # --- every kind ------------------------------------------------------------------------------
@@ -327,7 +417,7 @@ def test_backfill_efficiency_fixed_length_plugplay(full_store) -> None:
     assert qcnet[1:4] == ["1.270", "0.730", "0.160"] and "**" not in "".join(qcnet)
     plug_text = render(plug, "md")
     assert "*HiVT*" in plug_text and "*DeMo*" in plug_text
-    assert md_rows(plug_text)["HiVT_TaPD"][1] == "**0.700**/**1.400**"
+    assert md_rows(plug_text)["HiVT_TaPD"][1] == "**0.700**°/**1.400**°"
 
 
 def test_efficiency_absent_and_malformed(store) -> None:
@@ -352,9 +442,36 @@ def test_unknown_metric_is_a_user_error() -> None:
         parse_metrics("minADE_7")
 
 
+# --- what tables learn from the registries -----------------------------------------------------
+
+
+def test_kinds_come_from_one_registry_in_the_papers_order() -> None:
+    assert KINDS == ("compare", "ablation", "combination", "backfill", "efficiency", "fixed-length", "plugplay")
+    with pytest.raises(UnknownNameError, match="did you mean 'ablation'"):
+        build_tables(ResultStore(None), ["ablatoin"])
+
+
+def test_a_registered_kind_is_built_by_kind_all(store, monkeypatch) -> None:
+    def build(inputs) -> Table:
+        return Table("mine", f"{len(inputs.groups)} groups", ["Method"], [])
+
+    monkeypatch.setitem(TABLE_KINDS._entries, "mine", TableKind("mine", build, order=15))
+    assert table_kinds().index("mine") == 1
+    assert [t.caption for t in build_tables(store, ["mine"])] == ["5 groups"]
+
+
+def test_labels_and_order_come_from_the_method_classes(store, monkeypatch) -> None:
+    monkeypatch.setattr(METHODS.get("ori"), "label", "Original")
+    monkeypatch.setattr(METHODS.get("ori"), "order", 95)
+    save(store, "retired", 0.8)  # a record of a method that is no longer registered
+    (table,) = build_tables(store, ["compare"])
+    assert [r.stub[0] for r in table.rows] == ["DeMo_IT", "DeMo_TaPD", "DeMo_Original", "DeMo_retired"]
+
+
 def test_cli_writes_every_kind(full_store, tmp_path, capsys) -> None:
     out = tmp_path / "tables"
-    assert main(["tables", "--runs-dir", str(full_store.root), "--kind", "all", "--format", "tex", "--out", str(out)]) == 0
+    assert main(["tables", "--runs-dir", str(full_store.root), "--kind", "all", "--format", "tex", "--out",
+                 str(out)]) == 0
     assert sorted(p.name for p in out.iterdir()) == sorted([f"{k}.tex" for k in KINDS] + ["README.md"])
     index = (out / "README.md").read_text()
     assert "--kind all" in index and "lengthbench tables" in index and all(f"({k}.tex)" in index for k in KINDS)
@@ -382,7 +499,7 @@ def test_fixed_length_shows_the_paper_convention_beside_the_paper(tmp_path) -> N
     assert [c.metrics for c in table.columns] == [("minFDE_6",), ("minADE_6_indep",), ("MR_6",)]
     text = render(table, "md")
     rows = md_rows(text)
-    assert rows["DeMo_TaPD"][2] == "**0.220**"         # 0.5 + 1/50 - 0.3, not the official 0.520
+    assert rows["DeMo_TaPD"][2] == "**0.220**°"        # 0.5 + 1/50 - 0.3, not the official 0.520
     assert rows["DeMo_Ori"][2] == "<u>0.670</u>"
     assert rows["QCNet [paper]"][2] == "0.730"          # the paper's minADE_6 is the same quantity
     assert "0.520" not in text
@@ -470,4 +587,5 @@ def test_every_record_table_prints_caveats_once_naming_method_and_seeds(caveat_s
 def test_records_without_caveats_add_no_marks(store) -> None:
     (table,) = build_tables(store, ["compare"])
     assert not any(row.marks for row in table.rows) and not any("caveat" in n for n in table.notes)
-    assert all(r["notes"] == "" for r in csv.DictReader(io.StringIO(render(table, "csv"))))
+    assert all(r["notes"] in ("", "lead untested: no per-sample file beside a run's record")
+               for r in csv.DictReader(io.StringIO(render(table, "csv"))))

@@ -13,13 +13,12 @@ session's backend alone.
   and the hidden true past orange.
 
 The CLI's scene figure loads each method from its run record the way ``lengthbench eval`` does
-(``runner.build_method`` + ``train.load_checkpoint``) and predicts the first validation scenes
+(``engine.runner.load_trained_method``) and predicts the first validation scenes
 at the shortest standard length.
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from pathlib import Path
@@ -30,7 +29,10 @@ import torch
 
 from lengthbench.core.errors import UserError
 from lengthbench.engine.records import ResultStore, RunRecord
-from lengthbench.reporting.tables.kinds import DEFAULT_METRICS, RunGroup, compare_groups, group_records, method_label, method_sort_key
+from lengthbench.reporting.methods import method_label, method_sort_key
+from lengthbench.reporting.tables.compare import compare_groups
+from lengthbench.reporting.tables.groups import RunGroup, group_records
+from lengthbench.reporting.tables.rows import DEFAULT_METRICS
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -39,9 +41,10 @@ if TYPE_CHECKING:
     from lengthbench.core.method import Method, Prediction
 
 __all__ = ["save_figure", "plot_error_vs_length", "plot_gap", "plot_scenes", "scene_predictions",
-           "load_trained_method", "plot_from_args", "SCENE_COUNT"]
+           "load_trained_method", "write_plots", "SCENE_COUNT", "PLOT_KINDS"]
 
 SCENE_COUNT = 4
+PLOT_KINDS = ("length", "gap", "scene")
 COLORS = {"history": "black", "future": "red", "modes": "green", "backfill": "tab:blue", "hidden": "orange",
           "lanes": "0.8", "agents": "0.6"}
 
@@ -90,7 +93,7 @@ def plot_error_vs_length(groups: Sequence[RunGroup], stem: str | Path,
     lengths = _lengths(groups)
     figure = _figure(4.2 * len(metrics), 3.4)
     axes = figure.subplots(1, len(metrics), squeeze=False)[0]
-    for ax, metric in zip(axes, metrics):
+    for ax, metric in zip(axes, metrics, strict=True):
         for group in groups:
             mean, std = _series(group, metric, lengths)
             ax.errorbar(lengths, mean, yerr=std, marker="o", markersize=3, capsize=3,
@@ -112,7 +115,7 @@ def plot_gap(groups: Sequence[RunGroup], stem: str | Path, metrics: Sequence[str
     figure = _figure(4.2 * len(metrics), 3.4)
     axes = figure.subplots(1, len(metrics), squeeze=False)[0]
     labels = [method_label(g.method, g.backbone) for g in groups]
-    for ax, metric in zip(axes, metrics):
+    for ax, metric in zip(axes, metrics, strict=True):
         gaps = []
         for group in groups:
             low, high = group.stat(short, metric), group.stat(full, metric)
@@ -153,7 +156,7 @@ def _arrow(ax: "Axes", points: np.ndarray, color: str, style: str = "-", label: 
 
 def _draw_lanes(ax: "Axes", batch: Mapping, index: int) -> None:
     lanes, lane_valid, lane_mask = (_np(batch[k][index]) for k in ("lane_points", "lane_valid", "lane_mask"))
-    for points, valid, real in zip(lanes, lane_valid.astype(bool), lane_mask.astype(bool)):
+    for points, valid, real in zip(lanes, lane_valid.astype(bool), lane_mask.astype(bool), strict=True):
         if real and valid.any():
             ax.plot(points[valid, 0], points[valid, 1], color=COLORS["lanes"], linewidth=0.8, zorder=0)
 
@@ -169,7 +172,8 @@ def _draw_scene(ax: "Axes", batch: Mapping, prediction: "Prediction", index: int
     ax.plot(observed[:, 0], observed[:, 1], "-", color=COLORS["history"], linewidth=2.0, label="observed history")
     _arrow(ax, np.vstack([observed[-1:], future]), COLORS["future"], label="ground-truth future")
     for number, mode in enumerate(modes):
-        _arrow(ax, np.vstack([observed[-1:], mode]), COLORS["modes"], "--", label="predicted modes" if number == 0 else None)
+        _arrow(ax, np.vstack([observed[-1:], mode]), COLORS["modes"], "--",
+               label="predicted modes" if number == 0 else None)
     shown = [observed, future, modes.reshape(-1, 2)]
     if prediction.backfill is not None and hidden > 0:
         true_past = history[:hidden + 1][valid[:hidden + 1]]
@@ -221,7 +225,7 @@ def plot_scenes(batch: Mapping, predictions: Mapping[str, "Prediction"], obs_len
                 ax.set_ylabel(str(ids[index])[:16], fontsize="small")
     handles, names = [], []
     for ax in axes.flat:
-        for handle, name in zip(*ax.get_legend_handles_labels()):
+        for handle, name in zip(*ax.get_legend_handles_labels(), strict=True):
             if name not in names:
                 handles.append(handle)
                 names.append(name)
@@ -230,7 +234,8 @@ def plot_scenes(batch: Mapping, predictions: Mapping[str, "Prediction"], obs_len
     return save_figure(figure, stem)
 
 
-def scene_predictions(methods: Mapping[str, "Method"], batch: Mapping, obs_len: int, protocol) -> dict[str, "Prediction"]:
+def scene_predictions(methods: Mapping[str, "Method"], batch: Mapping, obs_len: int,
+                      protocol) -> dict[str, "Prediction"]:
     """Each method's prediction on ``batch`` truncated to ``obs_len`` (the evaluator's one truncation)."""
     from lengthbench.core.protocol import truncate_batch
 
@@ -306,25 +311,25 @@ def _plot_groups(store: ResultStore, dataset: str, methods: Optional[Sequence[st
     return groups
 
 
-def plot_from_args(args: argparse.Namespace) -> int:
-    """``lengthbench plot``: write the requested figures (PNG + PDF) into ``--out``."""
-    store = ResultStore(args.runs_dir)
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
-    groups = _plot_groups(store, args.dataset, methods)
-    out = Path(args.out)
-    kinds = ("length", "gap", "scene") if args.kind == "all" else (args.kind,)
+def write_plots(store: ResultStore, dataset: str, methods: Optional[Sequence[str]], out: Path,
+                kinds: Optional[Sequence[str]] = None, obs_len: Optional[int] = None, scenes: int = SCENE_COUNT,
+                data_root: Optional[str] = None, cache_dir: Optional[str] = None) -> list[Path]:
+    """``lengthbench plot``: the figures of ``kinds`` (None: every kind in ``PLOT_KINDS``, skipping the
+    scene figure with a line on stderr when it cannot be drawn) into ``out``; the written paths."""
+    groups = _plot_groups(store, dataset, methods)
+    chosen = PLOT_KINDS if kinds is None else tuple(kinds)
     paths: list[Path] = []
-    if "length" in kinds:
-        paths += plot_error_vs_length(groups, out / f"length_{args.dataset}")
-    if "gap" in kinds:
-        paths += plot_gap(groups, out / f"gap_{args.dataset}")
-    if "scene" in kinds:
+    if "length" in chosen:
+        paths += plot_error_vs_length(groups, out / f"length_{dataset}")
+    if "gap" in chosen:
+        paths += plot_gap(groups, out / f"gap_{dataset}")
+    if "scene" in chosen:
         try:
-            paths += _scene_figure(groups, store, out, args.obs_len, args.scenes, args.data_root, args.cache_dir)
+            paths += _scene_figure(groups, store, out, obs_len, scenes, data_root, cache_dir)
         except UserError as error:
-            if args.kind != "all":
+            if kinds is not None:
                 raise
             print(f"skipped the scene figure: {error}", file=sys.stderr)
     for path in paths:
         print(f"wrote {path}", file=sys.stderr)
-    return 0
+    return paths

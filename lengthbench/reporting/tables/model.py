@@ -4,11 +4,17 @@ A ``Table`` has stub columns (method, setting, check marks …), value ``Column`
 an observation length, or a metric), and ``Row``s grouped into sections. Each cell holds one
 ``Entry`` per metric (``0.617/1.203`` is two entries), each a seed ``Stat`` (mean, std, n).
 ``rank_table`` marks the best (rank 1) and second best (rank 2) per column, metric and
-section, lower being better; ``tables_render`` turns a Table into Markdown, LaTeX or CSV.
+section, lower being better; ``render`` turns a Table into Markdown, LaTeX or CSV.
 
 Footnotes: an ``Entry`` whose record lacks its metric carries the reason in ``unavailable``
 (rendered ``—``, never another metric in its place); a ``Row`` carries its runs' ``Caveat``s
 (``record.notes["caveats"]``) and the footnote ``marks`` the table builder gave them.
+
+Leads: every best (rank 1) is in exactly one of three states (``Entry.lead``): ``SIGNIFICANT``
+(its test rejects after the table's Holm adjustment, with the lead's sign and an interval below
+zero), ``NOT_SIGNIFICANT`` (tested, not significant) or ``UNTESTED`` (no test: no per-sample
+files, a tie, seed counts that allow no test …, with the reason in ``Entry.untested``). The
+renderers mark the last two; an unmarked best therefore always means a significant lead.
 """
 
 from __future__ import annotations
@@ -20,9 +26,14 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from lengthbench.reporting.statistics import PairedResult
+from lengthbench.reporting.statistics import LeadTest
 
-__all__ = ["Stat", "Entry", "Caveat", "Column", "Row", "Table", "rank_table", "rank_cells"]
+__all__ = ["Stat", "SeedRun", "Entry", "Caveat", "Column", "Row", "Table", "rank_table", "rank_cells",
+           "SIGNIFICANT", "NOT_SIGNIFICANT", "UNTESTED"]
+
+SIGNIFICANT = "significant"
+NOT_SIGNIFICANT = "not significant"
+UNTESTED = "untested"
 
 
 @dataclass(frozen=True)
@@ -35,12 +46,26 @@ class Stat:
 
     @classmethod
     def of(cls, values: Sequence[float]) -> Optional["Stat"]:
-        """The statistic of the finite values, or None when there are none."""
-        finite = [float(v) for v in values if v is not None and math.isfinite(float(v))]
-        if not finite:
+        """The statistic of ``values``, or None when there are none. A non-finite value is a
+        ``ValueError`` (never dropped: the cell would average fewer seeds than it says)."""
+        values = [float(v) for v in values]
+        if not values:
             return None
-        std = float(np.std(finite, ddof=1)) if len(finite) > 1 else float("nan")
-        return cls(mean=float(np.mean(finite)), std=std, n=len(finite))
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"Stat.of: non-finite value among {values}")
+        std = float(np.std(values, ddof=1)) if len(values) > 1 else float("nan")
+        return cls(mean=float(np.mean(values)), std=std, n=len(values))
+
+
+@dataclass(frozen=True)
+class SeedRun:
+    """One seed's run behind an entry: its folder (for the per-sample file), its record's value
+    and sample ``count`` (None when the record has none) — what the per-sample file must match."""
+
+    seed: int
+    run_dir: Optional[Path]
+    value: float
+    count: Optional[float] = None
 
 
 @dataclass
@@ -51,7 +76,11 @@ class Entry:
         metric: the metric key (``minADE_6`` …).
         stat: its seed statistic, None when the row has no value there.
         rank: 1 best, 2 second best, 0 not ranked.
-        test: for a rank-1 entry whose lead was tested on per-sample data, the paired result.
+        test: for a rank-1 entry whose lead was tested on per-sample data, the test (its
+            ``p_adjusted`` Holm-adjusted within the table).
+        untested: for a rank-1 entry without a test, why (a footnote reason).
+        runs: the seeds behind ``stat`` (``SeedRun``: folder, record value, count).
+        n_runs: seeds of the row's group here; a ``stat.n`` below it is shown as "2 of 3 seeds".
         published: a number from the paper (``leaderboards/reference``), not one of our runs.
         unavailable: why there is no value although the row has runs here (e.g. the record
             predates the metric); empty otherwise. Rendered ``—`` with a footnote.
@@ -61,14 +90,32 @@ class Entry:
     metric: str
     stat: Optional[Stat] = None
     rank: int = 0
-    test: Optional[PairedResult] = None
+    test: Optional[LeadTest] = None
     published: bool = False
     unavailable: str = ""
     lacking_seeds: tuple[int, ...] = ()
+    untested: str = ""
+    runs: tuple[SeedRun, ...] = ()
+    n_runs: int = 0
+
+    @property
+    def lead(self) -> str:
+        """For a best (rank 1): ``SIGNIFICANT``, ``NOT_SIGNIFICANT`` or ``UNTESTED`` (no test, for
+        whatever reason, including a table that never ran one); ``""`` for any other entry."""
+        if self.rank != 1:
+            return ""
+        if self.test is None:
+            return UNTESTED
+        return SIGNIFICANT if self.test.significant else NOT_SIGNIFICANT
 
     @property
     def lead_not_significant(self) -> bool:
-        return self.rank == 1 and self.test is not None and not self.test.significant
+        return self.lead == NOT_SIGNIFICANT
+
+    @property
+    def seeds_short(self) -> bool:
+        """Fewer seeds behind the value than the row's group has (the cell says "k of n seeds")."""
+        return self.stat is not None and not self.published and self.n_runs > self.stat.n
 
 
 @dataclass(frozen=True)

@@ -74,7 +74,8 @@ def _parse(row: dict[str, str], path: Path, line: int) -> ReferenceRow:
         value = float(row["value"])
         obs_len = int(row["obs_len"]) if row["obs_len"] else None
     except ValueError:
-        raise DataError(path, f"line {line}: value {row['value']!r} / obs_len {row['obs_len']!r} is not a number") from None
+        raise DataError(path, f"line {line}: value {row['value']!r} / obs_len {row['obs_len']!r} "
+                              "is not a number") from None
     return ReferenceRow(**{**row, "value": value, "obs_len": obs_len})
 
 

@@ -1,9 +1,10 @@
 """Render a ``Table`` as Markdown (GitHub), LaTeX (a booktabs ``tabular``) or long-format CSV.
 
-- Markdown: best ``**x**``, second ``<u>x</u>``, a ``†`` after a best whose lead over the second
-  best is not significant; ``–`` no value, ``—`` a value the record lacks (footnoted); a row's
-  caveat marks (``[c1]``) after its first stub cell; sections as italic rows; caption above,
-  notes (footnotes) below.
+- Markdown: best ``**x**``, second ``<u>x</u>``; after a best, ``†`` when its lead over the second
+  best is not significant and ``°`` when it is untested (no mark: a significant lead; see
+  ``tables.significance``); a value over fewer seeds than its row has says so (``0.6 (2 of 3
+  seeds)``); ``–`` no value, ``—`` a value the record lacks (footnoted); a row's caveat marks
+  (``[c1]``) after its first stub cell; sections as italic rows; caption above, notes below.
 - LaTeX: one ``tabular`` environment (``\\toprule``/``\\midrule``/``\\bottomrule``, grouped
   headers with ``\\multicolumn`` and ``\\cmidrule``, ``\\textbf``/``\\underline``); notes are
   full-width rows after ``\\bottomrule``, so the output is a complete table body for a
@@ -11,6 +12,10 @@
 - CSV: one row per table row × column × metric with the seed statistics (``CSV_COLUMNS``); an
   entry the record lacks has a row with an empty ``mean`` and the reason in ``notes``, which also
   holds the caveats of the row's runs on that dataset (``[c1] text (seeds 0, 1)``, ``; ``-joined).
+  A best's row has its ``lead`` (significant / not significant / untested), the test's
+  ``p_value`` and Holm-adjusted ``p_adjusted``, the ``estimate`` (best − second) with its
+  ``ci_low``/``ci_high``, the ``test`` (welch / paired-t), its ``unit`` (seeds / scenarios) and
+  ``n_scenarios``; an untested one has the reason in ``notes``, as has a value over fewer seeds.
 """
 
 from __future__ import annotations
@@ -21,18 +26,20 @@ import math
 import unicodedata
 from typing import Callable, Final, Sequence
 
-from lengthbench.reporting.tables.model import Column, Entry, Row, Table
+from lengthbench.reporting.tables.model import NOT_SIGNIFICANT, UNTESTED, Column, Entry, Row, Table
 
-__all__ = ["FORMATS", "CSV_COLUMNS", "render", "render_markdown", "render_latex", "render_csv", "latex_escape",
+__all__ = ["FORMATS", "CSV_COLUMNS", "DAGGER", "UNTESTED_MARK", "render", "render_markdown", "render_latex",
+           "render_csv", "latex_escape",
            "format_stat"]
 
 FORMATS: Final = ("md", "tex", "csv")
 MISSING: Final = "–"
 UNAVAILABLE: Final = "—"
 DAGGER: Final = "†"
+UNTESTED_MARK: Final = "°"
 CSV_COLUMNS: Final = ("kind", "section", "row", "method", "setting", "dataset", "config_hash", "obs_len",
-                      "column", "metric", "mean", "std", "n_seeds", "rank", "p_value", "ci_low", "ci_high",
-                      "test", "source", "notes")
+                      "column", "metric", "mean", "std", "n_seeds", "rank", "lead", "p_value", "p_adjusted",
+                      "estimate", "ci_low", "ci_high", "test", "unit", "n_scenarios", "source", "notes")
 
 
 def format_stat(entry: Entry, digits: int) -> str:
@@ -46,24 +53,38 @@ def format_stat(entry: Entry, digits: int) -> str:
     return text
 
 
+def _seeds_suffix(entry: Entry) -> str:
+    """`` (2 of 3 seeds)`` when fewer seeds are behind the value than its row has."""
+    if not entry.seeds_short:
+        return ""
+    return f" ({entry.stat.n} of {entry.n_runs} seed{'s' if entry.n_runs > 1 else ''})"
+
+
 def _cell(entries: Sequence[Entry], digits: int, escape: Callable[[str], str], bold: Callable[[str], str],
-          under: Callable[[str], str], dagger: str) -> str:
-    """The entries of one cell joined by ``/``, each escaped, marked by rank, daggered if its lead is not significant."""
+          under: Callable[[str], str], dagger: str, untested: str) -> str:
+    """The entries of one cell joined by ``/``, each escaped, marked by rank; a best's lead marked
+    ``dagger`` (not significant) or ``untested``; the seed count where it is short of the row's."""
     parts = []
     for entry in entries:
         text = escape(format_stat(entry, digits))
         text = bold(text) if entry.rank == 1 else under(text) if entry.rank == 2 else text
-        parts.append(text + (dagger if entry.lead_not_significant else ""))
+        mark = {NOT_SIGNIFICANT: dagger, UNTESTED: untested}.get(entry.lead, "")
+        parts.append(text + mark + escape(_seeds_suffix(entry)))
     return "/".join(parts)
 
 
+def _md_escape(text: str) -> str:
+    """``|`` escaped for a Markdown table cell."""
+    return text.replace("|", "\\|")
+
+
 def _md_cell(entries: Sequence[Entry], digits: int) -> str:
-    return _cell(entries, digits, lambda t: t.replace("|", "\\|"), lambda t: f"**{t}**", lambda t: f"<u>{t}</u>", DAGGER)
+    return _cell(entries, digits, _md_escape, lambda t: f"**{t}**", lambda t: f"<u>{t}</u>", DAGGER, UNTESTED_MARK)
 
 
 def _tex_cell(entries: Sequence[Entry], digits: int) -> str:
     return _cell(entries, digits, latex_escape, lambda t: rf"\textbf{{{t}}}", lambda t: rf"\underline{{{t}}}",
-                 r"$^\dagger$")
+                 r"$^\dagger$", r"$^\circ$")
 
 
 def _stub(row: Row, mark: Callable[[str], str], escape: Callable[[str], str]) -> list[str]:
@@ -81,7 +102,7 @@ def _header_labels(table: Table) -> list[str]:
 
 def render_markdown(table: Table) -> str:
     """GitHub-flavoured Markdown; ``|`` inside cells is escaped."""
-    esc = lambda text: text.replace("|", "\\|")
+    esc = _md_escape
     header = [esc(h) for h in table.stub_headers] + [esc(h) for h in _header_labels(table)]
     lines = [f"**{esc(table.caption)}**", "", "| " + " | ".join(header) + " |",
              "|" + "|".join([":--"] * len(table.stub_headers) + [":-:"] * len(table.columns)) + "|"]
@@ -195,7 +216,7 @@ def _caveat_notes(row: Row, dataset: str) -> list[str]:
         if caveat.dataset == dataset:
             texts.setdefault(caveat.text, []).append(caveat.seed)
     # add_footnotes gives row.marks in the order of the row's distinct caveat texts
-    marks = dict(zip(dict.fromkeys(c.text for c in row.caveats), row.marks))
+    marks = dict(zip(dict.fromkeys(c.text for c in row.caveats), row.marks, strict=False))
     out = []
     for text, seeds in texts.items():
         seeds = sorted(set(seeds))
@@ -208,7 +229,7 @@ def csv_rows(table: Table) -> list[dict[str, str]]:
     """One dict per row × column × metric that has a value or is unavailable (keys ``CSV_COLUMNS``)."""
     out = []
     for row in table.rows:
-        for column, entries in zip(table.columns, row.cells):
+        for column, entries in zip(table.columns, row.cells, strict=True):
             caveats = _caveat_notes(row, column.dataset)
             for entry in entries:
                 if entry.stat is None:
@@ -222,6 +243,12 @@ def csv_rows(table: Table) -> list[dict[str, str]]:
                                     "notes": "; ".join([f"unavailable: {entry.unavailable}"] + caveats)})
                     continue
                 test = entry.test
+                notes = []
+                if entry.lead == UNTESTED:
+                    notes.append(f"lead untested: {entry.untested or 'no test was run for this table'}")
+                if entry.seeds_short:
+                    notes.append(f"{entry.stat.n} of {entry.n_runs} seeds (seeds "
+                                 f"{', '.join(str(r.seed) for r in entry.runs)} have a value here)")
                 out.append({
                     "kind": table.kind, "section": row.section, "row": " ".join(s for s in row.stub if s),
                     "method": row.method, "setting": row.setting, "dataset": column.dataset,
@@ -229,9 +256,14 @@ def csv_rows(table: Table) -> list[dict[str, str]]:
                     "obs_len": "" if column.obs_len is None else str(column.obs_len), "column": column.label,
                     "metric": entry.metric, "mean": _number(entry.stat.mean), "std": _number(entry.stat.std),
                     "n_seeds": "" if entry.published else str(entry.stat.n), "rank": str(entry.rank or ""),
-                    "p_value": _number(test.p_value) if test else "", "ci_low": _number(test.ci_low) if test else "",
-                    "ci_high": _number(test.ci_high) if test else "", "test": test.test if test else "",
-                    "source": row.source, "notes": "; ".join(caveats),
+                    "lead": entry.lead,
+                    "p_value": _number(test.p_value) if test else "",
+                    "p_adjusted": _number(test.p_adjusted) if test and test.p_adjusted is not None else "",
+                    "estimate": _number(test.estimate) if test else "",
+                    "ci_low": _number(test.ci_low) if test else "", "ci_high": _number(test.ci_high) if test else "",
+                    "test": test.test if test else "", "unit": test.unit if test else "",
+                    "n_scenarios": str(test.n_scenarios) if test else "",
+                    "source": row.source, "notes": "; ".join(notes + caveats),
                 })
     return out
 

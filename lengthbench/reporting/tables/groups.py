@@ -1,0 +1,181 @@
+"""Run records → groups of seeds (one method × dataset × config), and choosing one config per row.
+
+A ``RunGroup`` holds the seeds of one (dataset, method, config hash); its ``stat`` is the seed
+statistic a cell shows. When a dataset holds several configs of one method for a table,
+``choose_configs`` keeps the one with the most seeds (then the newest) and names the others in a
+note. ``NoRecords`` is what a table kind raises when it has nothing to show.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Optional, Sequence
+
+from lengthbench.core.errors import DataError, UserError
+from lengthbench.engine.records import ResultStore, RunRecord
+from lengthbench.reporting.tables.model import Caveat, SeedRun, Stat
+
+__all__ = ["NoRecords", "RunGroup", "record_caveats", "group_records", "load_records", "require_groups",
+           "choose_configs", "ordered_datasets", "on_demo_with_default_lengths"]
+
+
+class NoRecords(UserError):
+    """A table kind has nothing to show; the message says which command writes what it needs."""
+
+
+@dataclass
+class RunGroup:
+    """The seeds of one method × dataset × config.
+
+    Attributes:
+        records: one RunRecord per seed (sorted by seed); ``run_dirs`` their folders.
+    """
+
+    dataset: str
+    method: str
+    config_hash: str
+    records: list[RunRecord]
+    run_dirs: list[Path] = field(default_factory=list)
+
+    @property
+    def config(self) -> dict:
+        return self.records[0].config
+
+    @property
+    def backbone(self) -> Optional[str]:
+        return self.config.get("backbone")
+
+    @property
+    def protocol_name(self) -> str:
+        return str(self.records[0].protocol.get("name", ""))
+
+    @property
+    def standard_lengths(self) -> tuple[int, ...]:
+        return tuple(int(x) for x in self.records[0].protocol.get("lengths", ()))
+
+    @property
+    def t_obs(self) -> int:
+        protocol = self.records[0].protocol
+        return int(protocol.get("t_obs") or max(self.standard_lengths or max(self.records[0].metrics)))
+
+    @property
+    def train_lengths(self) -> Optional[tuple[int, ...]]:
+        lengths = self.config.get("train_lengths")
+        return tuple(int(x) for x in lengths) if lengths is not None else None
+
+    @property
+    def default_lengths(self) -> bool:
+        """Trained on the protocol's standard lengths (or trains nothing)."""
+        return self.train_lengths is None or not self.standard_lengths or self.train_lengths == self.standard_lengths
+
+    @property
+    def newest(self) -> str:
+        return max(r.created_at for r in self.records)
+
+    def _tables(self, backfill: bool) -> list[dict]:
+        return [r.backfill_metrics if backfill else r.metrics for r in self.records]
+
+    def lengths(self, backfill: bool = False) -> set[int]:
+        return set().union(*(set(t) for t in self._tables(backfill)))
+
+    def seed_runs(self, obs_len: int, metric: str, backfill: bool = False) -> tuple[SeedRun, ...]:
+        """The seeds with a value of ``metric`` at ``obs_len``: folder, value and sample count.
+
+        Raises:
+            DataError: a seed's value is not finite (a record built in memory; loaded records
+                are validated), naming the record — never dropped from the seed statistic.
+        """
+        runs = []
+        for record, run_dir, table in zip(self.records, self._dirs(), self._tables(backfill), strict=True):
+            if metric not in table.get(obs_len, {}):
+                continue
+            value = float(table[obs_len][metric])
+            if not math.isfinite(value):
+                raise DataError(record.location or f"{self.dataset}/{self.method}/{record.run_id}",
+                                f"{'backfill_' if backfill else ''}metrics[{obs_len}][{metric}] is {value} "
+                                "(not finite); rerun eval")
+            count = table[obs_len].get("count")
+            runs.append(SeedRun(record.seed, run_dir, value, float(count) if count is not None else None))
+        return tuple(runs)
+
+    def _dirs(self) -> list[Optional[Path]]:
+        return list(self.run_dirs) if len(self.run_dirs) == len(self.records) else [None] * len(self.records)
+
+    def stat(self, obs_len: int, metric: str, backfill: bool = False) -> Optional[Stat]:
+        """The seed statistic of ``metric`` at ``obs_len`` over the seeds that have it (None when
+        none has; ``seed_runs`` names them; a non-finite value is a ``DataError``)."""
+        return Stat.of([run.value for run in self.seed_runs(obs_len, metric, backfill)])
+
+    def lacking(self, obs_len: int, metric: str, backfill: bool = False) -> list[int]:
+        """Seeds evaluated at ``obs_len`` whose record has no ``metric`` there (older records)."""
+        return [record.seed for record, table in zip(self.records, self._tables(backfill), strict=True)
+                if obs_len in table and metric not in table[obs_len]]
+
+    def caveats(self) -> list[Caveat]:
+        """Every seed's ``record.notes["caveats"]``."""
+        return [Caveat(self.dataset, r.seed, text) for r in self.records for text in record_caveats(r)]
+
+
+def record_caveats(record: RunRecord) -> list[str]:
+    """The human-readable caveats a method recorded (``record.notes["caveats"]``: a list of strings;
+    a lone string counts as one), without empty or repeated ones."""
+    value = record.notes.get("caveats") or []
+    texts = list(value) if isinstance(value, (list, tuple)) else [value]
+    return list(dict.fromkeys(" ".join(str(text).split()) for text in texts if str(text).strip()))
+
+
+def group_records(records: Iterable[RunRecord], store: ResultStore) -> list[RunGroup]:
+    """Records grouped by (dataset, method, config hash), seeds sorted; groups in a stable order."""
+    groups: dict[tuple[str, str, str], RunGroup] = {}
+    for record in sorted(records, key=lambda r: (r.dataset, r.method, r.config_hash, r.seed)):
+        key = (record.dataset, record.method, record.config_hash)
+        group = groups.setdefault(key, RunGroup(record.dataset, record.method, record.config_hash, []))
+        group.records.append(record)
+        group.run_dirs.append(store.run_dir(record.dataset, record.method, record.config_hash, record.seed))
+    return list(groups.values())
+
+
+def load_records(store: ResultStore, datasets: Optional[Sequence[str]] = None) -> list[RunRecord]:
+    """Complete records of the given datasets (all when None); may be empty."""
+    if not datasets:
+        return store.find()
+    return [record for dataset in datasets for record in store.find(dataset=dataset)]
+
+
+def require_groups(groups: Sequence[RunGroup], message: str) -> None:
+    """``NoRecords(message)`` when ``groups`` is empty."""
+    if not groups:
+        raise NoRecords(message)
+
+
+def on_demo_with_default_lengths(group: RunGroup) -> bool:
+    """The groups most tables show: the ``demo`` backbone (or none) and the default training lengths."""
+    return group.backbone in (None, "demo") and group.default_lengths
+
+
+def choose_configs(groups: Sequence[RunGroup], key: Callable[[RunGroup], tuple], notes: list[str]) -> list[RunGroup]:
+    """One group per ``(dataset, key(group))``: most seeds, then newest; the others are named in ``notes``."""
+    chosen: dict[tuple, list[RunGroup]] = {}
+    for group in groups:
+        chosen.setdefault((group.dataset, key(group)), []).append(group)
+    kept = []
+    for (dataset, _), candidates in chosen.items():
+        candidates.sort(key=lambda g: (len(g.records), g.newest), reverse=True)
+        kept.append(candidates[0])
+        if len(candidates) > 1:
+            others = ", ".join(g.config_hash for g in candidates[1:])
+            notes.append(f"{candidates[0].method} on {dataset}: showing config {candidates[0].config_hash} "
+                         f"({len(candidates[0].records)} seeds); also in the store: {others}")
+    return kept
+
+
+def _dataset_rank(groups: Sequence[RunGroup], dataset: str) -> tuple[int, str]:
+    protocol = next((g.protocol_name for g in groups if g.dataset == dataset), "")
+    return ({"av2": 0, "av1": 1}.get(protocol, 2), dataset)
+
+
+def ordered_datasets(groups: Sequence[RunGroup]) -> list[str]:
+    """Datasets of the groups, AV2-protocol ones first (left), then AV1, then others."""
+    return sorted({g.dataset for g in groups}, key=lambda d: _dataset_rank(groups, d))
