@@ -17,11 +17,12 @@ from __future__ import annotations
 import os
 
 import torch
-
 from _bench import report, timed_only
-from lengthbench.reporting.efficiency import load_scene_set, probe_methods
+
+from lengthbench.core.config import RunConfig
 from lengthbench.core.protocol import truncate_batch
-from lengthbench.engine.runner import RunSpec, build_method
+from lengthbench.engine.runner import build_method
+from lengthbench.reporting.efficiency import load_scene_set, probe_methods
 
 PRESET = os.environ.get("LENGTHBENCH_BENCH_PRESET", "quick")
 LENGTHS = (10, 20, 30, 40, 50)
@@ -32,7 +33,8 @@ TARGET_OVER_FLOPS = 1.2
 
 
 def _methods(preset: str):
-    methods = [build_method(RunSpec(method=name, dataset="sim-av2", preset=preset))[0] for name in ("it", "tapd")]
+    methods = [build_method(RunConfig.parse(method=name, dataset="sim-av2", preset=preset))[0] for name in ("it",
+                                                                                                            "tapd")]
     for method in methods:
         method.train_mode(False)
     return methods
@@ -139,7 +141,7 @@ def sweep(preset: str, repeats: int, length: int = 10) -> None:
     print("stage-1 forward (OAF on V stacked lengths + PKD), 16 agents, 64 lanes:")
     for count in range(1, len(tapd.lengths) + 1):
         lengths = tapd.lengths[-count:]
-        flops = count_flops(lambda: tapd.oaf.forward_lengths(batch, lengths)).total / 1e9
+        flops = count_flops(lambda lengths=lengths: tapd.oaf.forward_lengths(batch, lengths)).total / 1e9
         base = base or flops
         print(f"  V={count} lengths {lengths}: {flops:.3f} GFLOPs ({flops / base:.2f}x one length)")
 

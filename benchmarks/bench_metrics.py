@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from _bench import interleaved, report, timed_only
 from av2.datasets.motion_forecasting.eval import metrics as av2_metrics
 
-from _bench import interleaved, report, timed_only
 from lengthbench.core.metrics import forecast_metrics
 
 SAMPLES = 10_000

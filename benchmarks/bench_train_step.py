@@ -21,13 +21,14 @@ from __future__ import annotations
 import os
 
 import torch
-
 from _bench import interleaved, report, timed_only
-from lengthbench.data.cache import load_split
-from lengthbench.data.sample import collate
+
+from lengthbench.core.config import RunConfig
 from lengthbench.core.method import truncated_loss
 from lengthbench.core.presets import get_preset
-from lengthbench.engine.runner import RunSpec, build_method
+from lengthbench.data.cache import load_split
+from lengthbench.data.sample import collate
+from lengthbench.engine.runner import build_method
 from tapd.schedule import alpha_schedule
 
 TARGET = 3.5
@@ -36,8 +37,8 @@ BATCH = int(os.environ.get("LENGTHBENCH_BENCH_BATCH", "0")) or get_preset(PRESET
 
 
 def _methods(preset: str):
-    ori = build_method(RunSpec(method="ori", dataset="sim-av2", preset=preset))[0]
-    tapd = build_method(RunSpec(method="tapd", dataset="sim-av2", preset=preset))[0]
+    ori = build_method(RunConfig.parse(method="ori", dataset="sim-av2", preset=preset))[0]
+    tapd = build_method(RunConfig.parse(method="tapd", dataset="sim-av2", preset=preset))[0]
     tapd._alpha = alpha_schedule(tapd.options["alpha_schedule"], get_preset(preset).epochs)  # set by fit()
     for method in (ori, tapd):
         method.train_mode(True)
@@ -121,5 +122,6 @@ def test_train_step_tapd_vs_ori(benchmark, tmp_path) -> None:
                       f"ori {seconds['ori']:.2f} s, tapd stage 1 ({len(tapd.lengths)} lengths stacked) "
                       f"{seconds['tapd']:.2f} s, naive {len(tapd.lengths)} passes {seconds['naive']:.2f} s "
                       f"({seconds['naive'] / seconds['ori']:.2f}x ori); tapd/ori",
-           ratio, f"<= {TARGET}", ratio <= TARGET, cpu_ratio, **{f"{k}_s": round(v, 3) for k, v in seconds.wall.items()},
+           ratio, f"<= {TARGET}", ratio <= TARGET, cpu_ratio, **{f"{k}_s": round(v, 3) for k,
+                                                                 v in seconds.wall.items()},
            naive_over_ori=round(seconds["naive"] / seconds["ori"], 3))

@@ -24,7 +24,8 @@ def random_batch(batch_size: int = 3, agents: int = 8, lanes: int = 12, points: 
     turn = (torch.rand(B, N, 1, generator=g) - 0.5) * 0.02
     steps = torch.arange(T + t_fut, dtype=torch.float32).view(1, 1, -1)
     ang = heading + turn * steps
-    vel = torch.stack([ang.cos(), ang.sin()], -1) * speed.unsqueeze(-1) + 0.3 * torch.randn(B, N, T + t_fut, 2, generator=g)
+    vel = torch.stack([ang.cos(), ang.sin()], -1) * speed.unsqueeze(-1) + 0.3 * torch.randn(B, N, T + t_fut, 2,
+                                                                                            generator=g)
     pos = torch.cumsum(vel * 0.1, dim=2)
     start = torch.randn(B, N, 1, 2, generator=g) * 30
     start[:, 0] = 0

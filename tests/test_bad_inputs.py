@@ -30,7 +30,8 @@ def _one_line_error(capsys, *expected: str) -> str:
 @pytest.fixture(scope="module")
 def av2_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("av2")
-    assert main(["data", "sim", "--out", str(root), "--format", "av2", "--count", "3", "--seed", "1", "--split", "val"]) == 0
+    assert main(["data", "sim", "--out", str(root), "--format", "av2", "--count", "3", "--seed", "1", "--split",
+                 "val"]) == 0
     return root
 
 
@@ -60,8 +61,8 @@ AV2_CORRUPTIONS = {
         position_y=f["position_y"].where(~_focal_rows(f) | (f["timestep"] != 3), float("inf")))),
     "no-focal-track": lambda s: _rewrite_parquet(s, lambda f: f[~_focal_rows(f)]),
     "focal-track-too-short": lambda s: _rewrite_parquet(s, lambda f: f[~_focal_rows(f) | (f["timestep"] < 80)]),
-    "duplicate-timestamps": lambda s: _rewrite_parquet(s, lambda f: pd.concat([f, f[_focal_rows(f) & (f["timestep"] == 5)]])
-                                                       .sort_values(["track_id", "timestep"])),
+    "duplicate-timestamps": lambda s: _rewrite_parquet(s, lambda f: pd.concat(
+        [f, f[_focal_rows(f) & (f["timestep"] == 5)]]).sort_values(["track_id", "timestep"])),
 }
 
 
@@ -85,7 +86,8 @@ def test_bad_av2_file_is_reported_and_skipped(corruption, av2_root, tmp_path, ca
 @pytest.fixture(scope="module")
 def av1_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("av1")
-    assert main(["data", "sim", "--out", str(root), "--format", "av1", "--count", "3", "--seed", "2", "--split", "val"]) == 0
+    assert main(["data", "sim", "--out", str(root), "--format", "av1", "--count", "3", "--seed", "2", "--split",
+                 "val"]) == 0
     return root
 
 
@@ -96,7 +98,8 @@ def _rewrite_csv(path: Path, change) -> None:
 
 AV1_CORRUPTIONS = {
     "missing-column": lambda p: _rewrite_csv(p, lambda f: f.drop(columns=["Y"])),
-    "non-numeric-coordinates": lambda p: _rewrite_csv(p, lambda f: f.assign(X=f["X"].astype(str).where(f.index != 4, "abc"))),
+    "non-numeric-coordinates": lambda p: _rewrite_csv(p, lambda f: f.assign(X=f["X"].astype(str).where(f.index != 4,
+                                                                                                       "abc"))),
     "nan-coordinates": lambda p: _rewrite_csv(p, lambda f: f.assign(X=f["X"].where(f.index != 2, float("nan")))),
     "no-agent": lambda p: _rewrite_csv(p, lambda f: f[f["OBJECT_TYPE"] != "AGENT"]),
 }
@@ -146,7 +149,8 @@ def test_unknown_split(av2_root, tmp_path, capsys) -> None:
 
 # ------------------------------------------------------------------ lengths, names, options
 @pytest.mark.parametrize("lengths", ["0", "-5", "2.5", "51", "ten", "10,,70"], ids=["zero", "negative", "non-integer",
-                                                                                  "too-long", "word", "too-long-in-list"])
+                                                                                  "too-long", "word",
+                                                                                    "too-long-in-list"])
 def test_bad_lengths(lengths, tmp_path, capsys) -> None:
     assert main(["run", "--method", "cv", "--dataset", "sim-av2", "--lengths", lengths,
                  "--runs-dir", str(tmp_path), "--cache-dir", str(tmp_path)]) == 2
@@ -268,3 +272,42 @@ def test_checkpoint_outside_the_run_folder_is_refused(trained_ori, tmp_path, cap
     (folder / "record.json").write_text(json.dumps(record))
     assert main(["eval", "--record", str(folder / "record.json"), "--cache-dir", str(tmp_path)]) == 2
     _one_line_error(capsys, "outside the run folder")
+
+
+# ------------------------------------------------------------------ records that could harm
+def _crafted_record(trained_ori, tmp_path, **changes) -> Path:
+    folder = tmp_path / "run"
+    shutil.copytree(trained_ori.parent, folder)
+    record = json.loads((folder / "record.json").read_text())
+    record.update(changes)
+    (folder / "record.json").write_text(json.dumps(record))
+    return folder / "record.json"
+
+
+@pytest.mark.parametrize("field, value, expected", [
+    ("method", "../../../escaped", "cannot name a folder"),
+    ("dataset", "a/b", "cannot name a folder"),
+    ("config_hash", "../x", "not 12 hex digits"),
+    ("metrics", {"10": {"minFDE_6": float("nan")}}, "not finite"),
+    ("metrics", {"10": {"minFDE_6": float("inf")}}, "not finite"),
+], ids=["method-traversal", "dataset-slash", "hash", "nan-metric", "inf-metric"])
+def test_crafted_record_fields_are_refused(trained_ori, tmp_path, capsys, field, value, expected) -> None:
+    path = _crafted_record(trained_ori, tmp_path, **{field: value})
+    assert main(["eval", "--record", str(path), "--cache-dir", str(tmp_path)]) == 2
+    _one_line_error(capsys, "record.json", expected)
+
+
+def test_deeply_nested_record_is_a_clear_error(tmp_path, capsys) -> None:
+    (tmp_path / "record.json").write_text('{"notes": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    assert main(["eval", "--record", str(tmp_path / "record.json")]) == 2
+    _one_line_error(capsys, "record.json")
+
+
+def test_record_in_another_runs_folder_is_refused_by_tables(trained_ori, tmp_path, capsys) -> None:
+    """A record whose fields name another run than its folder (copied by hand) is reported, never
+    read as that other run."""
+    runs = tmp_path / "runs"
+    wrong = runs / "sim-av2" / "ori" / "aaaaaaaaaaaa-s0"
+    shutil.copytree(trained_ori.parent, wrong)
+    assert main(["tables", "--kind", "compare", "--runs-dir", str(runs)]) == 2
+    _one_line_error(capsys, "record.json", "not of this folder")

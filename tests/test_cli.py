@@ -44,7 +44,8 @@ def test_user_errors_are_one_line_exit_2(argv, message, capsys) -> None:
 
 
 def test_console_script_exit_status_and_no_traceback() -> None:
-    proc = subprocess.run([sys.executable, "-m", "lengthbench.cli", "run", "--method", "nosuch", "--dataset", "sim-av2"],
+    proc = subprocess.run([sys.executable, "-m", "lengthbench.cli", "run", "--method", "nosuch", "--dataset",
+                           "sim-av2"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and proc.stderr.startswith("error: unknown method 'nosuch'")

@@ -1,4 +1,5 @@
-"""``lengthbench compare``: specs pass through, records are reused by config hash, the table is of exactly those records."""
+"""``lengthbench compare``: configs pass through, records are reused by config hash, the table is of
+exactly those records."""
 
 from __future__ import annotations
 
@@ -6,8 +7,9 @@ import argparse
 
 import pytest
 
-import lengthbench.engine.compare as compare_module
-from lengthbench.cli.main import build_parser, main
+import lengthbench.cli.compare as compare_module
+from lengthbench.cli import main
+from lengthbench.cli.main import build_parser
 from lengthbench.core.registry import UnknownNameError
 from lengthbench.engine.records import ResultStore, RunRecord
 from tests.fake_samples import FakeSamples
@@ -19,20 +21,21 @@ def _args(tmp_path, *extra: str) -> argparse.Namespace:
 
 
 def test_specs_cover_dataset_method_seed_and_pass_options(tmp_path) -> None:
-    args = build_parser().parse_args(["compare", "--methods", "cv,ori", "--dataset", "sim-av2,sim-av1", "--seeds", "0,3",
-                                      "--preset", "smoke", "--lengths", "10", "--set", "window_steps=5",
+    args = build_parser().parse_args(["compare", "--methods", "cv,ori", "--dataset", "sim-av2,sim-av1", "--seeds",
+                                      "0,3",
+                                      "--preset", "smoke", "--lengths", "10", "--set", "preset.lr=0.002",
                                       "--device", "cpu", "--workers", "2", "--runs-dir", str(tmp_path)])
-    specs = compare_module.compare_specs(args)
+    specs = compare_module.compare_configs(args)
     assert [(s.dataset, s.method, s.seed) for s in specs] == [
         (d, m, s) for d in ("sim-av2", "sim-av1") for m in ("cv", "ori") for s in (0, 3)]
     first = specs[0]
-    assert (first.preset, first.lengths, list(first.set_options), first.device, first.workers, first.runs_dir) == (
-        "smoke", "10", ["window_steps=5"], "cpu", 2, str(tmp_path))
+    assert (first.preset, first.lengths, dict(first.preset_overrides), first.device, first.workers, first.runs_dir) == (
+        "smoke", (10,), {"lr": 0.002}, "cpu", 2, str(tmp_path))
 
 
 def test_unknown_method_is_the_registry_error(tmp_path, capsys) -> None:
     with pytest.raises(UnknownNameError, match="did you mean 'cv'"):
-        compare_module.compare_specs(argparse.Namespace(**{**vars(_args(tmp_path)), "methods": "ori,cvv"}))
+        compare_module.compare_configs(argparse.Namespace(**{**vars(_args(tmp_path)), "methods": "ori,cvv"}))
     assert main(["compare", "--methods", "nope", "--runs-dir", str(tmp_path)]) == 2
     assert "unknown method 'nope'" in capsys.readouterr().err
 
@@ -84,7 +87,9 @@ def test_table_is_of_exactly_the_records_run(tmp_path, monkeypatch, capsys) -> N
         store.save(record)
         return record
 
-    monkeypatch.setattr(compare_module, "run_method", fake_run)
+    import lengthbench.engine.runner as runner_module
+
+    monkeypatch.setattr(runner_module, "run_method", fake_run)
     assert main(["compare", "--methods", "cv", "--seeds", "0,1", "--format", "csv", "--runs-dir", str(store.root)]) == 0
     out = capsys.readouterr().out
     assert len(calls) == 2

@@ -3,11 +3,11 @@ equals a single-process evaluation of the same checkpoint."""
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from lengthbench.engine.evaluate import evaluate
@@ -22,13 +22,16 @@ def test_two_process_gloo_run_matches_single_process_evaluation(tmp_path) -> Non
               "--cache-dir", str(cache), "--set", "preset.train_size=16", "--set", "preset.val_size=10",
               "--set", "preset.batch_size=4", "--set", "preset.eval_batch_size=4"]
     # Prepare the cache once in this process, so the two ranks do not race to build it.
-    subprocess.run([sys.executable, "-m", "lengthbench.cli", "data", "prepare", "--dataset", "sim-av2", "--split", "val",
+    subprocess.run([sys.executable, "-m", "lengthbench.cli", "data", "prepare", "--dataset", "sim-av2", "--split",
+                    "val",
                     "--size", "10", "--cache-dir", str(cache)], check=True, capture_output=True, timeout=300)
-    subprocess.run([sys.executable, "-m", "lengthbench.cli", "data", "prepare", "--dataset", "sim-av2", "--split", "train",
+    subprocess.run([sys.executable, "-m", "lengthbench.cli", "data", "prepare", "--dataset", "sim-av2", "--split",
+                    "train",
                     "--size", "16", "--cache-dir", str(cache)], check=True, capture_output=True, timeout=300)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-                           "-m", "lengthbench.cli", "run", *common], capture_output=True, text=True, timeout=600, env=env)
+                           "-m", "lengthbench.cli", "run", *common], capture_output=True, text=True, timeout=600,
+                          env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     records = ResultStore(runs).find(method="ori")
     assert len(records) == 1, "exactly one record, written by rank 0"
@@ -44,3 +47,7 @@ def test_two_process_gloo_run_matches_single_process_evaluation(tmp_path) -> Non
         assert values["count"] == single.metrics[length]["count"] == 10
         for key, value in values.items():
             assert value == pytest.approx(single.metrics[length][key], rel=1e-6, abs=1e-6), (length, key)
+    saved = np.load(record.location.parent / "per_sample.npz")
+    assert sorted(saved["scenario_id"].tolist()) == sorted(single.per_sample["scenario_id"].tolist())  # every rank's
+    for length in record.metrics:
+        assert saved[f"{length}/minFDE_6"].mean() == pytest.approx(record.metrics[length]["minFDE_6"], rel=1e-6)

@@ -12,19 +12,30 @@ import json
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers_batch import random_batch
 from torch import nn
 
-from helpers_batch import random_batch
 from lengthbench.cli import main
-from lengthbench.reporting.efficiency import (RECORD_SCHEMA, SCENES_VERSION, SceneSet, count_flops, count_parameters,
-                                    measure_latency, parameter_usage, probe_methods, summarise, write_record)
 from lengthbench.core.errors import UserError
 from lengthbench.core.method import MethodContext
 from lengthbench.core.protocol import TruncationProtocol, truncate_batch
 from lengthbench.core.registry import METHODS
 from lengthbench.engine.records import ResultStore
-from lengthbench.reporting.tables.kinds import build_tables
+from lengthbench.reporting.efficiency import (
+    RECORD_SCHEMA,
+    SCENES_VERSION,
+    SceneSet,
+    count_flops,
+    count_parameters,
+    measure_latency,
+    parameter_usage,
+    probe_methods,
+    ratio_lines,
+    summarise,
+    write_record,
+)
 from lengthbench.reporting.tables.efficiency import load_efficiency
+from lengthbench.reporting.tables.kinds import build_tables
 from lengthbench.reporting.tables.render import render
 
 TINY = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
@@ -59,7 +70,7 @@ def flops(methods):
         for length in TINY.lengths:
             module = method.inference_module(length).eval()
             truncated = truncate_batch(batch, length, TINY)
-            out[name, length] = count_flops(lambda: module(truncated))
+            out[name, length] = count_flops(lambda module=module, truncated=truncated: module(truncated))
     return out
 
 
@@ -171,7 +182,8 @@ def test_record_schema_and_table(methods, tmp_path) -> None:
     assert record["schema"] == RECORD_SCHEMA and record["scenes"]["version"] == SCENES_VERSION
     assert record["scenes"]["agents"] == [4, 4] and record["scenes"]["lanes"] == [4, 4]
     env = record["environment"]
-    assert env["device"] == "cpu" and env["threads"] == torch.get_num_threads() and env["torch_version"] == torch.__version__
+    assert env["device"] == "cpu" and env["threads"] == torch.get_num_threads()
+    assert env["torch_version"] == torch.__version__
     row = record["rows"][2]
     for key in ("params", "params_effective", "params_on_path", "params_not_on_path", "params_training_only", "flops",
                 "matmul_flops", "elementwise_flops", "flops_uncounted_share", "latency_ms_median", "latency_ms_p90",
@@ -226,15 +238,16 @@ def test_efficiency_user_errors(argv, message, tmp_path, capsys) -> None:
 
 
 def test_a_trained_run_record_is_used(tmp_path) -> None:
+    from lengthbench.core.config import RunConfig
     from lengthbench.engine.records import RunRecord, config_hash, file_sha256
-    from lengthbench.engine.runner import RunSpec, build_method
+    from lengthbench.engine.runner import build_method
     from lengthbench.engine.trainer import CHECKPOINT_VERSION, atomic_torch_save
 
     runs = ResultStore(tmp_path / "runs")
-    method, _, _, config = build_method(RunSpec(method="ori", dataset="sim-av2", preset="smoke"))
+    method, _, _, config = build_method(RunConfig.parse(method="ori", dataset="sim-av2", preset="smoke"))
     hash_ = config_hash(config)
     checkpoint = runs.run_dir("sim-av2", "ori", hash_, 0) / "final.pt"
-    atomic_torch_save({"checkpoint_version": CHECKPOINT_VERSION, "method": "ori", "config_hash": hash_,
+    atomic_torch_save({"checkpoint_version": CHECKPOINT_VERSION, "method": "ori", "config_hash": hash_, "seed": 0,
                        "modules": method.state_dict()}, checkpoint)
     runs.save(RunRecord(method="ori", dataset="sim-av2", protocol={"name": "av2"}, config=config, seed=0,
                         checkpoint=checkpoint.name, checkpoint_sha256=file_sha256(checkpoint)))
@@ -249,3 +262,12 @@ def test_latency_summary_is_median_and_nearest_rank_p90() -> None:
     assert summarise([10.0, 1.0, 9.0, 2.0, 8.0, 3.0, 7.0, 4.0, 6.0, 5.0]) == (5.5, 9.0)
     assert summarise([4.0, 1.0, 3.0]) == (3.0, 4.0)  # nearest rank: ceil(0.9 * 3) = 3rd value
 
+
+def test_ratios_are_against_the_named_reference_only() -> None:
+    from types import SimpleNamespace as Row
+
+    rows = [Row(method=m, obs_len=10, flops=f, latency_ms_median=t)
+            for m, f, t in (("it", 1e9, 10.0), ("tapd", 2e9, 15.0))]
+    assert ratio_lines(rows, "it") == ["tapd/it at 10: latency 1.50x (median), FLOPs 2.00x, latency/FLOPs ratio 0.75"]
+    assert ratio_lines(rows, "tapd")[0].startswith("it/tapd at 10: latency 0.67x")
+    assert ratio_lines(rows, None) == [] and ratio_lines(rows, "ori") == []

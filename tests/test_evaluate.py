@@ -7,10 +7,10 @@ import pytest
 import torch
 from fake_samples import FakeSamples
 
-from lengthbench.engine.evaluate import evaluate
 from lengthbench.core.method import Method, MethodContext, Prediction
 from lengthbench.core.metrics import metric_keys
 from lengthbench.core.protocol import AV2
+from lengthbench.engine.evaluate import evaluate
 
 
 class TwoModes(Method):

@@ -6,44 +6,55 @@ from __future__ import annotations
 
 import pytest
 import torch
+from fake_samples import FakeSamples
 from torch import nn
 
-from fake_samples import FakeSamples
-from lengthbench.backbones import CONFIGS as DEMO_CONFIGS
-from lengthbench.backbones import HIVT_CONFIGS, DeMo, DeMoConfig, HiVT, HiVTConfig
-from lengthbench.engine.evaluate import evaluate
+from lengthbench.backbones import DeMo, HiVT
 from lengthbench.core.method import MethodContext
 from lengthbench.core.presets import PRESETS
 from lengthbench.core.protocol import TruncationProtocol
 from lengthbench.core.registry import BACKBONES, METHODS
+from lengthbench.engine.evaluate import evaluate
 from lengthbench.engine.runner import TrainData
-from lengthbench.engine.trainer import Trainer
+from lengthbench.engine.trainer import EpochTrainer
+from lengthbench.engine.trainer_protocol import Trainer
 
 TINY = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
 SHAPE = dict(agents=4, lanes=6, t_obs=TINY.t_obs, t_fut=TINY.t_fut)
 PRESET = PRESETS["smoke"].with_overrides({"batch_size": "4", "eval_batch_size": "4"})
-DEMO_TINY = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
-                       mode_cross=1, mode_self=1, hybrid_cross=1, hybrid_self=1, hybrid_mode_self=1, hybrid_mamba=1,
-                       d_state=4, embed_hidden=8, lane_hidden=(16, 16), head_hidden=16, dense_hidden=8)
-HIVT_TINY = HiVTConfig(hidden=16, num_heads=2, num_temporal_layers=1, num_global_layers=1)
 BACKBONE_CLASSES = {"demo": DeMo, "hivt": HiVT}
 LEARNED = ("ori", "it", "dto", "fln", "lakd", "clls", "tapd", "tapd-oaf", "tapd-ps")
 
 
 @pytest.fixture(autouse=True)
-def tiny_sizes(monkeypatch):
-    monkeypatch.setitem(DEMO_CONFIGS, "tiny", DEMO_TINY)
-    monkeypatch.setitem(HIVT_CONFIGS, "tiny", HIVT_TINY)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+def tiny_sizes(tiny_backbones):
+    """Every test here builds the ``tiny`` backbones on one thread (``conftest.tiny_backbones``)."""
 
 
 def test_every_learned_method_and_backbone_is_covered() -> None:
     learned = {name for name in METHODS.names() if METHODS.get(name).needs_training}
     assert learned == set(LEARNED), "a new learned method: add it to LEARNED"
     assert set(BACKBONES.names()) == set(BACKBONE_CLASSES)
+
+
+class ProtocolOnly:
+    """A trainer with nothing but the ``Trainer`` protocol: a method that reads anything else fails."""
+
+    def __init__(self, trainer: EpochTrainer) -> None:
+        self._trainer = trainer
+
+    @property
+    def default_epochs(self) -> int:
+        return self._trainer.default_epochs
+
+    def fit(self, task, data, stage="main", epochs=None) -> None:
+        self._trainer.fit(task, data, stage=stage, epochs=epochs)
+
+    def log(self, message: str) -> None:
+        self._trainer.log(message)
+
+    def log_rows(self, stage: str) -> list:
+        return self._trainer.log_rows(stage)
 
 
 def _backbones_in(modules: dict[str, nn.Module]) -> set[type]:
@@ -57,15 +68,41 @@ def test_method_fits_and_predicts_on_backbone(name: str, backbone: str, tmp_path
     context = MethodContext(protocol=TINY, dataset="sim-av2", backbone=backbone, backbone_size="tiny")
     method = METHODS.get(name)(context)
     assert _backbones_in(method.modules()) == {BACKBONE_CLASSES[backbone]}
-    trainer = Trainer(PRESET, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2",
-                      identity={"method": name, "backbone": backbone}, log=lambda s: None)
-    method.fit(TrainData(train=FakeSamples(4, seed=1, **SHAPE), val=None), trainer)
+    trainer = EpochTrainer(PRESET, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2",
+                           identity={"method": name, "backbone": backbone}, log=lambda s: None)
+    seam = ProtocolOnly(trainer)
+    assert isinstance(seam, Trainer)
+    method.fit(TrainData(train=FakeSamples(4, seed=1, **SHAPE), val=None), seam)  # the protocol is all it gets
     assert any((tmp_path / "checkpoints").iterdir())
     result = evaluate(method, FakeSamples(4, seed=2, **SHAPE), TINY, (2, 8), batch_size=4)
     assert sorted(result.metrics) == [2, 8]
     for metrics in result.metrics.values():
         assert all(torch.isfinite(torch.tensor(float(v))) for v in metrics.values())
     assert method.record_notes() is not None
+
+
+@pytest.mark.parametrize("backbone", sorted(BACKBONE_CLASSES))
+def test_norm_len_routes_the_length_norms_and_nothing_else(backbone: str) -> None:
+    """``encode(..., norm_len=n)`` equals the model whose norms for the observed length are those of n
+    (TaPD normalises a completed full history with the observed length's norms)."""
+    from helpers_batch import random_batch
+
+    torch.manual_seed(0)
+    model = BACKBONES.get(backbone)("tiny", t_fut=TINY.t_fut, norm_lengths=(2, 4, 8)).eval()
+    specific = [m for m in model.modules() if getattr(m, "is_length_specific", False)]
+    assert specific
+    with torch.no_grad():
+        for norm in specific:  # make the lengths' norms differ
+            norm.weight.uniform_(0.5, 1.5)
+    batch = random_batch(batch_size=2, agents=4, lanes=3, points=6, t_hist=8, t_fut=6, seed=5)
+    with torch.no_grad():
+        routed = model.decode(model.encode(batch, 8, norm_len=2)).traj
+        assert not torch.allclose(routed, model(batch, 8).traj)
+        for norm in specific:  # length 2's norms in length 8's slot
+            norm.weight[2] = norm.weight[0]
+            if norm.bias is not None:
+                norm.bias[2] = norm.bias[0]
+        assert torch.equal(routed, model(batch, 8).traj)
 
 
 def test_dto_distils_hivt_interaction_attention() -> None:

@@ -7,8 +7,15 @@ import pytest
 import torch
 from av2.datasets.motion_forecasting.eval import metrics as av2_metrics
 
-from lengthbench.core.metrics import (INDEPENDENT, OFFICIAL, MetricAccumulator, ade_convention, forecast_metrics,
-                                 metric_keys, paper_key)
+from lengthbench.core.metrics import (
+    INDEPENDENT,
+    OFFICIAL,
+    MetricAccumulator,
+    ade_convention,
+    forecast_metrics,
+    metric_keys,
+    paper_key,
+)
 
 
 def av2_reference(traj: np.ndarray, prob: np.ndarray, gt: np.ndarray, k: int, threshold: float = 2.0) -> dict:

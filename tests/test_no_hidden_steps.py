@@ -18,24 +18,19 @@ import numpy as np
 import pytest
 import torch
 
-from lengthbench.backbones import CONFIGS as DEMO_CONFIGS
-from lengthbench.backbones import HIVT_CONFIGS, DeMoConfig, HiVTConfig
-from lengthbench.data.av1 import read_av1_scene, write_av1_scene
-from lengthbench.data.av2 import read_av2_scene, write_av2_scene
-from lengthbench.data.features import extract_sample
-from lengthbench.data.datasets import get_dataset
-from lengthbench.data.sample import collate
-from lengthbench.data.scene import Scene
-from lengthbench.data.sim.generate import generate_scene, get_sim_config
 from lengthbench.core.method import MethodContext
 from lengthbench.core.protocol import AV1, AV2, TruncationProtocol, truncate_batch
 from lengthbench.core.registry import METHODS
+from lengthbench.data.av1 import read_av1_scene, write_av1_scene
+from lengthbench.data.av2 import read_av2_scene, write_av2_scene
+from lengthbench.data.datasets import get_dataset
+from lengthbench.data.features import extract_sample
+from lengthbench.data.sample import collate
+from lengthbench.data.scene import Scene
+from lengthbench.data.sim import generate_scene, get_sim_config
 
 TARGET_KEYS = ("agent_fut_pos", "agent_fut_valid")  # what a method is scored against, never fed
-DEMO_TINY = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
-                       mode_cross=1, mode_self=1, hybrid_cross=1, hybrid_self=1, hybrid_mode_self=1, hybrid_mamba=1,
-                       d_state=4, embed_hidden=8, lane_hidden=(16, 16), head_hidden=16, dense_hidden=8)
-HIVT_TINY = HiVTConfig(hidden=16, num_heads=2, num_temporal_layers=1, num_global_layers=1)
+
 
 
 def _perturbed(scene: Scene, protocol: TruncationProtocol, obs_len: int, seed: int) -> Scene:
@@ -136,16 +131,6 @@ def test_derived_kinematics_need_two_visible_steps() -> None:
     sample["kinematics_derived"] = torch.tensor(True)
     with pytest.raises(ValueError, match="obs_len >= 2"):
         truncate_batch(collate([sample]), 1)
-
-
-@pytest.fixture
-def tiny_backbones(monkeypatch):
-    monkeypatch.setitem(DEMO_CONFIGS, "tiny", DEMO_TINY)
-    monkeypatch.setitem(HIVT_CONFIGS, "tiny", HIVT_TINY)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.mark.parametrize("backbone", ["demo", "hivt"])

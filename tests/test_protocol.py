@@ -5,7 +5,16 @@ from __future__ import annotations
 import pytest
 import torch
 
-from lengthbench.core.protocol import AV1, AV2, TruncationProtocol, get_protocol, keep_mask, parse_lengths, truncate, truncate_batch
+from lengthbench.core.protocol import (
+    AV1,
+    AV2,
+    TruncationProtocol,
+    get_protocol,
+    keep_mask,
+    parse_lengths,
+    truncate,
+    truncate_batch,
+)
 
 
 def test_protocol_constants() -> None:

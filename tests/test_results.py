@@ -8,7 +8,8 @@ import os
 import pytest
 
 from lengthbench.core.errors import DataError
-from lengthbench.engine.records import ResultStore, RunRecord, atomic_write_text, config_hash
+from lengthbench.core.io import atomic_write_text
+from lengthbench.engine.records import ResultStore, RunRecord, config_hash
 
 
 def _record(**overrides) -> RunRecord:

@@ -13,15 +13,16 @@ import shutil
 import pytest
 
 from lengthbench.backbones import CONFIGS as DEMO_CONFIGS
-from lengthbench.data import datasets as datasets_module
-from lengthbench.data.sim.generate import write_sim_dataset
+from lengthbench.core.config import RunConfig
 from lengthbench.core.registry import DATASETS
+from lengthbench.data import datasets as datasets_module
+from lengthbench.data.sim import write_sim_dataset
 from lengthbench.engine.records import config_hash
-from lengthbench.engine.runner import RunSpec, build_method
+from lengthbench.engine.runner import build_method
 
 
 def _hash(**changes) -> str:
-    spec = RunSpec(method="ori", dataset="sim-av2", preset="smoke", **changes)
+    spec = RunConfig.parse(method="ori", dataset="sim-av2", preset="smoke", **changes)
     return config_hash(build_method(spec)[3])
 
 
@@ -37,7 +38,7 @@ def av2_roots(tmp_path_factory):
 
 
 def _real_hash(root) -> str:
-    spec = RunSpec(method="ori", dataset="av2", preset="smoke", data_root=str(root))
+    spec = RunConfig.parse(method="ori", dataset="av2", preset="smoke", data_root=str(root))
     return config_hash(build_method(spec)[3])
 
 
@@ -82,3 +83,22 @@ def test_options_preset_and_seedless_identity() -> None:
     assert _hash(set_options=["preset.lr=0.002"]) != base
     assert _hash(windows="all-ends") != base
     assert _hash(seed=3) == base  # the seed is part of the run folder, not of the config hash
+
+
+def test_the_runners_record_finder_finds_the_matching_ori_run(tmp_path) -> None:
+    """DTO's teacher lookup: a complete Ori run of the same data, preset and seed is found; another
+    seed or other training lengths are not."""
+    from lengthbench.engine.records import ResultStore, RunRecord
+    from lengthbench.engine.runner import record_finder
+
+    ori = RunConfig.parse("ori", "sim-av2", preset="smoke", runs_dir=str(tmp_path))
+    _, dataset, _, config = build_method(ori)
+    store = ResultStore(tmp_path)
+    store.save(RunRecord(method="ori", dataset="sim-av2", protocol={}, config=config, seed=0,
+                         metrics={50: {"minFDE_6": 1.0}}, checkpoint="model.pt", checkpoint_sha256="0" * 64))
+    lengths = dataset.protocol.lengths
+    find = record_finder(RunConfig.parse("dto", "sim-av2", preset="smoke", runs_dir=str(tmp_path)))
+    assert find("ori", train_lengths=lengths) == store.record_path("sim-av2", "ori", config_hash(config), 0)
+    assert find("ori", train_lengths=lengths[-2:]) is None
+    other_seed = record_finder(RunConfig.parse("dto", "sim-av2", preset="smoke", seed=1, runs_dir=str(tmp_path)))
+    assert other_seed("ori", train_lengths=lengths) is None

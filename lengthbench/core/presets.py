@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Mapping, Optional
 
 from lengthbench.core.errors import UserError
+from lengthbench.core.options import coerce
 
 __all__ = ["Preset", "PRESETS", "get_preset", "default_preset_name"]
 
@@ -66,26 +67,21 @@ class Preset:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
-    def with_overrides(self, overrides: Mapping[str, str]) -> "Preset":
-        """Apply ``--set preset.key=value`` overrides (keys without the ``preset.`` prefix)."""
-        types = {f.name: f.type for f in fields(self)}
+    def with_overrides(self, overrides: Mapping[str, Any]) -> "Preset":
+        """Apply settings (keys without the ``preset.`` prefix): strings from ``--set preset.key=value``
+        are converted strictly (``core.options.coerce``), other values are taken as typed."""
+        types = {f.name for f in fields(self)}
         values: dict[str, Any] = {}
         for key, raw in overrides.items():
             if key not in types or key == "name":
                 raise UserError(f"--set preset.{key}: no such preset setting; settings: "
                                 f"{', '.join(sorted(k for k in types if k != 'name'))}")
             current = getattr(self, key)
-            try:
-                if isinstance(current, bool):
-                    values[key] = raw.lower() in ("1", "true", "yes", "on")
-                elif isinstance(current, int) or (current is None and key.endswith("_size")):
-                    values[key] = None if raw.lower() == "none" else int(raw)
-                elif isinstance(current, float):
-                    values[key] = float(raw)
-                else:
-                    values[key] = raw
-            except ValueError:
-                raise UserError(f"--set preset.{key}={raw}: expected a {type(current).__name__}") from None
+            if not isinstance(raw, str):
+                values[key] = raw
+                continue
+            nullable = key.endswith("_size")  # train_size / val_size: None means the whole split
+            values[key] = coerce(raw, 0 if current is None else current, f"--set preset.{key}", nullable=nullable)
         return replace(self, **values)
 
 

@@ -1,25 +1,31 @@
-"""Name → factory registries for methods, backbones and datasets.
+"""Name → factory registries for methods, backbones and datasets, resolved lazily.
 
-Each module registers itself with a decorator::
+Each module registers its objects with a decorator::
 
     @register_method("ori")
     class Ori(Method): ...
 
-Names are resolved lazily: the modules that define methods (``baselines``, ``tapd``) and the
-built-in backbones and datasets are imported the first time a registry is asked for a name, via
-the explicit list in ``PLUGIN_MODULES``, so adding a method is adding one file plus one line there.
-Duplicates are refused; an unknown name raises ``UnknownNameError`` listing the known ones.
+and each registry knows, without importing anything, which module defines which name: the
+built-in names are declared in ``BUILTIN`` below, and a user's own package declares its names as
+entry points (``[project.entry-points."lengthbench.methods"] my-method = "my_pkg.my_method"``,
+likewise ``lengthbench.backbones`` / ``lengthbench.datasets``; the value is the module to import).
+``names()`` lists every declared name without importing a module (``lengthbench list`` needs no
+torch); ``get(name)`` imports only the module that defines ``name``. Adding a method is adding one
+file plus one line here (or one entry point in another package). Duplicates are refused; an
+unknown name raises ``UnknownNameError`` with the known names and the closest match.
 """
 
 from __future__ import annotations
 
 import difflib
 import importlib
-from typing import Callable, Generic, Iterator, TypeVar
+from importlib.metadata import entry_points
+from typing import Callable, Generic, Iterator, Mapping, TypeVar
 
 __all__ = [
     "Registry",
     "UnknownNameError",
+    "BUILTIN",
     "METHODS",
     "BACKBONES",
     "DATASETS",
@@ -31,13 +37,18 @@ __all__ = [
 
 T = TypeVar("T")
 
-# Modules imported before any lookup; each registers its names at import.
-PLUGIN_MODULES: tuple[str, ...] = (
-    "lengthbench.data.datasets",
-    "lengthbench.backbones",
-    "baselines",
-    "tapd",
-)
+# name -> module that registers it, per registry kind (the explicit import list of DESIGN.md).
+BUILTIN: Mapping[str, Mapping[str, str]] = {
+    "method": {
+        "cv": "baselines.cv", "ori": "baselines.ori", "it": "baselines.it", "dto": "baselines.dto",
+        "fln": "baselines.fln", "lakd": "baselines.lakd", "clls": "baselines.clls",
+        "tapd": "tapd", "tapd-oaf": "tapd", "tapd-ps": "tapd",
+    },
+    "backbone": {"demo": "lengthbench.backbones.demo", "hivt": "lengthbench.backbones.hivt"},
+    "dataset": {name: "lengthbench.data.datasets" for name in ("av2", "av1", "sim-av2", "sim-av1")},
+}
+ENTRY_POINT_GROUPS: Mapping[str, str] = {"method": "lengthbench.methods", "backbone": "lengthbench.backbones",
+                                         "dataset": "lengthbench.datasets"}
 
 
 class UnknownNameError(KeyError):
@@ -48,11 +59,12 @@ class UnknownNameError(KeyError):
 
 
 class Registry(Generic[T]):
-    """A registry of one kind of thing (``kind`` is used in messages)."""
+    """A registry of one kind of thing (``kind`` is used in messages and names its declarations)."""
 
     def __init__(self, kind: str) -> None:
         self.kind = kind
         self._entries: dict[str, T] = {}
+        self._declared: dict[str, str] | None = None  # name -> module, read on first use
 
     def register(self, name: str) -> Callable[[T], T]:
         def decorator(obj: T) -> T:
@@ -66,10 +78,23 @@ class Registry(Generic[T]):
             raise ValueError(f"{self.kind} {name!r} is registered twice")
         self._entries[name] = obj
 
+    def declared(self) -> dict[str, str]:
+        """Every declared name and the module that defines it (built-ins, then entry points)."""
+        if self._declared is None:
+            declared = dict(BUILTIN.get(self.kind, {}))
+            for point in entry_points(group=ENTRY_POINT_GROUPS.get(self.kind, "")):
+                if point.name in declared and declared[point.name] != point.value:
+                    raise ValueError(f"{self.kind} {point.name!r} is declared twice "
+                                     f"({declared[point.name]}, {point.value})")
+                declared[point.name] = point.value.split(":")[0]
+            self._declared = declared
+        return self._declared
+
     def get(self, name: str) -> T:
-        load_plugins()
+        if name not in self._entries and name in self.declared():
+            importlib.import_module(self.declared()[name])  # registers the name on import
         if name not in self._entries:
-            known = sorted(self._entries)
+            known = self.names()
             close = difflib.get_close_matches(name, known, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise UnknownNameError(
@@ -78,12 +103,11 @@ class Registry(Generic[T]):
         return self._entries[name]
 
     def names(self) -> list[str]:
-        load_plugins()
-        return sorted(self._entries)
+        """Declared and registered names, without importing anything."""
+        return sorted(set(self._entries) | set(self.declared()))
 
     def __contains__(self, name: str) -> bool:
-        load_plugins()
-        return name in self._entries
+        return name in self._entries or name in self.declared()
 
     def __iter__(self) -> Iterator[str]:
         return iter(self.names())
@@ -97,19 +121,9 @@ register_method = METHODS.register
 register_backbone = BACKBONES.register
 register_dataset = DATASETS.register
 
-_loaded = False
-
 
 def load_plugins() -> None:
-    """Import every plugin module once (idempotent). A missing optional module is skipped."""
-    global _loaded
-    if _loaded:
-        return
-    _loaded = True
-    for module in PLUGIN_MODULES:
-        try:
-            importlib.import_module(module)
-        except ModuleNotFoundError as error:
-            # Only a module that does not exist yet is skipped; errors inside a module propagate.
-            if error.name != module and not module.startswith(str(error.name)):
-                raise
+    """Import every declared module (for code that needs every object, e.g. a test over the registry)."""
+    for registry in (METHODS, BACKBONES, DATASETS):
+        for name in registry.names():
+            registry.get(name)

@@ -19,12 +19,12 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from lengthbench.data.sample import collate, to_device
 from lengthbench.core.method import Method, Prediction
 from lengthbench.core.metrics import MetricAccumulator, forecast_metrics
 from lengthbench.core.protocol import TruncationProtocol, truncate_batch
+from lengthbench.data.sample import collate, to_device
 
-__all__ = ["EvalResult", "evaluate", "pad_modes", "backfill_metrics"]
+__all__ = ["EvalResult", "evaluate", "pad_modes", "backfill_metrics", "gather_per_sample"]
 
 EVAL_KS = (1, 6)
 
@@ -37,8 +37,23 @@ class EvalResult:
     backfill: dict[int, dict[str, float]] = field(default_factory=dict)
     seconds: float = 0.0
     # Per-sample forecasting values of the scored samples: {"<obs_len>/<metric>": [n]} plus the
-    # scenario ids in the same order (this process's samples only under torch.distributed).
+    # scenario ids in the same order (every process's samples, gathered, under torch.distributed).
     per_sample: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def gather_per_sample(local: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Every process's per-sample arrays, concatenated in rank order (a collective: every rank
+    calls it); a scenario id seen twice is an error, since the ranks' slices must be disjoint."""
+    import torch.distributed as dist
+
+    parts: list[Optional[dict[str, np.ndarray]]] = [None] * dist.get_world_size()
+    dist.all_gather_object(parts, local)
+    keys = sorted(set().union(*(part.keys() for part in parts)))
+    merged = {k: np.concatenate([part.get(k, np.zeros(0)) for part in parts]) for k in keys}
+    ids = merged.get("scenario_id", np.zeros(0))
+    if len(set(ids.tolist())) != len(ids):
+        raise RuntimeError("evaluate: the processes' validation slices overlap (a scenario id appears twice)")
+    return merged
 
 
 def pad_modes(prediction: Prediction, k: int) -> Prediction:
@@ -127,10 +142,12 @@ def evaluate(method: Method, data: Dataset | Iterable[dict], protocol: Truncatio
                 per_sample.setdefault(f"{int(length)}/{key}", []).append(value[scored].double().cpu().numpy())
             if prediction.backfill is not None and length < protocol.t_obs:
                 values, mask = backfill_metrics(prediction.backfill, prediction.backfill_prob,
-                                                batch["agent_hist_pos"][:, 0], batch["agent_hist_valid"][:, 0], int(length))
+                                                batch["agent_hist_pos"][:, 0], batch["agent_hist_valid"][:, 0],
+                                                int(length))
                 backfill[length].update(values, mask=mask)
+    local = {k: np.concatenate(v) if v else np.zeros(0) for k, v in per_sample.items()}
     result = EvalResult(seconds=time.perf_counter() - started,
-                        per_sample={k: np.concatenate(v) if v else np.zeros(0) for k, v in per_sample.items()})
+                        per_sample=gather_per_sample(local) if world > 1 else local)
     for length in lengths:
         acc = forecast[length].reduce_distributed() if world > 1 else forecast[length]
         result.metrics[int(length)] = {**acc.means(), "count": float(acc.count)}

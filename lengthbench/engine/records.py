@@ -16,14 +16,16 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import math
 import os
+import re
 import subprocess
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Optional
+from typing import Any, Final, Iterator, Mapping, Optional
 
 from lengthbench.core.errors import DataError
+from lengthbench.core.io import atomic_write_text
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -31,7 +33,6 @@ __all__ = [
     "ResultStore",
     "config_hash",
     "runs_root",
-    "atomic_write_text",
     "file_sha256",
     "git_revision",
     "package_versions",
@@ -71,30 +72,6 @@ def runs_root(runs_dir: str | os.PathLike | None = None) -> Path:
     return Path(runs_dir or os.environ.get("LENGTHBENCH_RUNS") or "runs")
 
 
-def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` so that readers never see a partial file.
-
-    On any failure (a full disk, say) the temporary file is removed and the previous file at
-    ``path``, if any, is left untouched.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
-
-
 def git_revision(cwd: str | os.PathLike | None = None) -> str:
     """The current commit (with ``-dirty`` when the tree has changes), or ``"unknown"``."""
     where = Path(cwd) if cwd else Path(__file__).resolve().parent
@@ -110,8 +87,8 @@ def git_revision(cwd: str | os.PathLike | None = None) -> str:
 
 def package_versions() -> dict[str, str]:
     """Versions of the packages that can change a number."""
-    from importlib import metadata
     import platform
+    from importlib import metadata
 
     versions = {"python": platform.python_version()}
     for name in ("lengthbench", "torch", "numpy", "av2", "pandas", "scipy"):
@@ -207,7 +184,10 @@ class RunRecord:
         try:
             data = json.loads(text)
         except json.JSONDecodeError as error:
-            raise DataError(source, f"not valid JSON ({error.msg} at line {error.lineno}); delete it and rerun") from None
+            raise DataError(source,
+                            f"not valid JSON ({error.msg} at line {error.lineno}); delete it and rerun") from None
+        except RecursionError:
+            raise DataError(source, "nested too deeply to be a run record; delete it and rerun") from None
         return cls.from_dict(data, source)
 
     @classmethod
@@ -227,6 +207,18 @@ _FIELD_TYPES: dict[str, tuple[type, ...]] = {
 _REQUIRED = ("method", "dataset", "protocol", "config", "seed", "metrics", "config_hash", "schema_version")
 
 
+# Names that become folder names: no separators, no "..", nothing a shell or a filesystem reads specially.
+SAFE_NAME: Final = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+_HASH: Final = re.compile(r"^[0-9a-f]{12}$")
+
+
+def check_path_name(value: str, what: str) -> str:
+    """``value`` if it can be a folder name of the runs layout, else ``ValueError`` saying why."""
+    if not isinstance(value, str) or not SAFE_NAME.match(value) or ".." in value:
+        raise ValueError(f"{what} {value!r} cannot name a folder: use letters, digits, '.', '_' and '-' only")
+    return value
+
+
 def _validate(data: Any, source: str) -> None:
     def fail(reason: str) -> None:
         raise DataError(source, f"{reason}; the record is invalid, delete it and rerun")
@@ -241,6 +233,15 @@ def _validate(data: Any, source: str) -> None:
             fail(f"field {key!r} has type {type(data[key]).__name__}")
     if data["schema_version"] > SCHEMA_VERSION:
         fail(f"schema version {data['schema_version']} is newer than this lengthbench ({SCHEMA_VERSION})")
+    for key in ("method", "dataset"):
+        try:
+            check_path_name(data[key], f"field {key!r}")
+        except ValueError as error:
+            fail(str(error))
+    if not _HASH.match(data["config_hash"]):
+        fail(f"config_hash {data['config_hash']!r} is not 12 hex digits")
+    if data["seed"] < 0:
+        fail(f"seed {data['seed']} is negative")
     for table in ("metrics", "backfill_metrics"):
         for length, values in data.get(table, {}).items():
             if not str(length).isdigit() or not isinstance(values, dict):
@@ -248,6 +249,8 @@ def _validate(data: Any, source: str) -> None:
             for name, value in values.items():
                 if not isinstance(value, (int, float)) or isinstance(value, bool):
                     fail(f"{table}[{length}][{name}] is not a number")
+                if not math.isfinite(value):
+                    fail(f"{table}[{length}][{name}] is {value} (not finite)")
 
 
 class ResultStore:
@@ -257,6 +260,10 @@ class ResultStore:
         self.root = runs_root(root)
 
     def run_dir(self, dataset: str, method: str, hash_: str, seed: int) -> Path:
+        """``<root>/<dataset>/<method>/<hash>-s<seed>``; names that could leave the root are refused."""
+        check_path_name(dataset, "dataset")
+        check_path_name(method, "method")
+        check_path_name(f"{hash_}-s{int(seed)}", "run id")
         return self.root / dataset / method / f"{hash_}-s{seed}"
 
     def record_path(self, dataset: str, method: str, hash_: str, seed: int) -> Path:
@@ -277,13 +284,21 @@ class ResultStore:
         record.location = path
         return record
 
+    def _load_in_layout(self, path: Path) -> RunRecord:
+        """A record found in the store's layout, checked to sit where its fields say it does."""
+        record = self.load(path)
+        if path.resolve() != self.record_path(record.dataset, record.method, record.config_hash, record.seed).resolve():
+            raise DataError(path, f"holds the record of {record.dataset}/{record.method}/{record.run_id}, not of "
+                                  "this folder; move it back or delete it")
+        return record
+
     def find(self, method: str | None = None, dataset: str | None = None, hash_: str | None = None,
              seed: int | None = None, complete_only: bool = True) -> list[RunRecord]:
         """Records matching every given field, sorted by dataset, method, hash, seed."""
         pattern = f"{dataset or '*'}/{method or '*'}/{hash_ or '*'}-s{'*' if seed is None else seed}/record.json"
         records = []
         for path in sorted(self.root.glob(pattern)):
-            record = self.load(path)
+            record = self._load_in_layout(path)
             if complete_only and record.status != "complete":
                 continue
             records.append(record)
@@ -291,7 +306,7 @@ class ResultStore:
 
     def get(self, method: str, dataset: str, hash_: str, seed: int) -> Optional[RunRecord]:
         path = self.record_path(dataset, method, hash_, seed)
-        return self.load(path) if path.exists() else None
+        return self._load_in_layout(path) if path.exists() else None
 
     def __iter__(self) -> Iterator[RunRecord]:
         return iter(self.find())

@@ -7,7 +7,6 @@ and seed is reused, never retrained.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -20,19 +19,28 @@ import numpy as np
 import torch
 from tabulate import tabulate
 
+from lengthbench.core.config import RunConfig, WindowMode
 from lengthbench.core.errors import DataError, UserError
-from lengthbench.engine.locks import run_lock
-from lengthbench.engine.evaluate import evaluate
-from lengthbench.core.method import Method, MethodContext, parse_set_options
+from lengthbench.core.io import atomic_write_with
+from lengthbench.core.method import Method, MethodContext
 from lengthbench.core.presets import Preset, default_preset_name, get_preset
-from lengthbench.core.protocol import TruncationProtocol, parse_lengths
+from lengthbench.core.protocol import TruncationProtocol
 from lengthbench.core.registry import BACKBONES, DATASETS, METHODS
+from lengthbench.engine.evaluate import evaluate
+from lengthbench.engine.locks import run_lock
 from lengthbench.engine.records import ResultStore, RunRecord, config_hash, file_sha256
-from lengthbench.engine.trainer import (CHECKPOINT_VERSION, Trainer, atomic_torch_save, dist_info, init_distributed_from_env,
-                               load_checkpoint, seed_everything)
+from lengthbench.engine.trainer import (
+    CHECKPOINT_VERSION,
+    Trainer,
+    atomic_torch_save,
+    dist_info,
+    init_distributed_from_env,
+    load_checkpoint,
+    seed_everything,
+)
 
-__all__ = ["RunSpec", "TrainData", "run_method", "run_from_args", "eval_from_args", "format_record", "build_method",
-           "spec_from_record", "load_trained_method"]
+__all__ = ["TrainData", "run_method", "format_record", "build_method", "model_configs", "data_identity",
+           "load_trained_method", "resolve_device", "save_per_sample", "evaluate_record", "run_many"]
 
 
 @dataclass
@@ -41,49 +49,6 @@ class TrainData:
 
     train: Any
     val: Any
-
-
-@dataclass
-class RunSpec:
-    """One run's choices, as the user gave them."""
-
-    method: str
-    dataset: str
-    seed: int = 0
-    preset: Optional[str] = None
-    backbone: str = "demo"
-    data_root: Optional[str] = None
-    cache_dir: Optional[str] = None
-    runs_dir: Optional[str] = None
-    lengths: Optional[str] = None
-    train_lengths: Optional[str] = None
-    windows: str = "end"
-    set_options: Sequence[str] = ()
-    device: Optional[str] = None
-    workers: Optional[int] = None
-    resume: bool = False
-
-
-def _parse_lengths(text: Optional[str], protocol: TruncationProtocol, flag: str,
-                   min_obs_len: int = 1) -> Optional[tuple[int, ...]]:
-    if text is None:
-        return None
-    try:
-        lengths = parse_lengths(text, protocol)
-    except ValueError as error:
-        raise UserError(str(error).replace("--lengths", flag)) from None
-    if lengths[0] < min_obs_len:
-        raise UserError(f"{flag}: length {lengths[0]} is too short for this dataset: its velocities and headings are "
-                        f"derived from positions, which needs {min_obs_len} visible steps; give lengths >= {min_obs_len}")
-    return lengths
-
-
-def _split_overrides(pairs: Sequence[str]) -> tuple[dict[str, str], dict[str, str]]:
-    """``--set`` pairs → (preset overrides, method options); ``preset.x=…`` go to the preset."""
-    options = parse_set_options(list(pairs))
-    preset = {k.removeprefix("preset."): v for k, v in options.items() if k.startswith("preset.")}
-    method = {k: v for k, v in options.items() if not k.startswith("preset.")}
-    return preset, method
 
 
 def resolve_device(name: Optional[str]) -> torch.device:
@@ -108,17 +73,39 @@ def model_configs(method: Method) -> dict[str, Any]:
     return configs
 
 
-def data_identity(spec: RunSpec, dataset: Any, preset: Preset, trained: bool) -> dict[str, Any]:
+def data_identity(spec: RunConfig, preset: Preset, trained: bool) -> dict[str, Any]:
     """The identity of the data a run trains and is scored on (``cache.split_identity`` per split)."""
     from lengthbench.data.cache import split_identity
 
-    identity = {"val": split_identity(spec.dataset, "val", spec.data_root, "end", preset.val_size)}
+    identity = {"val": split_identity(spec.dataset, "val", spec.data_root, WindowMode.END.value, preset.val_size)}
     if trained:
-        identity["train"] = split_identity(spec.dataset, "train", spec.data_root, spec.windows, preset.train_size)
+        identity["train"] = split_identity(spec.dataset, "train", spec.data_root, spec.windows.value, preset.train_size)
     return identity
 
 
-def build_method(spec: RunSpec, data: Optional[dict[str, Any]] = None) -> tuple[Method, Any, Preset, dict[str, Any]]:
+def record_finder(spec: RunConfig):
+    """The ``MethodContext.find_record`` of a run: the ``record.json`` of a complete run of another
+    method with its default options on the same dataset, backbone, preset, seed and data, in the
+    same runs folder, trained on ``train_lengths`` with ``windows`` (default: this run's); or None.
+    DTO uses it to find its Ori teacher (``teacher_record=auto``)."""
+
+    def find(method: str, *, train_lengths: Sequence[int], windows: Optional[str] = None) -> Optional[Path]:
+        other = spec.replace(method=method, options={}, train_lengths=tuple(train_lengths),
+                             windows=windows or spec.windows, lengths=None, resume=False)
+        try:
+            _, _, _, config = build_method(other)
+        except UserError:
+            return None
+        store = ResultStore(spec.runs_dir)
+        record = store.get(method, spec.dataset, config_hash(config), spec.seed)
+        if record is None or record.status != "complete" or not record.checkpoint:
+            return None
+        return store.record_path(spec.dataset, method, record.config_hash, spec.seed)
+
+    return find
+
+
+def build_method(spec: RunConfig, data: Optional[dict[str, Any]] = None) -> tuple[Method, Any, Preset, dict[str, Any]]:
     """Resolve names and options into (method, dataset spec, preset, config dict).
 
     The config holds everything that shapes a result and is hashed into the run's identity: the
@@ -130,12 +117,11 @@ def build_method(spec: RunSpec, data: Optional[dict[str, Any]] = None) -> tuple[
     dataset = DATASETS.get(spec.dataset)
     BACKBONES.get(spec.backbone)
     protocol = dataset.protocol
-    preset_over, method_over = _split_overrides(spec.set_options)
-    preset = get_preset(spec.preset or default_preset_name(dataset.kind)).with_overrides(preset_over)
-    train_lengths = _parse_lengths(spec.train_lengths, protocol, "--train-lengths", dataset.min_obs_len) or protocol.lengths
+    preset = get_preset(spec.preset or default_preset_name(dataset.kind)).with_overrides(spec.preset_overrides)
+    train_lengths = spec.train_lengths or protocol.lengths
     context = MethodContext(protocol=protocol, dataset=spec.dataset, backbone=spec.backbone,
-                            backbone_size=preset.backbone_size, options=method_over,
-                            train_lengths=tuple(train_lengths), seed=spec.seed)
+                            backbone_size=preset.backbone_size, options=dict(spec.options),
+                            train_lengths=tuple(train_lengths), seed=spec.seed, find_record=record_finder(spec))
     seed_everything(spec.seed)  # model initialisation is part of the seeded run
     method = method_cls(context)
     config = {
@@ -147,15 +133,15 @@ def build_method(spec: RunSpec, data: Optional[dict[str, Any]] = None) -> tuple[
         "preset": preset.to_dict(),
         "options": dict(method.options),
         "train_lengths": list(context.train_lengths),
-        "windows": spec.windows,
+        "windows": spec.windows.value,
     }
     if not method.needs_training:  # nothing is trained: only the options (and the data) shape the result
         config = {k: config[k] for k in ("method", "dataset", "options")}
-    config["data"] = data if data is not None else data_identity(spec, dataset, preset, method.needs_training)
+    config["data"] = data if data is not None else data_identity(spec, preset, method.needs_training)
     return method, dataset, preset, config
 
 
-def run_method(spec: RunSpec, log=print) -> RunRecord:
+def run_method(spec: RunConfig, log=print) -> RunRecord:
     """Train (unless a record exists), evaluate at every length, save and return the record.
 
     A complete record with the same config hash and seed is reused; lengths it lacks are
@@ -163,7 +149,7 @@ def run_method(spec: RunSpec, log=print) -> RunRecord:
     """
     method, dataset, preset, config = build_method(spec)
     protocol = dataset.protocol
-    lengths = _parse_lengths(spec.lengths, protocol, "--lengths", dataset.min_obs_len) or protocol.lengths
+    lengths = spec.lengths or protocol.lengths
     device = resolve_device(spec.device)
     init_distributed_from_env(device)  # before the lock: only rank 0 takes it
     store = ResultStore(spec.runs_dir)
@@ -191,13 +177,15 @@ def _load_trained(method: Method, record: RunRecord, checkpoint: Optional[str] =
     except DataError as error:
         raise UserError(str(error)) from None
     state = load_checkpoint(path)
-    if state.get("method") != record.method or state.get("config_hash") != record.config_hash:
-        raise UserError(f"{path}: checkpoint of {state.get('method')} / {state.get('config_hash')}, "
-                        f"not of this run ({record.method} / {record.config_hash})")
+    if (state.get("method"), state.get("config_hash"), state.get("seed")) != (record.method, record.config_hash,
+                                                                               record.seed):
+        raise UserError(f"{path}: checkpoint of {state.get('method')} / {state.get('config_hash')} / seed "
+                        f"{state.get('seed')}, not of this run "
+                        f"({record.method} / {record.config_hash} / seed {record.seed})")
     method.load_state_dict(state["modules"])
 
 
-def _extend_record(record: RunRecord, method: Method, spec: RunSpec, preset: Preset, missing: Sequence[int],
+def _extend_record(record: RunRecord, method: Method, spec: RunConfig, preset: Preset, missing: Sequence[int],
                    device: torch.device, store: ResultStore, log) -> RunRecord:
     from lengthbench.data.cache import load_split
 
@@ -211,6 +199,9 @@ def _extend_record(record: RunRecord, method: Method, spec: RunSpec, preset: Pre
     record.notes["lengths_evaluated"] = sorted(record.metrics)
     per_sample_path = store.run_dir(record.dataset, record.method, record.config_hash, record.seed) / "per_sample.npz"
     merged = dict(np.load(per_sample_path)) if per_sample_path.exists() else {}
+    if "scenario_id" in merged and not np.array_equal(merged["scenario_id"], result.per_sample["scenario_id"]):
+        raise DataError(per_sample_path, "its scenarios are not those of this evaluation (another split or size); "
+                                         "delete it and rerun to evaluate every length again")
     merged.update(result.per_sample)
     save_per_sample(per_sample_path, merged)
     path = store.save(record)
@@ -218,7 +209,7 @@ def _extend_record(record: RunRecord, method: Method, spec: RunSpec, preset: Pre
     return record
 
 
-def _train_and_evaluate(spec: RunSpec, method: Method, dataset, preset: Preset, config: dict, hash_: str,
+def _train_and_evaluate(spec: RunConfig, method: Method, dataset, preset: Preset, config: dict, hash_: str,
                         lengths: Sequence[int], device: torch.device, store: ResultStore, log) -> RunRecord:
     from lengthbench.data.cache import load_split
 
@@ -235,14 +226,14 @@ def _train_and_evaluate(spec: RunSpec, method: Method, dataset, preset: Preset, 
     checkpoint_sha256: Optional[str] = None
     if method.needs_training:
         train = load_split(spec.dataset, "train", data_root=spec.data_root, cache_dir=spec.cache_dir,
-                           windows=spec.windows, size=preset.train_size, workers=workers)
+                           windows=spec.windows.value, size=preset.train_size, workers=workers)
         timings["data_s"] = time.perf_counter() - started
         method.to(device)
         method.fit(TrainData(train=train, val=val), trainer)
         checkpoint = run_dir / "model.pt"
         if trainer.rank == 0:
             atomic_torch_save({"checkpoint_version": CHECKPOINT_VERSION, "method": spec.method,
-                               "config_hash": hash_, "modules": method.state_dict()}, checkpoint)
+                               "config_hash": hash_, "seed": spec.seed, "modules": method.state_dict()}, checkpoint)
             checkpoint_sha256 = file_sha256(checkpoint)
     method.to(device)
     rank, world = dist_info()
@@ -268,14 +259,7 @@ def _train_and_evaluate(spec: RunSpec, method: Method, dataset, preset: Preset, 
 def save_per_sample(path: Path, values: dict) -> None:
     """Per-sample metric values beside the record (``"<obs_len>/<metric>"`` arrays and
     ``scenario_id``), for paired significance tests; written atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-    try:
-        np.savez_compressed(tmp, **values)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    atomic_write_with(path, lambda tmp: np.savez_compressed(tmp, **values))
 
 
 def _protocol_dict(protocol: TruncationProtocol) -> dict[str, Any]:
@@ -295,38 +279,9 @@ def format_record(record: RunRecord) -> str:
         bcols = sorted({k for v in record.backfill_metrics.values() for k in v if k != "count"})
         brows = [[length] + [record.backfill_metrics[length].get(c, float("nan")) for c in bcols]
                  for length in sorted(record.backfill_metrics)]
-        text += "\nbackfill (hidden past; FDE at the oldest step)\n" + tabulate(brows, headers=["obs_len"] + bcols, floatfmt=".3f")
+        text += "\nbackfill (hidden past; FDE at the oldest step)\n" + tabulate(brows, headers=["obs_len"] + bcols,
+                                                                                floatfmt=".3f")
     return text
-
-
-def _spec_from_args(args: argparse.Namespace) -> RunSpec:
-    return RunSpec(method=args.method, dataset=args.dataset, seed=args.seed, preset=args.preset,
-                   backbone=args.backbone, data_root=args.data_root, cache_dir=args.cache_dir,
-                   runs_dir=args.runs_dir, lengths=args.lengths, train_lengths=args.train_lengths,
-                   windows=args.windows, set_options=args.set, device=args.device, workers=args.workers,
-                   resume=args.resume)
-
-
-def run_from_args(args: argparse.Namespace) -> None:
-    record = run_method(_spec_from_args(args))
-    if dist_info()[0] == 0:
-        print(format_record(record))
-
-
-def spec_from_record(record: RunRecord, data_root: Optional[str] = None, cache_dir: Optional[str] = None) -> RunSpec:
-    """The RunSpec that rebuilds a record's method and config."""
-    cfg = record.config
-    preset = cfg.get("preset", {})
-    return RunSpec(method=record.method, dataset=record.dataset, seed=record.seed,
-                   preset=preset.get("name"), backbone=cfg.get("backbone", "demo"),
-                   set_options=[f"{k}={_option_text(v)}" for k, v in cfg.get("options", {}).items()]
-                   + [f"preset.{k}={v}" for k, v in preset.items() if k != "name"],
-                   train_lengths=",".join(map(str, cfg["train_lengths"])) if "train_lengths" in cfg else None,
-                   windows=cfg.get("windows", "end"), data_root=data_root, cache_dir=cache_dir)
-
-
-def _option_text(value: Any) -> str:
-    return ",".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
 
 
 def load_trained_method(record: RunRecord, record_path: str | os.PathLike = "<record>",
@@ -335,7 +290,7 @@ def load_trained_method(record: RunRecord, record_path: str | os.PathLike = "<re
     """``(method, dataset spec, preset)`` rebuilt from a record, weights loaded from its checkpoint
     (or ``checkpoint``, which must have the record's digest). The data identity is the record's:
     re-evaluating needs neither the training split nor the original paths."""
-    spec = spec_from_record(record, data_root, cache_dir)
+    spec = RunConfig.from_record(record, data_root, cache_dir)
     method, dataset, preset, config = build_method(spec, data=record.config.get("data"))
     if config_hash(config) != record.config_hash:
         raise UserError(f"{record_path}: its config does not rebuild to hash {record.config_hash}; "
@@ -344,23 +299,31 @@ def load_trained_method(record: RunRecord, record_path: str | os.PathLike = "<re
     return method, dataset, preset
 
 
-def eval_from_args(args: argparse.Namespace) -> None:
-    """Re-evaluate a trained run at any lengths from its record (or a checkpoint beside one)."""
-    if not args.record and not args.checkpoint:
-        raise UserError("eval: give --record PATH or --checkpoint PATH")
-    record_path = Path(args.record) if args.record else Path(args.checkpoint).parent / "record.json"
-    record = ResultStore().load(record_path)
-    method, dataset, preset = load_trained_method(record, record_path, args.checkpoint, args.data_root, args.cache_dir)
+def evaluate_record(record: RunRecord, lengths: Optional[Sequence[int]] = None, split: str = "val",
+                    checkpoint: Optional[str] = None, data_root: Optional[str] = None,
+                    cache_dir: Optional[str] = None, device: Optional[str] = None) -> RunRecord:
+    """Evaluate a recorded run's model at ``lengths`` (default: the protocol's) on ``split``; the
+    result as a record (not saved), metrics from this evaluation only."""
     from lengthbench.data.cache import load_split
 
+    method, dataset, preset = load_trained_method(record, record.location or "<record>", checkpoint,
+                                                  data_root, cache_dir)
     protocol = dataset.protocol
-    lengths = _parse_lengths(args.lengths, protocol, "--lengths", dataset.min_obs_len) or protocol.lengths
-    device = resolve_device(args.device)
-    method.to(device)
-    data = load_split(record.dataset, args.split, data_root=args.data_root, cache_dir=args.cache_dir,
-                      windows="end", size=preset.val_size if args.split == "val" else None)
-    result = evaluate(method, data, protocol, lengths, batch_size=preset.eval_batch_size, device=device)
-    shown = RunRecord(method=record.method, dataset=record.dataset, protocol=record.protocol, config=record.config,
-                      seed=record.seed, metrics=result.metrics, backfill_metrics=result.backfill,
-                      config_hash=record.config_hash)
-    print(format_record(shown))
+    target = resolve_device(device)
+    method.to(target)
+    data = load_split(record.dataset, split, data_root=data_root, cache_dir=cache_dir,
+                      windows=WindowMode.END.value, size=preset.val_size if split == "val" else None)
+    result = evaluate(method, data, protocol, tuple(lengths or protocol.lengths), batch_size=preset.eval_batch_size,
+                      device=target)
+    return RunRecord(method=record.method, dataset=record.dataset, protocol=record.protocol, config=record.config,
+                     seed=record.seed, metrics=result.metrics, backfill_metrics=result.backfill,
+                     config_hash=record.config_hash)
+
+
+def run_many(configs: Sequence[RunConfig], log=print) -> list[RunRecord]:
+    """``run_method`` for each config in turn (reusing records by config hash); the records in order."""
+    records = []
+    for number, config in enumerate(configs, 1):
+        log(f"[{number}/{len(configs)}] {config.method} on {config.dataset}, seed {config.seed}")
+        records.append(run_method(config, log=log))
+    return records

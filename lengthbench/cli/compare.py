@@ -1,0 +1,100 @@
+"""``lengthbench compare``: train or reuse every dataset × method × seed, then the comparison table.
+
+Each run goes through ``lengthbench.engine.runner.run_method``, which reuses a complete record with
+the same config hash and seed, so re-running ``compare`` trains nothing it already has. The table
+is built from exactly the records this call produced or reused (every length they were evaluated
+at), never from other records in the store. Progress lines go to stderr, the table to stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Mapping, Optional, Sequence
+
+from lengthbench.cli.options import add_run_options, run_config
+from lengthbench.core.config import RunConfig
+from lengthbench.core.errors import UserError
+from lengthbench.core.registry import DATASETS, METHODS
+
+__all__ = ["add_parser", "command", "parse_names", "parse_seeds", "compare_configs", "requested_lengths",
+           "compare_table"]
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("compare", help="train or reuse several methods × seeds and write the comparison table",
+                            description="Train every method × seed that has no record yet (reusing by config hash), "
+                                        "then write the table.")
+    add_run_options(parser, many_methods=True)
+    parser.add_argument("--format", choices=("md", "tex", "csv"), default="md")
+    parser.add_argument("--metric", default=None,
+                        help="cell metric(s), e.g. MR_6 or minADE_6,minFDE_6 (default minADE_6/minFDE_6)")
+    parser.add_argument("--out", default=None, help="write compare.<format> into this folder instead of printing")
+    parser.set_defaults(func=command)
+
+
+def parse_names(text: str, flag: str) -> list[str]:
+    """``"ori, it,tapd"`` → ``["ori", "it", "tapd"]`` (order kept, duplicates dropped)."""
+    names = list(dict.fromkeys(x.strip() for x in text.split(",") if x.strip()))
+    if not names:
+        raise UserError(f"{flag}: name at least one, comma-separated")
+    return names
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0,1,2"`` → ``[0, 1, 2]``."""
+    try:
+        seeds = [int(x) for x in parse_names(text, "--seeds")]
+    except ValueError:
+        raise UserError(f"--seeds {text}: write whole numbers separated by commas, e.g. 0,1,2") from None
+    if any(seed < 0 for seed in seeds):
+        raise UserError(f"--seeds {text}: seeds are whole numbers >= 0")
+    return seeds
+
+
+def compare_configs(args: argparse.Namespace) -> list[RunConfig]:
+    """One RunConfig per dataset × method × seed (every name checked first, so a typo trains nothing)."""
+    methods = parse_names(args.methods, "--methods")
+    datasets = parse_names(args.dataset, "--dataset")
+    seeds = parse_seeds(args.seeds)
+    for name in methods:
+        METHODS.get(name)  # an unknown name raises the registry's "did you mean" error
+    for name in datasets:
+        DATASETS.get(name)
+    return [run_config(args, method=method, dataset=dataset, seed=seed)
+            for dataset in datasets for method in methods for seed in seeds]
+
+
+def requested_lengths(configs: Sequence[RunConfig]) -> dict[str, tuple[int, ...]]:
+    """``{dataset: the lengths --lengths names (default: the protocol's)}``."""
+    return {c.dataset: tuple(c.lengths or DATASETS.get(c.dataset).protocol.lengths) for c in configs}
+
+
+def compare_table(records, runs_dir: Optional[str] = None, metrics: Optional[tuple[str, ...]] = None,
+                  lengths: Optional[Mapping[str, Sequence[int]]] = None):
+    """The compare table of exactly ``records`` (every length they hold, or those of ``lengths[dataset]``)."""
+    from lengthbench.engine.records import ResultStore
+    from lengthbench.reporting.tables.compare import build_compare
+    from lengthbench.reporting.tables.groups import group_records
+    from lengthbench.reporting.tables.rows import DEFAULT_METRICS
+
+    groups = group_records(records, ResultStore(runs_dir))
+    return build_compare(groups, metrics or DEFAULT_METRICS, all_lengths=True, select_default=False, lengths=lengths)
+
+
+def _log(text: str) -> None:
+    print(text, file=sys.stderr)
+
+
+def command(args: argparse.Namespace) -> int:
+    from lengthbench.engine.runner import run_many
+    from lengthbench.reporting.tables.output import write_tables
+    from lengthbench.reporting.tables.rows import DEFAULT_METRICS, parse_metrics
+
+    configs = compare_configs(args)
+    metrics = parse_metrics(args.metric) if args.metric else DEFAULT_METRICS
+    records = run_many(configs, log=_log)
+    table = compare_table(records, args.runs_dir, metrics=metrics, lengths=requested_lengths(configs))
+    for path in write_tables([table], args.format, args.out):
+        _log(f"wrote {path}")
+    return 0

@@ -1,0 +1,27 @@
+"""``lengthbench run``: prepare data, train (unless a record exists), evaluate at every length, write the record."""
+
+from __future__ import annotations
+
+import argparse
+
+from lengthbench.cli.options import add_run_options, run_config
+
+__all__ = ["add_parser", "command"]
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("run", help="train (if needed) and evaluate one method at every length",
+                            description="Prepare data, train, evaluate at every observation length, "
+                                        "write a run record.")
+    add_run_options(parser)
+    parser.set_defaults(func=command)
+
+
+def command(args: argparse.Namespace) -> int:
+    from lengthbench.engine.runner import format_record, run_method
+    from lengthbench.engine.trainer import dist_info
+
+    record = run_method(run_config(args))
+    if dist_info()[0] == 0:
+        print(format_record(record))
+    return 0
