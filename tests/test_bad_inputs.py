@@ -311,3 +311,11 @@ def test_record_in_another_runs_folder_is_refused_by_tables(trained_ori, tmp_pat
     shutil.copytree(trained_ori.parent, wrong)
     assert main(["tables", "--kind", "compare", "--runs-dir", str(runs)]) == 2
     _one_line_error(capsys, "record.json", "not of this folder")
+
+
+def test_checkpoint_of_another_seed(trained_ori, tmp_path, capsys) -> None:
+    state = torch.load(trained_ori.parent / "model.pt", weights_only=True)
+    state["seed"] = 5
+    record = _run_folder_with(trained_ori, tmp_path, state=state)
+    assert main(["eval", "--record", str(record), "--cache-dir", str(tmp_path)]) == 2
+    _one_line_error(capsys, "model.pt", "seed 5, not of this run")

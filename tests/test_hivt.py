@@ -292,3 +292,14 @@ def test_history_longer_than_the_positional_table_is_refused() -> None:
     with pytest.raises(ValueError, match="at most 20 history steps"):
         model.encode(random_batch(), 30)
     assert HIVT_CONFIGS["small"].t_hist == 50
+
+
+def test_methods_build_hivt_with_the_protocols_history_length(tiny_backbones) -> None:
+    """On AV1 the positional table has 20 (+ [CLS]) rows, not AV2's 50: no parameter no input reaches."""
+    from lengthbench.core.method import MethodContext, build_backbone
+    from lengthbench.core.protocol import AV1, AV2
+
+    for protocol in (AV1, AV2):
+        backbone = build_backbone(MethodContext(protocol=protocol, dataset=f"sim-{protocol.name}", backbone="hivt",
+                                                backbone_size="tiny"))
+        assert backbone.config.t_hist == protocol.t_obs

@@ -69,8 +69,8 @@ Choices where HiVT does not fit the agent-centric batch or where its paper/code 
   ``lane_type_embed`` [3, D] and ``is_intersection_embed`` [2, D] (HiVT: 2 + 3 + 2 rows). Lane
   vectors are the segments of the batch's resampled centerlines (P − 1 per lane, both endpoints
   valid), not AV1's raw centerline segments.
-* **Positional table size**: ``t_hist`` (default 50 = AV2's history) rows + [CLS]; on AV1 the
-  rows of ages 20…49 are never used (build with ``t_hist=20`` for HiVT's exact table).
+* **Positional table size**: ``t_hist`` rows + [CLS]; methods build HiVT with the protocol's
+  ``t_obs`` (``core.method.build_backbone``): 50 on AV2, 20 on AV1, HiVT's exact table.
 * **Other agents.** HiVT trains every agent with its loss. The backbone contract's
   ``DecoderOutput`` carries a single trajectory per other agent, so only the focal agent gets
   HiVT's multi-modal loss; other agents' most probable mode is trained with a smooth-L1 term

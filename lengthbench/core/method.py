@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import abc
 import enum
+import inspect
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Mapping, Optional, Protocol, TypeVar
@@ -245,11 +246,16 @@ def resolve_options(method: str, defaults: Mapping[str, Any], overrides: Mapping
 
 
 def build_backbone(context: MethodContext, norm_lengths: tuple[int, ...] = ()) -> nn.Module:
-    """The context's backbone, sized by its preset, with length-specific norms for ``norm_lengths``."""
+    """The context's backbone, sized by its preset, with length-specific norms for ``norm_lengths``;
+    backbones whose size depends on the history length (HiVT's positional table) get the
+    protocol's ``t_obs``, so no parameter is built that no input can reach."""
     from lengthbench.core.registry import BACKBONES
 
     factory = BACKBONES.get(context.backbone)
-    return factory(context.backbone_size, t_fut=context.protocol.t_fut, norm_lengths=tuple(norm_lengths))
+    sizes = {"t_fut": context.protocol.t_fut, "norm_lengths": tuple(norm_lengths)}
+    if "t_hist" in inspect.signature(factory).parameters:  # a history-sized table (HiVT's positions)
+        sizes["t_hist"] = context.protocol.t_obs
+    return factory(context.backbone_size, **sizes)
 
 
 def output_prediction(output: Any) -> Prediction:
