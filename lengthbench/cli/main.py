@@ -14,7 +14,7 @@ import sys
 from typing import Optional, Sequence
 
 from lengthbench import __version__
-from lengthbench.cli import compare, data, efficiency, evaluate, listing, plot, run, tables
+from lengthbench.cli import compare, data, efficiency, evaluate, listing, plot, run, tables  # noqa: I001
 from lengthbench.core.errors import UserError
 from lengthbench.core.registry import UnknownNameError
 
@@ -44,6 +44,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except (UserError, UnknownNameError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader went away (`lengthbench list | head`): not an error
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         print("error: interrupted; rerun with --resume to continue from the last checkpoint", file=sys.stderr)
         return 130
