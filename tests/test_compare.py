@@ -97,3 +97,21 @@ def test_table_is_of_exactly_the_records_run(tmp_path, monkeypatch, capsys) -> N
     assert lines[0].startswith("kind,") and len(lines) == 1 + 5 * 2
     assert all(",cv," in line for line in lines[1:]) and ",ori," not in out
     assert all(",2," in line for line in lines[1:]), "both seeds pooled into n_seeds = 2"
+
+
+def test_jobs_run_in_parallel_processes_and_give_the_sequential_records(tmp_path, capsys) -> None:
+    """`compare --jobs 2`: each run in its own process; the same records as one at a time."""
+    common = ["compare", "--methods", "cv", "--dataset", "sim-av2", "--seeds", "0,1", "--lengths", "10,50",
+              "--set", "preset.val_size=6", "--cache-dir", str(tmp_path / "cache"), "--device", "cpu"]
+    assert main([*common, "--runs-dir", str(tmp_path / "serial")]) == 0
+    assert main([*common, "--runs-dir", str(tmp_path / "parallel"), "--jobs", "2"]) == 0
+    assert "2 at a time" in capsys.readouterr().err
+    serial = {r.seed: r.metrics for r in ResultStore(tmp_path / "serial").find(method="cv")}
+    parallel = {r.seed: r.metrics for r in ResultStore(tmp_path / "parallel").find(method="cv")}
+    assert sorted(parallel) == [0, 1] and parallel == serial
+
+
+def test_threads_are_split_between_jobs() -> None:
+    from lengthbench.engine.sweep import threads_per_job
+
+    assert [threads_per_job(jobs, cpus=8) for jobs in (1, 2, 3, 16)] == [8, 4, 2, 1]

@@ -12,7 +12,7 @@ import argparse
 import sys
 from typing import Mapping, Optional, Sequence
 
-from lengthbench.cli.options import add_run_options, run_config
+from lengthbench.cli.options import add_run_options, positive_int, run_config
 from lengthbench.core.config import RunConfig
 from lengthbench.core.errors import UserError
 from lengthbench.core.registry import DATASETS, METHODS
@@ -30,6 +30,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--metric", default=None,
                         help="cell metric(s), e.g. MR_6 or minADE_6,minFDE_6 (default minADE_6/minFDE_6)")
     parser.add_argument("--out", default=None, help="write compare.<format> into this folder instead of printing")
+    parser.add_argument("--jobs", type=positive_int, default=1,
+                        help="runs at once on this machine, each in its own process with cores/N torch threads "
+                             "(default 1)")
     parser.set_defaults(func=command)
 
 
@@ -87,13 +90,13 @@ def _log(text: str) -> None:
 
 
 def command(args: argparse.Namespace) -> int:
-    from lengthbench.engine.runner import run_many
+    from lengthbench.engine.sweep import run_many
     from lengthbench.reporting.tables.output import write_tables
     from lengthbench.reporting.tables.rows import DEFAULT_METRICS, parse_metrics
 
     configs = compare_configs(args)
     metrics = parse_metrics(args.metric) if args.metric else DEFAULT_METRICS
-    records = run_many(configs, log=_log)
+    records = run_many(configs, log=_log, jobs=args.jobs)
     table = compare_table(records, args.runs_dir, metrics=metrics, lengths=requested_lengths(configs))
     for path in write_tables([table], args.format, args.out):
         _log(f"wrote {path}")

@@ -40,7 +40,7 @@ from lengthbench.engine.trainer import (
 )
 
 __all__ = ["TrainData", "run_method", "format_record", "build_method", "model_configs", "data_identity",
-           "load_trained_method", "resolve_device", "save_per_sample", "evaluate_record", "run_many"]
+           "load_trained_method", "resolve_device", "save_per_sample", "evaluate_record"]
 
 
 @dataclass
@@ -318,12 +318,3 @@ def evaluate_record(record: RunRecord, lengths: Optional[Sequence[int]] = None, 
     return RunRecord(method=record.method, dataset=record.dataset, protocol=record.protocol, config=record.config,
                      seed=record.seed, metrics=result.metrics, backfill_metrics=result.backfill,
                      config_hash=record.config_hash)
-
-
-def run_many(configs: Sequence[RunConfig], log=print) -> list[RunRecord]:
-    """``run_method`` for each config in turn (reusing records by config hash); the records in order."""
-    records = []
-    for number, config in enumerate(configs, 1):
-        log(f"[{number}/{len(configs)}] {config.method} on {config.dataset}, seed {config.seed}")
-        records.append(run_method(config, log=log))
-    return records

@@ -1,0 +1,91 @@
+"""Run many configs: one after another, or several at once on one machine (``compare --jobs N``).
+
+With ``jobs > 1`` each run goes to its own process (spawned, so no torch state is shared) with
+``cpu_count // jobs`` torch threads; the runs are independent (their own run folders and locks, the
+same record reuse by config hash as ``run_method``). The feature caches every run needs are
+prepared first, in this process, so that no two workers build the same cache. Records come back
+in the order of the configs. A run that fails stops the sweep with its error; the runs that
+finished keep their records, and rerunning the sweep reuses them.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from typing import Callable, Optional, Sequence
+
+import torch
+
+from lengthbench.core.config import RunConfig, WindowMode
+from lengthbench.core.errors import UserError
+from lengthbench.engine.records import ResultStore, RunRecord
+
+__all__ = ["run_many", "prepare_data", "threads_per_job"]
+
+Log = Callable[[str], None]
+
+
+def threads_per_job(jobs: int, cpus: Optional[int] = None) -> int:
+    """Torch threads for each of ``jobs`` concurrent runs: the machine's cores split evenly (≥ 1)."""
+    return max(1, (cpus or os.cpu_count() or 1) // jobs)
+
+
+def prepare_data(configs: Sequence[RunConfig], log: Log) -> None:
+    """Build (or verify) every feature cache the configs read, once each, before runs start."""
+    from lengthbench.core.presets import default_preset_name, get_preset
+    from lengthbench.core.registry import DATASETS, METHODS
+    from lengthbench.data.cache import load_split
+
+    seen = set()
+    for config in configs:
+        spec = DATASETS.get(config.dataset)
+        preset = get_preset(config.preset or default_preset_name(spec.kind)).with_overrides(config.preset_overrides)
+        splits = [("val", WindowMode.END.value, preset.val_size)]
+        if METHODS.get(config.method).needs_training:
+            splits.append(("train", config.windows.value, preset.train_size))
+        for split, windows, size in splits:
+            key = (config.dataset, config.data_root, config.cache_dir, split, windows, size)
+            if key not in seen:
+                seen.add(key)
+                load_split(config.dataset, split, data_root=config.data_root, cache_dir=config.cache_dir,
+                           windows=windows, size=size, workers=config.workers or 1, log=log)
+
+
+def _run_one(config: RunConfig, threads: int, number: int, total: int) -> str:
+    """A worker: one run with ``threads`` torch threads; returns its record's path."""
+    from lengthbench.engine.runner import run_method
+
+    torch.set_num_threads(threads)
+    tag = f"[{number}/{total} {config.method} s{config.seed}]"
+
+    def log(message: str) -> None:
+        print(f"{tag} {message}", file=sys.stderr, flush=True)
+
+    record = run_method(config, log=log)
+    return str(record.location)
+
+
+def run_many(configs: Sequence[RunConfig], log: Log = print, jobs: int = 1) -> list[RunRecord]:
+    """``run_method`` for each config (records reused by config hash); the records in config order."""
+    from lengthbench.engine.runner import run_method
+
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise UserError(f"--jobs {jobs!r}: give a whole number >= 1")
+    total = len(configs)
+    if jobs == 1 or total <= 1:
+        records = []
+        for number, config in enumerate(configs, 1):
+            log(f"[{number}/{total}] {config.method} on {config.dataset}, seed {config.seed}")
+            records.append(run_method(config, log=log))
+        return records
+    prepare_data(configs, log)
+    threads = threads_per_job(min(jobs, total))
+    log(f"{total} runs, {min(jobs, total)} at a time, {threads} torch thread(s) each")
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(jobs, total), mp_context=context) as pool:
+        futures = [pool.submit(_run_one, config, threads, number, total) for number, config in enumerate(configs, 1)]
+        paths = [future.result() for future in futures]
+    store = ResultStore()
+    return [store.load(path) for path in paths]
