@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional
+from typing import Callable, Optional
 
 import pytest
 import torch
@@ -55,7 +55,7 @@ from lengthbench.core.protocol import TruncationProtocol, truncate_batch
 from lengthbench.core.registry import BACKBONES, METHODS
 from lengthbench.data.sample import collate
 from lengthbench.engine.runner import TrainData
-from lengthbench.engine.trainer_protocol import StepControl, Trainer, TrainTask
+from lengthbench.engine.trainer_protocol import Trainer, TrainTask
 
 TINY = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
 SHAPE = dict(agents=4, lanes=6, t_obs=TINY.t_obs, t_fut=TINY.t_fut)
@@ -186,7 +186,9 @@ class _Control:
 
     def backward_and_step(self, loss: torch.Tensor, grad_hook=None) -> None:
         terms = self.probe.terms_of() if self.probe.terms_of is not None else {}
-        assert terms.get("total", loss) is loss, "the custom step backpropagates another total than its terms'"
+        assert terms, (f"[{self.stage}] a custom_step whose loss terms this test cannot see: teach "
+                       "_capture_custom_terms the method's loss function")
+        assert terms["total"] is loss, "the custom step backpropagates another total than its terms'"
         self.probe.backward(self.task, self.stage, loss, terms)
         # the method's hook (LaKD's soft mask) runs on the gradients, as the trainer would call it
         params = self.probe.parameters()
@@ -281,7 +283,8 @@ def test_every_term_reaches_the_total_and_every_trained_parameter_gets_a_gradien
         missing = sorted(names[k] for k in trainable if update.grads[k] is None
                          and (name, names[k]) not in NO_GRADIENT_ALLOWED)
         assert not missing, f"{where}: trainable parameters without a gradient from the total: {missing}"
-        bad = sorted(names[k] for k in trainable if update.grads[k] is not None and not torch.isfinite(update.grads[k]).all())
+        bad = sorted(names[k] for k in trainable
+                     if update.grads[k] is not None and not torch.isfinite(update.grads[k]).all())
         assert not bad, f"{where}: non-finite gradients: {bad}"
         for module_name, module in update.trainable.items():
             norm = sum(float(update.grads[id(p)].abs().sum()) for p in module.parameters()
