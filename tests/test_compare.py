@@ -9,7 +9,7 @@ import pytest
 
 import lengthbench.cli.compare as compare_module
 from lengthbench.cli import main
-from lengthbench.cli.main import build_parser
+from lengthbench.cli.app import build_parser
 from lengthbench.core.registry import UnknownNameError
 from lengthbench.engine.records import ResultStore, RunRecord
 from tests.fake_samples import FakeSamples

@@ -51,3 +51,12 @@ def test_two_process_gloo_run_matches_single_process_evaluation(tmp_path) -> Non
     assert sorted(saved["scenario_id"].tolist()) == sorted(single.per_sample["scenario_id"].tolist())  # every rank's
     for length in record.metrics:
         assert saved[f"{length}/minFDE_6"].mean() == pytest.approx(record.metrics[length]["minFDE_6"], rel=1e-6)
+    # Re-running the finished run under torchrun reuses its record on every rank (no rank trains
+    # alone and waits for a partner), and adds a missing length on rank 0.
+    again = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                            "-m", "lengthbench.cli", "run", *common, "--lengths", "5,10"],
+                           capture_output=True, text=True, timeout=600, env=env)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "reusing" in again.stdout + again.stderr
+    records = ResultStore(runs).find(method="ori")
+    assert len(records) == 1 and sorted(records[0].metrics) == [5, 10, 20, 30, 40, 50]

@@ -8,8 +8,8 @@ __all__ = ["main"]
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """The ``lengthbench`` command (``lengthbench.cli.main.main``; imported on call, so importing the
+    """The ``lengthbench`` command (``lengthbench.cli.app.main``; imported on call, so importing the
     package costs nothing and has no import cycle with its modules)."""
-    from lengthbench.cli.main import main as run_main
+    from lengthbench.cli.app import main as run_main
 
     return run_main(argv)

@@ -2,6 +2,6 @@
 
 import sys
 
-from lengthbench.cli.main import main
+from lengthbench.cli.app import main
 
 sys.exit(main())

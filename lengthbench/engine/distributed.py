@@ -11,12 +11,12 @@ buffers (BatchNorm running statistics) are averaged at the end of every epoch. O
 from __future__ import annotations
 
 import os
-from typing import Iterable, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import torch
 from torch import nn
 
-__all__ = ["dist_info", "init_distributed_from_env", "ReplicaSync"]
+__all__ = ["dist_info", "init_distributed_from_env", "ReplicaSync", "broadcast_from_rank0", "barrier", "shutdown"]
 
 
 def dist_info() -> tuple[int, int]:
@@ -39,6 +39,30 @@ def init_distributed_from_env(device: torch.device) -> bool:
         torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
     dist.init_process_group(backend=backend)
     return True
+
+
+def broadcast_from_rank0(value: Any) -> Any:
+    """Rank 0's ``value`` on every rank (a collective: every rank calls it); ``value`` itself when
+    not distributed."""
+    if dist_info()[1] == 1:
+        return value
+    box = [value]
+    torch.distributed.broadcast_object_list(box, src=0)
+    return box[0]
+
+
+def barrier() -> None:
+    """Wait until every rank gets here (nothing when not distributed)."""
+    if dist_info()[1] > 1:
+        torch.distributed.barrier()
+
+
+def shutdown() -> None:
+    """Leave the process group together: every rank waits for the others, then destroys it (a
+    rank that exits while another still holds a connection can abort it)."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
 
 
 class ReplicaSync:

@@ -26,6 +26,7 @@ from lengthbench.core.method import Method, MethodContext
 from lengthbench.core.presets import Preset, default_preset_name, get_preset
 from lengthbench.core.protocol import TruncationProtocol
 from lengthbench.core.registry import BACKBONES, DATASETS, METHODS
+from lengthbench.engine.distributed import barrier, broadcast_from_rank0
 from lengthbench.engine.evaluate import evaluate
 from lengthbench.engine.locks import run_lock
 from lengthbench.engine.records import ResultStore, RunRecord, config_hash, file_sha256
@@ -155,16 +156,23 @@ def run_method(spec: RunConfig, log=print) -> RunRecord:
     store = ResultStore(spec.runs_dir)
     hash_ = config_hash(config)
     run_dir = store.run_dir(spec.dataset, spec.method, hash_, spec.seed)
-    rank, _ = dist_info()
-    if rank != 0:  # every rank works on the same run; rank 0 holds its lock
+    record_path = store.record_path(spec.dataset, spec.method, hash_, spec.seed)
+    if dist_info()[0] != 0:  # every rank follows rank 0's decision; rank 0 holds the run's lock
+        if broadcast_from_rank0(None) == "reuse":
+            barrier()  # until rank 0 has added any missing lengths
+            return store.load(record_path)
         return _train_and_evaluate(spec, method, dataset, preset, config, hash_, lengths, device, store, log)
     with run_lock(run_dir, log=log):
         existing = store.get(spec.method, spec.dataset, hash_, spec.seed)
-        if existing is not None and existing.status == "complete":
-            missing = [n for n in lengths if n not in existing.metrics]
-            log(f"reusing {store.record_path(spec.dataset, spec.method, hash_, spec.seed)} (same config hash {hash_})")
-            return _extend_record(existing, method, spec, preset, missing, device, store, log) if missing else existing
-        return _train_and_evaluate(spec, method, dataset, preset, config, hash_, lengths, device, store, log)
+        reuse = existing is not None and existing.status == "complete"
+        broadcast_from_rank0("reuse" if reuse else "train")
+        if not reuse:
+            return _train_and_evaluate(spec, method, dataset, preset, config, hash_, lengths, device, store, log)
+        missing = [n for n in lengths if n not in existing.metrics]
+        log(f"reusing {record_path} (same config hash {hash_})")
+        record = _extend_record(existing, method, spec, preset, missing, device, store, log) if missing else existing
+        barrier()
+        return record
 
 
 def _load_trained(method: Method, record: RunRecord, checkpoint: Optional[str] = None) -> None:
@@ -199,10 +207,7 @@ def _extend_record(record: RunRecord, method: Method, spec: RunConfig, preset: P
     record.notes["lengths_evaluated"] = sorted(record.metrics)
     per_sample_path = store.run_dir(record.dataset, record.method, record.config_hash, record.seed) / "per_sample.npz"
     merged = dict(np.load(per_sample_path)) if per_sample_path.exists() else {}
-    if "scenario_id" in merged and not np.array_equal(merged["scenario_id"], result.per_sample["scenario_id"]):
-        raise DataError(per_sample_path, "its scenarios are not those of this evaluation (another split or size); "
-                                         "delete it and rerun to evaluate every length again")
-    merged.update(result.per_sample)
+    merged.update(_in_order_of(merged.get("scenario_id"), result.per_sample, per_sample_path))
     save_per_sample(per_sample_path, merged)
     path = store.save(record)
     log(f"added lengths {list(missing)} to {path}")
@@ -254,6 +259,21 @@ def _train_and_evaluate(spec: RunConfig, method: Method, dataset, preset: Preset
         path = store.save(record)
         log(f"wrote {path}")
     return record
+
+
+def _in_order_of(ids: Optional[np.ndarray], values: dict, path: Path) -> dict:
+    """Per-sample ``values`` reordered to the scenario order ``ids`` of an existing file (a
+    multi-process run saves its ranks' slices in rank order); a ``DataError`` when the scenarios
+    differ. ``values`` as they are when there is no file yet."""
+    if ids is None:
+        return values
+    new_ids = values["scenario_id"]
+    if len(ids) != len(new_ids) or set(ids.tolist()) != set(new_ids.tolist()):
+        raise DataError(path, "its scenarios are not those of this evaluation (another split or size); "
+                              "delete it and rerun to evaluate every length again")
+    position = {scenario: i for i, scenario in enumerate(new_ids.tolist())}
+    order = np.array([position[scenario] for scenario in ids.tolist()], dtype=np.int64)
+    return {key: value[order] for key, value in values.items()}
 
 
 def save_per_sample(path: Path, values: dict) -> None:
