@@ -7,16 +7,21 @@ import math
 import pytest
 import torch
 
+from lengthbench.backbones.layers import scan as scan_module
 from lengthbench.backbones.layers.mamba import (
+    SCANS,
     Mamba,
     MambaBlock,
     _SelectiveScan,
     causal_depthwise_conv,
     has_cuda_kernel,
     run_mamba_stack,
+    selective_scan,
+    selective_scan_reference,
 )
 from lengthbench.backbones.layers.mlp import DropPath
 from lengthbench.backbones.layers.norms import LengthNorm
+from lengthbench.backbones.layers.scan import BatchedSelectiveScan, selective_scan_batched
 
 UNI_KEYS = {
     "mixer.in_proj.weight", "mixer.conv1d.weight", "mixer.conv1d.bias", "mixer.x_proj.weight",
@@ -137,3 +142,95 @@ def test_inference_scan_equals_the_training_scan() -> None:
     assert trained.requires_grad
     with torch.no_grad():
         assert torch.equal(selective_scan(u, delta, A, B, C, D), trained.detach())
+
+
+# --- the batched scan (scan.py) against the reference loop --------------------------------------
+
+
+def _scan_inputs(rows, length, inner, d_state, masked=0, dtype=torch.float32, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    u = torch.randn(rows, length, inner, generator=gen, dtype=dtype)
+    delta = torch.rand(rows, length, inner, generator=gen, dtype=dtype) * 2
+    if masked:
+        delta[:, :masked] = 0  # the masked oldest steps, as Mamba._direction sets them
+    A = -torch.exp(torch.randn(inner, d_state, generator=gen, dtype=dtype))
+    B = torch.randn(rows, length, d_state, generator=gen, dtype=dtype)
+    C = torch.randn(rows, length, d_state, generator=gen, dtype=dtype)
+    D = torch.randn(inner, generator=gen, dtype=dtype)
+    return [x.requires_grad_() for x in (u, delta, A, B, C, D)]
+
+
+@pytest.fixture(params=[None, 1, 3], ids=["default-chunks", "1-step-chunks", "3-step-chunks"])
+def chunk_steps(request, monkeypatch):
+    """The batched scan in time chunks of 1 / 3 steps, or its default (one chunk at small sizes)."""
+    if request.param is not None:
+        monkeypatch.setattr(scan_module, "_chunk_steps", lambda *shape: request.param)
+    return request.param
+
+
+@pytest.mark.parametrize("rows, length, inner, d_state, masked",
+                         [(1, 1, 3, 2, 0), (3, 2, 4, 3, 1), (4, 7, 6, 4, 0), (5, 13, 8, 16, 5), (2, 50, 16, 8, 40)])
+def test_batched_scan_values_and_gradients_equal_the_reference(chunk_steps, rows, length, inner, d_state, masked):
+    args = _scan_inputs(rows, length, inner, d_state, masked)
+    grad_y = torch.randn(rows, length, inner, generator=torch.Generator().manual_seed(1))
+    y_ref = selective_scan_reference(*args)
+    g_ref = torch.autograd.grad(y_ref, args, grad_y)
+    y = selective_scan_batched(*args)
+    g = torch.autograd.grad(y, args, grad_y)
+    assert y.dtype == y_ref.dtype == torch.float32
+    torch.testing.assert_close(y, y_ref, rtol=1e-5, atol=1e-5)
+    for name, a, b in zip(("u", "delta", "A", "B", "C", "D"), g, g_ref):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * max(1.0, float(b.abs().max())), msg=name)
+
+
+def test_batched_scan_gradients_match_finite_differences(chunk_steps):
+    args = [a.detach().double().requires_grad_() for a in _scan_inputs(2, 6, 3, 4, masked=1)[:5]]
+    assert torch.autograd.gradcheck(BatchedSelectiveScan.apply, args)
+
+
+def test_batched_scan_masked_steps_are_exact_no_ops(chunk_steps):
+    """Δ = 0 at the oldest steps: the kept steps' outputs and gradients are bit-for-bit those of the
+    truncated sequence, and the masked inputs get exactly zero gradient from the kept outputs."""
+    rows, length, inner, d_state, masked = 3, 12, 5, 4, 7
+    u, delta, A, B, C, D = _scan_inputs(rows, length, inner, d_state, masked)
+    y = selective_scan_batched(u, delta, A, B, C, D)[:, masked:]
+    cut = [x[:, masked:].detach().requires_grad_() for x in (u, delta, B, C)]
+    y_cut = selective_scan_batched(cut[0], cut[1], A, cut[2], cut[3], D)
+    assert torch.equal(y, y_cut)
+    grad_y = torch.randn(rows, length - masked, inner)
+    gu, gB = torch.autograd.grad(y, (u, B), grad_y)
+    gu_cut, gB_cut = torch.autograd.grad(y_cut, (cut[0], cut[2]), grad_y)
+    assert torch.equal(gu[:, masked:], gu_cut) and torch.equal(gB[:, masked:], gB_cut)
+    assert torch.count_nonzero(gu[:, :masked]) == 0 and torch.count_nonzero(gB[:, :masked]) == 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.bfloat16])
+def test_batched_scan_keeps_the_reference_dtype_behaviour(dtype):
+    args = [a.detach().to(dtype) for a in _scan_inputs(2, 5, 4, 3)]
+    ref, new = selective_scan_reference(*args), selective_scan_batched(*args)
+    assert new.dtype == ref.dtype == dtype
+    torch.testing.assert_close(new.double(), ref.double(), rtol=1e-2 if dtype == torch.bfloat16 else 1e-5,
+                               atol=1e-2 if dtype == torch.bfloat16 else 1e-5)
+
+
+@pytest.mark.parametrize("bimamba", [False, True], ids=["uni", "bi"])
+def test_mamba_batched_and_reference_scans_agree(bimamba):
+    torch.manual_seed(0)
+    mixer = Mamba(16, d_state=8, bimamba=bimamba)
+    assert mixer.scan == "batched" and selective_scan is SCANS["batched"]
+    x = torch.randn(3, 20, 16, requires_grad=True)
+    keep = torch.arange(20).view(1, -1) >= torch.tensor([[0], [9], [17]])
+    outs = []
+    for name in ("batched", "reference"):
+        mixer.scan = name
+        mixer.zero_grad()
+        out = mixer(x, keep)
+        (out * keep.unsqueeze(-1)).square().sum().backward()
+        outs.append((out[keep], x.grad.clone(), [p.grad.clone() for p in mixer.parameters()]))
+        x.grad = None
+    torch.testing.assert_close(outs[0][0], outs[1][0], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(outs[0][1], outs[1][1], rtol=1e-5, atol=1e-5)
+    for a, b in zip(outs[0][2], outs[1][2]):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="scan must be one of"):
+        Mamba(16, scan="fast")

@@ -6,8 +6,12 @@
 add → RMSNorm → mixer (``norm.weight``) with the residual kept in fp32, and ``run_mamba_stack``
 runs a list of blocks and the final fused add + norm.
 
-The scan is the plain per-step recurrence ``h ← exp(Δ·A)·h + Δ·B·x``, ``y = C·h + D·x``, gated by
+The scan is the per-step recurrence ``h ← exp(Δ·A)·h + Δ·B·x``, ``y = C·h + D·x``, gated by
 ``SiLU(z)`` (a log-step doubling scan was tried in the DeMo study and was 2–6× slower on CPU).
+``Mamba(scan="batched")`` (the default) runs it as ``scan.selective_scan_batched``: the same
+recurrence with everything but one fused op per step batched over time chunks, E-innermost
+layout; ``scan="reference"`` runs ``selective_scan_reference``, the original per-step loop, kept as
+the reference the tests and ``benchmarks/bench_scan.py`` compare against.
 When ``mamba_ssm`` is importable and the tensors are on CUDA, its ``selective_scan_fn`` kernel
 replaces the loop (optional; the import is guarded).
 
@@ -31,9 +35,10 @@ from torch import Tensor, nn
 from ...core.method import Choice
 from .mlp import DropPath
 from .norms import RMSNorm, fused_add_norm
+from .scan import selective_scan_batched
 
-__all__ = ["Mamba", "MambaBlock", "run_mamba_stack", "selective_scan", "causal_depthwise_conv", "has_cuda_kernel",
-           "SSMInit", "apply_ssm_init"]
+__all__ = ["Mamba", "MambaBlock", "run_mamba_stack", "selective_scan", "selective_scan_reference", "SCANS",
+           "causal_depthwise_conv", "has_cuda_kernel", "SSMInit", "apply_ssm_init"]
 
 
 @unique
@@ -115,8 +120,8 @@ class _SelectiveScan(torch.autograd.Function):
         return du, ddelta, dA, dB, dC
 
 
-def selective_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Tensor) -> Tensor:
-    """Sequential selective scan (the semantics of ``mamba_ssm``'s ``selective_scan_ref``).
+def selective_scan_reference(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Tensor) -> Tensor:
+    """Sequential selective scan (the semantics of ``mamba_ssm``'s ``selective_scan_ref``); the reference.
 
     Args:
         u: ``[R, L, E]`` input; delta: ``[R, L, E]`` step sizes (already softplus'ed and masked);
@@ -132,6 +137,10 @@ def selective_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D:
     else:
         y = _scan_forward_only(*args)
     return (y + u.float() * D.float()).to(dtype)
+
+
+SCANS = {"batched": selective_scan_batched, "reference": selective_scan_reference}
+selective_scan = selective_scan_batched  # the default (same arguments and semantics as the reference)
 
 
 def _scan_forward_only(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor) -> Tensor:
@@ -169,17 +178,23 @@ class Mamba(nn.Module):
         dt_rank: rank of the Δ projection (``None``: ceil(D/16), 8 for D=128).
         bimamba: add a reverse-time scan with its own ``_b`` parameters (VideoMamba fork).
         use_cuda_kernel: use ``mamba_ssm``'s kernel for CUDA tensors when it is importable.
+        scan: ``"batched"`` (default, ``scan.selective_scan_batched``) or ``"reference"`` (the
+            per-step loop); the attribute ``scan`` may be changed after construction.
     """
 
     def __init__(self, d_model: int, d_state: int = 16, d_conv: int = 4, expand: int = 2,
                  dt_rank: int | None = None, bimamba: bool = False, dt_min: float = 1e-3,
-                 dt_max: float = 0.1, dt_init_floor: float = 1e-4, use_cuda_kernel: bool = True) -> None:
+                 dt_max: float = 0.1, dt_init_floor: float = 1e-4, use_cuda_kernel: bool = True,
+                 scan: str = "batched") -> None:
         super().__init__()
         self.d_model, self.d_state, self.d_conv = d_model, d_state, d_conv
         self.d_inner = expand * d_model
         self.dt_rank = dt_rank if dt_rank is not None else math.ceil(d_model / 16)
         self.bimamba = bimamba
         self.use_cuda_kernel = use_cuda_kernel
+        if scan not in SCANS:
+            raise ValueError(f"scan must be one of {sorted(SCANS)}, not {scan!r}")
+        self.scan = scan
         self._dt_range = (dt_min, dt_max, dt_init_floor)
 
         self.in_proj = nn.Linear(d_model, 2 * self.d_inner, bias=False)
@@ -235,7 +250,7 @@ class Mamba(nn.Module):
                 z=z.transpose(1, 2).contiguous(), delta_bias=None, delta_softplus=False,
             )
             return y.transpose(1, 2)
-        return selective_scan(x, delta, A, B, C, D) * F.silu(z)
+        return SCANS[self.scan](x, delta, A, B, C, D) * F.silu(z)
 
     def forward(self, hidden: Tensor, keep: Tensor | None = None) -> Tensor:
         """hidden: ``[R, L, D]``; keep: ``[R, L]`` bool (None = all steps kept). Returns ``[R, L, D]``."""
