@@ -47,6 +47,7 @@ from typing import Callable, Optional
 import pytest
 import torch
 from fake_samples import FakeSamples
+from fake_trainer import QuietTrainer
 from helpers_batch import random_batch
 from torch import nn
 
@@ -117,7 +118,7 @@ class Update:
 
 
 @dataclass
-class StageProbe:
+class StageProbe(QuietTrainer):
     """A ``Trainer`` (the protocol only) that backpropagates one batch of every stage it is given.
 
     ``known`` are modules whose parameters are checked for leaked gradients in every stage (the
@@ -130,16 +131,6 @@ class StageProbe:
     terms_of: Optional[Callable[[], dict]] = None
     updates: list[Update] = field(default_factory=list)
     tasks: list[tuple[str, TrainTask]] = field(default_factory=list)
-
-    @property
-    def default_epochs(self) -> int:
-        return 1
-
-    def log(self, message: str) -> None:
-        pass
-
-    def log_rows(self, stage: str) -> list:
-        return []
 
     def parameters(self) -> dict[int, nn.Parameter]:
         return {id(p): p for module in self.known.values() for p in module.parameters()}

@@ -16,6 +16,7 @@ from typing import Optional
 import pytest
 import torch
 from fake_samples import FakeSamples
+from fake_trainer import QuietTrainer
 from helpers_batch import random_batch
 from torch import nn
 
@@ -46,7 +47,7 @@ def _nearest(length: int, trained: tuple[int, ...]) -> int:
     return best
 
 
-class LengthRecorder:
+class LengthRecorder(QuietTrainer):
     """A ``Trainer`` that, per stage, runs the loss once with a hook recording the ``obs_len`` each
     trainable module is called with, then "trains" it: every trainable module gets weights of its
     own (a seeded perturbation per stage), so models of different stages are told apart."""
@@ -56,16 +57,6 @@ class LengthRecorder:
         self.seen: dict[int, set[int]] = {}  # id(module) -> the lengths its forward saw in training
         self.modules: dict[int, nn.Module] = {}
         self.stages = 0
-
-    @property
-    def default_epochs(self) -> int:
-        return 1
-
-    def log(self, message: str) -> None:
-        pass
-
-    def log_rows(self, stage: str) -> list:
-        return []
 
     def fit(self, task: TrainTask, data, stage: str = "main", epochs: Optional[int] = None) -> None:
         handles = []
