@@ -260,8 +260,9 @@ def build_backbone(context: MethodContext, norm_lengths: tuple[int, ...] = ()) -
 
 def output_prediction(output: Any) -> Prediction:
     """A backbone's decoder output (``traj`` ``[B, K, T_f, 2]``, ``logits`` ``[B, K]``) as a
-    Prediction of the focal agent: the final trajectories and softmax mode probabilities."""
-    return Prediction(traj=output.traj, prob=torch.softmax(output.logits.float(), dim=-1))
+    Prediction of the focal agent: the final trajectories and softmax mode probabilities, in fp32
+    (under bf16 autocast a head's bf16 output has 0.5 m steps between 64 and 128 m)."""
+    return Prediction(traj=output.traj.float(), prob=torch.softmax(output.logits.float(), dim=-1))
 
 
 def backbone_prediction(backbone: nn.Module, batch: dict, obs_len: "int | torch.Tensor") -> Prediction:

@@ -177,7 +177,13 @@ class MetricAccumulator:
 
         if not (dist.is_available() and dist.is_initialized()):
             return self
-        keys = sorted(self.sums)
+        # The union of every rank's keys: a rank that saw no sample has none, and every rank must
+        # send a vector of the same length in the same order.
+        gathered: list = [None] * dist.get_world_size()
+        dist.all_gather_object(gathered, sorted(self.sums))
+        keys = sorted(set().union(*gathered))
+        self.sums = {k: self.sums.get(k, 0.0) for k in keys}
+        self.counts = {k: self.counts.get(k, 0) for k in keys}
         # One float64 vector of sums and counts; exact for counts far below 2**53.
         packed = torch.tensor([self.sums[k] for k in keys] + [float(self.counts[k]) for k in keys],
                               dtype=torch.float64)

@@ -93,7 +93,10 @@ class ReplicaSync:
             return
         import torch.distributed as dist
 
-        grads = [p.grad for p in params if p.grad is not None]
+        for param in params:  # every rank sends every gradient: which ones a loss reached may differ by rank
+            if param.grad is None:
+                param.grad = torch.zeros_like(param)
+        grads = [p.grad for p in params]
         if not grads:
             return
         flat = torch.cat([g.reshape(-1) for g in grads])

@@ -84,12 +84,13 @@ class _Stage:
         self.trainer, self.stage, self.modules, self.step = trainer, stage, modules, 0
         self.params = [p for m in modules.values() for p in m.parameters() if p.requires_grad]
         self.optimizer = torch.optim.AdamW(param_groups(modules, preset.weight_decay), lr=preset.lr)
-        use_amp = preset.amp and trainer.device.type == "cuda"
-        self.scaler = torch.amp.GradScaler("cuda") if use_amp else None
+        # AMP is bfloat16 autocast: bf16 has fp32's exponent range, so no loss scaling (and no
+        # GradScaler, whose per-rank skipped steps would let replicas diverge) is needed.
+        self.use_amp = preset.amp and trainer.device.type == "cuda"
+        self.scaler: Optional[torch.amp.GradScaler] = None
 
     def autocast(self) -> ContextManager[None]:
-        return torch.autocast(device_type=self.trainer.device.type, dtype=torch.bfloat16,
-                              enabled=self.scaler is not None)
+        return torch.autocast(device_type=self.trainer.device.type, dtype=torch.bfloat16, enabled=self.use_amp)
 
     def backward_and_step(self, loss: torch.Tensor, grad_hook: Optional[Callable[[], None]] = None) -> None:
         """Backward, average gradients across ranks, optional gradient hook, clip, step."""
@@ -100,21 +101,13 @@ class _Stage:
                 "or check the data")
         optimizer = self.optimizer
         optimizer.zero_grad(set_to_none=True)
-        if self.scaler is not None:
-            self.scaler.scale(loss).backward()
-            self.scaler.unscale_(optimizer)
-        else:
-            loss.backward()
+        loss.backward()
         self.trainer.sync.average_gradients(self.params)
         if grad_hook is not None:
             grad_hook()
         if self.trainer.preset.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(self.params, self.trainer.preset.grad_clip)
-        if self.scaler is not None:
-            self.scaler.step(optimizer)
-            self.scaler.update()
-        else:
-            optimizer.step()
+        optimizer.step()
 
     def run(self, task: TrainTask, batch: dict, epoch: int) -> dict[str, float]:
         """One batch: the task's custom step, or its loss under autocast and one update."""

@@ -29,7 +29,7 @@ class StepControl(Protocol):
     """What a method that steps the optimiser itself (``TrainTask.custom_step``) gets for one batch.
 
     ``autocast()`` is the trainer's mixed-precision context (a no-op when AMP is off);
-    ``backward_and_step(loss, grad_hook)`` runs backward (through the GradScaler when AMP is on),
+    ``backward_and_step(loss, grad_hook)`` runs backward (AMP is bf16 autocast: no loss scaling),
     averages gradients across processes, calls ``grad_hook()`` (after the average, before
     clipping), clips and steps — once per optimiser update the method wants.
     """

@@ -132,11 +132,12 @@ def selective_scan_reference(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: 
     dtype = u.dtype
     args = (u.float().contiguous(), delta.float().contiguous(), A.float(), B.float().contiguous(),
             C.float().contiguous())
-    if torch.is_grad_enabled() and any(x.requires_grad for x in (u, delta, A, B, C)):
-        y = _SelectiveScan.apply(*args)
-    else:
-        y = _scan_forward_only(*args)
-    return (y + u.float() * D.float()).to(dtype)
+    with torch.autocast(device_type=u.device.type, enabled=False):  # fp32 forward and backward under AMP
+        if torch.is_grad_enabled() and any(x.requires_grad for x in (u, delta, A, B, C)):
+            y = _SelectiveScan.apply(*args)
+        else:
+            y = _scan_forward_only(*args)
+        return (y + u.float() * D.float()).to(dtype)
 
 
 SCANS = {"batched": selective_scan_batched, "reference": selective_scan_reference}

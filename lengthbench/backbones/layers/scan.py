@@ -126,5 +126,6 @@ class BatchedSelectiveScan(torch.autograd.Function):
 def selective_scan_batched(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Tensor) -> Tensor:
     """Drop-in for ``selective_scan_reference`` (same arguments, fp32 arithmetic, ``u``'s dtype out)."""
     dtype = u.dtype
-    y = BatchedSelectiveScan.apply(u.float(), delta.float(), A.float(), B.float(), C.float())
-    return (y + u.float() * D.float()).to(dtype)
+    with torch.autocast(device_type=u.device.type, enabled=False):  # fp32 forward and backward under AMP
+        y = BatchedSelectiveScan.apply(u.float(), delta.float(), A.float(), B.float(), C.float())
+        return (y + u.float() * D.float()).to(dtype)

@@ -1,0 +1,85 @@
+"""Multi-process paths on gloo that the CPU can show (issue 20): a rank without validation samples,
+gradients a loss reaches on one rank only, and the scan and heads under bf16 autocast."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from lengthbench.core.metrics import MetricAccumulator
+
+
+def _init(rank: int, world: int, store: str) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=world)
+
+
+def _reduce_with_an_empty_rank(rank: int, world: int, store: str, out: str) -> None:
+    _init(rank, world, store)
+    acc = MetricAccumulator()
+    if rank == 0:  # rank 1 saw no sample: its local sums are empty
+        acc.update({"minFDE_6": torch.tensor([1.0, 3.0])})
+    acc.reduce_distributed()
+    torch.save({"means": acc.means(), "count": acc.count}, f"{out}.{rank}")
+    dist.destroy_process_group()
+
+
+def test_metric_reduction_with_a_rank_that_saw_no_sample(tmp_path) -> None:
+    out = str(tmp_path / "out")
+    mp.spawn(_reduce_with_an_empty_rank, args=(2, str(tmp_path / "store"), out), nprocs=2, join=True)
+    for rank in (0, 1):
+        result = torch.load(f"{out}.{rank}")
+        assert result["means"] == {"minFDE_6": 2.0} and result["count"] == 2
+
+
+def _average_partial_gradients(rank: int, world: int, store: str, out: str) -> None:
+    from lengthbench.engine.distributed import ReplicaSync
+
+    _init(rank, world, store)
+    used, unused = torch.nn.Parameter(torch.ones(3)), torch.nn.Parameter(torch.ones(2))
+    loss = (used * (rank + 1)).sum() + (unused.sum() if rank == 0 else 0.0)  # `unused` only on rank 0
+    loss.backward()
+    ReplicaSync(True, world).average_gradients([used, unused])
+    torch.save({"used": used.grad.clone(), "unused": unused.grad.clone()}, f"{out}.{rank}")
+    dist.destroy_process_group()
+
+
+def test_gradients_reached_on_one_rank_only_are_averaged_on_every_rank(tmp_path) -> None:
+    out = str(tmp_path / "out")
+    mp.spawn(_average_partial_gradients, args=(2, str(tmp_path / "store"), out), nprocs=2, join=True)
+    for rank in (0, 1):
+        grads = torch.load(f"{out}.{rank}")
+        assert torch.equal(grads["used"], torch.full((3,), 1.5)) and torch.equal(grads["unused"], torch.full((2,), 0.5))
+
+
+@pytest.mark.parametrize("scan", ["batched", "reference"])
+def test_scan_runs_in_fp32_under_bf16_autocast(scan, one_thread) -> None:
+    from lengthbench.backbones.layers.mamba import selective_scan_reference
+    from lengthbench.backbones.layers.scan import selective_scan_batched
+
+    function = selective_scan_batched if scan == "batched" else selective_scan_reference
+    generator = torch.Generator().manual_seed(0)
+    u, delta = torch.randn(3, 7, 4, generator=generator), torch.rand(3, 7, 4, generator=generator)
+    A = -torch.rand(4, 5, generator=generator)
+    B, C = torch.randn(3, 7, 5, generator=generator), torch.randn(3, 7, 5, generator=generator)
+    D = torch.randn(4, generator=generator)
+    plain = function(u, delta, A, B, C, D)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        mixed = function(u, delta, A, B, C, D)
+    assert mixed.dtype == torch.float32 and torch.equal(mixed, plain)
+
+
+def test_predictions_are_fp32_under_bf16_autocast() -> None:
+    from types import SimpleNamespace
+
+    from lengthbench.core.method import output_prediction
+
+    output = SimpleNamespace(traj=torch.full((1, 6, 3, 2), 100.3, dtype=torch.bfloat16),
+                             logits=torch.zeros(1, 6, dtype=torch.bfloat16))
+    prediction = output_prediction(output)
+    assert prediction.traj.dtype == torch.float32 and prediction.prob.dtype == torch.float32
