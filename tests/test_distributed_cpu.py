@@ -83,3 +83,35 @@ def test_predictions_are_fp32_under_bf16_autocast() -> None:
                              logits=torch.zeros(1, 6, dtype=torch.bfloat16))
     prediction = output_prediction(output)
     assert prediction.traj.dtype == torch.float32 and prediction.prob.dtype == torch.float32
+
+
+def _dropout_draws(rank: int, world: int, store: str, out: str, run_dir: str) -> None:
+    from pathlib import Path
+
+    from fake_samples import FakeSamples
+
+    from lengthbench.core.presets import PRESETS
+    from lengthbench.engine.trainer import EpochTrainer
+    from lengthbench.engine.trainer_protocol import TrainTask
+
+    _init(rank, world, store)
+    draws = []
+    weight = torch.nn.Linear(2, 1)
+
+    def loss(batch, epoch, step):
+        draws.append(float(torch.rand(())))  # what dropout would draw this step
+        return {"total": weight(batch["agent_hist_pos"][:, 0, -1]).pow(2).mean()}
+
+    preset = PRESETS["smoke"].with_overrides({"batch_size": "2"})
+    trainer = EpochTrainer(preset, Path(run_dir), torch.device("cpu"), seed=3, log=lambda s: None)
+    trainer.fit(TrainTask(modules={"w": weight}, loss=loss), FakeSamples(8, seed=1, agents=3, lanes=2), stage="main")
+    torch.save({"draws": draws, "weight": weight.weight.detach().clone()}, f"{out}.{rank}")
+    dist.destroy_process_group()
+
+
+def test_every_rank_draws_its_own_dropout_while_weights_stay_equal(tmp_path) -> None:
+    out = str(tmp_path / "out")
+    mp.spawn(_dropout_draws, args=(2, str(tmp_path / "store"), out, str(tmp_path / "run")), nprocs=2, join=True)
+    first, second = torch.load(f"{out}.0"), torch.load(f"{out}.1")
+    assert first["draws"] and first["draws"] != second["draws"]  # independent streams per rank
+    assert torch.equal(first["weight"], second["weight"])  # replicas stay equal

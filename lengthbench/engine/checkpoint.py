@@ -93,8 +93,10 @@ class StageCheckpoints:
         return self.folder(stage) / "latest.pt"
 
     def save(self, path: Path, stage: str, modules: Mapping[str, nn.Module], optimizer: torch.optim.Optimizer,
-             scaler: Optional[torch.amp.GradScaler], epoch: int, step_in_epoch: int) -> None:
-        """Everything a resume needs, at the start of ``(epoch, step_in_epoch)``."""
+             scaler: Optional[torch.amp.GradScaler], epoch: int, step_in_epoch: int,
+             rng_by_rank: Optional[list] = None) -> None:
+        """Everything a resume needs, at the start of ``(epoch, step_in_epoch)``; ``rng_by_rank``:
+        every process's RNG state (multi-process runs), else this process's."""
         state = {
             "checkpoint_version": CHECKPOINT_VERSION,
             "stage": stage,
@@ -106,6 +108,7 @@ class StageCheckpoints:
             "optimizer": optimizer.state_dict(),
             "scaler": scaler.state_dict() if scaler is not None else {},
             "rng": rng_state(),
+            "rng_by_rank": rng_by_rank or [],
         }
         atomic_torch_save(state, path)
 
@@ -126,11 +129,13 @@ class StageCheckpoints:
         return state
 
     def restore(self, path: Path, modules: Mapping[str, nn.Module], optimizer: torch.optim.Optimizer,
-                scaler: Optional[torch.amp.GradScaler]) -> tuple[int, int]:
-        """Load modules, optimiser, scaler and RNG states; returns ``(epoch, step_in_epoch)`` to continue at."""
+                scaler: Optional[torch.amp.GradScaler], rank: int = 0) -> tuple[int, int]:
+        """Load modules, optimiser, scaler and this ``rank``'s RNG states; returns ``(epoch,
+        step_in_epoch)`` to continue at."""
         state = self.load_modules(path, modules)
         optimizer.load_state_dict(state["optimizer"])
         if scaler is not None and state.get("scaler"):
             scaler.load_state_dict(state["scaler"])
-        set_rng_state(state["rng"])
+        by_rank = state.get("rng_by_rank") or []
+        set_rng_state(by_rank[rank] if rank < len(by_rank) else state["rng"])
         return int(state["epoch"]), int(state["step_in_epoch"])

@@ -16,7 +16,8 @@ from typing import Any, Iterable, Mapping, Sequence
 import torch
 from torch import nn
 
-__all__ = ["dist_info", "init_distributed_from_env", "ReplicaSync", "broadcast_from_rank0", "barrier", "shutdown"]
+__all__ = ["dist_info", "init_distributed_from_env", "ReplicaSync", "broadcast_from_rank0", "gather_to_rank0",
+           "barrier", "shutdown"]
 
 
 def dist_info() -> tuple[int, int]:
@@ -49,6 +50,17 @@ def broadcast_from_rank0(value: Any) -> Any:
     box = [value]
     torch.distributed.broadcast_object_list(box, src=0)
     return box[0]
+
+
+def gather_to_rank0(value: Any) -> list:
+    """Every rank's ``value``, in rank order, on rank 0 (other ranks get ``[]``); ``[value]`` when
+    not distributed. A collective: every rank calls it."""
+    rank, world = dist_info()
+    if world == 1:
+        return [value]
+    gathered: list = [None] * world if rank == 0 else None
+    torch.distributed.gather_object(value, gathered, dst=0)
+    return gathered if rank == 0 else []
 
 
 def barrier() -> None:

@@ -29,8 +29,14 @@ from torch.utils.data import DataLoader, Dataset
 from lengthbench.core.errors import UserError
 from lengthbench.core.presets import Preset
 from lengthbench.data.sample import collate, to_device
-from lengthbench.engine.checkpoint import CHECKPOINT_VERSION, StageCheckpoints, atomic_torch_save, load_checkpoint
-from lengthbench.engine.distributed import ReplicaSync, dist_info, init_distributed_from_env
+from lengthbench.engine.checkpoint import (
+    CHECKPOINT_VERSION,
+    StageCheckpoints,
+    atomic_torch_save,
+    load_checkpoint,
+    rng_state,
+)
+from lengthbench.engine.distributed import ReplicaSync, dist_info, gather_to_rank0, init_distributed_from_env
 from lengthbench.engine.optim import LRSchedule, param_groups, warmup_cosine_lr
 from lengthbench.engine.step_log import StepLog
 from lengthbench.engine.trainer_protocol import TrainTask
@@ -45,6 +51,10 @@ __all__ = [
 
 class TrainingDivergedError(UserError):
     """The loss became NaN or infinite; the last good checkpoint is kept."""
+
+
+# Rank r > 0 draws from seed + r·stride (rank 0 keeps the single-process stream).
+RANK_SEED_STRIDE = 1_000_003
 
 
 def seed_everything(seed: int) -> None:
@@ -119,9 +129,11 @@ class _Stage:
         return {k: float(v.detach()) for k, v in losses.items()}
 
     def save(self, path: Path, epoch: int, step_in_epoch: int) -> None:
+        """Rank 0 writes the checkpoint, with every rank's RNG state (each rank draws its own dropout)."""
+        rng_by_rank = gather_to_rank0(rng_state())
         if self.trainer.rank == 0:
             self.trainer.checkpoints.save(path, self.stage, self.modules, self.optimizer, self.scaler, epoch,
-                                          step_in_epoch)
+                                          step_in_epoch, rng_by_rank=rng_by_rank)
 
 
 class EpochTrainer:
@@ -189,10 +201,13 @@ class EpochTrainer:
         start_epoch, start_step = 0, 0
         latest = self.checkpoints.latest(stage)
         if self.resume and latest.exists():
-            start_epoch, start_step = self.checkpoints.restore(latest, modules, run.optimizer, run.scaler)
+            start_epoch, start_step = self.checkpoints.restore(latest, modules, run.optimizer, run.scaler,
+                                                               rank=self.rank)
             self.log(f"[{stage}] resuming from {latest} at epoch {start_epoch}, step {start_step}")
         else:
             self.sync.broadcast_parameters(modules.values())
+            if self.world > 1:  # equal weights, independent dropout: every rank its own RNG stream
+                seed_everything(self.seed + RANK_SEED_STRIDE * self.rank)
 
         schedule = LRSchedule.for_stage(self.preset, epochs)
         run.step = start_epoch * steps_per_epoch + start_step
