@@ -21,13 +21,7 @@ def test_two_process_gloo_run_matches_single_process_evaluation(tmp_path) -> Non
     common = ["--method", "ori", "--dataset", "sim-av2", "--preset", "smoke", "--runs-dir", str(runs),
               "--cache-dir", str(cache), "--set", "preset.train_size=16", "--set", "preset.val_size=10",
               "--set", "preset.batch_size=4", "--set", "preset.eval_batch_size=4"]
-    # Prepare the cache once in this process, so the two ranks do not race to build it.
-    subprocess.run([sys.executable, "-m", "lengthbench.cli", "data", "prepare", "--dataset", "sim-av2", "--split",
-                    "val",
-                    "--size", "10", "--cache-dir", str(cache)], check=True, capture_output=True, timeout=300)
-    subprocess.run([sys.executable, "-m", "lengthbench.cli", "data", "prepare", "--dataset", "sim-av2", "--split",
-                    "train",
-                    "--size", "16", "--cache-dir", str(cache)], check=True, capture_output=True, timeout=300)
+    # No cache yet: rank 0 prepares it while rank 1 waits (no two processes build one cache).
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
                            "-m", "lengthbench.cli", "run", *common], capture_output=True, text=True, timeout=600,

@@ -214,24 +214,41 @@ def _extend_record(record: RunRecord, method: Method, spec: RunConfig, preset: P
     return record
 
 
+def _split_rank0_first(spec: RunConfig, split: str, windows: str, size: Optional[int], workers: int):
+    """A split's cached Samples; under torchrun rank 0 prepares (or verifies) the cache while the
+    other ranks wait, then they open it: no two processes build one cache."""
+    from lengthbench.data.cache import load_split
+
+    def load(quiet: bool = False):
+        quiet_log = {"log": None} if quiet else {}
+        return load_split(spec.dataset, split, data_root=spec.data_root, cache_dir=spec.cache_dir, windows=windows,
+                          size=size, workers=workers, **quiet_log)
+
+    if dist_info()[1] == 1:
+        return load()
+    if dist_info()[0] == 0:
+        data = load()
+        barrier()
+        return data
+    barrier()
+    return load(quiet=True)  # already prepared by rank 0: only verified
+
+
 def _train_and_evaluate(spec: RunConfig, method: Method, dataset, preset: Preset, config: dict, hash_: str,
                         lengths: Sequence[int], device: torch.device, store: ResultStore, log) -> RunRecord:
-    from lengthbench.data.cache import load_split
 
     protocol = dataset.protocol
     timings: dict[str, float] = {}
     started = time.perf_counter()
     workers = spec.workers or 1
-    val = load_split(spec.dataset, "val", data_root=spec.data_root, cache_dir=spec.cache_dir, windows="end",
-                     size=preset.val_size, workers=workers)
+    val = _split_rank0_first(spec, "val", WindowMode.END.value, preset.val_size, workers)
     run_dir = store.run_dir(spec.dataset, spec.method, hash_, spec.seed)
     trainer = Trainer(preset, run_dir, device, seed=spec.seed, resume=spec.resume, protocol_name=protocol.name,
                       identity={"method": spec.method, "config_hash": hash_}, log=log)
     checkpoint: Optional[Path] = None
     checkpoint_sha256: Optional[str] = None
     if method.needs_training:
-        train = load_split(spec.dataset, "train", data_root=spec.data_root, cache_dir=spec.cache_dir,
-                           windows=spec.windows.value, size=preset.train_size, workers=workers)
+        train = _split_rank0_first(spec, "train", spec.windows.value, preset.train_size, workers)
         timings["data_s"] = time.perf_counter() - started
         method.to(device)
         method.fit(TrainData(train=train, val=val), trainer)
