@@ -102,3 +102,17 @@ def test_the_runners_record_finder_finds_the_matching_ori_run(tmp_path) -> None:
     assert find("ori", train_lengths=lengths[-2:]) is None
     other_seed = record_finder(RunConfig.parse("dto", "sim-av2", preset="smoke", seed=1, runs_dir=str(tmp_path)))
     assert other_seed("ori", train_lengths=lengths) is None
+
+
+def test_under_torchrun_each_rank_takes_its_own_gpu(monkeypatch) -> None:
+    import torch
+
+    from lengthbench.engine.runner import resolve_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setenv("WORLD_SIZE", "4")
+    monkeypatch.setenv("LOCAL_RANK", "3")
+    assert resolve_device("cuda:0") == torch.device("cuda:3") and resolve_device("cuda") == torch.device("cuda:3")
+    assert resolve_device("cpu") == torch.device("cpu")
+    monkeypatch.setenv("WORLD_SIZE", "1")
+    assert resolve_device("cuda:1") == torch.device("cuda:1")

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from tabulate import tabulate
 
+from lengthbench.backbones.layers.mamba import has_cuda_kernel
 from lengthbench.core.config import RunConfig, WindowMode
 from lengthbench.core.errors import DataError, UserError
 from lengthbench.core.io import atomic_write_with
@@ -53,12 +54,16 @@ class TrainData:
 
 
 def resolve_device(name: Optional[str]) -> torch.device:
+    """``--device``: cpu, cuda or cuda:N (default cuda when available). Under torchrun every process
+    takes its own GPU, ``cuda:$LOCAL_RANK``, whatever index was named (one GPU per rank)."""
     if name is None:
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise UserError("--device cuda: no CUDA device is available here; use --device cpu")
+        name = "cuda" if torch.cuda.is_available() else "cpu"
     if name not in ("cpu", "cuda") and not name.startswith("cuda:"):
         raise UserError(f"--device {name}: choose cpu or cuda")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise UserError(f"--device {name}: no CUDA device is available here; use --device cpu")
+    if name.startswith("cuda") and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        return torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}")
     return torch.device(name)
 
 
@@ -270,6 +275,9 @@ def _train_and_evaluate(spec: RunConfig, method: Method, dataset, preset: Preset
                        checkpoint=checkpoint.name if checkpoint else None,  # relative to the record's folder
                        checkpoint_sha256=checkpoint_sha256,
                        notes={**method.record_notes(), "world_size": world, "device": str(device),
+                              "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+                              "cuda_scan_kernel": device.type == "cuda" and has_cuda_kernel(),
+                              "amp": bool(preset.amp and device.type == "cuda"),
                               "eval_split": "val", "lengths_evaluated": list(lengths)})
     if rank == 0:
         save_per_sample(run_dir / "per_sample.npz", result.per_sample)
