@@ -245,12 +245,16 @@ class Mamba(nn.Module):
         if keep is not None:
             delta = delta * keep.unsqueeze(-1).to(delta.dtype)
         if self.use_cuda_kernel and _cuda_selective_scan is not None and x.is_cuda:
-            y = _cuda_selective_scan(
-                x.transpose(1, 2).contiguous(), delta.transpose(1, 2).contiguous(), A,
-                B.transpose(1, 2).contiguous(), C.transpose(1, 2).contiguous(), D,
-                z=z.transpose(1, 2).contiguous(), delta_bias=None, delta_softplus=False,
-            )
-            return y.transpose(1, 2)
+            # Under bf16 autocast x and delta come out fp32 and B, C, z bf16, which the kernel's dtype
+            # checks reject: like the PyTorch scans it runs in fp32, outside autocast (untested here:
+            # no GPU; benchmarks/gpu_check.py checks it where one is lent).
+            with torch.autocast(device_type="cuda", enabled=False):
+                y = _cuda_selective_scan(
+                    x.float().transpose(1, 2).contiguous(), delta.float().transpose(1, 2).contiguous(), A,
+                    B.float().transpose(1, 2).contiguous(), C.float().transpose(1, 2).contiguous(), D,
+                    z=z.float().transpose(1, 2).contiguous(), delta_bias=None, delta_softplus=False,
+                )
+            return y.transpose(1, 2).to(x.dtype)
         return SCANS[self.scan](x, delta, A, B, C, D) * F.silu(z)
 
     def forward(self, hidden: Tensor, keep: Tensor | None = None) -> Tensor:
