@@ -148,12 +148,18 @@ class MetricAccumulator:
         self.counts: dict[str, int] = {}
 
     def update(self, values: Mapping[str, torch.Tensor], mask: torch.Tensor | None = None) -> None:
-        for key, value in values.items():
-            value = value.detach().double().reshape(-1)
-            if mask is not None:
-                value = value[mask.reshape(-1)]
-            self.sums[key] = self.sums.get(key, 0.0) + float(value.sum())
-            self.counts[key] = self.counts.get(key, 0) + int(value.numel())
+        """Add per-sample ``values`` (``{key: [B]}``, where ``mask`` ``[B]`` is True) with one host
+        read for all keys."""
+        if not values:
+            return
+        keys = list(values)
+        stacked = torch.stack([values[k].detach().double().reshape(-1) for k in keys])  # [K, B]
+        if mask is not None:
+            stacked = stacked[:, mask.reshape(-1)]
+        sums = stacked.sum(dim=1).tolist()
+        for key, total in zip(keys, sums):
+            self.sums[key] = self.sums.get(key, 0.0) + total
+            self.counts[key] = self.counts.get(key, 0) + int(stacked.shape[1])
 
     def merge(self, other: "MetricAccumulator") -> "MetricAccumulator":
         for key in other.sums:

@@ -15,6 +15,7 @@ like ``DistributedSampler``.
 
 from __future__ import annotations
 
+import math
 import random
 import sys
 import time
@@ -102,13 +103,19 @@ class _Stage:
     def autocast(self) -> ContextManager[None]:
         return torch.autocast(device_type=self.trainer.device.type, dtype=torch.bfloat16, enabled=self.use_amp)
 
-    def backward_and_step(self, loss: torch.Tensor, grad_hook: Optional[Callable[[], None]] = None) -> None:
-        """Backward, average gradients across ranks, optional gradient hook, clip, step."""
-        if not torch.isfinite(loss.detach()):
-            raise TrainingDivergedError(
-                f"[{self.stage}] loss became {float(loss.detach())} at step {self.step}; training stopped, the last "
-                f"good checkpoint is kept in {self.trainer.checkpoints.folder(self.stage)}; lower the learning rate "
-                "or check the data")
+    def _diverged(self, value: float) -> TrainingDivergedError:
+        return TrainingDivergedError(
+            f"[{self.stage}] loss became {value} at step {self.step}; training stopped, the last good checkpoint "
+            f"is kept in {self.trainer.checkpoints.folder(self.stage)}; lower the learning rate or check the data")
+
+    def backward_and_step(self, loss: torch.Tensor, grad_hook: Optional[Callable[[], None]] = None,
+                          checked: bool = False) -> None:
+        """Backward, average gradients across ranks, optional gradient hook, clip, step
+        (``checked``: the caller has already seen that ``loss`` is finite)."""
+        if not checked:
+            value = float(loss.detach())  # one host read
+            if not math.isfinite(value):
+                raise self._diverged(value)
         optimizer = self.optimizer
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -125,8 +132,13 @@ class _Stage:
             return dict(task.custom_step(batch, epoch, self.step, self))
         with self.autocast():
             losses = task.loss(batch, epoch, self.step)
-        self.backward_and_step(losses["total"])
-        return {k: float(v.detach()) for k, v in losses.items()}
+        # Every logged term in one host read (not one per term), which also checks the total.
+        names = list(losses)
+        values = dict(zip(names, torch.stack([losses[k].detach().float() for k in names]).tolist()))
+        if not math.isfinite(values["total"]):
+            raise self._diverged(values["total"])
+        self.backward_and_step(losses["total"], checked=True)
+        return values
 
     def save(self, path: Path, epoch: int, step_in_epoch: int) -> None:
         """Rank 0 writes the checkpoint, with every rank's RNG state (each rank draws its own dropout)."""
