@@ -19,6 +19,13 @@ def _init(rank: int, world: int, store: str) -> None:
     dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=world)
 
 
+def _on_two_ranks(worker, tmp_path, *extra) -> list:
+    """Run ``worker(rank, world, store, out, *extra)`` on 2 gloo processes; what each rank saved."""
+    out = str(tmp_path / "out")
+    mp.spawn(worker, args=(2, str(tmp_path / "store"), out, *extra), nprocs=2, join=True)
+    return [torch.load(f"{out}.{rank}") for rank in (0, 1)]
+
+
 def _reduce_with_an_empty_rank(rank: int, world: int, store: str, out: str) -> None:
     _init(rank, world, store)
     acc = MetricAccumulator()
@@ -30,10 +37,7 @@ def _reduce_with_an_empty_rank(rank: int, world: int, store: str, out: str) -> N
 
 
 def test_metric_reduction_with_a_rank_that_saw_no_sample(tmp_path) -> None:
-    out = str(tmp_path / "out")
-    mp.spawn(_reduce_with_an_empty_rank, args=(2, str(tmp_path / "store"), out), nprocs=2, join=True)
-    for rank in (0, 1):
-        result = torch.load(f"{out}.{rank}")
+    for result in _on_two_ranks(_reduce_with_an_empty_rank, tmp_path):
         assert result["means"] == {"minFDE_6": 2.0} and result["count"] == 2
 
 
@@ -50,10 +54,7 @@ def _average_partial_gradients(rank: int, world: int, store: str, out: str) -> N
 
 
 def test_gradients_reached_on_one_rank_only_are_averaged_on_every_rank(tmp_path) -> None:
-    out = str(tmp_path / "out")
-    mp.spawn(_average_partial_gradients, args=(2, str(tmp_path / "store"), out), nprocs=2, join=True)
-    for rank in (0, 1):
-        grads = torch.load(f"{out}.{rank}")
+    for grads in _on_two_ranks(_average_partial_gradients, tmp_path):
         assert torch.equal(grads["used"], torch.full((3,), 1.5)) and torch.equal(grads["unused"], torch.full((2,), 0.5))
 
 
@@ -110,8 +111,6 @@ def _dropout_draws(rank: int, world: int, store: str, out: str, run_dir: str) ->
 
 
 def test_every_rank_draws_its_own_dropout_while_weights_stay_equal(tmp_path) -> None:
-    out = str(tmp_path / "out")
-    mp.spawn(_dropout_draws, args=(2, str(tmp_path / "store"), out, str(tmp_path / "run")), nprocs=2, join=True)
-    first, second = torch.load(f"{out}.0"), torch.load(f"{out}.1")
+    first, second = _on_two_ranks(_dropout_draws, tmp_path, str(tmp_path / "run"))
     assert first["draws"] and first["draws"] != second["draws"]  # independent streams per rank
     assert torch.equal(first["weight"], second["weight"])  # replicas stay equal
