@@ -271,3 +271,13 @@ def test_ratios_are_against_the_named_reference_only() -> None:
     assert ratio_lines(rows, "it") == ["tapd/it at 10: latency 1.50x (median), FLOPs 2.00x, latency/FLOPs ratio 0.75"]
     assert ratio_lines(rows, "tapd")[0].startswith("it/tapd at 10: latency 0.67x")
     assert ratio_lines(rows, None) == [] and ratio_lines(rows, "ori") == []
+
+
+def test_records_of_two_gpu_models_get_their_own_files(monkeypatch) -> None:
+    from lengthbench.reporting.efficiency.command import device_slug
+
+    assert device_slug(torch.device("cpu")) == "cpu"
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "NVIDIA H100 80GB HBM3")
+    assert device_slug(torch.device("cuda:0")) == "cuda-nvidia-h100-80gb-hbm3"
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "NVIDIA A100-SXM4-40GB")
+    assert device_slug(torch.device("cuda:0")) == "cuda-nvidia-a100-sxm4-40gb"

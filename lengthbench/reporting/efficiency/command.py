@@ -20,7 +20,16 @@ from lengthbench.core.registry import DATASETS
 from lengthbench.reporting.efficiency.probe import EfficiencyRow, probe_methods, write_record
 from lengthbench.reporting.efficiency.scenes import DEFAULT_SCENES, SCENES_VERSION, load_scene_set
 
-__all__ = ["ratio_lines", "run_efficiency"]
+__all__ = ["ratio_lines", "run_efficiency", "device_slug"]
+
+
+def device_slug(device: torch.device) -> str:
+    """The device in a record's file name: ``cpu``, or the GPU model (``cuda-nvidia-h100-80gb-hbm3``),
+    so that records of two GPU models never overwrite each other."""
+    if device.type != "cuda":
+        return device.type
+    name = torch.cuda.get_device_name(device)
+    return "cuda-" + "-".join("".join(c if c.isalnum() else " " for c in name.lower()).split())
 
 
 def ratio_lines(rows: Sequence[EfficiencyRow], reference: Optional[str]) -> list[str]:
@@ -94,7 +103,8 @@ def run_efficiency(configs: Sequence[RunConfig], lengths: Optional[Sequence[int]
                 "lengths": list(map(int, lengths)), "methods": [c.method for c in configs],
                 "flops_counted_on": "cpu",
                 "flops_definition": "floating-point operations (a multiply-add is 2), not MACs"}
-    out = store.root / first.dataset / "efficiency" / f"{first.backbone}-{size}-{target.type}-b{batch_size}.json"
+    name = f"{first.backbone}-{size}-{device_slug(target)}-b{batch_size}.json"
+    out = store.root / first.dataset / "efficiency" / name
     write_record(out, rows, scene_set, settings, target)
     log(_summary(rows))
     for line in ratio_lines(rows, ratio_reference):
