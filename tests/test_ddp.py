@@ -27,6 +27,9 @@ def test_two_process_gloo_run_matches_single_process_evaluation(tmp_path) -> Non
                            "-m", "lengthbench.cli", "run", *common], capture_output=True, text=True, timeout=600,
                           env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    for split in ("val", "train"):  # built once, by rank 0 (rank 1 opens it quietly after the barrier)
+        built = [line for line in proc.stderr.splitlines() if line.startswith(f"sim-av2/{split}:")]
+        assert len(built) == 1 and "prepared in" in built[0], built
     records = ResultStore(runs).find(method="ori")
     assert len(records) == 1, "exactly one record, written by rank 0"
     record = records[0]

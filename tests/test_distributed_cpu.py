@@ -23,7 +23,7 @@ def _on_two_ranks(worker, tmp_path, *extra) -> list:
     """Run ``worker(rank, world, store, out, *extra)`` on 2 gloo processes; what each rank saved."""
     out = str(tmp_path / "out")
     mp.spawn(worker, args=(2, str(tmp_path / "store"), out, *extra), nprocs=2, join=True)
-    return [torch.load(f"{out}.{rank}") for rank in (0, 1)]
+    return [torch.load(f"{out}.{rank}", weights_only=True) for rank in (0, 1)]
 
 
 def _reduce_with_an_empty_rank(rank: int, world: int, store: str, out: str) -> None:

@@ -154,5 +154,14 @@ class RunConfig:
                    train_lengths=tuple(train_lengths) if train_lengths is not None else None,
                    windows=config.get("windows", WindowMode.END.value), data_root=data_root, cache_dir=cache_dir)
 
+    def resolved_preset(self):
+        """The ``Preset`` this run trains with: the named one (or the dataset kind's default) with
+        ``preset_overrides`` applied."""
+        from lengthbench.core.presets import default_preset_name, get_preset
+        from lengthbench.core.registry import DATASETS
+
+        name = self.preset or default_preset_name(DATASETS.get(self.dataset).kind)
+        return get_preset(name).with_overrides(self.preset_overrides)
+
     def replace(self, **changes: Any) -> "RunConfig":
         return dataclasses.replace(self, **changes)

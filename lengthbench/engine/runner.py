@@ -24,7 +24,7 @@ from lengthbench.core.config import RunConfig, WindowMode
 from lengthbench.core.errors import DataError, UserError
 from lengthbench.core.io import atomic_write_with
 from lengthbench.core.method import Method, MethodContext
-from lengthbench.core.presets import Preset, default_preset_name, get_preset
+from lengthbench.core.presets import Preset
 from lengthbench.core.protocol import TruncationProtocol
 from lengthbench.core.registry import BACKBONES, DATASETS, METHODS
 from lengthbench.engine.distributed import barrier, broadcast_from_rank0
@@ -42,7 +42,7 @@ from lengthbench.engine.trainer import (
 )
 
 __all__ = ["TrainData", "run_method", "format_record", "build_method", "model_configs", "data_identity",
-           "load_trained_method", "resolve_device", "save_per_sample", "evaluate_record"]
+           "load_trained_method", "resolve_device", "save_per_sample", "evaluate_record", "run_splits"]
 
 
 @dataclass
@@ -79,14 +79,21 @@ def model_configs(method: Method) -> dict[str, Any]:
     return configs
 
 
+def run_splits(spec: RunConfig, preset: Preset, trained: bool) -> dict[str, tuple[str, Optional[int]]]:
+    """The splits a run reads, ``{split: (windows, size)}``: val always (the standard window), train
+    when the method trains. The one place that says so: identity, preparation and loading use it."""
+    splits = {"val": (WindowMode.END.value, preset.val_size)}
+    if trained:
+        splits["train"] = (spec.windows.value, preset.train_size)
+    return splits
+
+
 def data_identity(spec: RunConfig, preset: Preset, trained: bool) -> dict[str, Any]:
     """The identity of the data a run trains and is scored on (``cache.split_identity`` per split)."""
     from lengthbench.data.cache import split_identity
 
-    identity = {"val": split_identity(spec.dataset, "val", spec.data_root, WindowMode.END.value, preset.val_size)}
-    if trained:
-        identity["train"] = split_identity(spec.dataset, "train", spec.data_root, spec.windows.value, preset.train_size)
-    return identity
+    return {split: split_identity(spec.dataset, split, spec.data_root, windows, size)
+            for split, (windows, size) in run_splits(spec, preset, trained).items()}
 
 
 def record_finder(spec: RunConfig):
@@ -123,7 +130,7 @@ def build_method(spec: RunConfig, data: Optional[dict[str, Any]] = None) -> tupl
     dataset = DATASETS.get(spec.dataset)
     BACKBONES.get(spec.backbone)
     protocol = dataset.protocol
-    preset = get_preset(spec.preset or default_preset_name(dataset.kind)).with_overrides(spec.preset_overrides)
+    preset = spec.resolved_preset()
     train_lengths = spec.train_lengths or protocol.lengths
     context = MethodContext(protocol=protocol, dataset=spec.dataset, backbone=spec.backbone,
                             backbone_size=preset.backbone_size, options=dict(spec.options),
@@ -204,8 +211,9 @@ def _extend_record(record: RunRecord, method: Method, spec: RunConfig, preset: P
 
     _load_trained(method, record)
     method.to(device)
-    val = load_split(spec.dataset, "val", data_root=spec.data_root, cache_dir=spec.cache_dir, windows="end",
-                     size=preset.val_size, workers=spec.workers or 1)
+    windows, size = run_splits(spec, preset, trained=False)["val"]
+    val = load_split(spec.dataset, "val", data_root=spec.data_root, cache_dir=spec.cache_dir, windows=windows,
+                     size=size, workers=spec.workers or 1)
     result = evaluate(method, val, method.protocol, missing, batch_size=preset.eval_batch_size, device=device)
     record.metrics.update(result.metrics)
     record.backfill_metrics.update(result.backfill)
@@ -246,14 +254,15 @@ def _train_and_evaluate(spec: RunConfig, method: Method, dataset, preset: Preset
     timings: dict[str, float] = {}
     started = time.perf_counter()
     workers = spec.workers or 1
-    val = _split_rank0_first(spec, "val", WindowMode.END.value, preset.val_size, workers)
+    splits = run_splits(spec, preset, method.needs_training)
+    val = _split_rank0_first(spec, "val", *splits["val"], workers)
     run_dir = store.run_dir(spec.dataset, spec.method, hash_, spec.seed)
     trainer = Trainer(preset, run_dir, device, seed=spec.seed, resume=spec.resume, protocol_name=protocol.name,
                       identity={"method": spec.method, "config_hash": hash_}, log=log)
     checkpoint: Optional[Path] = None
     checkpoint_sha256: Optional[str] = None
     if method.needs_training:
-        train = _split_rank0_first(spec, "train", spec.windows.value, preset.train_size, workers)
+        train = _split_rank0_first(spec, "train", *splits["train"], workers)
         timings["data_s"] = time.perf_counter() - started
         method.to(device)
         method.fit(TrainData(train=train, val=val), trainer)

@@ -18,7 +18,7 @@ from typing import Callable, Optional, Sequence
 
 import torch
 
-from lengthbench.core.config import RunConfig, WindowMode
+from lengthbench.core.config import RunConfig
 from lengthbench.core.errors import UserError
 from lengthbench.engine.records import ResultStore, RunRecord
 
@@ -34,18 +34,14 @@ def threads_per_job(jobs: int, cpus: Optional[int] = None) -> int:
 
 def prepare_data(configs: Sequence[RunConfig], log: Log) -> None:
     """Build (or verify) every feature cache the configs read, once each, before runs start."""
-    from lengthbench.core.presets import default_preset_name, get_preset
-    from lengthbench.core.registry import DATASETS, METHODS
+    from lengthbench.core.registry import METHODS
     from lengthbench.data.cache import load_split
+    from lengthbench.engine.runner import run_splits
 
     seen = set()
     for config in configs:
-        spec = DATASETS.get(config.dataset)
-        preset = get_preset(config.preset or default_preset_name(spec.kind)).with_overrides(config.preset_overrides)
-        splits = [("val", WindowMode.END.value, preset.val_size)]
-        if METHODS.get(config.method).needs_training:
-            splits.append(("train", config.windows.value, preset.train_size))
-        for split, windows, size in splits:
+        trained = METHODS.get(config.method).needs_training
+        for split, (windows, size) in run_splits(config, config.resolved_preset(), trained).items():
             key = (config.dataset, config.data_root, config.cache_dir, split, windows, size)
             if key not in seen:
                 seen.add(key)
