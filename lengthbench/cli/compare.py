@@ -12,7 +12,7 @@ import argparse
 import sys
 from typing import Mapping, Optional, Sequence
 
-from lengthbench.cli.options import add_run_options, positive_int, run_config
+from lengthbench.cli.options import add_run_options, non_negative_int, positive_int, run_config
 from lengthbench.core.config import RunConfig
 from lengthbench.core.errors import UserError
 from lengthbench.core.registry import DATASETS, METHODS
@@ -33,6 +33,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--jobs", type=positive_int, default=1,
                         help="runs at once on this machine, each in its own process with cores/N torch threads "
                              "(default 1)")
+    launch = parser.add_argument_group("cluster", "compare --launcher slurm: one Slurm job per run (submitit)")
+    launch.add_argument("--launcher", choices=("process", "slurm", "local"), default="process",
+                        help="process: this machine (--jobs); slurm: each run a Slurm job through submitit; "
+                             "local: submitit's local executor (subprocesses; for trying it out)")
+    launch.add_argument("--partition", default=None, help="Slurm partition (default: the cluster's)")
+    launch.add_argument("--time-min", type=positive_int, default=240,
+                        help="each job's time limit in minutes; longer runs are requeued and resume (default 240)")
+    launch.add_argument("--gpus-per-job", type=non_negative_int, default=0,
+                        help="GPUs per job; > 1 runs each run on that many processes, as torchrun (default 0)")
+    launch.add_argument("--cpus-per-job", type=positive_int, default=8, help="CPU cores per job (default 8)")
+    launch.add_argument("--mem-gb", type=positive_int, default=None, help="memory per job (default: partition's)")
+    launch.add_argument("--max-requeue", type=non_negative_int, default=3,
+                        help="requeues after a time-out or preemption (default 3)")
+    launch.add_argument("--slurm-arg", action="append", default=[], metavar="KEY=VALUE",
+                        help="further #SBATCH settings, e.g. account=myproj (repeatable)")
+    launch.add_argument("--slurm-folder", default=None,
+                        help="submitit's folder for job scripts and logs (default <runs dir>/slurm)")
+    launch.add_argument("--no-wait", action="store_true",
+                        help="submit and return; rerun the same command later to collect records and the table")
     parser.set_defaults(func=command)
 
 
@@ -85,6 +104,25 @@ def compare_table(records, runs_dir: Optional[str] = None, metrics: Optional[tup
     return build_compare(groups, metrics or DEFAULT_METRICS, all_lengths=True, select_default=False, lengths=lengths)
 
 
+def slurm_settings(args: argparse.Namespace):
+    """The ``SlurmSettings`` of ``--launcher slurm|local`` and its options."""
+    from pathlib import Path
+
+    from lengthbench.engine.slurm import SlurmSettings
+
+    extra = {}
+    for item in args.slurm_arg:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise UserError(f"--slurm-arg {item!r}: write KEY=VALUE, e.g. account=myproj")
+        extra[key.strip().replace("-", "_")] = value.strip()
+    folder = Path(args.slurm_folder) if args.slurm_folder else Path(args.runs_dir or "runs") / "slurm"
+    return SlurmSettings(folder=folder, cluster="slurm" if args.launcher == "slurm" else "local",
+                         partition=args.partition, time_min=args.time_min, gpus_per_job=args.gpus_per_job,
+                         cpus_per_job=args.cpus_per_job, mem_gb=args.mem_gb, max_requeue=args.max_requeue,
+                         extra=extra)
+
+
 def _log(text: str) -> None:
     print(text, file=sys.stderr)
 
@@ -96,7 +134,14 @@ def command(args: argparse.Namespace) -> int:
 
     configs = compare_configs(args)
     metrics = parse_metrics(args.metric) if args.metric else DEFAULT_METRICS
-    records = run_many(configs, log=_log, jobs=args.jobs)
+    if args.launcher == "process":
+        records = run_many(configs, log=_log, jobs=args.jobs)
+    else:
+        from lengthbench.engine.slurm import submit_runs
+
+        records = submit_runs(configs, slurm_settings(args), log=_log, wait=not args.no_wait)
+        if records is None:
+            return 0
     table = compare_table(records, args.runs_dir, metrics=metrics, lengths=requested_lengths(configs))
     for path in write_tables([table], args.format, args.out):
         _log(f"wrote {path}")
