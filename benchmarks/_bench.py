@@ -18,7 +18,8 @@ from typing import Any, Callable, Mapping
 
 import pytest
 
-__all__ = ["timed_only", "skip_unless_timing", "Medians", "interleaved", "report", "av2_sample_dir"]
+__all__ = ["timed_only", "skip_unless_timing", "Medians", "interleaved", "report", "av2_sample_dir",
+           "train_step_flops", "matmul_call"]
 
 _SKIP_REASON = "timed benchmark: run with --benchmark-enable (see benchmarks/README.md)"
 
@@ -89,3 +90,23 @@ def av2_sample_dir() -> Path:
     if not dirs:
         pytest.skip(f"real AV2 sample not found at {root} (set LENGTHBENCH_AV2_SAMPLE)")
     return dirs[0]
+
+
+def train_step_flops(loss: Callable[[], Any]) -> int:
+    """FLOPs of ``loss()["total"].backward()`` that ``torch.utils.flop_counter`` counts: matrix
+    products, convolutions and attention, forward and backward (a multiply-add is 2). Element-wise
+    work is not counted, so a rate from it compares with a matrix-product rate like for like."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        loss()["total"].backward()
+    return int(counter.get_total_flops())
+
+
+def matmul_call(size: int = 512) -> tuple[Callable[[], Any], int]:
+    """A ``size``-cubed fp32 matrix product (this thread's dense rate) and its FLOPs, ``2 size³``."""
+    import torch
+
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    out = torch.empty(size, size)
+    return (lambda: torch.mm(a, b, out=out)), 2 * size ** 3

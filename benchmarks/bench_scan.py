@@ -20,7 +20,7 @@ from __future__ import annotations
 import os
 
 import torch
-from _bench import interleaved, report, timed_only
+from _bench import interleaved, matmul_call, report, timed_only, train_step_flops
 
 from lengthbench.backbones.layers.mamba import Mamba, selective_scan_reference
 from lengthbench.backbones.layers.scan import selective_scan_batched
@@ -102,16 +102,26 @@ def test_scan_and_ori_step_batched_vs_reference(benchmark, tmp_path) -> None:
             return inner()
         return run
 
-    steps = interleaved({"reference": step_with("reference"), "batched": step_with("batched")}, rounds=5, warmup=1)
+    flops = train_step_flops(lambda: truncated_loss(ori.backbone, batch, ori.protocol.t_obs, ori.protocol))
+    matmul, matmul_flops = matmul_call()
+    repeat_mm = lambda: [matmul() for _ in range(20)]  # noqa: E731 (≈ 0.1 s: one timing comparable to a step's)
+    steps = interleaved({"reference": step_with("reference"), "batched": step_with("batched"), "matmul": repeat_mm},
+                        rounds=5, warmup=1)
     _set_scan(ori.backbone, "batched")
     step_ratio, step_cpu = steps.ratio("reference", "batched")
+    mm_rate = 20 * matmul_flops / steps["matmul"]
+    step_rate = flops / steps["batched"]
     benchmark.pedantic(step_with("batched"), rounds=1, iterations=1)
     report(benchmark, "selective scan fwd+bwd (quick-preset Ori step shapes): "
                       f"reference {scan['reference'] * 1e3:.1f} ms, "
                       f"batched {scan['batched'] * 1e3:.1f} ms ({scan_ratio:.2f}x, CPU time {scan_cpu:.2f}x); "
                       f"Ori step, {PRESET} preset, batch {bts.BATCH}: reference scan {steps['reference']:.3f} s, "
-                      f"batched {steps['batched']:.3f} s; step speed-up",
+                      f"batched {steps['batched']:.3f} s; {flops / 1e9:.2f} GFLOP (matrix products, fwd + bwd) "
+                      f"per step = {step_rate / 1e9:.2f} GFLOP/s, {step_rate / mm_rate:.2f} of this thread's fp32 "
+                      f"512³ matmul rate ({mm_rate / 1e9:.1f} GFLOP/s, goal 0.35); step speed-up",
            step_ratio, "> 1", step_ratio > 1 and scan_ratio > 1, step_cpu,
            scan_ratio=round(scan_ratio, 3), scan_cpu_ratio=round(scan_cpu, 3),
            scan_reference_ms=round(scan["reference"] * 1e3, 2), scan_batched_ms=round(scan["batched"] * 1e3, 2),
-           step_reference_s=round(steps["reference"], 3), step_batched_s=round(steps["batched"], 3))
+           step_reference_s=round(steps["reference"], 3), step_batched_s=round(steps["batched"], 3),
+           step_gflop=round(flops / 1e9, 3), step_gflops_per_s=round(step_rate / 1e9, 2),
+           matmul_gflops_per_s=round(mm_rate / 1e9, 2), fraction_of_matmul_rate=round(step_rate / mm_rate, 3))
