@@ -13,6 +13,9 @@ Two timed comparisons, each side by side (interleaved rounds):
 
 Target: the batched scan faster than the reference (ratio > 1) with the same values; the
 correctness test in the default suite checks values and gradients at tiny sizes.
+
+The timed scan includes the batched scan's checkpointing (its forward keeps ≈ √L states, its
+backward recomputes the rest; ``scan.py``): one step's peak memory is ``peak_memory.py``'s.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import os
 import torch
 from _bench import interleaved, matmul_call, report, timed_only, train_step_flops
 
+from lengthbench.backbones.layers import scan as scan_module
 from lengthbench.backbones.layers.mamba import Mamba, selective_scan_reference
 from lengthbench.backbones.layers.scan import selective_scan_batched
 
@@ -59,6 +63,19 @@ def _cases(shapes, inner, d_state):
 def test_batched_scan_equals_the_reference() -> None:
     """Correctness (default suite): values and gradients equal the reference at tiny sizes."""
     cases = _cases(((3, 9), (2, 4)), 6, 4)
+    for (y_ref, g_ref), (y, g) in zip(_fwd_bwd(selective_scan_reference, cases)(),
+                                      _fwd_bwd(selective_scan_batched, cases)()):
+        torch.testing.assert_close(y, y_ref, rtol=1e-5, atol=1e-5)
+        for a, b in zip(g, g_ref):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_batched_scan_equals_the_reference_across_checkpoint_segments(monkeypatch) -> None:
+    """Correctness (default suite): the same in 1-step chunks, so the forward keeps several segment end
+    states and the backward recomputes several segments."""
+    monkeypatch.setattr(scan_module, "_chunk_steps", lambda *shape: 1)
+    cases = _cases(((3, 10), (2, 17)), 6, 4)
+    assert scan_module._segment_steps(17, 1) < 17
     for (y_ref, g_ref), (y, g) in zip(_fwd_bwd(selective_scan_reference, cases)(),
                                       _fwd_bwd(selective_scan_batched, cases)()):
         torch.testing.assert_close(y, y_ref, rtol=1e-5, atol=1e-5)
