@@ -16,6 +16,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
+from lengthbench.data.scene import TrackCategory
 from lengthbench.data.sim import SIM_AV1, SIM_AV2, generate_scene, scene_seed, scene_summary, simulate_scene
 from lengthbench.data.sim import generate as sim  # the pipeline's stages are looked up here
 
@@ -55,10 +56,16 @@ def _stage_times(count: int, config) -> dict[str, float]:
 
 
 def _summaries(count: int, config) -> None:
-    keys = ("num_tracks", "num_lanes", "median_track_length", "focal_mean_speed", "focal_max_speed", "focal_accel_std")
+    """Per-scene aggregates (mean, p10, median, p90) and pooled track / speed statistics, as
+    ``lengthbench data stats`` shows them beside the real AV2 sample."""
+    keys = ("num_tracks", "num_lanes", "num_bike_lanes", "median_track_length", "focal_mean_speed", "focal_max_speed",
+            "focal_accel_std")
     values = {key: [] for key in keys}
     maneuvers: Counter = Counter()
     layouts: Counter = Counter()
+    categories: Counter = Counter()
+    types: Counter = Counter()
+    lengths, focal_speed, ego_speed = [], [], []
     for index in range(count):
         result = simulate_scene(scene_seed(2, index), config)
         summary = scene_summary(result.scene)
@@ -66,10 +73,22 @@ def _summaries(count: int, config) -> None:
             values[key].append(summary[key])
         maneuvers.update(result.focal_maneuvers)
         layouts[result.layout] += 1
+        for track in result.scene.tracks:
+            categories[TrackCategory(track.category).name.lower()] += 1
+            types[track.object_type] += 1
+            lengths.append(int(track.valid.sum()))
+        focal_speed.append(np.linalg.norm(result.scene.focal_track.velocities, axis=1))
+        ego_speed.append(np.linalg.norm(result.scene.track(result.ego_track_id).velocities, axis=1))
     for key, column in values.items():
         column = np.asarray(column)
         print(f"  {key:22s} mean {column.mean():7.2f}  p10 {np.percentile(column, 10):7.2f}  "
               f"median {np.median(column):7.2f}  p90 {np.percentile(column, 90):7.2f}")
+    focal, ego, total = np.concatenate(focal_speed), np.concatenate(ego_speed), sum(categories.values())
+    print(f"  all tracks: median length {np.median(lengths):.1f} steps, covering every step "
+          f"{np.mean(np.asarray(lengths) == config.num_steps):.0%}; focal speed (every step) mean {focal.mean():.2f} "
+          f"median {np.median(focal):.2f}; ego speed mean {ego.mean():.2f}")
+    print("  categories", {k: round(v / total, 2) for k, v in sorted(categories.items())})
+    print("  types     ", {k: round(v / total, 2) for k, v in sorted(types.items())})
     print("  layouts   ", {k: round(v / count, 2) for k, v in sorted(layouts.items())})
     print("  focal does", {k: round(v / count, 2) for k, v in sorted(maneuvers.items())})
 

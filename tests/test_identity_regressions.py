@@ -52,7 +52,8 @@ def test_a_changed_feature_setting_gets_its_own_cache_and_samples(tmp_path) -> N
     assert sum(_lanes(second)) < sum(_lanes(first))
     for i in range(len(second)):
         item = second[i]
-        assert float(item["lane_points"][item["lane_valid"]].abs().max()) <= 10.0 + 1e-4
+        points = item["lane_points"][item["lane_valid"]]  # a scene may have no lane point within 10 m
+        assert points.numel() == 0 or float(points.abs().max()) <= 10.0 + 1e-4
     assert float(max(first[i]["lane_points"][first[i]["lane_valid"]].abs().max() for i in range(len(first)))) > 10.0
     # the run identity of a split follows the same settings
     assert (split_identity("sim-av2", "val", size=2, feature_config=narrow)["cache_key"]

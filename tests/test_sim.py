@@ -29,6 +29,7 @@ from lengthbench.data.sim import (
     simulate_scene,
     write_sim_dataset,
 )
+from lengthbench.data.sim.dynamics import true_states
 
 NUM_SCENES = 60
 DT = 0.1
@@ -76,16 +77,17 @@ def test_different_seeds_differ():
     assert not np.allclose(a.focal_track.positions, b.focal_track.positions)
 
 
-# Digests of scenes 0-2 of the stream 2024 of each preset (and of their Samples), computed before
-# the generator was split into modules (issue 14). Floats are hashed at 1e-5 so that a numpy or
-# libm update that moves last bits does not trip them; any change to what is drawn, in what order,
-# or to the model moves them by far more. If one changes on purpose, say why in the commit.
-GOLDEN_VERSION = 2  # the GENERATOR_VERSION these digests are of
+# Digests of scenes 0-2 of the stream 2024 of each preset (and of their Samples). Floats are hashed
+# at 1e-5 so that a numpy or libm update that moves last bits does not trip them; any change to what
+# is drawn, in what order, or to the model moves them by far more. If one changes on purpose, say why
+# in the commit. Version 3 (issue 16): the long-range cues, per-stage random streams, the new counts,
+# lane segments and visibility model.
+GOLDEN_VERSION = 3  # the GENERATOR_VERSION these digests are of
 GOLDEN_DIGESTS = {
-    "av2": [("a7f13e4157d836ab", "944952f78f5f9596"), ("3edddde075a29f1a", "9d6264bc287a54f5"),
-            ("8576ac86a74a8f38", "bd9b644401549c48")],
-    "av1": [("0a08bcff48ad2779", "8af2446a66ff5db6"), ("bee577c2d80139c3", "3a61fa4edd67fbdc"),
-            ("0ccbbd9f5d8afa1d", "c44a7fa777954089")],
+    "av2": [("610aa205872a2e87", "149dbfd6f62d2cc4"), ("90fe2464c126d1d6", "308d270699edc08f"),
+            ("74153a9444d2a1b9", "7cc49cfbecaeb9f0")],
+    "av1": [("13c79705d3f7261b", "e3aa8b6793307489"), ("41da0b3273b2445f", "08c511108141acac"),
+            ("202e6f79a30c2b65", "d78e23bf042c5f99")],
 }
 
 
@@ -181,15 +183,35 @@ def test_track_fields(results):
         assert np.allclose(np.diff(scene.timestamps_ns), 1e8)
         for track in scene.tracks:
             assert track.object_type in OBJECT_TYPES
-            assert track.valid.sum() >= 2
+            assert track.valid.sum() >= SIM_AV2.min_track_steps
             assert not track.positions[~track.valid].any()
             if track.category in (TrackCategory.SCORED_TRACK, TrackCategory.UNSCORED_TRACK):
                 assert track.valid.all()
             if track.category == TrackCategory.TRACK_FRAGMENT:
                 assert not track.valid.all()
-    fragments = sum(t.category == TrackCategory.TRACK_FRAGMENT for r in results for t in r.scene.tracks)
-    scored = sum(t.category == TrackCategory.SCORED_TRACK for r in results for t in r.scene.tracks)
+    tracks = [t for r in results for t in r.scene.tracks]
+    fragments = sum(t.category == TrackCategory.TRACK_FRAGMENT for t in tracks)
+    scored = sum(t.category == TrackCategory.SCORED_TRACK for t in tracks)
     assert fragments > NUM_SCENES and scored > NUM_SCENES // 2
+    assert 0.7 < fragments / len(tracks) < 0.95  # AV2: most tracks are fragments (the sample: 88 %)
+    assert 25 < len(tracks) / NUM_SCENES < 50  # the sample: 58 (AV2's tracker keeps more far-away objects)
+
+
+def test_a_track_lost_for_half_a_second_comes_back_under_a_new_id(results):
+    """Gaps inside a track are short (the tracker bridges them); longer ones split an agent into tracks."""
+    split = 0
+    for r in results:
+        owners: dict[int, list] = {}
+        for track in r.scene.tracks:
+            steps = np.flatnonzero(track.valid)
+            assert np.diff(steps).max(initial=1) <= SIM_AV2.split_gap_steps
+            owners.setdefault(r.track_rows[track.track_id], []).append(steps)
+        for pieces in owners.values():
+            pieces.sort(key=lambda steps: steps[0])
+            for before, after in zip(pieces[:-1], pieces[1:]):
+                assert after[0] - before[-1] > SIM_AV2.split_gap_steps  # no overlap, a real gap between
+                split += 1
+    assert split > NUM_SCENES  # it happens often
 
 
 def test_map_connectivity(results):
@@ -215,8 +237,8 @@ def test_layouts_and_counts(results):
     assert layouts == {"straight", "curved", "four_way", "t_junction"}
     for r in results:
         summary = scene_summary(r.scene)
-        assert 5 <= summary["num_tracks"] <= 40
-        assert 6 <= summary["num_lanes"] <= 120
+        assert 5 <= summary["num_tracks"] <= SIM_AV2.max_tracks
+        assert 6 <= summary["num_lanes"] <= 240
         has_junction = summary["num_intersection_lanes"] > 0
         assert has_junction == (r.layout in ("four_way", "t_junction"))
     assert any(scene_summary(r.scene)["num_bike_lanes"] for r in results)
@@ -246,6 +268,17 @@ def test_speeds_and_accelerations_are_physical(results):
             if track.object_type in ("vehicle", "bus", "motorcyclist"):
                 accel = np.diff(speed) / DT
                 assert np.abs(accel).max() <= 8.0 + 0.05, (r.scene.scenario_id, track.track_id)  # braking limit
+
+
+def test_vehicles_never_collide(results):
+    """No two vehicles' centres come closer than 2 m (cars are ~1.8 m wide), at any simulated step."""
+    for r in results:
+        rows = [i for i, plan in enumerate(r.agents.plans) if plan.style.kind in (0, 1, 2)]  # cars, buses, motorbikes
+        pos, _ = true_states(r.agents, r.trace.station)
+        pos = pos[rows]
+        distance = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+        distance[np.arange(len(rows)), np.arange(len(rows))] = np.inf
+        assert distance.min() > 2.0, (r.scene.scenario_id, np.unravel_index(distance.argmin(), distance.shape))
 
 
 def test_focal_kinematics_look_like_urban_traffic(results):
@@ -356,13 +389,19 @@ def test_turn_labels_match_geometry(results):
         assert ("left" in labels) == (turn > 0.4) and ("right" in labels) == (turn < -0.4), (r.scene.scenario_id, turn)
 
 
-def test_slow_down_starts_before_a_turn(results):
-    """Cars that reach an intersection turn without stopping brake on the approach: they enter the
-    turn clearly slower than they drove 3 s earlier, so the slowdown is visible in the history."""
+def test_slow_down_starts_before_a_turn():
+    """Cars that arrive at an intersection turn faster than their turning speed (and do not stop)
+    brake on the approach: they enter the turn clearly slower than they drove 3 s earlier, so the
+    slowdown is visible in the history. (Cars that pull away from a queue just before the turn
+    only speed up to their turning speed: junctions where everyone turns, without queues and
+    walkers, have more of the others.)"""
+    config = dataclasses.replace(SIM_AV2, layout_weights=(0, 0, 1, 1), turn_weights=(1, 0, 1), queue_prob=0.0,
+                                 num_vehicles=(4, 8), num_pedestrians=(0, 0), arm_crossing_prob=0.0)
     drops = []
-    for r in results:
+    for r in (simulate_scene(scene_seed(2024, i), config) for i in range(50)):
         for track in r.scene.tracks:
-            if track.object_type != "vehicle":
+            row = r.track_rows[track.track_id]
+            if track.object_type != "vehicle" or row >= len(r.agents.plans):
                 continue
             step = np.diff(r.true_positions[track.track_id], axis=0)  # noise-free, every step
             speed = np.linalg.norm(step, axis=1) / DT
@@ -370,9 +409,13 @@ def test_slow_down_starts_before_a_turn(results):
             sustained = np.flatnonzero(np.convolve((rate > 0.03) & (speed[1:] > 1.0), np.ones(5), "valid") == 5)
             if len(sustained) == 0 or sustained[0] < 40 or speed[sustained[0] - 40:sustained[0]].min() < 2.0:
                 continue  # no tight turn, too early to see the approach, or stopped on the way
+            if speed[sustained[0] - 40] < r.agents.turn_speed[row] + 2.0:
+                continue  # nothing to slow down for
             drops.append(speed[sustained[0] - 30] - speed[sustained[0]])
-    assert len(drops) >= 5
+    assert len(drops) >= 3
     assert np.median(drops) > 1.5
+
+
 # ---------------------------------------------------------------------------------------------
 # Timing presets and config
 

@@ -1,4 +1,4 @@
-"""``lengthbench data sim | prepare | stats``: the data subcommands of the CLI.
+"""``lengthbench data sim | prepare | stats | probe``: the data subcommands of the CLI.
 
 ``add_parser`` adds the ``data`` command; ``add_data_commands(subparsers)`` adds them to the
 ``data`` command's subparsers; each sets
@@ -13,19 +13,20 @@ from pathlib import Path
 
 from lengthbench.cli.options import non_negative_int, positive_int
 
-__all__ = ["add_parser", "add_data_commands", "cmd_sim", "cmd_prepare", "cmd_stats"]
+__all__ = ["add_parser", "add_data_commands", "cmd_sim", "cmd_prepare", "cmd_stats", "cmd_probe"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     data = sub.add_parser("data", help="generate, prepare and describe datasets",
-                          description="Generate procedural scenes, prepare feature caches, print dataset statistics.")
+                          description="Generate procedural scenes, prepare feature caches, print dataset statistics, "
+                                      "probe how much history matters.")
     data_sub = data.add_subparsers(dest="data_command", metavar="DATA_COMMAND")
     data_sub.required = True
     add_data_commands(data_sub)
 
 
 def add_data_commands(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``sim``, ``prepare`` and ``stats`` to the ``data`` command's subparsers."""
+    """Add ``sim``, ``prepare``, ``stats`` and ``probe`` to the ``data`` command's subparsers."""
     sim = subparsers.add_parser("sim", help="write procedural scenes in the AV2 or AV1 file format",
                                 description="Generate procedural scenes and write them as AV2 or AV1 files.")
     sim.add_argument("--out", required=True, type=Path, help="output folder (the dataset root)")
@@ -58,6 +59,37 @@ def add_data_commands(subparsers: argparse._SubParsersAction) -> None:
     stats.add_argument("--size", type=positive_int, default=None, help="scenes to read (default 200)")
     stats.set_defaults(func=cmd_stats)
 
+    probe = subparsers.add_parser("probe", help="how much does history matter? FDE of simple probes per length",
+                                  description="Fit ridge regression and a small MLP on the focal agent's own history "
+                                              "truncated to each observation length (train split), score FDE/ADE "
+                                              "on val, print the table and the gap between the shortest and the "
+                                              "full length, and write a JSON record (docs/probe.md).")
+    probe.add_argument("--dataset", required=True, help="dataset name (see `lengthbench list`)")
+    probe.add_argument("--data-root", default=None, help="root of a real dataset (or LENGTHBENCH_AV2_ROOT / _AV1_ROOT)")
+    probe.add_argument("--cache-dir", default=None,
+                       help="cache root (or LENGTHBENCH_CACHE; default ~/.cache/lengthbench)")
+    probe.add_argument("--train-size", type=positive_int, default=None,
+                       help="first N train scenes (default: the dataset's split size; real data: all)")
+    probe.add_argument("--val-size", type=positive_int, default=None,
+                       help="first N val scenes (default: the dataset's split size; real data: all)")
+    probe.add_argument("--lengths", default=None,
+                       help="observation lengths, e.g. 10,20,30 or 1-50 (default: the protocol's; the full one is "
+                            "always added)")
+    probe.add_argument("--seeds", default="0", help="MLP seeds, comma-separated; results are averaged (default 0)")
+    probe.add_argument("--epochs", type=positive_int, default=None,
+                       help="MLP epoch cap (default 300; early stopping on a held-out fifth of train)")
+    probe.add_argument("--sim-off", default=None, metavar="MECH[,MECH...]",
+                       help="built-in datasets: generate the scenes with these generator mechanisms off ('all' for "
+                            "every one); the cache is not used")
+    probe.add_argument("--workers", type=positive_int, default=1,
+                       help="processes to prepare or generate scenes (default 1)")
+    probe.add_argument("--threads", type=positive_int, default=1,
+                       help="torch CPU threads (default 1: the probes are small; more threads rarely help)")
+    probe.add_argument("--out", default=None,
+                       help="record path (default <runs>/probe/<dataset>-<settings hash>.json; runs: "
+                            "LENGTHBENCH_RUNS or ./runs)")
+    probe.set_defaults(func=cmd_probe)
+
 
 def cmd_sim(args: argparse.Namespace) -> int:
     from lengthbench.data.sim import write_sim_dataset
@@ -80,4 +112,20 @@ def cmd_stats(args: argparse.Namespace) -> int:
     from lengthbench.data.stats import dataset_stats
 
     print(dataset_stats(args.dataset, args.split, data_root=args.data_root, size=args.size))
+    return 0
+
+
+def cmd_probe(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from lengthbench.data.cache.prepare import stderr_log
+    from lengthbench.data.probe import MLPConfig, ProbeSettings, parse_seeds, run_probe, summary_lines
+
+    mlp = MLPConfig() if args.epochs is None else replace(MLPConfig(), max_epochs=args.epochs)
+    settings = ProbeSettings(dataset=args.dataset, train_size=args.train_size, val_size=args.val_size,
+                             lengths=args.lengths, seeds=parse_seeds(args.seeds), sim_off=args.sim_off,
+                             data_root=args.data_root, cache_dir=args.cache_dir, workers=args.workers,
+                             threads=args.threads, mlp=mlp, out=args.out)
+    record, path = run_probe(settings, log=stderr_log)
+    print("\n".join(summary_lines(record, path)))
     return 0

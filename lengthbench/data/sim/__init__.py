@@ -4,6 +4,9 @@
 for the model and its numbers, ``config`` for every setting. Import the public API from here::
 
     from lengthbench.data.sim import SIM_AV2, generate_scene, write_sim_dataset
+
+The long-range cues are switches named in ``MECHANISMS``; ``SIM_AV2.without("reaction_lag")`` is
+the preset with one of them off (``generate_scene(seed, config)`` as usual).
 """
 
 from lengthbench.data.sim.config import (
@@ -12,6 +15,7 @@ from lengthbench.data.sim.config import (
     GENERATOR_VERSION,
     LAYOUTS,
     MANEUVERS,
+    MECHANISMS,
     SIM_AV1,
     SIM_AV2,
     SIM_CONFIGS,
@@ -35,6 +39,7 @@ __all__ = [
     "AV2_CITIES",
     "LAYOUTS",
     "MANEUVERS",
+    "MECHANISMS",
     "SIM_AV1",
     "SIM_AV2",
     "SIM_CONFIGS",

@@ -11,32 +11,56 @@ values from Treiber, Hennecke & Helbing (2000) and Treiber & Kesting, *Traffic F
 25-40 mph; comfortable lateral acceleration in curves 1.8-3.2 m/s² (drivers in the field stay
 below ~3-4 m/s²); walking speeds 1.0-1.6 m/s (mean ~1.3 m/s); urban cycling 3.5-6.5 m/s.
 The whole table of values, with why, is in ``generate``'s docstring.
+
+Long-range cues (issue 16). Seven behaviours that make a longer history informative are each
+behind a boolean ``SimConfig`` switch, named in ``MECHANISMS`` (all on by default);
+``SimConfig.without(*names)`` switches some off. Every random number a mechanism needs is drawn
+whether it is on or off, so a scene and its ``without`` twin share the layout, the agents, their
+styles, the noise and the city frame: only the mechanism's effect (and what follows from it)
+differs. Ranges (sources in brackets; orders of magnitude from ``specs/sim_calibration.md``):
+turn approach 3-6 s, turning speeds 4-6 m/s right and 5-8 m/s left [naturalistic turning
+studies]; preferred speed drifting over 10-30 s by a few % of the limit [free-flow speed spread
+~10 %]; speed-keeping swings of 0.1-0.6 m/s every 6-12 s, an acceleration noise of ~0.1-0.6 m/s²
+[Herman et al. 1959; Jones & Potts 1962]; car-following reaction lag 0.5-1.5 s [Treiber, Kesting
+& Helbing 2006; perception-reaction studies]; preparation 2-5 s before a needed lane change
+[lane-change studies: 3-8 s manoeuvres, drivers adjust speed to a gap first]; queue start-up
+0.8-1.6 s per car [Bonneson 1992: ~1 s start-up response per queue position]; lifting off the
+throttle 6-10 s before a red light or a standing queue, coasting at 0.3-0.6 m/s² (engine braking
+and rolling resistance) before braking; irregular slowdowns of drivers looking for an address or
+a parking space.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Final, Literal
 
 import numpy as np
 
-__all__ = ["GENERATOR_VERSION", "AV2_CITIES", "AV1_CITIES", "LAYOUTS", "MANEUVERS", "SIM_STEP_S", "SimConfig",
-           "SIM_AV2", "SIM_AV1",
-           "SIM_CONFIGS", "get_sim_config", "draw_count"]
+__all__ = ["GENERATOR_VERSION", "AV2_CITIES", "AV1_CITIES", "LAYOUTS", "MANEUVERS", "MECHANISMS", "SIM_STEP_S",
+           "SimConfig", "SIM_AV2", "SIM_AV1", "SIM_CONFIGS", "get_sim_config", "draw_count", "substreams"]
 
 # The version of what the generator draws. Bump it whenever a scene of a given seed and SimConfig
 # changes (tests/test_sim.py's golden digests fail until it is bumped and they are updated): run
 # identities and caches hold it, so old records and caches are never reused for new scenes, while
 # refactors that keep every scene bit-identical keep every record valid.
-# 1: the first generator; 2: velocities are the simulator's state plus AR(1) noise (issue 13).
-GENERATOR_VERSION: Final = 2
+# 1: the first generator; 2: velocities are the simulator's state plus AR(1) noise (issue 13);
+# 3: long-range cues behind switches (MECHANISMS: turn preparation, speed drift, visible style,
+#    reaction lag, early lane-change preparation, queue dynamics, irregular braking instead of
+#    periodic brakers), per-stage random streams, shorter lane segments and more bike lanes, more
+#    agents and stationary objects, and a tracker-like visibility model (occlusions, far glimpses,
+#    a track lost for 0.5 s comes back under a new id) for AV2-like fragment counts (issue 16).
+GENERATOR_VERSION: Final = 3
 
 AV2_CITIES: Final = ("austin", "dearborn", "miami", "palo-alto", "pittsburgh", "washington-dc")
 AV1_CITIES: Final = ("PIT", "MIA")
 LAYOUTS: Final = ("straight", "curved", "four_way", "t_junction")
 TURNS: Final = ("LEFT", "STRAIGHT", "RIGHT")  # order of SimConfig.turn_weights
 MANEUVERS: Final = ("left", "right", "lane_change", "stop", "slow_down", "follow")
+# the long-range cues, each a boolean SimConfig field (see the module docstring and generate's table)
+MECHANISMS: Final[tuple[str, ...]] = ("turn_preparation", "speed_drift", "style_visible", "reaction_lag",
+                                      "early_lane_change", "queue_dynamics", "irregular_braking")
 SIM_STEP_S: Final = 0.2  # integration step; 10 Hz output is sampled exactly from the ballistic update
 
 # --- the datasets' conventions (ids, timestamps, maps) -----------------------------------------
@@ -61,8 +85,8 @@ LANE_WIDTH_M: Final = (3.3, 3.8)  # US urban travel lanes 10-12.5 ft
 MEDIAN_WIDTH_M: Final = (1.0, 3.0)  # painted or raised urban medians
 BIKE_LANE_WIDTH_M: Final = (1.5, 1.9)  # 5-6 ft bike lanes
 PARKING_WIDTH_M: Final = 2.4  # an 8 ft parallel-parking strip
-LANE_SEGMENT_M: Final = (30.0, 60.0)  # AV2 lane segments are tens of metres long
-MIN_LAST_SEGMENT_M: Final = 10.0  # no stub segment at a road's end
+LANE_SEGMENT_M: Final = (12.0, 32.0)  # AV2 lane segments: median ~20 m (the sample: 19 m, p90 31 m)
+MIN_LAST_SEGMENT_M: Final = 6.0  # no stub segment at a road's end
 DRIVABLE_STEP_M: Final = 10.0  # drivable-area polygon points along a road
 S_CURVE_PIECES: Final = (0.2, 0.35, 0.45)  # an S-curve: straight, one arc, the opposite arc (of the length)
 MAX_ARC_SHARE: Final = 0.7  # a single curve takes at most 70 % of the road ...
@@ -110,6 +134,37 @@ OBSTACLE_COMMIT_M: Final = 1.0  # a stop line closer than braking distance - 1 m
 OBSTACLE_PAST_M: Final = 0.5  # a stop line 0.5 m behind the front bumper is passed
 IDM_MIN_GAP_M: Final = 0.1  # gaps below 10 cm count as 10 cm (IDM's interaction term stays finite)
 MOVING_MPS: Final = 0.5  # faster than this, an agent is moving
+STANDSTILL_MPS: Final = 0.1  # slower than this, a vehicle stands (and waits its start-up delay to move off)
+
+# --- long-range cues (MECHANISMS), laws (value at z = 0, slope in z) where they vary with style -----------
+# turn_preparation: drivers slow down and position in the lane before turning
+TURN_PREP_S: Final = (6.0, -3.0)  # slowing starts 3-6 s before the stop line (cautious drivers earlier) ...
+TURN_SPEED_RIGHT_MPS: Final = (4.0, 2.0)  # ... at a constant rate to turning speeds of 4-6 m/s right ...
+TURN_SPEED_LEFT_MPS: Final = (5.0, 3.0)  # ... 5-8 m/s left
+TURN_SPEED_JITTER: Final = 0.15  # z + N(0, 0.15), clipped to [0, 1], sets the turning speed
+TURN_OFFSET_M: Final = (0.2, 0.45)  # ... and move 0.2-0.45 m toward the turn side of their lane
+# speed_drift: a driver's preferred speed drifts over tens of seconds (Ornstein-Uhlenbeck on v0)
+SPEED_DRIFT_TAU_S: Final = (10.0, 30.0)  # time constant 10-30 s ...
+SPEED_DRIFT_OF_LIMIT: Final = (0.02, 0.05)  # ... stationary std 2-5 % of the speed limit
+# style_visible: speed keeping swings with the driver's style (acceleration noise), a narrow-band
+# process: a cos(ωt) + b sin(ωt) with a, b slow unit OU processes (coherence 1.5 periods)
+THROTTLE_SWING_MPS: Final = (0.1, 0.5)  # std 0.1-0.6 m/s ...
+THROTTLE_PERIOD_S: Final = (12.0, -6.0)  # ... every 6-12 s: acceleration noise ~0.05-0.6 m/s²
+THROTTLE_COHERENCE_PERIODS: Final = 1.5
+# reaction_lag: followers react to the leader's state of 0.5-1.5 s ago (extrapolated at constant speeds)
+REACTION_LAG_S: Final = (1.4, -0.8)  # 0.6-1.4 s (+ jitter): perception-reaction 0.5-1.5 s
+REACTION_LAG_JITTER_S: Final = 0.1
+EMERGENCY_DECEL_MPS2: Final = 4.0  # a situation that needs more than this is braked for at once (safety net)
+# early_lane_change: before a needed lane change, drivers drift toward the target lane and slow to find a gap
+LC_PREP_S: Final = (2.0, 5.0)  # 2-5 s before the lateral move ...
+LC_PREP_OFFSET_M: Final = (0.2, 0.4)  # ... 0.2-0.4 m toward the target lane ...
+LC_PREP_SLOWER: Final = (0.05, 0.15)  # ... and 5-15 % below their desired speed ...
+LC_PREP_DECEL_MPS2: Final = 0.6  # ... reached gently
+# queue_dynamics: queues discharge one car after another; drivers coast toward red lights and standing queues
+STARTUP_DELAY_S: Final = (1.6, -0.8)  # a stopped driver moves off 0.8-1.6 s after the car ahead or the green
+STARTUP_CLEAR_M: Final = 4.0  # ... once the car ahead moves or is 4 m beyond the jam distance (no creeping)
+COAST_HORIZON_S: Final = (10.0, -4.0)  # with a red light or a standing queue 6-10 s ahead, drivers lift
+COAST_DECEL_MPS2: Final = (0.3, 0.6)  # ... off the throttle and coast (0.3-0.6 m/s²) before they brake
 
 # --- routes and lane changes ---------------------------------------------------------------------
 PATH_STEP_M: Final = 0.5  # spacing of path points along roads and sidewalks
@@ -188,7 +243,8 @@ FOLLOW_SHARE: Final = 0.3  # ... for > 30 % of the steps
 
 _REAL_RANGE_SUFFIXES: Final = ("_m", "_s", "_mps", "_rad", "_frac", "_factor", "_depth")
 _INT_RANGES: Final = ("num_vehicles", "num_cyclists", "num_pedestrians", "num_parked", "num_static", "num_scored",
-                      "queue_length", "dropouts_per_track", "dropout_steps")
+                      "queue_length", "dropouts_per_track", "dropout_steps", "occlusions_per_track", "occlusion_steps",
+                      "far_glimpse_steps")
 
 
 @dataclass(frozen=True)
@@ -196,7 +252,8 @@ class SimConfig:
     """Everything a generated scene depends on besides its seed (see ``generate``'s docstring).
 
     Ranges ``(lo, hi)`` are inclusive for counts and uniform for reals; ``*_prob`` fields are
-    probabilities per road, agent or track."""
+    probabilities per road, agent or track. The boolean fields named in ``MECHANISMS`` switch the
+    long-range cues; ``without(*names)`` is a copy with some of them off."""
 
     name: str = "av2"
     num_steps: int = 110
@@ -205,19 +262,19 @@ class SimConfig:
     cities: tuple[str, ...] = AV2_CITIES
     map_style: Literal["av2", "av1"] = "av2"
     warmup_s: float = 4.0
-    layout_weights: tuple[float, float, float, float] = (0.2, 0.15, 0.4, 0.25)  # LAYOUTS order
-    num_vehicles: tuple[int, int] = (6, 18)
+    layout_weights: tuple[float, float, float, float] = (0.15, 0.1, 0.45, 0.3)  # LAYOUTS order: AV2 mines
+    #                                                     interactions, most at or near intersections
+    num_vehicles: tuple[int, int] = (8, 20)
     num_cyclists: tuple[int, int] = (0, 2)
-    num_pedestrians: tuple[int, int] = (0, 8)
-    num_parked: tuple[int, int] = (0, 5)
-    num_static: tuple[int, int] = (0, 4)
+    num_pedestrians: tuple[int, int] = (2, 10)
+    num_parked: tuple[int, int] = (3, 12)
+    num_static: tuple[int, int] = (1, 8)
     num_scored: tuple[int, int] = (1, 4)
-    max_tracks: int = 40
+    max_tracks: int = 64
     sensor_range_m: float = 80.0
     upstream_m: float = 80.0  # vehicles may start this far before an entry lane (they drive in)
     mandatory_lc_prob: float = 0.7
     discretionary_lc_prob: float = 0.25
-    periodic_braker_prob: float = 0.1
     queue_prob: float = 0.6
     ped_cross_prob: float = 0.5
     ped_standing_prob: float = 0.2
@@ -226,8 +283,14 @@ class SimConfig:
     noise_rho: float = 0.8
     vel_noise_mps: tuple[float, float] = (0.1, 0.3)
     vel_noise_rho: float = 0.9
-    dropout_prob: float = 0.4
-    partial_prob: float = 0.3
+    dropout_prob: float = 0.2  # short misses the tracker bridges (holes in a track) ...
+    partial_prob: float = 0.35  # a track starts late or ends early (entering / leaving the sensor's view)
+    occlusion_prob: float = 0.35  # a moving agent is hidden behind others for a while ...
+    stationary_occlusion_prob: float = 0.7  # ... a parked car or static object more often ...
+    far_range_m: float = 125.0  # beyond sensor_range_m and up to this, agents are seen only in glimpses
+    far_glimpse_gap_s: float = 2.0  # mean time between far glimpses (exponential)
+    split_gap_steps: int = 5  # a track lost for 5 steps (0.5 s) or more comes back under a new id
+    min_track_steps: int = 8  # the tracker confirms a track after 8 detections (shorter glimpses are dropped)
     city_offset_m: tuple[float, float] = (1000.0, 8000.0)
     # road layouts
     lanes_per_direction_p: tuple[float, float, float] = (0.35, 0.5, 0.15)  # 1, 2, 3 lanes
@@ -235,12 +298,12 @@ class SimConfig:
     median_prob: float = 0.2
     parking_prob: float = 0.4  # a road with parking strips
     corridor_length_m: tuple[float, float] = (170.0, 280.0)
-    corridor_bike_prob: float = 0.35
+    corridor_bike_prob: float = 0.5
     curve_radius_m: tuple[float, float] = (60.0, 250.0)
     s_curve_prob: float = 0.4  # a curved corridor is an S (else one arc)
     midblock_crossing_prob: float = 0.6
     midblock_signal_prob: float = 0.5
-    intersection_bike_prob: float = 0.3
+    intersection_bike_prob: float = 0.5
     arm_length_m: tuple[float, float] = (55.0, 110.0)
     arm_crossing_prob: float = 0.85
     # traffic
@@ -253,22 +316,34 @@ class SimConfig:
     ego_approach_m: tuple[float, float] = (15.0, 80.0)  # the ego starts this far before the intersection
     ego_corridor_m: tuple[float, float] = (30.0, 110.0)  # ... or before a corridor's middle
     queue_length: tuple[int, int] = (1, 4)  # cars already stopped per queued approach lane
-    braker_period_s: tuple[float, float] = (4.0, 8.0)  # periodic brakers slow down every 4-8 s ...
-    braker_depth: tuple[float, float] = (0.3, 0.7)  # ... to 30-70 % of their speed ...
-    braker_duration_s: tuple[float, float] = (1.5, 3.0)  # ... for 1.5-3 s
+    slowdown_prob: float = 0.25  # drivers who slow down irregularly (looking for an address or parking, distracted) ...
+    slowdown_every_s: tuple[float, float] = (6.0, 20.0)  # ... at Poisson times, on average every 6-20 s ...
+    slowdown_depth: tuple[float, float] = (0.4, 0.85)  # ... to 40-85 % of their desired speed ...
+    slowdown_duration_s: tuple[float, float] = (1.0, 4.0)  # ... for 1-4 s (plus 1 s in, 1.5 s out)
     ped_pause_prob: float = 0.5
     ped_pause_s: tuple[float, float] = (1.0, 5.0)
     ped_pause_every_s: float = 12.0  # mean time between pauses (exponential)
     initial_speed_frac: tuple[float, float] = (0.7, 1.0)  # of the curve-limited desired speed at warm-up
     riderless_bicycle_prob: float = 0.3  # a static object is a parked bicycle
     # observation and focal selection
-    dropouts_per_track: tuple[int, int] = (1, 3)
-    dropout_steps: tuple[int, int] = (1, 8)
+    dropouts_per_track: tuple[int, int] = (1, 2)
+    dropout_steps: tuple[int, int] = (1, 4)
+    occlusions_per_track: tuple[int, int] = (1, 3)
+    occlusion_steps: tuple[int, int] = (8, 40)
+    far_glimpse_steps: tuple[int, int] = (6, 35)
     scored_radius_m: float = 40.0
     focal_weights: tuple[tuple[str, float], ...] = (("left", 5.0), ("right", 5.0), ("lane_change", 5.0),
                                                     ("stop", 1.5), ("slow_down", 1.0), ("follow", 0.5))
     focal_idle_speed_mps: float = 1.0  # a candidate never faster than this ...
     focal_idle_weight: float = 0.05  # ... has its weight multiplied by this
+    # long-range cues (MECHANISMS): each switch turns one real-world behaviour on (see generate's table)
+    turn_preparation: bool = True  # slow down and move toward the turn side 3-6 s before a turn
+    speed_drift: bool = True  # preferred speed drifts (OU, 10-30 s, 2-5 % of the limit)
+    style_visible: bool = True  # speed-keeping swings that grow with aggressiveness (acceleration noise)
+    reaction_lag: bool = True  # car following reacts to the leader's state 0.6-1.4 s ago
+    early_lane_change: bool = True  # drift and slow 2-5 s before a needed lane change
+    queue_dynamics: bool = True  # start-up delays in queues; coasting toward red lights and standing queues
+    irregular_braking: bool = True  # Poisson-timed slowdowns of some drivers (no braking cue when off)
 
     def __post_init__(self) -> None:
         where = f"SimConfig {self.name!r}"
@@ -300,6 +375,22 @@ class SimConfig:
             raise ValueError(f"{where}: focal_weights name unknown maneuvers {unknown}; choose from {MANEUVERS}")
         if not self.cities:
             raise ValueError(f"{where}: cities must not be empty")
+        if self.far_range_m < self.sensor_range_m:
+            raise ValueError(f"{where}: far_range_m must be at least sensor_range_m")
+        if self.split_gap_steps < 1 or self.min_track_steps < 2:
+            raise ValueError(f"{where}: need split_gap_steps >= 1 and min_track_steps >= 2")
+        for name in MECHANISMS:
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{where}: {name} is a switch (True / False), got {getattr(self, name)!r}")
+
+    def without(self, *names: str) -> SimConfig:
+        """A copy with the mechanisms ``names`` (from ``MECHANISMS``) switched off, everything else kept
+        (the name too: the scene stream of a seed stays aligned, see the module docstring)."""
+        unknown = [name for name in names if name not in MECHANISMS]
+        if unknown:
+            raise ValueError(f"SimConfig.without: unknown mechanism {unknown[0]!r}; "
+                             f"choose from {', '.join(MECHANISMS)}")
+        return replace(self, **dict.fromkeys(names, False))
 
     def sim_times(self) -> np.ndarray:
         """Simulation times (s): every ``SIM_STEP_S`` from ``-warmup_s`` until the last scenario step."""
@@ -310,6 +401,12 @@ class SimConfig:
     def times(self) -> np.ndarray:
         """Scenario times ``[T]`` (s), step 0 at 0."""
         return np.arange(self.num_steps) * self.step_s
+
+
+def substreams(rng: np.random.Generator, count: int) -> list[np.random.Generator]:
+    """``count`` independent generators seeded from ``rng``'s next draw (one draw, whatever each
+    stream then consumes: a stage's draws do not shift the next stage's)."""
+    return [np.random.default_rng(np.random.SeedSequence(seed)) for seed in rng.integers(0, 2**63, count).tolist()]
 
 
 def draw_count(rng: np.random.Generator, bounds: tuple[int, int]) -> int:

@@ -6,18 +6,23 @@ through a tracker-like noise and visibility model, and moved to a random place i
 coordinates. It depends only on ``(seed, config)``.
 
 Why a longer history helps here (and not because of noise): drivers keep their style for the
-whole scene (desired speed, headway, accelerations, curve speed), slow down for turns 3-6 s
-before the turn (a braking envelope at their comfortable deceleration), change lanes over
-3.5-6 s, brake periodically, queue and restart at signals whose phases last 5-28 s, and
+whole scene (desired speed, headway, accelerations, curve speed, how much their speed swings),
+and real driving has cues that show seconds before what they announce. Seven of them are
+switches (``config.MECHANISMS``, all on; ``SimConfig.without(*names)`` turns some off, drawing
+the same random numbers, so a scene and its twin differ only by the cue): turn preparation
+(slowing and moving to the turn side 3-6 s before a turn), a slowly drifting preferred speed,
+style-dependent speed swings, reaction lag in car following, preparation of needed lane changes
+2-5 s ahead, queue dynamics (start-up waves, coasting toward red lights and queues), and
+irregular slowdowns of some drivers. Lane changes take 3.5-6 s, signal phases 5-28 s, and
 pedestrians pause and wait at curbs. Position noise is centimetres, as in AV2.
 
 Layouts (``layouts``): straight and curved (arc or S) two-way roads of 170-280 m, four-way and
-T intersections with 55-110 m arms; 1-3 lanes per direction (p = .35/.5/.15), lane width
-3.3-3.8 m, optional median, bike lanes (30-35 % of layouts), parking strips, crosswalks on most
-arms and some mid-block ones. Intersections have LEFT/STRAIGHT/RIGHT connector lanes (cubic
-Béziers shaped like circular arcs) and protected-phase signals (green 14-28 s for straight+right,
-5-10 s for left turns, 2-3 s all-red). Whole scene rotated uniformly and translated by
-1-8 km in x and y.
+T intersections with 55-110 m arms (p = .15/.1/.45/.3: AV2 mines interactions, most at or near
+intersections); 1-3 lanes per direction (p = .35/.5/.15), lane width 3.3-3.8 m, lane segments of
+12-32 m, optional median, bike lanes (half the layouts), parking strips, crosswalks on most arms
+and some mid-block ones. Intersections have LEFT/STRAIGHT/RIGHT connector lanes (cubic Béziers
+shaped like circular arcs) and protected-phase signals (green 14-28 s for straight+right, 5-10 s
+for left turns, 2-3 s all-red). Whole scene rotated uniformly and translated by 1-8 km in x and y.
 
 Parameters (per agent, drawn once; z ~ Beta(2, 2) is a driver's aggressiveness; sources in
 ``config``, where every number below is a ``SimConfig`` field or a named constant):
@@ -42,12 +47,37 @@ vehicle length                  car 4.2-5.2 m, bus 11-13 m (5 %),
 lane change                     quintic blend over v0 × (3.5-6 s),     real LC 3-7 s, peak lateral
                                 20-70 m; p = 0.7 when the turn needs   speed ≈ 1-1.6 m/s
                                 another lane, else 0.25 discretionary
-periodic braker                 10 % of vehicles: v0 × 0.3-0.7 for     stop-and-go source
-                                1.5-3 s every 4-8 s
 queues                          p = 0.6 per red approach lane, 1-4
                                 cars already stopped at step -warm-up
 lateral tracking offset         bias N(0, 0.08) m (|·| ≤ 0.2) +        drivers are not on the
                                 0-0.12 m sine of 40-120 m wavelength   centreline
+*turn_preparation*              from (6 - 3 z) s before the stop line  deceleration begins 3-6 s
+                                a constant-rate slowdown (from the     before the stop line;
+                                current speed) to the turning speed    turning speeds 4-6 m/s
+                                4 + 2 z' m/s right, 5 + 3 z' left      right, 5-8 m/s left;
+                                (z' = z + N(0, .15)), held through     drivers position in the
+                                the turn; 0.2-0.45 m toward the turn   lane before turning
+                                side, in place half-way there
+*speed_drift*                   v0 + OU process, τ 10-30 s, std 2-5 %  a driver's preference
+                                of the limit                           drifts over tens of s
+*style_visible*                 v0 + (0.1 + 0.5 z) m/s × narrow-band   acceleration noise ~0.1-
+                                swing of period 12 - 6 z s (a cos ωt   0.6 m/s², larger for
+                                + b sin ωt, a, b slow unit OU)         aggressive drivers
+*reaction_lag*                  car following on the leader's speed    perception-reaction in
+                                and gap of 1.4 - 0.8 z (± 0.1) s ago,  car following 0.5-1.5 s
+                                extrapolated at the speeds then; hard  (Treiber, Kesting &
+                                braking (> 4 m/s² needed) at once      Helbing 2006)
+*early_lane_change*             2-5 s before a needed change: drift    drivers adjust speed and
+                                0.2-0.4 m toward the target lane, cap  position to find a gap
+                                speed at 85-95 % of v0                 before moving across
+*queue_dynamics*                a standing vehicle moves off 1.6 -     start-up response ~1 s per
+                                0.8 z s after the car ahead moves or   queue position (a wave of
+                                the green (no creeping); with a red    ~1-2 s per car); drivers
+                                line or a standing queue (10 - 4 z) s  lift off the throttle
+                                ahead, coast at 0.3-0.6 m/s²           before braking
+*irregular_braking*             25 % of vehicles slow to 40-85 % of    looking for an address or
+                                v0 for 1-4 s at Poisson times (mean    a parking space,
+                                gap 6-20 s); off: no braking cue       distraction
 cyclist                         v0 3.5-6.5 m/s, a 0.8-1.3 m/s²,
                                 bike lane or curb lane, straight/right
 pedestrian                      v0 1.0-1.6 m/s, a 1 m/s², 50 % pause   walk along sidewalks 2 m
@@ -64,27 +94,44 @@ velocity                        the simulator's own velocity at step   AV2's vel
                                 per agent; never from positions, so    0.7-0.9 step to step, and
                                 no step's value uses another step      deviate 3-15 cm/s from an
                                                                        11-step moving average
-visibility                      within 80 m of the ego; 40 % of tracks
-                                get 1-3 dropouts of 1-8 steps; 30 %
-                                are cut at a random start or end
+visibility                      seen within 80 m of the ego, in        a tracker's tracks: AV2
+                                glimpses of 0.6-3.5 s up to 125 m;     has many short fragments
+                                35 % (parked/static 70 %) occluded     (the sample: 88 %, median
+                                1-3 × 0.8-4 s; 20 % with 1-2 dropouts  28.5 steps), objects far
+                                of 1-4 steps; 35 % cut at a random     away and behind others
+                                start or end; lost >= 0.5 s: a new
+                                track id; < 8 steps: dropped
+agents                          8-20 vehicles, 0-2 cyclists, 2-10
+                                walkers, 3-12 parked cars, 1-8 static
+                                objects (30 % parked bicycles); at
+                                most 64 tracks
 warm-up                         4 s before step 0
 ==============================  =====================================  =========================
 
-Measured (``python benchmarks/bench_sim.py --count 200``; AV2 sample values from
-``specs/sim_calibration.md`` in brackets): tracks per scene 16 (p10-p90 12-22) [58, mostly
-fragments]; lane segments 37 (16-58) [71]; focal mean speed 5.8 m/s, median 4.2 [3.3]; focal
-max speed 8.4 m/s [10.3]; focal speed-change std from the velocity column 1.0 m/s² [1.0] (of
-the noise-free motion 0.45 m/s²; from raw position differences 1.8 m/s²: at 10 Hz centimetre
-noise dominates accelerations, in AV2 too); ego mean speed 5.3 m/s [5.2]; focal position
-residual after an 11-step quadratic smoother 0.5-1.2 cm (p10-p90) [0.7-1.6 cm]; |acceleration|
-of the true motion <= 8 m/s²; no two vehicles closer than 2 m (centres) in 200 scenes. Focal
-agents: 16 % turn at the intersection in the scenario, 12 % change lanes, 41 % stop and go,
-51 % change speed by > 4 m/s, 50 % follow a leader; a few percent never move. Median track length
-is ~95 steps [28.5]: the sample's many short pedestrian/static fragments are not reproduced.
+Measured (``python benchmarks/bench_sim.py --count 200``, on a shared 2-core CPU; AV2 sample
+values from ``specs/sim_calibration.md`` in brackets; generator version 2 in parentheses): tracks
+per scene 34 (p10-p90 23-44) [58] (16); track fragments 84 % of tracks [88 %] (67 %), tracks
+covering every step 16 % [12 %] (33 %); median track length 38 steps [28.5] (96); lane segments
+66 per scene, median 60 (32-104) [71] (37); focal speed from the velocity column: mean 5.6 m/s,
+median 4.5 [3.3, 1.4] (5.8, 4.8); focal max speed 8.3 m/s [10.3]; focal speed-change std 1.2
+m/s² [1.0] (1.0; at 10 Hz centimetre noise dominates accelerations, in AV2 too); ego mean speed
+5.2 m/s [5.2]; focal position residual after an 11-step quadratic smoother 0.6-1.2 cm (p10-p90)
+[0.7-1.6 cm]; |acceleration| of the true motion <= 8 m/s²; no two vehicles closer than 2.8 m
+(centres) in 2,000 scenes (all cues on, all off, each one off, AV1). Focal agents: 14 % turn at
+the intersection in the scenario, 17 % change lanes, 26 % stop and go (fewer than version 2's
+41 %: queues now discharge at 1-2 s per car, so cars far back do not reach 2 m/s in 11 s), 49 %
+change speed by > 4 m/s, 50 % follow a leader. Time: 34 ms per AV2 scene (19 ms for version 2 in
+the same session), 22 ms per AV1 scene (14 ms). What each cue does, with it on versus off on the
+same seeds (``tests/test_sim_cues.py``): cars arriving at a turn at speed are 2-3 m/s slower 2-4 s
+before it and 0.2-0.45 m toward the turn side; a follower starts braking 1.5 s after its leader
+(0.9 s without the lag); queued cars move off 1.4-1.8 s after one another (1.0 s without); 35 m
+before a red line a driver is at 0.43 of its desired speed (0.74 without coasting); on a free
+road the correlation of aggressiveness and acceleration std is 0.6 (0.18 without the swings).
 
-What is deliberately not modelled: conflicts inside intersections (protected phases remove them),
-gap acceptance for lane changes (they are planned; followers in the target lane brake), turns on
-red, U-turns, and traffic beyond the ego's 80 m sensor range.
+What is deliberately not modelled: conflicts inside intersections (protected phases remove them;
+a car still in the intersection when the next phase starts is yielded to), gap acceptance for
+lane changes (they are planned; followers in the target lane brake), turns on red, U-turns, and
+traffic beyond the sensor's 125 m.
 
 Focal track: a vehicle (not the ego) inside the sensor range for all steps, drawn with weight
 ``1 + 5·turn + 5·lane_change + 1.5·stop + 1·slow_down + 0.5·follows`` (× 0.05 if it never moves
@@ -95,11 +142,12 @@ tracks; TRACK_FRAGMENT: the rest. AV1 timing (``SIM_AV1``): 50 steps (20 + 30), 
 AV1-style map (centrelines only, turn directions, traffic control), every object ``"vehicle"``
 and no SCORED_TRACK, as the AV1 reader returns them.
 
-The pipeline, one module per stage (``simulate_scene``): ``layouts`` draws the road map
-(``roads``: its geometry), ``spawn`` places the agents (``styles``: who they are; ``routes`` and
-``paths``: where they go), ``stacking`` flattens them, ``dynamics`` simulates them, ``focal``
-picks the focal vehicle, ``observe`` adds noise, visibility, ids and the city frame. All
-settings are in ``config``.
+The pipeline, one module per stage (``simulate_scene``; each stage draws from its own random
+stream): ``layouts`` draws the road map (``roads``: its geometry), ``spawn`` places the agents
+(``styles``: who they are and their habits; ``routes``, ``paths`` and ``cues``: where they go and
+how they prepare), ``stacking`` flattens them, ``dynamics`` simulates them, ``focal`` picks the
+focal vehicle, ``observe`` adds noise, visibility, ids and the city frame. All settings are in
+``config``.
 """
 from __future__ import annotations
 
@@ -123,14 +171,15 @@ from lengthbench.data.sim.config import (
     SIM_STEP_S,
     SimConfig,
     get_sim_config,
+    substreams,
 )
-from lengthbench.data.sim.dynamics import simulate, true_states
+from lengthbench.data.sim.dynamics import SimTrace, simulate, true_states
 from lengthbench.data.sim.focal import choose_focal
 from lengthbench.data.sim.layouts import build_road_map
 from lengthbench.data.sim.observe import observe_scene
-from lengthbench.data.sim.roads import signal_red
+from lengthbench.data.sim.roads import RoadMap, signal_red
 from lengthbench.data.sim.spawn import spawn_agents, spawn_stationary
-from lengthbench.data.sim.stacking import stack_agents
+from lengthbench.data.sim.stacking import Agents, stack_agents
 
 __all__ = [
     "AV2_CITIES",
@@ -165,6 +214,13 @@ class SimResult:
     focal_maneuvers: frozenset[str]
     ego_track_id: str
     true_positions: dict[str, np.ndarray] = field(repr=False)  # track id -> [T, 2] noise-free, city frame
+    track_rows: dict[str, int] = field(default_factory=dict, repr=False)  # track id -> agent row (moving
+    #                                         agents 0..N-1 as in ``agents``, then stationary objects)
+    agents: Optional[Agents] = field(default=None, repr=False)  # the moving agents: plans, styles, paths
+    trace: Optional[SimTrace] = field(default=None, repr=False)  # their simulated states [S, N] ...
+    sim_times: Optional[np.ndarray] = field(default=None, repr=False)  # ... at these times [S] (s; step 0 at 0)
+    focal_row: int = -1  # the focal agent's row
+    road_map: Optional[RoadMap] = field(default=None, repr=False)  # the map in the local frame, with its signals
 
 
 # ---------------------------------------------------------------------------------------------
@@ -210,20 +266,26 @@ def simulate_scene(seed: int, config: SimConfig = SIM_AV2) -> SimResult:
 
 
 def _attempt(rng: np.random.Generator, config: SimConfig) -> Optional[SimResult]:
-    road_map = build_road_map(rng, config)
-    plans = spawn_agents(rng, road_map, config)
-    stationary = spawn_stationary(rng, road_map, config)
+    """One draw. Each stage has its own random stream, and no draw depends on a mechanism switch
+    (``config.MECHANISMS``), so ``config.without(...)`` keeps the map, the agents, their habits,
+    the noise and the frame of the same seed."""
+    map_rng, agent_rng, stack_rng, focal_rng, observe_rng = substreams(rng, 5)
+    road_map = build_road_map(map_rng, config)
+    plans = spawn_agents(agent_rng, road_map, config)
+    stationary = spawn_stationary(agent_rng, road_map, config)
     sim_times = config.sim_times()
-    agents = stack_agents(rng, road_map, plans, sim_times, config)
+    agents = stack_agents(stack_rng, road_map, plans, sim_times, config)
     trace = simulate(agents, signal_red(road_map, sim_times), np.full(len(sim_times), SIM_STEP_S))
     station, speed, gap = trace.sample(sim_times, config.times())  # [T, N] each
     pos, heading = true_states(agents, station)
-    focal, maneuvers = choose_focal(rng, agents, station.T, pos, speed.T, gap.T, config)
+    focal, maneuvers = choose_focal(focal_rng, agents, station.T, pos, speed.T, gap.T, config)
     if focal is None:
         return None
-    scene, ego_track_id, truth = observe_scene(rng, config, road_map, agents, stationary, pos, heading, speed, focal)
+    scene, ego_track_id, truth, rows = observe_scene(observe_rng, config, road_map, agents, stationary, pos, heading,
+                                                     speed, focal)
     return SimResult(scene=scene, layout=road_map.layout, focal_maneuvers=maneuvers, ego_track_id=ego_track_id,
-                     true_positions=truth)
+                     true_positions=truth, track_rows=rows, agents=agents, trace=trace, sim_times=sim_times,
+                     focal_row=focal, road_map=road_map)
 
 
 # ---------------------------------------------------------------------------------------------

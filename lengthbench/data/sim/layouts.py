@@ -75,7 +75,8 @@ def _road_style(rng: np.random.Generator, config: SimConfig, n_fwd: int, n_bwd: 
 
 
 def _cut_stations(rng: np.random.Generator, length: float) -> np.ndarray:
-    """Segment breaks ``[nseg + 1]``: pieces of 30-60 m, the last one at least 10 m."""
+    """Segment breaks ``[nseg + 1]``: pieces of ``LANE_SEGMENT_M`` (12-32 m), the last one at least
+    ``MIN_LAST_SEGMENT_M``."""
     cuts = [0.0]
     while length - cuts[-1] > LANE_SEGMENT_M[1]:
         cuts.append(cuts[-1] + float(rng.uniform(*LANE_SEGMENT_M)))

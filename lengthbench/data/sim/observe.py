@@ -3,9 +3,14 @@
 Noise is what a tracker leaves after smoothing: AR(1) position noise of 1-3 cm and heading noise
 of 0.01-0.02 rad per agent (twice that for pedestrians and cyclists), and a velocity column that
 is the simulator's own velocity at each step plus AR(1) noise (``measured_velocity``), never a
-difference of positions, so no step's value uses another step. Tracks are visible within the
-ego's sensor range, some with dropouts, some cut at a random start or end (never the ego's or
-the focal agent's). The scene is then rotated uniformly and translated by
+difference of positions, so no step's value uses another step.
+
+Visibility is a tracker's: agents are seen within the ego's sensor range (80 m) and, up to
+``far_range_m`` (125 m), only in short glimpses; some are occluded for 0.8-4 s (parked cars and
+static objects more often), some have short dropouts, some are cut at a random start or end
+(entering or leaving the view). A track lost for 0.5 s or more comes back under a new id, and
+pieces of fewer than 8 steps are never confirmed, so most tracks are fragments, as in AV2 (never
+the ego's or the focal agent's). The scene is then rotated uniformly and translated by
 ``config.city_offset_m`` into city coordinates, and given dataset-style ids and timestamps.
 """
 
@@ -32,8 +37,8 @@ from lengthbench.data.sim.config import (
     VRU_HEADING_NOISE_FACTOR,
     SimConfig,
     draw_count,
+    substreams,
 )
-from lengthbench.data.sim.focal import in_range
 from lengthbench.data.sim.roads import RoadMap, midpoint_line
 from lengthbench.data.sim.spawn import Stationary
 from lengthbench.data.sim.stacking import Agents
@@ -70,63 +75,119 @@ def measured_velocity(rng, config: SimConfig, speed: np.ndarray, heading: np.nda
     return true_velocity + ar1_noise(rng, rows, steps, 2, config.vel_noise_rho, sigma)
 
 
-def _visibility(rng, config: SimConfig, visible: np.ndarray, keep_full: np.ndarray) -> np.ndarray:
-    """``[M, T]`` valid: in range, minus dropouts and late starts / early ends (not for ``keep_full``)."""
-    valid = visible.copy()
-    rows, steps = valid.shape
-    for i in range(rows):
-        if keep_full[i]:
-            valid[i] = True
+_MAX_GLIMPSES = 24  # far glimpses drawn per track (at >= 7 steps each, more never fit in a scenario)
+
+
+def _windows(starts: np.ndarray, lengths: np.ndarray, steps: int) -> np.ndarray:
+    """``[M, T]`` bool: steps inside any of the windows ``[start, start + length)`` ``[M, K]``."""
+    t = np.arange(steps)[None, None, :]
+    return ((t >= starts[..., None]) & (t < (starts + lengths)[..., None])).any(1)
+
+
+def _counted(rng: np.random.Generator, rows: int, prob: float, count: tuple[int, int], length: tuple[int, int],
+             steps: int) -> np.ndarray:
+    """``[M, T]`` bool: with ``prob`` per row, ``count`` windows of ``length`` steps at uniform starts."""
+    hit = rng.random(rows) < prob
+    number = rng.integers(count[0], count[1] + 1, rows) * hit
+    starts = rng.integers(0, steps, (rows, count[1]))
+    lengths = rng.integers(length[0], length[1] + 1, (rows, count[1]))
+    return _windows(starts, np.where(np.arange(count[1])[None] < number[:, None], lengths, 0), steps)
+
+
+def _glimpses(rng: np.random.Generator, rows: int, steps: int, config: SimConfig) -> np.ndarray:
+    """``[M, T]`` bool: short detection windows (``far_glimpse_steps`` long, exponential gaps of mean
+    ``far_glimpse_gap_s``), what a tracker makes of an agent at the edge of its range."""
+    lengths = rng.integers(config.far_glimpse_steps[0], config.far_glimpse_steps[1] + 1, (rows, _MAX_GLIMPSES))
+    gaps = 1 + rng.exponential(config.far_glimpse_gap_s / config.step_s, (rows, _MAX_GLIMPSES)).astype(np.int64)
+    starts = np.cumsum(gaps + lengths, axis=1) - lengths - 1  # the first gap may be 0 steps
+    return _windows(starts, lengths, steps)
+
+
+def _visibility(rng, config: SimConfig, distance: np.ndarray, keep_full: np.ndarray,
+                stationary: np.ndarray) -> np.ndarray:
+    """``[M, T]`` valid from the distance to the ego ``[M, T]``: seen within ``sensor_range_m``, in
+    glimpses up to ``far_range_m``; minus occlusions (more often for ``stationary`` objects), short
+    dropouts and late starts / early ends; ``keep_full`` rows are seen throughout. The numbers drawn
+    do not depend on the distances, so the stream does not depend on the motion."""
+    rows, steps = distance.shape
+    far = (distance > config.sensor_range_m) & (distance <= config.far_range_m)
+    valid = (distance <= config.sensor_range_m) | (far & _glimpses(rng, rows, steps, config))
+    occlusion_prob = np.where(stationary, config.stationary_occlusion_prob, config.occlusion_prob)
+    hidden = _counted(rng, rows, 1.0, config.occlusions_per_track, config.occlusion_steps, steps)
+    hidden &= (rng.random(rows) < occlusion_prob)[:, None]
+    hidden |= _counted(rng, rows, config.dropout_prob, config.dropouts_per_track, config.dropout_steps, steps)
+    cut, at_start = rng.integers(1, steps, rows), rng.random(rows) < CUT_AT_START_P
+    partial = rng.random(rows) < config.partial_prob
+    before_cut = np.arange(steps)[None] < cut[:, None]
+    hidden |= partial[:, None] & np.where(at_start[:, None], before_cut, ~before_cut)
+    return np.where(keep_full[:, None], True, valid & ~hidden)
+
+
+def _split_tracks(config: SimConfig, valid: np.ndarray, keep_full: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tracks as a tracker reports them: each row's valid steps ``[M, T]`` cut wherever it is lost for
+    ``split_gap_steps`` or more (it comes back under a new id); pieces shorter than
+    ``min_track_steps`` are dropped (never confirmed), except ``keep_full`` rows. Returns each
+    track's owner row ``[P]`` and valid steps ``[P, T]``."""
+    owners, pieces = [], []
+    steps = valid.shape[1]
+    for i, row in enumerate(valid):
+        seen = np.flatnonzero(row)
+        if len(seen) == 0:
             continue
-        if rng.random() < config.dropout_prob:
-            for _ in range(draw_count(rng, config.dropouts_per_track)):
-                start = int(rng.integers(0, steps))
-                length = draw_count(rng, config.dropout_steps)
-                valid[i, start:start + length] = False
-        if rng.random() < config.partial_prob:
-            cut = int(rng.integers(1, steps))
-            if rng.random() < CUT_AT_START_P:
-                valid[i, :cut] = False
-            else:
-                valid[i, cut:] = False
-    return valid
+        breaks = np.flatnonzero(np.diff(seen) > config.split_gap_steps) + 1
+        for part in np.split(seen, breaks):
+            if len(part) >= config.min_track_steps or keep_full[i]:
+                piece = np.zeros(steps, dtype=bool)
+                piece[part] = True
+                owners.append(i)
+                pieces.append(piece)
+    return np.asarray(owners, dtype=np.intp), np.asarray(pieces, dtype=bool).reshape(len(pieces), steps)
 
 
-def _categories(rng, config: SimConfig, valid, pos, focal: int, ego: int, moving_kind) -> list[TrackCategory]:
+def _categories(rng, config: SimConfig, valid, pos, owner, focal: int, ego: int, moving_kind) -> list[TrackCategory]:
     """FOCAL_TRACK; SCORED_TRACK for up to ``num_scored`` fully observed moving agents nearest the
     focal one (within ``scored_radius_m`` at the last observed step); UNSCORED_TRACK for the
-    other fully observed tracks; TRACK_FRAGMENT for the rest."""
+    other fully observed tracks; TRACK_FRAGMENT for the rest. ``valid`` ``[P, T]`` are the tracks,
+    ``owner`` ``[P]`` their rows of ``pos`` ``[M, T, 2]``."""
     full = valid.all(1)
     categories = [TrackCategory.UNSCORED_TRACK if whole else TrackCategory.TRACK_FRAGMENT for whole in full]
-    categories[focal] = TrackCategory.FOCAL_TRACK
+    focal_track = int(np.flatnonzero(owner == focal)[0])
+    categories[focal_track] = TrackCategory.FOCAL_TRACK
     last_obs = config.num_observed - 1
-    dist = np.linalg.norm(pos[:, last_obs] - pos[focal, last_obs], axis=-1)
-    eligible = [i for i in np.argsort(dist)
-                if full[i] and moving_kind[i] and i not in (focal, ego) and dist[i] < config.scored_radius_m]
+    dist = np.linalg.norm(pos[owner, last_obs] - pos[focal, last_obs], axis=-1)
+    eligible = [k for k in np.argsort(dist, kind="stable") if full[k] and moving_kind[owner[k]]
+                and owner[k] not in (focal, ego) and dist[k] < config.scored_radius_m]
     count = draw_count(rng, config.num_scored)
-    for i in eligible[:count]:
-        categories[i] = TrackCategory.SCORED_TRACK
+    for k in eligible[:count]:
+        categories[k] = TrackCategory.SCORED_TRACK
     return categories
 
 
 def _track_budget(config: SimConfig, valid: np.ndarray, categories: list[TrackCategory]) -> np.ndarray:
-    """Tracks kept: at least 2 valid steps; beyond ``max_tracks``, the shortest fragments go first."""
+    """Tracks kept: beyond ``max_tracks``, the shortest fragments go first."""
     count = valid.sum(1)
-    keep = count >= 2
-    order = sorted(np.flatnonzero(keep), key=lambda i: (categories[i] != TrackCategory.TRACK_FRAGMENT, count[i]))
-    for i in order[: max(0, int(keep.sum()) - config.max_tracks)]:
-        keep[i] = False
+    keep = np.ones(len(valid), dtype=bool)
+    order = sorted(range(len(valid)), key=lambda k: (categories[k] != TrackCategory.TRACK_FRAGMENT, count[k]))
+    for k in order[: max(0, len(valid) - config.max_tracks)]:
+        keep[k] = False
     return keep
 
 
-def _track_ids(rng, config: SimConfig, rows: int, ego: int) -> list[str]:
-    numbers = int(rng.integers(*TRACK_ID_RANGE)) + rng.permutation(rows * TRACK_ID_SPREAD)[:rows]
+def _track_ids(rng, config: SimConfig, owner: np.ndarray, rows: int, ego: int) -> list[str]:
+    """Dataset-style ids of the tracks of ``owner`` ``[P]`` (the ego's is the dataset's AV id). The
+    k-th track of row i gets number ``i·K + k``'s draw (K: the most tracks a row can make), so the
+    ids do not depend on how other rows were split."""
+    per_row = config.num_steps // (config.min_track_steps + config.split_gap_steps) + 1
+    numbers = int(rng.integers(*TRACK_ID_RANGE)) + rng.permutation(rows * per_row * TRACK_ID_SPREAD)
+    piece = np.zeros(len(owner), dtype=np.intp)
+    for k in range(1, len(owner)):  # owners come in row order
+        piece[k] = piece[k - 1] + 1 if owner[k] == owner[k - 1] else 0
+    numbers = numbers[owner * per_row + piece]
     if config.map_style == "av1":
         ids = [f"00000000-0000-0000-0000-{int(number):012d}" for number in numbers]
-        ids[ego] = AV1_EGO_ID
     else:
         ids = [str(int(number)) for number in numbers]
-        ids[ego] = AV2_EGO_ID
+    ids[int(np.flatnonzero(owner == ego)[0])] = AV1_EGO_ID if config.map_style == "av1" else AV2_EGO_ID
     return ids
 
 
@@ -166,10 +227,13 @@ def _city_frame(rng, config: SimConfig) -> tuple[float, np.ndarray, ToCity]:
 
 
 def observe_scene(rng, config: SimConfig, road_map: RoadMap, agents: Agents, stationary: Stationary, pos, heading,
-                  speed, focal: int) -> tuple[Scene, str, dict[str, np.ndarray]]:
-    """The observed Scene (city frame), the ego's track id and each kept track's noise-free
-    positions ``[T, 2]`` (city frame), from the true local-frame ``pos`` ``[N, T, 2]``, ``heading``
-    ``[N, T]`` and ``speed`` ``[T, N]`` of the moving agents."""
+                  speed, focal: int) -> tuple[Scene, str, dict[str, np.ndarray], dict[str, int]]:
+    """The observed Scene (city frame), the ego's track id, each track's noise-free positions
+    ``[T, 2]`` (city frame) and its row (moving agents first, then stationary objects), from the
+    true local-frame ``pos`` ``[N, T, 2]``, ``heading`` ``[N, T]`` and ``speed`` ``[T, N]`` of the
+    moving agents. Noise, visibility and names draw from their own streams (``substreams``), so the
+    noise and the frame do not depend on how many tracks the visibility makes."""
+    noise_rng, visibility_rng, naming_rng = substreams(rng, 3)
     steps = config.num_steps
     moving_count, static_count = len(agents.plans), len(stationary.object_type)
     ego = agents.ego
@@ -180,43 +244,45 @@ def observe_scene(rng, config: SimConfig, road_map: RoadMap, agents: Agents, sta
     kinds = [KIND_NAMES[plan.style.kind] for plan in agents.plans] + list(stationary.object_type)
     rows = len(kinds)
     vulnerable = np.array([kind in ("pedestrian", "cyclist") for kind in kinds])
-    sigma_pos = rng.uniform(*config.pos_noise_m, rows)
-    sigma_head = rng.uniform(*config.heading_noise_rad, rows) * np.where(vulnerable, VRU_HEADING_NOISE_FACTOR, 1.0)
-    obs_pos = all_pos + ar1_noise(rng, rows, steps, 2, config.noise_rho, sigma_pos)
-    obs_heading = all_heading + ar1_noise(rng, rows, steps, 1, config.noise_rho, sigma_head)[..., 0]
+    sigma_pos = noise_rng.uniform(*config.pos_noise_m, rows)
+    sigma_head = noise_rng.uniform(*config.heading_noise_rad, rows) * np.where(vulnerable, VRU_HEADING_NOISE_FACTOR,
+                                                                                1.0)
+    obs_pos = all_pos + ar1_noise(noise_rng, rows, steps, 2, config.noise_rho, sigma_pos)
+    obs_heading = all_heading + ar1_noise(noise_rng, rows, steps, 1, config.noise_rho, sigma_head)[..., 0]
+    velocity = measured_velocity(noise_rng, config, speed, all_heading, moving_count)
     keep_full = np.zeros(rows, dtype=bool)
     keep_full[[ego, focal]] = True
-    valid = _visibility(rng, config, in_range(all_pos, all_pos[ego], config.sensor_range_m), keep_full)
-    moving_kind = np.array([i < moving_count and not agents.plans[i].standing for i in range(rows)])
-    categories = _categories(rng, config, valid, all_pos, focal, ego, moving_kind)
+    standing = np.array([i >= moving_count or agents.plans[i].standing for i in range(rows)])
+    distance = np.linalg.norm(all_pos - all_pos[ego][None], axis=-1)
+    owner, valid = _split_tracks(config, _visibility(visibility_rng, config, distance, keep_full, standing), keep_full)
+    categories = _categories(visibility_rng, config, valid, all_pos, owner, focal, ego, ~standing)
     keep = _track_budget(config, valid, categories)
-    theta, rot, to_city = _city_frame(rng, config)
-    ids = _track_ids(rng, config, rows, ego)
-    city = str(rng.choice(list(config.cities)))
-    lanes = _lanes(rng, config, road_map, to_city)
-    start_ns = float(rng.integers(*START_TIME_S)) * 1e9
+    theta, rot, to_city = _city_frame(naming_rng, config)
+    city = str(naming_rng.choice(list(config.cities)))
+    lanes = _lanes(naming_rng, config, road_map, to_city)
+    start_ns = float(naming_rng.integers(*START_TIME_S)) * 1e9
     if config.map_style == "av1":
-        scenario_id, map_id = str(int(rng.integers(*AV1_SCENARIO_IDS))), AV1_MAP_IDS.get(city)
+        scenario_id, map_id = str(int(naming_rng.integers(*AV1_SCENARIO_IDS))), AV1_MAP_IDS.get(city)
     else:
-        scenario_id = str(uuid.UUID(int=int.from_bytes(rng.bytes(16), "big"), version=4))
-        map_id = int(rng.integers(*AV2_MAP_IDS))
-    # drawn last, so the positions keep their random stream
-    velocity = measured_velocity(rng, config, speed, all_heading, moving_count)
-    tracks, truth = [], {}
-    for i in np.flatnonzero(keep):
-        seen = valid[i]
+        scenario_id = str(uuid.UUID(int=int.from_bytes(naming_rng.bytes(16), "big"), version=4))
+        map_id = int(naming_rng.integers(*AV2_MAP_IDS))
+    ids = _track_ids(naming_rng, config, owner, rows, ego)
+    tracks, truth, rows_of = [], {}, {}
+    for k in np.flatnonzero(keep):
+        seen, i = valid[k], owner[k]
         tracks.append(Track(
-            track_id=ids[i], object_type="vehicle" if config.map_style == "av1" else kinds[i], category=categories[i],
+            track_id=ids[k], object_type="vehicle" if config.map_style == "av1" else kinds[i], category=categories[k],
             positions=np.where(seen[:, None], to_city(obs_pos[i]), 0.0),
             headings=np.where(seen, np.mod(obs_heading[i] + theta + math.pi, 2 * math.pi) - math.pi, 0.0),
             velocities=np.where(seen[:, None], velocity[i] @ rot.T, 0.0),
             valid=seen,
         ))
-        truth[ids[i]] = to_city(all_pos[i])
-    tracks.sort(key=lambda track: (track.track_id != ids[ego], track.track_id))
+        truth[ids[k]], rows_of[ids[k]] = to_city(all_pos[i]), int(i)
+    ego_id, focal_id = ids[int(np.flatnonzero(owner == ego)[0])], ids[int(np.flatnonzero(owner == focal)[0])]
+    tracks.sort(key=lambda track: (track.track_id != ego_id, track.track_id))
     first_id = int(lanes[-1].id) + 1
     scene = Scene(
-        scenario_id=scenario_id, city=city, num_steps=steps, tracks=tuple(tracks), focal_track_id=ids[focal],
+        scenario_id=scenario_id, city=city, num_steps=steps, tracks=tuple(tracks), focal_track_id=focal_id,
         lanes=lanes,
         ped_crossings=tuple(PedestrianCrossing(id=first_id + c, edge1=to_city(crossing.edge1),
                                                edge2=to_city(crossing.edge2))
@@ -226,4 +292,4 @@ def observe_scene(rng, config: SimConfig, road_map: RoadMap, agents: Agents, sta
         timestamps_ns=start_ns + np.arange(steps, dtype=np.float64) * config.step_s * 1e9,
         map_id=map_id, source=f"sim:{config.name}",
     )
-    return scene, ids[ego], truth
+    return scene, ego_id, truth, rows_of

@@ -5,8 +5,10 @@ sidewalk walk: a polyline with points every ``PATH_STEP_M`` m along roads, every
 ``EXTENSION_STEP_M`` m on the straight runs beyond the map) and is simulated in one dimension
 along it. Path following is lateral tracking of the route centreline with a small, persistent,
 arc-length-indexed offset (so a stopped car does not drift); lane changes are part of the path
-(a quintic lateral blend between two parallel lanes). Each point knows its primary and secondary
-lane and its arc length along them: that is how leaders are found (``dynamics``).
+(a quintic lateral blend between two parallel lanes), and so are deliberate moves inside a lane
+(``LateralShift``: toward the turn side before a turn, toward the target lane before a needed
+lane change, ``cues``). Each point knows its primary and secondary lane and its arc length along
+them: that is how leaders are found (``dynamics``).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from lengthbench.data.sim.config import EXTENSION_STEP_M, PATH_STEP_M
 from lengthbench.data.sim.roads import RoadMap
 from lengthbench.data.sim.styles import Style
 
-__all__ = ["AgentPlan", "RawPath", "Leg", "add_road_leg", "add_extension"]
+__all__ = ["AgentPlan", "LateralShift", "RawPath", "Leg", "add_road_leg", "add_extension"]
 
 
 @dataclass
@@ -42,13 +44,39 @@ class AgentPlan:
     obstacles: list[tuple[int, float]] = field(default_factory=list)  # (column, path station)
     ped_crossing: Optional[tuple[int, float, float]] = None  # (crossing, s_in, s_out)
     turn: str = "NONE"
+    turn_edge: Optional[float] = None  # path station where the intersection connector starts
+    first_stop_line: float = float("inf")  # the first signal's stop line along the unshifted route (spawn checks)
     lane_change: Optional[tuple[float, float]] = None  # path stations of the blend
+    lane_change_needed: bool = False  # the blend is a mandatory change (the turn needs the lane)
+    speed_caps: list = field(default_factory=list)  # cues.SpeedCap: turn and lane-change preparation
     queued: bool = False
     v_init: Optional[float] = None
-    brakes: bool = False
+    slows_down: bool = False  # irregular slowdowns (config.slowdown_prob)
     pauses: bool = False
     standing: bool = False
     is_ego: bool = False
+
+
+@dataclass(frozen=True)
+class LateralShift:
+    """A deliberate lateral move inside the lane: ``offset_m`` (+ = left) reached at the raw path station
+    of point ``index`` plus ``at_m``, eased in over the ``before_m`` metres before it, held for
+    ``hold_m`` and eased out over the ``after_m`` after that (quintic). While it holds, it replaces
+    the habitual tracking offset."""
+
+    index: int
+    at_m: float
+    before_m: float
+    after_m: float
+    offset_m: float
+    hold_m: float = 0.0
+
+    def weight(self, cum: np.ndarray, anchor: float) -> np.ndarray:
+        """``[P]`` 0 → 1 → 0 around ``anchor`` (the raw station of ``index``) at raw stations ``cum``."""
+        centre = anchor + self.at_m
+        rise = _smoothstep5((cum - (centre - self.before_m)) / self.before_m)
+        fall = 1.0 - _smoothstep5((cum - centre - self.hold_m) / self.after_m)
+        return np.where(cum <= centre, rise, fall)
 
 
 class RawPath:
@@ -57,6 +85,7 @@ class RawPath:
     def __init__(self) -> None:
         self.parts: list[tuple[np.ndarray, ...]] = []
         self.count = 0
+        self.base_cum = np.zeros(0)  # after ``finish``: arc length before any offset (what the route alone gives)
 
     def add(self, xy, lane1, u1, lane2=-1, u2=0.0) -> int:
         """Append points (dropping a first point that repeats the last one); returns the raw index
@@ -78,17 +107,24 @@ class RawPath:
         last = self.parts[-1]
         return xy[-1], xy[-2], int(last[1][-1]), float(last[2][-1])
 
-    def finish(self, wobble: tuple[float, float, float, float]) -> tuple[np.ndarray, ...]:
+    def finish(self, wobble: tuple[float, float, float, float],
+               shifts: tuple[LateralShift, ...] = ()) -> tuple[np.ndarray, ...]:
         """``xy`` with a lateral tracking offset, ``cum``, ``lane1``, ``u1``, ``lane2``, ``u2``.
 
-        ``wobble`` = (bias m, sine amplitude m, wavelength m, phase rad) of the offset."""
+        ``wobble`` = (bias m, sine amplitude m, wavelength m, phase rad) of the offset; ``shifts``
+        blend deliberate moves in: ``(1 - Σ wₖ)·habitual + Σ wₖ·offsetₖ`` (weights scaled to sum <= 1)."""
         xy, lane1, u1, lane2, u2 = (np.concatenate(column) for column in zip(*self.parts, strict=True))
         bias, amplitude, wavelength, phase = wobble
-        cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
-        if bias or amplitude:
+        cum = self.base_cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+        if bias or amplitude or shifts:
             tangent = np.gradient(xy, axis=0)
             tangent /= np.maximum(np.hypot(*tangent.T), 1e-9)[:, None]
             offset = bias + amplitude * np.sin(cum * (2 * math.pi / wavelength) + phase)
+            if shifts:
+                weights = np.stack([shift.weight(cum, cum[shift.index]) for shift in shifts])  # [K, P]
+                weights /= np.maximum(weights.sum(0), 1.0)  # overlapping moves share the lane
+                moves = np.array([shift.offset_m for shift in shifts])
+                offset = offset * (1.0 - weights.sum(0)) + moves @ weights
             xy = xy + np.stack([-tangent[:, 1], tangent[:, 0]], -1) * offset[:, None]
             cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
         return xy, cum, lane1, u1, lane2, u2
@@ -111,6 +147,7 @@ class Leg:
     st_to: float
     target_rank: Optional[int] = None
     blend: Optional[tuple[float, float]] = None  # lane-change start/end, metres of travel from st_from
+    needed: bool = False  # the lane change is mandatory (the turn ahead needs the target lane)
 
     @property
     def length(self) -> float:

@@ -4,8 +4,9 @@ A vehicle's route runs from its spawn lane (or upstream of an entry lane) to bey
 along its road, through one intersection connector (its turn drawn from ``config.turn_weights``
 over the turns its lane allows), and on along the exit road. A turn that needs another lane gets
 a mandatory lane change on the approach when there is room, else the vehicle starts in that
-lane; some vehicles also plan a discretionary change. Pedestrians walk along a sidewalk, or
-towards a crosswalk, across it and on along the other side.
+lane; some vehicles also plan a discretionary change. Preparing a turn or a needed lane change
+(``cues``) moves the driver inside its lane and caps its speed along the path. Pedestrians walk
+along a sidewalk, or towards a crosswalk, across it and on along the other side.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from lengthbench.data.sim.config import (
     LC_LATE_S,
     LC_LENGTH_M,
     LC_MIN_ROOM_SHARE,
+    LC_PREP_DECEL_MPS2,
     LC_UNDERWAY_SHARE,
     MIDBLOCK_STOP_M,
     PATH_BACK_M,
@@ -47,6 +49,7 @@ from lengthbench.data.sim.config import (
     TURNS,
     SimConfig,
 )
+from lengthbench.data.sim.cues import SpeedCap, lane_change_preparation, turn_approach, turn_speed
 from lengthbench.data.sim.paths import AgentPlan, Leg, RawPath, add_extension, add_road_leg
 from lengthbench.data.sim.roads import RoadMap
 from lengthbench.data.sim.styles import Style
@@ -72,6 +75,8 @@ def _choose_turn(rng: np.random.Generator, config: SimConfig, turns: dict[str, l
     weights = dict(zip(TURNS, config.turn_weights, strict=True))
     names = sorted(turns)
     chances = np.array([weights[turn] for turn in names])
+    if chances.sum() <= 0:  # the lane allows only turns weighted 0: take one of them
+        chances = np.ones(len(names))
     return names[int(rng.choice(len(names), p=chances / chances.sum()))]
 
 
@@ -111,7 +116,7 @@ def plan_vehicle(rng: np.random.Generator, road_map: RoadMap, lane_len: np.ndarr
                         and room - pos0 > blend * LC_MIN_ROOM_SHARE):
                     lo = max(0.0, pos0 - LC_UNDERWAY_SHARE * blend)  # may already be under way at spawn
                     start = float(np.clip(rng.uniform(lo, max(lo, room - blend)), 0.0, max(0.0, room - blend)))
-                    legs[0].target_rank, legs[0].blend = target, (start, start + blend)
+                    legs[0].target_rank, legs[0].blend, legs[0].needed = target, (start, start + blend), True
                     allow_lc = False
                 else:  # start in a lane that allows the turn
                     moved = int(road.seg_lanes[(direction, target)][road.segment_of(np.array([lane.start + 1e-3]))[0]])
@@ -133,7 +138,8 @@ def plan_vehicle(rng: np.random.Generator, road_map: RoadMap, lane_len: np.ndarr
             _discretionary_lc(rng, road_map, legs_after[0], AFTER_TURN_LC_M, style, "NONE")
     elif discretionary and legs[0].blend is None:
         _discretionary_lc(rng, road_map, legs[0], pos0, style, "NONE")
-    return _build_vehicle_path(rng, road_map, lane_len, legs, connector, legs_after, u0, style, chosen, forward_m)
+    return _build_vehicle_path(rng, road_map, lane_len, legs, connector, legs_after, u0, style, chosen, forward_m,
+                               config)
 
 
 def _blend_length(rng: np.random.Generator, style: Style) -> float:
@@ -162,7 +168,7 @@ def _discretionary_lc(rng, road_map: RoadMap, leg: Leg, earliest: float, style: 
 
 
 def _build_vehicle_path(rng, road_map: RoadMap, lane_len, legs, connector, legs_after, u0, style: Style, turn: str,
-                        forward_m: float) -> AgentPlan:
+                        forward_m: float, config: SimConfig) -> AgentPlan:
     raw = RawPath()
     road0 = road_map.roads[legs[0].road]
     first_lane = road_map.lanes[int(road0.seg_lanes[(legs[0].direction, legs[0].rank)][
@@ -171,7 +177,7 @@ def _build_vehicle_path(rng, road_map: RoadMap, lane_len, legs, connector, legs_
     heading0 = math.atan2(*(first_lane.centerline[1] - first_lane.centerline[0])[::-1])
     add_extension(raw, first_lane.centerline[0], heading0, back, first_lane.idx, 0.0, backwards=True)
     crossings: list[tuple[int, int]] = []
-    blend_marks: list[tuple[int, float, float]] = []
+    blend_marks: list[tuple[int, Leg]] = []
     stop_index = None
     connector_lane = road_map.lanes[connector] if connector is not None else None
     road_legs = [(leg, False) for leg in legs] + [(leg, True) for leg in legs_after]
@@ -182,24 +188,50 @@ def _build_vehicle_path(rng, road_map: RoadMap, lane_len, legs, connector, legs_
             raw.add(dense, connector, np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(dense, axis=0).T))]))
         first = add_road_leg(raw, road_map, leg, lane_len, crossings)
         if leg.blend is not None:
-            blend_marks.append((first, *leg.blend))
+            blend_marks.append((first, leg))
     end, prev, last_lane, last_u = raw.last_point()
     add_extension(raw, end, math.atan2(end[1] - prev[1], end[0] - prev[0]), forward_m, last_lane, last_u,
                   backwards=False)
     wobble = (float(np.clip(rng.normal(0, LATERAL_BIAS_M), -LATERAL_BIAS_MAX_M, LATERAL_BIAS_MAX_M)),
               float(rng.uniform(*LATERAL_SWAY_M)), float(rng.uniform(*SWAY_WAVELENGTH_M)),
               float(rng.uniform(0, 2 * math.pi)))
-    xy, cum, lane1, u1, lane2, u2 = raw.finish(wobble)
+    # the cues (config.MECHANISMS): preparing a turn and a needed lane change
+    habits, connector_m = style.habits, 0.0
+    turn_prep = None
+    if stop_index is not None:
+        connector_m = float(np.hypot(*np.diff(connector_lane.dense, axis=0).T).sum())
+        turn_prep = turn_approach(habits, style.v0, turn, stop_index, connector_m, config)
+    lc_preps = [(first, leg, lane_change_preparation(habits, style.v0, first, leg.blend,
+                                                     float(np.sign(leg.target_rank - leg.rank)), config))
+                for first, leg in blend_marks if leg.needed]
+    shifts = tuple(shift for shift in [turn_prep] + [lc[0] for _, _, lc in lc_preps if lc is not None]
+                   if shift is not None)
+    xy, cum, lane1, u1, lane2, u2 = raw.finish(wobble, shifts)
     plan = AgentPlan(style=style, xy=xy, cum=cum, lane1=lane1, lane2=lane2, u1=u1, u2=u2, s0=back + u0,
                      start_lane=first_lane.idx, start_u=u0, turn=turn)
-    for first, blend_start, blend_end in blend_marks:
-        plan.lane_change = (float(cum[first] + blend_start), float(cum[first] + blend_end))
+    for first, leg in blend_marks:
+        plan.lane_change = (float(cum[first] + leg.blend[0]), float(cum[first] + leg.blend[1]))
+        plan.lane_change_needed = leg.needed
+    for first, leg, prep in lc_preps:  # slow down by lc_prep_slower while looking for the gap
+        if prep is not None:
+            begin, move = float(cum[first] + leg.blend[0]) - prep[1], float(cum[first] + leg.blend[0])
+            target = style.v0 * (1.0 - habits.lc_prep_slower)
+            full = min(begin + (style.v0**2 - target**2) / (2 * LC_PREP_DECEL_MPS2), move)
+            plan.speed_caps.append(SpeedCap(start=begin, full=full, end=move + (leg.blend[1] - leg.blend[0]) / 2,
+                                            speed=target, decel=LC_PREP_DECEL_MPS2))
+    if stop_index is not None:
+        plan.turn_edge = float(cum[stop_index])
+        if turn_prep is not None:  # the turning speed, held through the turn (reached in dynamics)
+            plan.speed_caps.append(SpeedCap(start=plan.turn_edge, full=plan.turn_edge, end=plan.turn_edge + connector_m,
+                                            speed=turn_speed(habits, turn), decel=0.0))
     if stop_index is not None and connector_lane.group >= 0:
         plan.obstacles.append((connector_lane.group, float(cum[stop_index]) - STOP_BACK_M))
+        plan.first_stop_line = float(raw.base_cum[stop_index]) - STOP_BACK_M
     for crossing, index in crossings:
         plan.obstacles.append((road_map.n_groups + crossing, float(cum[index]) - CROSSWALK_STOP_M))
         if road_map.crossings[crossing].group >= 0:  # a mid-block signal: its stop line is before the crosswalk
             plan.obstacles.append((road_map.crossings[crossing].group, float(cum[index]) - MIDBLOCK_STOP_M))
+            plan.first_stop_line = min(plan.first_stop_line, float(raw.base_cum[index]) - MIDBLOCK_STOP_M)
     return plan
 
 

@@ -3,7 +3,9 @@
 The ego drives towards the layout's centre. Approaches that are red at the first simulated
 step may hold a queue of stopped cars; then vehicles (cars, buses, motorcycles), cyclists and
 pedestrians are placed with some spacing, vehicles also upstream of the entry lanes so they
-drive in during the scene. Parked cars, static objects and riderless bicycles stand still.
+drive in during the scene, never past the stop line of a signal on their route. Some drivers slow
+down irregularly (``config.slowdown_prob``; ``cues``). Parked cars, static objects and riderless
+bicycles stand still.
 """
 
 from __future__ import annotations
@@ -72,6 +74,13 @@ def _too_close(road_map: RoadMap, lane_len: np.ndarray, plans: list[AgentPlan], 
     return False
 
 
+def _past_stop_line(plan: AgentPlan) -> bool:
+    """Whether the agent would start with its front past a signal's stop line on its route (it
+    would be committed to drive on, red or not: agents start before their stop lines). Measured on
+    the unshifted route, so no mechanism switch changes who is spawned."""
+    return plan.s0 + plan.style.length / 2 > plan.first_stop_line
+
+
 def _moved_too_close(road_map, lane_len, plans, plan: AgentPlan, lane: int, gap: float) -> bool:
     """A route that needed another lane moves the spawn there: check the spacing again."""
     return plan.start_lane != lane and _too_close(road_map, lane_len, plans, plan.start_lane, plan.start_u, gap)
@@ -95,7 +104,8 @@ def spawn_agents(rng: np.random.Generator, road_map: RoadMap, config: SimConfig)
             continue
         plan = plan_vehicle(rng, road_map, lane_len, lane, u0, style, config, is_cyclist=True, allow_lc=False,
                             forward_m=CYCLIST_BEYOND_MAP_M)
-        if plan is not None and not _moved_too_close(road_map, lane_len, plans, plan, lane, SPAWN_GAP_M):
+        if (plan is not None and not _moved_too_close(road_map, lane_len, plans, plan, lane, SPAWN_GAP_M)
+                and not _past_stop_line(plan)):
             plans.append(plan)
     for _ in range(draw_count(rng, config.num_pedestrians)):
         plan = plan_pedestrian(rng, road_map, pedestrian_style(rng), cross=rng.random() < config.ped_cross_prob)
@@ -124,8 +134,9 @@ def _spawn_vehicles(rng, road_map: RoadMap, config: SimConfig, lane_len, road_la
         if _too_close(road_map, lane_len, plans, lane, u0, gap):
             continue
         plan = plan_vehicle(rng, road_map, lane_len, lane, u0, style, config)
-        if plan is not None and not _moved_too_close(road_map, lane_len, plans, plan, lane, gap):
-            plan.brakes = rng.random() < config.periodic_braker_prob
+        if (plan is not None and not _moved_too_close(road_map, lane_len, plans, plan, lane, gap)
+                and not _past_stop_line(plan)):
+            plan.slows_down = rng.random() < config.slowdown_prob
             plans.append(plan)
 
 

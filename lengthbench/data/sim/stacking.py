@@ -5,8 +5,11 @@ lane it touches, the path station where that lane's own arc length is zero and t
 arc-length range it covers (``Agents.lane_pack``). Agent j at arc length u of lane L is at
 station ``start[i, L] + u`` of agent i's path if u is in i's range, so one ``[2N, N]`` gather per
 step finds every leader (``dynamics``). All paths live in one flat array; one ``searchsorted``
-locates all agents. Stacking also draws each agent's desired-speed schedule (periodic brakers,
-pedestrians' pauses) and its curvature speed envelope.
+locates all agents. Stacking also draws each agent's desired-speed schedule (``cues``: drift,
+style swings, irregular slowdowns, pedestrians' pauses), builds its speed envelope (curvature and
+the turn / lane-change preparation caps) and sets the per-agent numbers of the cues that act
+inside the simulation loop (turn preparation, reaction lag, start-up delay, coasting horizon;
+0 = off).
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lengthbench.data.sim.config import CROSSWALK_STOP_M, CURVATURE_FLOOR, SimConfig
+from lengthbench.data.sim.cues import desired_speeds, speed_caps, turn_speed
 from lengthbench.data.sim.paths import AgentPlan
 from lengthbench.data.sim.roads import RoadMap
 from lengthbench.data.sim.styles import AgentKind
@@ -26,6 +30,11 @@ PATH_KEY_STRIDE = 1.0e5  # longer than any path (metres)
 _ENVELOPE_STRIDE = 1.0e7  # larger than any speed budget (m²/s²): keeps the reverse cummin per agent
 _SPEED_BUDGET_CAP = 1e6  # m²/s²: a straight stretch's speed budget (~1 km/s, never binding)
 _PATH_END_MARGIN_M = 0.5  # agents stop this short of their path's last point
+# a path covers a lane's arc lengths between its first and last point on it, plus this slack: an
+# agent between one lane's last point and the next lane's first (points are up to ~0.6 m apart on
+# connectors) is still seen on the lane it is tagged with
+_LANE_RANGE_SLACK_M = 1.0
+_SPLIT_VIEW_M = 10.0  # connectors leaving the same lane are a car width apart only ~10 m after the split
 
 
 @dataclass
@@ -59,18 +68,28 @@ class Agents:
     ped_out: np.ndarray
     ped_onehot: np.ndarray  # [N, C] bool
     cross_station: np.ndarray  # [N, C] vehicles: station of each crosswalk on the path (NaN = none)
+    reaction_lag: np.ndarray  # [N] s, car following (0 = reacts within the step)
+    startup_delay: np.ndarray  # [N] s, moving off from a standstill (0 = at once)
+    turn_edge: np.ndarray  # [N] path station where the intersection turn starts (NaN = none)
+    turn_speed: np.ndarray  # [N] the driver's turning speed there (m/s)
+    turn_prep: np.ndarray  # [N] s before the stop line the slowdown to it starts (0 = no preparation)
+    coast_horizon: np.ndarray  # [N] s, coasting toward red lights and standing queues this far ahead (0 = none)
+    coast_decel: np.ndarray  # [N] m/s², ... at this rate
     rows: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
-    rows2: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
     offset: np.ndarray = field(default_factory=lambda: np.zeros(0))
     lane_table: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    rows2_range: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
+    road_count: int = 0  # agents 0..R-1 use lanes; the rest are pedestrians (never leaders or followers)
+    none_lane: int = 0  # L: the "no lane" index of lanes12
 
     def __post_init__(self) -> None:
-        self.rows = np.arange(len(self.s_init))
-        self.rows2 = np.tile(self.rows, 2)
-        self.rows2_range = np.arange(2 * len(self.s_init))
+        count = len(self.s_init)
+        self.rows = np.arange(count)
+        trailing_peds = count - (np.flatnonzero(~self.is_ped)[-1] + 1) if (~self.is_ped).any() else count
+        self.road_count = count - trailing_peds  # spawn adds pedestrians last
+        self.none_lane = self.lane_pack.shape[2] - 1
         self.offset = self.rows * PATH_KEY_STRIDE
-        self.lane_table = np.ascontiguousarray(self.lane_pack.transpose(2, 0, 1))  # [L+1, 3, N]: fast row gathers
+        # [L+1, 3, R]: fast row gathers of the road users' lane tables
+        self.lane_table = np.ascontiguousarray(self.lane_pack[:, : self.road_count].transpose(2, 0, 1))
 
     @property
     def ego(self) -> int:
@@ -86,28 +105,6 @@ class Agents:
         index = np.minimum(np.maximum(index, self.first[extra]), self.last[extra] - 1)
         key0, key1 = self.key[index], self.key[index + 1]
         return index, np.minimum(np.maximum((shifted - key0) / np.maximum(key1 - key0, 1e-9), 0.0), 1.0)
-
-
-def _speed_schedule(rng: np.random.Generator, plans: list[AgentPlan], times: np.ndarray,
-                    config: SimConfig) -> np.ndarray:
-    """``[N, S]`` desired speeds: base speed, periodic brakers' slow-downs, pedestrians' pauses."""
-    v0 = np.repeat(np.array([plan.style.v0 for plan in plans])[:, None], len(times), 1)
-    for i, plan in enumerate(plans):
-        if plan.brakes:  # slows down periodically (a driver looking for an address...)
-            period = rng.uniform(*config.braker_period_s)
-            depth = rng.uniform(*config.braker_depth)
-            duration = rng.uniform(*config.braker_duration_s)
-            phase = np.mod(times + rng.uniform(0.0, period), period)
-            v0[i, phase < duration] *= depth
-        if plan.standing:
-            v0[i] = 0.0
-        elif plan.pauses:  # pauses at random, on average every ped_pause_every_s
-            start = times[0] + rng.exponential(config.ped_pause_every_s)
-            while start < times[-1]:
-                duration = rng.uniform(*config.ped_pause_s)
-                v0[i, (times >= start) & (times < start + duration)] = 0.0
-                start += duration + rng.exponential(config.ped_pause_every_s)
-    return v0
 
 
 def _owner(first: np.ndarray, last: np.ndarray) -> np.ndarray:
@@ -126,8 +123,9 @@ def _flat_tangents(xy: np.ndarray, first: np.ndarray, last: np.ndarray) -> np.nd
     return np.where(norm[:, None] > 1e-9, tangent / np.maximum(norm, 1e-9)[:, None], np.array([1.0, 0.0]))
 
 
-def _flat_envelope(cum, tangent, first, last, a_lat, b_comf) -> np.ndarray:
-    """Speed envelope ``[F]``: min over points ahead of sqrt(v_curve² + 2·b·distance) (braking at b)."""
+def _flat_envelope(cum, tangent, first, last, a_lat, b_comf, caps) -> np.ndarray:
+    """Speed envelope ``[F]``: min over points ahead of sqrt(v_limit² + 2·b·distance) (braking at b),
+    where v_limit is the lower of the curve speed and the preparation ``caps`` ``[F]``."""
     size = len(cum)
     agent = _owner(first, last)
     angle = np.arctan2(tangent[:, 1], tangent[:, 0])
@@ -135,14 +133,22 @@ def _flat_envelope(cum, tangent, first, last, a_lat, b_comf) -> np.ndarray:
     prv = np.maximum(np.arange(size) - 2, first[agent])
     turn = np.abs(np.mod(angle[nxt] - angle[prv] + np.pi, 2 * np.pi) - np.pi)
     curvature = turn / np.maximum(cum[nxt] - cum[prv], 1e-6)
-    budget = a_lat[agent] / np.maximum(curvature, CURVATURE_FLOOR) + 2 * b_comf[agent] * cum
+    budget = np.minimum(a_lat[agent] / np.maximum(curvature, CURVATURE_FLOOR), caps * caps) + 2 * b_comf[agent] * cum
     budget = np.minimum(budget, _SPEED_BUDGET_CAP) + agent * _ENVELOPE_STRIDE
     ahead = np.minimum.accumulate(budget[::-1])[::-1] - agent * _ENVELOPE_STRIDE
     return np.sqrt(np.maximum(ahead - 2 * b_comf[agent] * cum, 0.0))
 
 
-def _lane_pack(plans: list[AgentPlan], n_lanes: int, agent: np.ndarray, cum, lane1, u1, lane2, u2) -> np.ndarray:
-    """``[3, N, L+1]`` lane tables (see ``Agents.lane_pack``), from the first/last point on each lane."""
+def _lane_pack(plans: list[AgentPlan], road_map: RoadMap, agent: np.ndarray, cum, lane1, u1, lane2, u2) -> np.ndarray:
+    """``[3, N, L+1]`` lane tables (see ``Agents.lane_pack``), from the first/last point on each lane.
+
+    Connectors near the path but not on it are mapped too, as drivers see those cars: one that
+    merges into a lane of the path (another movement into the same exit lane) by its distance to
+    the merge point, so a car still inside the intersection there (held up by walkers on the exit's
+    crosswalk, say) is a leader for the next phase's traffic; one that leaves the same lane as the
+    path's connector, over its first ``_SPLIT_VIEW_M``, so a car waiting just past the split (a
+    right-turner yielding to walkers) blocks the cars behind it."""
+    n_lanes = len(road_map.lanes)
     width = n_lanes + 1
     start = np.full(len(plans) * width, np.nan)
     lo, hi = np.full_like(start, np.inf), np.full_like(start, -np.inf)
@@ -156,9 +162,28 @@ def _lane_pack(plans: list[AgentPlan], n_lanes: int, agent: np.ndarray, cum, lan
         hi[ids] = np.maximum(hi[ids], cum[last_point])
     start = start.reshape(len(plans), width)
     lo, hi = lo.reshape(start.shape), hi.reshape(start.shape)
+    for lane in road_map.lanes:
+        if len(lane.predecessors) < 2:
+            continue
+        on_path = ~np.isnan(start[:, lane.idx])
+        for other in lane.predecessors:
+            merging = on_path & np.isnan(start[:, other])
+            if road_map.lanes[other].dense is None or not merging.any():
+                continue
+            length = float(np.hypot(*np.diff(road_map.lanes[other].dense, axis=0).T).sum())
+            start[merging, other] = start[merging, lane.idx] - length
+            lo[merging, other], hi[merging, other] = start[merging, other], start[merging, lane.idx]
+    for lane in road_map.lanes:
+        for mine in lane.successors if len(lane.successors) > 1 else ():
+            for other in lane.successors:
+                splitting = ~np.isnan(start[:, mine]) & np.isnan(start[:, other])
+                if other == mine or not splitting.any():
+                    continue
+                start[splitting, other] = lo[splitting, other] = start[splitting, mine]
+                hi[splitting, other] = start[splitting, mine] + _SPLIT_VIEW_M
     start[:, n_lanes] = np.nan
     with np.errstate(invalid="ignore"):  # lanes off the path: inf - inf, NaN on purpose
-        return np.stack([start, (lo + hi) / 2 - start, (hi - lo) / 2])
+        return np.stack([start, (lo + hi) / 2 - start, (hi - lo) / 2 + _LANE_RANGE_SLACK_M])
 
 
 def stack_agents(rng: np.random.Generator, road_map: RoadMap, plans: list[AgentPlan], times: np.ndarray,
@@ -193,13 +218,15 @@ def stack_agents(rng: np.random.Generator, road_map: RoadMap, plans: list[AgentP
         if plan.ped_crossing is not None:
             crossing, ped_in[i], ped_out[i] = plan.ped_crossing
             onehot[i, crossing] = True
+    caps = np.concatenate([speed_caps(plan.cum, plan.speed_caps) for plan in plans])
+    habits = [plan.style.habits for plan in plans]
     return Agents(
         plans=plans, key=cum + agent * PATH_KEY_STRIDE, xy=xy, tangent=tangent,
-        env=_flat_envelope(cum, tangent, first, last, a_lat, b_comf), lanes12=np.stack([lane1, lane2], -1),
-        first=first, last=last, lane_pack=_lane_pack(plans, n_lanes, agent, cum, lane1, u1, lane2, u2),
+        env=_flat_envelope(cum, tangent, first, last, a_lat, b_comf, caps), lanes12=np.stack([lane1, lane2], -1),
+        first=first, last=last, lane_pack=_lane_pack(plans, road_map, agent, cum, lane1, u1, lane2, u2),
         obstacles=obstacles, path_end=cum[last] - _PATH_END_MARGIN_M,
         half_length=np.array([plan.style.length / 2 for plan in plans]),
-        v0=_speed_schedule(rng, plans, times, config), a_max=np.array([plan.style.a_max for plan in plans]),
+        v0=desired_speeds(rng, plans, times, config), a_max=np.array([plan.style.a_max for plan in plans]),
         b_comf=b_comf, headway=np.array([plan.style.headway for plan in plans]),
         s0_jam=np.array([plan.style.s0 for plan in plans]),
         s_init=np.array([plan.s0 for plan in plans]),
@@ -207,4 +234,12 @@ def stack_agents(rng: np.random.Generator, road_map: RoadMap, plans: list[AgentP
         v_frac=rng.uniform(*config.initial_speed_frac, len(plans)),
         is_ped=np.array([plan.style.kind == AgentKind.PEDESTRIAN for plan in plans]), ped_in=ped_in,
         ped_out=ped_out, ped_onehot=onehot, cross_station=cross_station,
+        reaction_lag=np.array([h.reaction_lag_s if config.reaction_lag else 0.0 for h in habits]),
+        startup_delay=np.array([h.startup_delay_s if config.queue_dynamics else 0.0 for h in habits]),
+        turn_edge=np.array([np.nan if plan.turn_edge is None else plan.turn_edge for plan in plans]),
+        turn_speed=np.array([turn_speed(plan.style.habits, plan.turn) for plan in plans]),
+        turn_prep=np.array([plan.style.habits.turn_prep_s if config.turn_preparation and plan.turn in ("LEFT", "RIGHT")
+                            else 0.0 for plan in plans]),
+        coast_horizon=np.array([h.coast_horizon_s if config.queue_dynamics else 0.0 for h in habits]),
+        coast_decel=np.array([h.coast_decel for h in habits]),
     )
