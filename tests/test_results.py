@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import pytest
 
@@ -78,3 +79,169 @@ def test_failed_write_keeps_previous_file(tmp_path, monkeypatch) -> None:
         atomic_write_text(path, "new\n")
     assert path.read_text() == "old\n"
     assert [p.name for p in tmp_path.iterdir()] == ["record.json"], "temporary file left behind"
+
+
+# ------------------------------------------------------------------ results on disk: eval sets, tables, run states
+TINY_RUN = ["--dataset", "sim-av2", "--preset", "smoke", "--set", "preset.train_size=8", "--set", "preset.val_size=4",
+            "--set", "preset.batch_size=4", "--set", "preset.eval_batch_size=4", "--lengths", "10,50"]
+
+
+@pytest.fixture(scope="module")
+def tiny_runs(tmp_path_factory):
+    """A runs folder with a tiny trained ori run and a cv run (and their cache)."""
+    import torch
+
+    from lengthbench.cli import main
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    base = tmp_path_factory.mktemp("results")
+    for method in ("ori", "cv"):
+        assert main(["run", "--method", method, *TINY_RUN, "--runs-dir", str(base / "runs"),
+                     "--cache-dir", str(base / "cache")]) == 0
+    yield base
+    torch.set_num_threads(threads)
+
+
+def _copy_runs(tiny_runs, tmp_path):
+    import shutil
+
+    shutil.copytree(tiny_runs / "runs", tmp_path / "runs")
+    return tmp_path / "runs", str(tiny_runs / "cache")
+
+
+def test_eval_out_writes_json_and_csv_and_stores_the_eval_set(tiny_runs, tmp_path, capsys) -> None:
+    import csv
+
+    from lengthbench.cli import main
+    from lengthbench.results import load_eval_set, merged_metrics
+
+    runs, cache = _copy_runs(tiny_runs, tmp_path)
+    (record_path,) = runs.glob("sim-av2/ori/*/record.json")
+    capsys.readouterr()
+    assert main(["eval", "--record", str(record_path), "--lengths", "1-3,50", "--cache-dir", cache,
+                 "--device", "cpu", "--out", str(tmp_path / "out" / "ori.json")]) == 0
+    printed = capsys.readouterr().out
+    document = json.loads((tmp_path / "out" / "ori.json").read_text())
+    assert document["split"] == "val" and document["lengths"] == [1, 2, 3, 50]
+    assert f"{document['metrics']['2']['minFDE_6']:.3f}" in printed, "the JSON holds what eval printed"
+    rows = list(csv.DictReader((tmp_path / "out" / "ori.csv").open()))
+    assert [int(r["obs_len"]) for r in rows] == [1, 2, 3, 50] and {r["split"] for r in rows} == {"val"}
+    assert float(rows[1]["minFDE_6"]) == pytest.approx(document["metrics"]["2"]["minFDE_6"])
+    (stored,) = (record_path.parent / "eval").glob("val-*.json")
+    record = ResultStore(runs).load(record_path)
+    assert load_eval_set(stored, record)["metrics"][3] == {k: float(v) for k, v in document["metrics"]["3"].items()}
+    assert sorted(merged_metrics(record)) == [1, 2, 3, 10, 50]
+    assert merged_metrics(record)[50] == record.metrics[50], "the record's own values are kept"
+    # into an existing folder: the eval set's own name
+    (tmp_path / "folder").mkdir()
+    assert main(["eval", "--record", str(record_path), "--lengths", "50", "--cache-dir", cache, "--device", "cpu",
+                 "--out", str(tmp_path / "folder")]) == 0
+    assert sorted(p.suffix for p in (tmp_path / "folder").iterdir()) == [".csv", ".json"]
+    assert len(list((record_path.parent / "eval").glob("*.json"))) == 2
+
+
+def test_an_eval_set_of_another_run_is_refused(tiny_runs, tmp_path) -> None:
+    from lengthbench.results import merged_metrics
+
+    runs, _ = _copy_runs(tiny_runs, tmp_path)
+    (ori,) = runs.glob("sim-av2/ori/*/record.json")
+    (cv,) = runs.glob("sim-av2/cv/*/record.json")
+    document = {"kind": "lengthbench-eval-set", "schema_version": 1, "method": "cv", "dataset": "sim-av2",
+                "config_hash": ResultStore(runs).load(cv).config_hash, "seed": 0, "split": "val", "lengths": [7],
+                "metrics": {"7": {"minFDE_6": 1.0}}, "created_at": "2024-01-01T00:00:00+00:00"}
+    atomic_write_text(ori.parent / "eval" / "val-000000000000.json", json.dumps(document))
+    with pytest.raises(DataError, match="not of this run") as info:
+        merged_metrics(ResultStore(runs).load(ori))
+    assert "val-000000000000.json" in str(info.value) and "\n" not in str(info.value)
+
+
+def test_plot_length_draws_the_stored_eval_sets(tiny_runs, tmp_path, monkeypatch) -> None:
+    import lengthbench.reporting.plots as plots
+    from lengthbench.cli import main
+
+    runs, cache = _copy_runs(tiny_runs, tmp_path)
+    drawn = []
+    original = plots.plot_error_vs_length
+
+    def spy(groups, stem, *args, **kwargs):
+        drawn.append({g.method: sorted(g.lengths()) for g in groups})
+        return original(groups, stem, *args, **kwargs)
+
+    monkeypatch.setattr(plots, "plot_error_vs_length", spy)
+    plot = ["plot", "--kind", "length", "--dataset", "sim-av2", "--runs-dir", str(runs), "--out", str(tmp_path / "p")]
+    assert main(plot) == 0
+    assert drawn[-1] == {"cv": [10, 50], "ori": [10, 50]}, "without stored eval sets: the records' lengths"
+    (record_path,) = runs.glob("sim-av2/ori/*/record.json")
+    assert main(["eval", "--record", str(record_path), "--lengths", "1-50", "--cache-dir", cache,
+                 "--device", "cpu"]) == 0
+    assert main(plot) == 0
+    assert drawn[-1] == {"cv": [10, 50], "ori": list(range(1, 51))}
+    assert (tmp_path / "p" / "length_sim-av2.png").stat().st_size > 0
+
+
+def test_load_results_one_row_per_run_length_metric(tiny_runs, tmp_path) -> None:
+    from lengthbench.cli import main
+    from lengthbench.results import RESULT_COLUMNS, load_results
+
+    runs, cache = _copy_runs(tiny_runs, tmp_path)
+    records = ResultStore(runs).find()
+    frame = load_results(runs)
+    assert tuple(frame.columns) == RESULT_COLUMNS
+    assert len(frame) == sum(len(v) for r in records for v in r.metrics.values())
+    assert set(frame.method) == {"ori", "cv"} and set(frame.split) == {"val"} and set(frame.source) == {"record"}
+    ori = next(r for r in records if r.method == "ori")
+    row = frame[(frame.method == "ori") & (frame.length == 50) & (frame.metric == "minFDE_6")]
+    assert row.value.item() == ori.metrics[50]["minFDE_6"] and row.seed.item() == 0
+    assert row.config_hash.item() == ori.config_hash and row.preset.item() == "smoke"
+    assert Path(row.run_dir.item()) == ori.location.parent
+    assert set(load_results(runs, preset="smoke").method) == {"ori"}, "cv trains nothing: it has no preset"
+    assert set(load_results(runs, method="cv").method) == {"cv"}
+    assert load_results(runs, dataset="sim-av1").empty and list(load_results(runs, dataset="sim-av1").columns)
+    assert main(["eval", "--record", str(ori.location), "--lengths", "5", "--cache-dir", cache,
+                 "--device", "cpu"]) == 0
+    with_sets = load_results(runs, method="ori", include_eval_sets=True)
+    extra = with_sets[with_sets.source != "record"]
+    assert set(extra.length) == {5} and extra.source.str.startswith("eval/val-").all()
+
+
+def test_runs_lists_done_partial_running_and_invalid(tiny_runs, tmp_path, capsys) -> None:
+    import os
+    import shutil
+    import socket
+
+    from lengthbench.cli import main
+    from lengthbench.results import list_runs
+
+    runs, _ = _copy_runs(tiny_runs, tmp_path)
+    (done,) = runs.glob("sim-av2/ori/*-s0")
+    partial = done.parent / "0123456789ab-s3"  # a run killed in its first stage: checkpoints, no record
+    shutil.copytree(done, partial)
+    (partial / "record.json").unlink()
+    (partial / "checkpoints" / "main" / "final.pt").unlink()
+    running = done.parent / "ba9876543210-s1"
+    (running / "logs").mkdir(parents=True)
+    (running / ".lock").write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname()}))
+    invalid = done.parent / "aaaaaaaaaaaa-s2"
+    invalid.mkdir()
+    (invalid / "record.json").write_text("{")
+    statuses = {(s.method, s.run_id): s for s in list_runs(runs)}
+    ori = statuses[("ori", done.name)]
+    assert ori.state == "done" and ori.preset == "smoke" and ori.seed == 0 and ori.wall_s > 0
+    assert [stage.describe() for stage in ori.stages] == ["main done"] and ori.lengths == (10, 50)
+    steps = len((partial / "logs" / "main.csv").read_text().splitlines()) - 1
+    assert statuses[("ori", partial.name)].state == "partial"
+    assert [s.describe() for s in statuses[("ori", partial.name)].stages] == [f"main at epoch 1, step {steps}"]
+    assert statuses[("ori", running.name)].state == "running"
+    assert statuses[("ori", invalid.name)].state == "invalid"
+    assert statuses[("cv", next(runs.glob("sim-av2/cv/*")).name)].state == "done"
+    capsys.readouterr()
+    assert main(["runs", "--runs-dir", str(runs), "--method", "ori"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split()[:6] == ["state", "dataset", "method", "hash", "seed", "preset"]
+    body = {line.split()[3]: line for line in lines[2:]}
+    assert set(body) == {"0123456789ab", "ba9876543210", "aaaaaaaaaaaa", done.name[:12]}
+    assert body["0123456789ab"].startswith("partial") and " 3 " in body["0123456789ab"]
+    assert body[done.name[:12]].startswith("done") and "smoke" in body[done.name[:12]]
+    assert main(["runs", "--runs-dir", str(tmp_path / "none")]) == 0
+    assert "no run folders" in capsys.readouterr().err

@@ -1,10 +1,10 @@
 """The ``lengthbench`` command line: one module per subcommand, assembled here.
 
-Subcommands: ``run``, ``eval``, ``compare``, ``efficiency``, ``tables``, ``plot``, ``data``,
-``list``. Each module has ``add_parser(subparsers)`` and a command that turns the parsed strings
-into typed values once (``cli.options.run_config``) and calls the engine or reporting. User
-errors (unknown names, impossible lengths, missing data) print one line ``error: ...`` and exit
-with status 2, never a traceback.
+Subcommands: ``run``, ``eval``, ``predict``, ``compare``, ``efficiency``, ``tables``, ``plot``,
+``runs``, ``data``, ``list``. Each module has ``add_parser(subparsers)`` and a command that turns
+the parsed strings into typed values once (``cli.options.run_config``) and calls the engine or
+reporting. User errors (unknown names, impossible lengths, missing data) print one line
+``error: ...`` and exit with status 2, never a traceback.
 """
 
 from __future__ import annotations
@@ -14,13 +14,13 @@ import sys
 from typing import Optional, Sequence
 
 from lengthbench import __version__
-from lengthbench.cli import compare, data, efficiency, evaluate, listing, plot, run, tables  # noqa: I001
+from lengthbench.cli import compare, data, efficiency, evaluate, listing, plot, predict, run, runs, tables  # noqa: I001
 from lengthbench.core.errors import UserError
 from lengthbench.core.registry import UnknownNameError
 
 __all__ = ["main", "build_parser"]
 
-SUBCOMMANDS = (run, evaluate, compare, efficiency, tables, plot, data, listing)
+SUBCOMMANDS = (run, evaluate, predict, compare, efficiency, tables, plot, runs, data, listing)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -12,8 +12,11 @@ __all__ = ["add_parser", "command"]
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("plot", help="error-versus-length plots and qualitative figures",
-                            description="Plot minADE/minFDE versus observation length, gaps, and scenes.")
-    parser.add_argument("--kind", choices=("length", "gap", "scene", "all"), default="all")
+                            description="Plot minADE/minFDE versus observation length, gaps, and scenes. "
+                                        "The length curves also run through the lengths of the eval sets "
+                                        "`lengthbench eval --lengths` stored beside the records.")
+    parser.add_argument("--kind", choices=("length", "gap", "scene", "all"), default="all",
+                        help="length: error versus length (records and stored eval sets); gap; scene; all (default)")
     parser.add_argument("--dataset", default="sim-av2")
     parser.add_argument("--methods", default=None, help="comma-separated (default: every method with records)")
     parser.add_argument("--out", default="plots", help="output folder (default plots)")

@@ -6,7 +6,9 @@ backend switch at import or call time), so plotting works headless and leaves an
 session's backend alone.
 
 - ``plot_error_vs_length``: minADE_6 / minFDE_6 per method against the observation length,
-  error bars = std over seeds.
+  error bars = std over seeds; each method's curve runs through the lengths it has. ``write_plots``
+  draws it from the records merged with the eval sets stored beside them on the records' split
+  (``with_stored_eval_sets``: ``eval --lengths 1-50`` then ``plot`` shows the 1..50 curve).
 - ``plot_gap``: per method, metric at the shortest length minus metric at the full history.
 - ``plot_scenes``: scenes × methods; lanes grey, observed history black, ground-truth future red,
   predicted modes green dashed; for methods that backfill, the reconstructed past blue dashed
@@ -19,6 +21,7 @@ at the shortest standard length.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -41,7 +44,7 @@ if TYPE_CHECKING:
     from lengthbench.core.method import Method, Prediction
 
 __all__ = ["save_figure", "plot_error_vs_length", "plot_gap", "plot_scenes", "scene_predictions",
-           "load_trained_method", "write_plots", "SCENE_COUNT", "PLOT_KINDS"]
+           "load_trained_method", "write_plots", "with_stored_eval_sets", "SCENE_COUNT", "PLOT_KINDS"]
 
 SCENE_COUNT = 4
 PLOT_KINDS = ("length", "gap", "scene")
@@ -96,7 +99,8 @@ def plot_error_vs_length(groups: Sequence[RunGroup], stem: str | Path,
     for ax, metric in zip(axes, metrics, strict=True):
         for group in groups:
             mean, std = _series(group, metric, lengths)
-            ax.errorbar(lengths, mean, yerr=std, marker="o", markersize=3, capsize=3,
+            has = np.isfinite(mean)  # a method's own lengths: its line is not broken by another's
+            ax.errorbar(np.asarray(lengths)[has], mean[has], yerr=std[has], marker="o", markersize=3, capsize=3,
                         label=method_label(group.method, group.backbone))
         ax.set_xlabel("observed steps")
         ax.set_ylabel(metric)
@@ -127,6 +131,20 @@ def plot_gap(groups: Sequence[RunGroup], stem: str | Path, metrics: Sequence[str
         ax.grid(alpha=0.3, axis="y")
     figure.suptitle(f"{groups[0].dataset}: short-to-full gap ({short} vs {full} observed steps)")
     return save_figure(figure, stem)
+
+
+def with_stored_eval_sets(groups: Sequence[RunGroup]) -> list[RunGroup]:
+    """The groups with each record's metrics merged with the eval sets stored beside it on its own
+    split (``lengthbench.results.merged_metrics``); groups without stored sets come back as they are."""
+    from lengthbench.results import merged_metrics
+
+    merged = []
+    for group in groups:
+        dirs = group.run_dirs if len(group.run_dirs) == len(group.records) else [None] * len(group.records)
+        records = [dataclasses.replace(record, metrics=merged_metrics(record, run_dir))
+                   for record, run_dir in zip(group.records, dirs, strict=True)]
+        merged.append(dataclasses.replace(group, records=records))
+    return merged
 
 
 def _check_groups(groups: Sequence[RunGroup]) -> None:
@@ -320,7 +338,7 @@ def write_plots(store: ResultStore, dataset: str, methods: Optional[Sequence[str
     chosen = PLOT_KINDS if kinds is None else tuple(kinds)
     paths: list[Path] = []
     if "length" in chosen:
-        paths += plot_error_vs_length(groups, out / f"length_{dataset}")
+        paths += plot_error_vs_length(with_stored_eval_sets(groups), out / f"length_{dataset}")
     if "gap" in chosen:
         paths += plot_gap(groups, out / f"gap_{dataset}")
     if "scene" in chosen:

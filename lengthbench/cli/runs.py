@@ -1,0 +1,62 @@
+"""``lengthbench runs``: every run folder with its state (done, partial, running, invalid), stages,
+seed, preset, config hash and wall time (``lengthbench.results.list_runs``)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Optional
+
+__all__ = ["add_parser", "command", "format_runs"]
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("runs", help="list run folders and their state",
+                            description="List every run folder under the runs root: done (a complete record), "
+                                        "partial (checkpoints but no record: continue it with `run ... --resume`), "
+                                        "running (its lock is held by a live process here) or invalid, with "
+                                        "the stages (models) finished.")
+    parser.add_argument("--runs-dir", default=None, help="runs root (or LENGTHBENCH_RUNS; default ./runs)")
+    parser.add_argument("--dataset", default=None, help="only this dataset")
+    parser.add_argument("--method", default=None, help="only this method")
+    parser.set_defaults(func=command)
+
+
+def _duration(seconds: Optional[float]) -> str:
+    if seconds is None:
+        return "-"
+    if seconds < 120:
+        return f"{seconds:.1f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def format_runs(statuses) -> str:
+    """A table of ``RunStatus``es: one row per run folder."""
+    from tabulate import tabulate
+
+    rows = []
+    for status in statuses:
+        stages = ", ".join(stage.describe() for stage in status.stages) or "-"
+        if status.problem:
+            stages = f"{stages}; {status.problem}"
+        rows.append([status.state, status.dataset, status.method, status.config_hash, status.seed,
+                     status.preset or "-", stages, _duration(status.wall_s), len(status.lengths) or "-",
+                     status.eval_sets or "-", status.updated or "-"])
+    headers = ["state", "dataset", "method", "hash", "seed", "preset", "stages", "wall", "lengths", "evals", "updated"]
+    return tabulate(rows, headers=headers)
+
+
+def command(args: argparse.Namespace) -> int:
+    from lengthbench.engine.records import runs_root
+    from lengthbench.results import list_runs
+
+    statuses = list_runs(args.runs_dir, dataset=args.dataset, method=args.method)
+    if not statuses:
+        print(f"no run folders under {runs_root(args.runs_dir)}"
+              + (f" for {args.dataset or '*'}/{args.method or '*'}" if args.dataset or args.method else ""),
+              file=sys.stderr)
+        return 0
+    print(format_runs(statuses))
+    return 0
