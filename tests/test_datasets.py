@@ -127,3 +127,23 @@ def test_sim_sources_generate_when_the_generator_exists():
         scene = datasets.load_source(source)
         assert scene.num_steps == spec.protocol.t_total
         assert extract_sample(scene, spec.protocol, spec.feature_config)["agent_mask"][0]
+
+
+def test_the_readme_shows_each_real_dataset_layout_as_its_errors_do() -> None:
+    """A user reads the layout in the README and in the missing-data error: they must agree."""
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    for name in ("av2", "av1"):
+        layout = get_dataset(name).layout
+        assert layout.replace("<root>/", "", 1) in readme or layout in readme, name
+
+
+def test_eval_says_when_data_root_is_ignored_on_built_in_data(capsys) -> None:
+    from lengthbench.cli.evaluate import _warn_ignored_data_root
+
+    _warn_ignored_data_root("sim-av2", "/data/av2")
+    assert "warning: --data-root /data/av2 is ignored: sim-av2 is built in" in capsys.readouterr().err
+    _warn_ignored_data_root("av2", "/data/av2")
+    _warn_ignored_data_root("sim-av2", None)
+    assert capsys.readouterr().err == ""

@@ -219,10 +219,12 @@ def test_efficiency_command_on_a_builtin_scene(tmp_path, capsys) -> None:
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "tapd/it at 10" in out and "wrote" in out
+    assert "untrained weights for it, tapd" in out  # said in the header, not only in a column
     record = json.loads((runs / "sim-av2" / "efficiency" / "demo-small-cpu-b1.json").read_text())
     assert record["scenes"]["identity"]["kind"] == "sim" and len(record["scenes"]["agents"]) == 1
     assert main(["tables", "--kind", "efficiency", "--runs-dir", str(runs)]) == 0
-    assert "10Ts" in capsys.readouterr().out
+    table = capsys.readouterr().out
+    assert "10Ts" in table and "(untrained weights)" in table
 
 
 @pytest.mark.parametrize("argv, message", [

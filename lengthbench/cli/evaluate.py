@@ -1,8 +1,14 @@
-"""``lengthbench eval``: re-evaluate a trained run from its record (or a checkpoint beside one) at any lengths."""
+"""``lengthbench eval``: re-evaluate a trained run from its record (or a checkpoint beside one) at any lengths.
+
+Every evaluation is also stored beside the record, ``<run folder>/eval/<split>-<lengths digest>.json``
+(``lengthbench.results.save_eval_set``; ``plot --kind length`` draws its lengths); ``--out PATH``
+writes the printed metrics as ``PATH.json`` and ``PATH.csv``.
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from lengthbench.core.errors import UserError
@@ -22,6 +28,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--cache-dir", default=None, help="feature cache folder")
     parser.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
     parser.add_argument("--split", default="val", help="split to evaluate on (default val)")
+    parser.add_argument("--out", default=None,
+                        help="also write the metrics per length to PATH.json and PATH.csv (a .json/.csv suffix "
+                             "is dropped first)")
     parser.set_defaults(func=command)
 
 
@@ -34,10 +43,38 @@ def command(args: argparse.Namespace) -> int:
         raise UserError("eval: give --record PATH or --checkpoint PATH")
     record_path = Path(args.record) if args.record else Path(args.checkpoint).parent / "record.json"
     record = ResultStore().load(record_path)
+    _warn_ignored_data_root(record.dataset, args.data_root)
     lengths = None
     if args.lengths is not None:  # parsed against the record's dataset, once
         lengths = RunConfig.parse(record.method, record.dataset, lengths=args.lengths).lengths
     shown = evaluate_record(record, lengths=lengths, split=args.split, checkpoint=args.checkpoint,
                             data_root=args.data_root, cache_dir=args.cache_dir, device=args.device)
     print(format_record(shown))
+    _store(record, shown, args.split, args.out)
     return 0
+
+
+def _warn_ignored_data_root(dataset: str, data_root) -> None:
+    """Built-in datasets are generated from fixed seeds: a --data-root would be silently unused."""
+    from lengthbench.core.registry import DATASETS
+
+    if data_root is not None and DATASETS.get(dataset).kind == "sim":
+        print(f"warning: --data-root {data_root} is ignored: {dataset} is built in (generated from fixed seeds)",
+              file=sys.stderr)
+
+
+def _store(record, shown, split: str, out) -> None:
+    """The eval set beside the record (a read-only run folder only warns) and ``--out``'s files."""
+    from lengthbench.results import eval_document, save_eval_set, write_eval_outputs
+
+    document = eval_document(record, shown, split)
+    try:
+        print(f"stored {save_eval_set(record, document)}", file=sys.stderr)
+    except OSError as error:
+        print(f"warning: the eval set was not stored beside {record.location} ({error.strerror})", file=sys.stderr)
+    if out is not None:
+        try:
+            paths = write_eval_outputs(document, out)
+        except OSError as error:
+            raise UserError(f"--out {out}: cannot be written ({error.strerror})") from None
+        print(f"wrote {paths[0]} and {paths[1]}", file=sys.stderr)

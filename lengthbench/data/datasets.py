@@ -287,7 +287,7 @@ AV1_SPEC: Final = DatasetSpec(
     name="av1", protocol=AV1, kind="real",
     description="Argoverse 1 motion forecasting (50 steps at 10 Hz: 20 observed, 30 predicted)",
     root_env="LENGTHBENCH_AV1_ROOT", download="https://www.argoverse.org/av1.html",
-    layout="<root>/{train,val,test_obs}/data/*.csv and the hd_maps in <root>/map_files",
+    layout="<root>/{train,val,test_obs}/data/*.csv, <root>/map_files/ (the unpacked hd_maps)",
     feature_config=_REAL_AV1_CONFIG, min_obs_len=MIN_DERIVED_OBS_LEN,
 )
 SIM_AV2_SPEC: Final = DatasetSpec(

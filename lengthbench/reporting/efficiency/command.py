@@ -95,6 +95,10 @@ def run_efficiency(configs: Sequence[RunConfig], lengths: Optional[Sequence[int]
             trained = True
         methods.append((method, trained))
     size = "-".join(sorted(sizes))
+    untrained = [c.method for c, (_, trained) in zip(configs, methods) if not trained]
+    if untrained:
+        log(f"untrained weights for {', '.join(untrained)} (no complete run record with the same config): "
+            "parameters and FLOPs do not depend on the weights; latency hardly does")
     log(f"scenes {SCENES_VERSION}: {scene_set.info['count']} {first.dataset}/val windows, agents "
         f"{scene_set.info['agents']}, lanes {scene_set.info['lanes']}; batches of {batch_size}")
     rows = probe_methods(methods, scene_set, lengths, repeats, target, warmup, log=log)

@@ -41,6 +41,8 @@ _REQUIRED: Final = ("method", "obs_len", "params", "flops", "latency_ms_median")
 
 @dataclass(frozen=True)
 class EfficiencyRow:
+    """One row of an efficiency record as the table reads it (the probe writes ``efficiency.probe.EfficiencyRow``)."""
+
     method: str
     obs_len: int
     params: float
@@ -50,6 +52,7 @@ class EfficiencyRow:
     device: str = ""
     params_effective: Optional[float] = None
     batch_size: Optional[int] = None
+    trained: bool = False  # records without the field came from untrained weights
 
 
 def efficiency_dir(runs_root: str | Path, dataset: str) -> Path:
@@ -78,7 +81,8 @@ def _parse_row(row: Any, path: Path, index: int) -> EfficiencyRow:
                          **{key: _number(row, key, path, index)
                             for key in ("params", "flops", "latency_ms_median", "latency_ms_p90", "params_effective")},
                          device=str(row.get("device", "")),
-                         batch_size=batch if isinstance(batch, int) and not isinstance(batch, bool) else None)
+                         batch_size=batch if isinstance(batch, int) and not isinstance(batch, bool) else None,
+                         trained=row.get("trained") is True)
 
 
 def _read_file(path: Path) -> tuple[str, list[EfficiencyRow]]:
@@ -141,5 +145,9 @@ def build_efficiency(store: ResultStore, datasets: Sequence[str]) -> Table:
             cells.append([Entry(column.metrics[0], Stat(value, float("nan"), 1) if value is not None else None)])
         table_rows.append(Row(stub=[f"{length}Ts"], cells=cells, setting=str(length)))
     devices = sorted({r.device or "unknown" for rows in rows_by_dataset.values() for r in rows})
-    return Table("efficiency", "Parameters (M), FLOPs (G) and latency (ms, median and 90th percentile) by input length",
-                 ["Len"], columns, table_rows, notes=[f"device: {', '.join(devices)}"], ranked=False)
+    all_rows = [r for rows in rows_by_dataset.values() for r in rows]
+    weights = ("untrained weights" if not any(r.trained for r in all_rows)
+               else "trained weights" if all(r.trained for r in all_rows) else "some weights untrained (see records)")
+    return Table("efficiency", "Parameters (M), FLOPs (G) and latency (ms, median and 90th percentile) by input "
+                 f"length ({weights})", ["Len"], columns, table_rows, notes=[f"device: {', '.join(devices)}"],
+                 ranked=False)
