@@ -203,3 +203,17 @@ def test_sim_off_generates_without_the_cache(tmp_path, capsys) -> None:
     cached, _ = load_histories(SIM_AV2_SPEC, "val", 4, cache_dir=tmp_path / "cache2")
     for name in FocalHistory.__dataclass_fields__:
         assert torch.equal(getattr(generated, name), getattr(cached, name)), name
+
+
+def test_generating_in_worker_processes_gives_the_same_histories() -> None:
+    """--workers 2 with --sim-off: the same focal histories as one process (numpy across the pool)."""
+    import dataclasses
+
+    from lengthbench.data.datasets import get_dataset
+    from lengthbench.data.probe.histories import _CHUNK, _generated
+
+    spec = get_dataset("sim-av1")
+    one, _ = _generated(spec, "val", _CHUNK + 3, ["reaction_lag"], workers=1)
+    two, _ = _generated(spec, "val", _CHUNK + 3, ["reaction_lag"], workers=2)
+    for field in dataclasses.fields(one):
+        assert torch.equal(getattr(one, field.name), getattr(two, field.name)), field.name

@@ -20,6 +20,9 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 from typing import Callable, Final, Optional, Sequence
 
+import numpy as np
+import torch
+
 from lengthbench.core.errors import UserError
 from lengthbench.data.datasets import DatasetSpec, Source
 from lengthbench.data.probe.features import FocalHistory
@@ -91,8 +94,15 @@ def _focal_samples(task: tuple) -> list[dict]:
     for source in sources:
         sample = extract_sample(generate_scene(scene_seed(source.seed, source.index), config), protocol,
                                 feature_config)
-        out.append({key: sample[key][:1] for key in _FOCAL_KEYS} | {"kinematics_derived": sample["kinematics_derived"]})
+        focal = {key: sample[key][:1] for key in _FOCAL_KEYS} | {"kinematics_derived": sample["kinematics_derived"]}
+        # numpy copies across the process boundary: torch would share each tensor through a file
+        # descriptor (thousands of them exhaust the limit) and a [:1] view would carry its whole storage
+        out.append({key: value.numpy().copy() if torch.is_tensor(value) else value for key, value in focal.items()})
     return out
+
+
+def _as_tensors(focal: dict) -> dict:
+    return {key: torch.from_numpy(value) if isinstance(value, np.ndarray) else value for key, value in focal.items()}
 
 
 def _generated(spec: DatasetSpec, split: str, size: Optional[int], mechanisms: Sequence[str],
@@ -109,7 +119,7 @@ def _generated(spec: DatasetSpec, split: str, size: Optional[int], mechanisms: S
             chunks = list(pool.map(_focal_samples, tasks))
     else:
         chunks = [_focal_samples(task) for task in tasks]
-    history = FocalHistory.from_samples(sample for chunk in chunks for sample in chunk)
+    history = FocalHistory.from_samples(_as_tensors(sample) for chunk in chunks for sample in chunk)
     identity = {"kind": "sim", "seed": spec.seed(split), "count": len(sources),
                 "generator": f"v{GENERATOR_VERSION}-{_config_digest(config)}", "sim_off": list(mechanisms),
                 "feature_config": spec.feature_config.to_dict(), "feature_version": FEATURE_VERSION}
