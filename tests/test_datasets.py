@@ -50,9 +50,9 @@ def test_unknown_dataset_suggests():
 
 def test_sim_sources_fixed_seeds_and_sizes():
     spec = get_dataset("sim-av2")
-    assert spec.default_size("train") == 2000 and spec.default_size("val") == 500
+    assert spec.default_size("train") == 8000 and spec.default_size("val") == 500
     train = spec.sources("train")
-    assert len(train) == 2000 and len(spec.sources("val", size=7)) == 7
+    assert len(train) == 8000 and len(spec.sources("val", size=7)) == 7
     assert spec.sources("train", size=5) == train[:5]  # a smaller size is a prefix
     assert len({s.seed for s in spec.sources("val", size=1) + spec.sources("test", size=1) + train[:1]}) == 3
     assert pickle.loads(pickle.dumps(train[3])) == train[3]

@@ -274,7 +274,10 @@ def get_dataset(name: str) -> DatasetSpec:
 _REAL_AV2_CONFIG: Final = FeatureConfig(max_agents=64, max_lanes=256)
 _REAL_AV1_CONFIG: Final = FeatureConfig(max_agents=64, max_lanes=384)  # city maps: short, dense lanes
 _SIM_CONFIG: Final = FeatureConfig(max_agents=32, max_lanes=96)
-_SIM_SIZES: Final = (("train", 2000), ("val", 500), ("test", 500))
+# 8,000 training scenes: where the history probes find the old steps informative (issue 16,
+# `lengthbench data probe`, 3 seeds: the per-length MLP loses 2.1 % FDE from 50 to 10 steps at
+# 2,000 scenes, 4.4 % at 4,000, 7.0 % at 8,000 on sim-av2; 14.9 % from 20 to 5 steps on sim-av1).
+_SIM_SIZES: Final = (("train", 8000), ("val", 500), ("test", 500))
 
 AV2_SPEC: Final = DatasetSpec(
     name="av2", protocol=AV2, kind="real",
