@@ -22,6 +22,10 @@ Everything else is a choice ([P] in specs/baselines.md §4):
   ``torch.distributed.nn.functional.all_gather`` (gradients flow back to their rank): local
   anchors against the global candidates, so the loss equals the single-process loss of the global
   batch and the trainer's gradient average gives its exact gradient.
+
+Budget: one stage (``main``) updating the deployed forecaster (``backbone``; the projection head
+is trained in the same updates and not deployed): U updates under ``budget=updates`` and the
+preset's epochs under ``budget=paper`` (both 310 at quick). Val curve at ``t_obs``.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from lengthbench.backbones.multilength import stack_views
+from lengthbench.core.budget import StagePlan
 from lengthbench.core.errors import UserError
 from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone
 from lengthbench.core.registry import register_method
@@ -155,8 +160,13 @@ class CLLS(Method):
         terms["total"] = terms["total"] + float(self.options["lambda_contrast"]) * contrast
         return terms
 
+    def training_stages(self) -> tuple[StagePlan, ...]:
+        return (StagePlan("main", model="backbone"),)
+
     def fit(self, data: Any, trainer: Trainer) -> None:
-        task = TrainTask(modules=self.modules(), loss=lambda batch, epoch, step: self.training_losses(batch))
+        trainer.plan(self.training_stages(), data.train)
+        task = TrainTask(modules=self.modules(), loss=lambda batch, epoch, step: self.training_losses(batch),
+                         val_predict=self.predict, val_length=self.protocol.t_obs)
         trainer.fit(task, data.train, stage="main")
 
     def predict(self, batch: dict, obs_len: int) -> Prediction:

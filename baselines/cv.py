@@ -9,6 +9,9 @@ its K=6 metrics equal its K=1 metrics.
 
 ``window_steps`` defaults to 10 steps (1 s at 10 Hz), a common choice for CV baselines; with a
 shorter history the window shrinks to what is observed.
+
+Budget: none — cv trains nothing, so its record's ``training`` is empty and its config (and hash)
+holds no preset; in a table it joins the section of every training setup as the reference row.
 """
 
 from __future__ import annotations

@@ -31,6 +31,15 @@ Choices where the paper is silent ([P] in the spec):
   distributions; while distilling, the student's decoder runs with attention-probability dropout
   off (restored afterwards; every other dropout and drop-path stays on). The teacher is frozen
   (eval mode, no gradient).
+
+Budget (``lengthbench.core.budget``): the student is the deployed forecaster (stage ``student``),
+the teacher an auxiliary model (stage ``teacher``). Under ``budget=updates`` each gets its own U
+(quick: teacher 310, student 310); under ``budget=paper`` each its full epochs (the same 310 + 310
+at quick). A teacher loaded from an Ori record is not trained here (no ``teacher`` entry in the
+record's ``training``; the notes name the record). With ``init_from_teacher`` (default) the student
+*starts* from the teacher's weights, so the weights it deploys carry the teacher's updates too (the
+record says so: ``notes["student_init"]``); ``init_from_teacher=false`` gives a student whose
+weights got exactly U. Val curves at ``t_obs`` for both.
 """
 
 from __future__ import annotations
@@ -45,6 +54,7 @@ from torch import Tensor, nn
 
 from baselines.fln import masked_token_mse, prob_kl
 from lengthbench.backbones.multilength import stack_views
+from lengthbench.core.budget import StagePlan
 from lengthbench.core.errors import DataError, UserError
 from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
 from lengthbench.core.protocol import truncate_batch
@@ -147,7 +157,10 @@ class DTO(Method):
         self.teacher_source = f"ori record {record_path}"
 
     def fit_teacher(self, data: Any, trainer: Trainer) -> None:
-        path = self.teacher_record_path()
+        """Load the teacher from its Ori record (``teacher_record_path``), or train it as stage ``teacher``."""
+        self._fit_teacher(data, trainer, self.teacher_record_path())
+
+    def _fit_teacher(self, data: Any, trainer: Trainer, path: Optional[Path]) -> None:
         if path is not None:
             self.load_teacher_from_record(path)
             trainer.log(f"[teacher] loaded from {path}")
@@ -158,7 +171,9 @@ class DTO(Method):
             trainer.log(f"[teacher] teacher_record=auto: {why}; training the teacher")
         full = self.protocol.t_obs
         task = TrainTask(modules={"teacher": self.teacher},
-                         loss=lambda batch, epoch, step: truncated_loss(self.teacher, batch, full, self.protocol))
+                         loss=lambda batch, epoch, step: truncated_loss(self.teacher, batch, full, self.protocol),
+                         val_predict=lambda batch, obs_len: backbone_prediction(self.teacher, batch, obs_len),
+                         val_length=full)
         trainer.fit(task, data.train, stage="teacher")
         self.teacher_source = "trained as stage 'teacher' (Ori's loss at the full length)"
 
@@ -196,10 +211,18 @@ class DTO(Method):
 
     def student_task(self) -> TrainTask:
         return TrainTask(modules={"student": self.student}, frozen={"teacher": self.teacher},
-                         loss=lambda batch, epoch, step: self.distillation_losses(batch))
+                         loss=lambda batch, epoch, step: self.distillation_losses(batch),
+                         val_predict=self.predict, val_length=self.protocol.t_obs)
+
+    def training_stages(self, train_teacher: bool = True) -> tuple[StagePlan, ...]:
+        """The auxiliary teacher (when trained here), then the deployed student."""
+        teacher = (StagePlan("teacher", model="teacher", deployed=False),) if train_teacher else ()
+        return teacher + (StagePlan("student", model="student"),)
 
     def fit(self, data: Any, trainer: Trainer) -> None:
-        self.fit_teacher(data, trainer)
+        path = self.teacher_record_path()
+        trainer.plan(self.training_stages(train_teacher=path is None), data.train)
+        self._fit_teacher(data, trainer, path)
         if self.options["init_from_teacher"]:
             self.student.load_state_dict(self.teacher.state_dict())
         trainer.fit(self.student_task(), data.train, stage="student")

@@ -29,6 +29,11 @@ Choices where the paper is silent or does not apply ([P] in the spec):
 * Routing: ``LengthNorm`` picks the nearest trained length (ties go to the longer one); the
   embedding uses the same rule (``nearest_length_index``).
 
+Budget: one stage (``main``) updating the one deployed forecaster (``net``, all lengths at once):
+U updates under ``budget=updates`` and the preset's epochs under ``budget=paper`` (both 310 at
+quick). Each update sees every training length of its batch, so FLN does V forward/backward passes
+per update, not V updates. Val curve at ``t_obs``.
+
 This module also holds the distillation losses DTO shares (``masked_token_mse``, ``prob_kl``); stacking
 the lengths of a window in one batch is ``lengthbench.backbones.multilength.stack_views``.
 """
@@ -45,6 +50,7 @@ from torch import Tensor, nn
 from lengthbench.backbones.base import DecoderOutput, LaneEncoding, ObsLen, SceneEncoding, obs_len_tensor
 from lengthbench.backbones.layers.norms import nearest_length_index
 from lengthbench.backbones.multilength import stack_views, sum_terms
+from lengthbench.core.budget import StagePlan
 from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone
 from lengthbench.core.registry import register_method
 from lengthbench.engine.trainer_protocol import Trainer, TrainTask
@@ -169,8 +175,13 @@ class FLN(Method):
         terms["total"] = terms["total"] + float(self.options["lambda_distill"]) * (feat + kl)
         return terms
 
+    def training_stages(self) -> tuple[StagePlan, ...]:
+        return (StagePlan("main", model="net"),)
+
     def fit(self, data: Any, trainer: Trainer) -> None:
-        task = TrainTask(modules=self.modules(), loss=lambda batch, epoch, step: self.training_losses(batch))
+        trainer.plan(self.training_stages(), data.train)
+        task = TrainTask(modules=self.modules(), loss=lambda batch, epoch, step: self.training_losses(batch),
+                         val_predict=self.predict, val_length=self.protocol.t_obs)
         trainer.fit(task, data.train, stage="main")
 
     def serving_length(self, obs_len: int) -> int:

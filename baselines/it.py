@@ -3,12 +3,18 @@
 Each model is trained only on histories truncated to its length (the TaPD paper's "IT" row).
 For a length that was not trained, the model of the nearest trained length serves (ties go to
 the longer one); the run record lists which model served each evaluated length.
+
+Budget: one stage per training length (``len<L>``), each updating its own deployed forecaster
+(``len<L>``): every one gets the full U under ``budget=updates`` (quick: 310 each, 5 × 310 in all)
+and the preset's epochs under ``budget=paper`` (the same 310 at quick). Each model's val curve is
+scored at its own length.
 """
 
 from __future__ import annotations
 
 from torch import nn
 
+from lengthbench.core.budget import StagePlan
 from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
 from lengthbench.core.registry import register_method
 from lengthbench.engine.trainer_protocol import Trainer, TrainTask
@@ -30,12 +36,19 @@ class IsolatedTraining(Method):
     def serving_length(self, obs_len: int) -> int:
         return self.protocol.nearest_length(obs_len, self.context.train_lengths)
 
+    def training_stages(self) -> tuple[StagePlan, ...]:
+        """One deployed forecaster per training length, each its own stage."""
+        return tuple(StagePlan(f"len{length}", model=f"len{length}") for length in self.context.train_lengths)
+
     def fit(self, data, trainer: Trainer) -> None:
+        trainer.plan(self.training_stages(), data.train)
         for length in self.context.train_lengths:
             model = self.backbones[str(length)]
             task = TrainTask(modules={f"len{length}": model},
                              loss=lambda batch, epoch, step, m=model, n=length: truncated_loss(m, batch, n,
-                                                                                                self.protocol))
+                                                                                                self.protocol),
+                             val_predict=lambda batch, obs_len, m=model: backbone_prediction(m, batch, obs_len),
+                             val_length=length)
             trainer.fit(task, data.train, stage=f"len{length}")
 
     def predict(self, batch: dict, obs_len: int) -> Prediction:

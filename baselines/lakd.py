@@ -56,7 +56,14 @@ Choices where the paper is silent or does not fit DeMo ([P] in the spec):
   every replica applies the same mask (the mask is applied after the gradient average, before
   clipping, via ``StepControl.backward_and_step(grad_hook=...)``). The gates and the mask are in
   ``baselines.lakd_soft_mask``.
-* Same epochs and lr schedule as Ori: M optimiser steps per batch at the batch's lr.
+* Budget (``lengthbench.core.budget``): one stage (``main``) updating the one deployed forecaster
+  (``backbone``), each of the M optimiser steps per batch counted as an update. Under
+  ``budget=updates`` LaKD takes U updates like every method (quick: 310 = 103 batches of 3 copies
+  and a last batch of 1: 104 batches, a third of the data Ori sees); under
+  ``budget=paper`` the paper's schedule: the preset's epochs, M updates per batch (quick: 5 × 62 ×
+  3 = 930). Either way the learning rate is set per update, the warm-up and cosine spanning the
+  stage's updates. On the last batch of a budget that M does not divide, only the copies the
+  budget has updates left for are processed (``StepControl.updates_left``). Val curve at ``t_obs``.
 """
 
 from __future__ import annotations
@@ -71,6 +78,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from baselines.lakd_soft_mask import SoftMask, VirtualGates, average_across_ranks, normalise_importance
+from lengthbench.core.budget import StagePlan
 from lengthbench.core.errors import UserError
 from lengthbench.core.method import Choice, Method, Prediction, backbone_prediction, build_backbone
 from lengthbench.core.protocol import truncate_batch
@@ -241,10 +249,11 @@ class LaKD(Method):
         return hook
 
     def train_step(self, batch: dict, epoch: int, step: int, control: StepControl) -> dict[str, float]:
-        """Alg. 1 for one batch: M copies, each with its own backward and optimiser step."""
+        """Alg. 1 for one batch: M copies, each with its own backward and optimiser step (fewer on a last batch
+        with fewer updates left in the budget)."""
         assert self.mask is not None
         self.mask.reset()
-        lengths = random.sample(self.pool, self.copies)
+        lengths = random.sample(self.pool, self.copies)[:control.updates_left]
         good: Optional[tuple[Tensor, Tensor]] = None
         sums: dict[str, float] = {}
         for m, length in enumerate(lengths):
@@ -264,11 +273,16 @@ class LaKD(Method):
             sums["xi"] = sums.get("xi", 0.0) + (xi[0] if xi else 0.0)
         return {k: v / len(lengths) for k, v in sums.items()}
 
+    def training_stages(self) -> tuple[StagePlan, ...]:
+        return (StagePlan("main", model="backbone", updates_per_batch=self.copies),)
+
     def fit(self, data: Any, trainer: Trainer) -> None:
+        trainer.plan(self.training_stages(), data.train)
         self.gates = VirtualGates(self.backbone)
         self.mask = SoftMask(self.gates)
         try:
-            task = TrainTask(modules=self.modules(), custom_step=self.train_step)
+            task = TrainTask(modules=self.modules(), custom_step=self.train_step, updates_per_batch=self.copies,
+                             val_predict=self.predict, val_length=self.protocol.t_obs)
             trainer.fit(task, data.train, stage="main")
         finally:
             self.gates.remove()

@@ -30,11 +30,22 @@ Stages (``Trainer.fit`` stage names; a finished stage is loaded on ``--resume``)
    silent, the public code keeps the observed length's norms) or ``full`` (the norms of H). The
    same choice is used at inference.
 
-Epochs: ``stage1_epochs``/``stage2_epochs``/``stage3_epochs`` (0 = the trainer's default, the
-preset's ``epochs``; α's E is the stage-1 epoch count), each stage's budget in ``Trainer.fit``.
+Budget (``lengthbench.core.budget``, ``Preset.budget``): the OAF is the deployed forecaster, the
+TBM an auxiliary model (it backfills the OAF's input; it does not forecast).
+
+* ``budget=updates``: the OAF's U updates are split between ``oaf_pretrain`` and ``oaf_finetune``
+  (option ``pretrain_share``: 0, the default, splits in proportion to the stages' paper epochs,
+  ``stage1_epochs : stage3_epochs``, 1 : 1 unless set — quick: 155 + 155; a value in (0, 1) gives
+  pre-training that share of U); the TBM gets its own U (quick: 310). ``tapd-oaf`` and ``tapd-ps``
+  have one stage: U (quick: 310).
+* ``budget=paper``: every stage its full epochs, ``stage1_epochs``/``stage2_epochs``/
+  ``stage3_epochs`` (0 = the preset's ``epochs``; quick: 310 + 310 OAF updates, 310 TBM).
+
 Every stage uses the preset's optimiser and LR schedule (warm-up + cosine, restarted per stage
-and spanning the stage's epochs, which the trainer does for any budget; the paper gives no
-fine-tuning schedule).
+and spanning the stage's own updates; the paper gives no fine-tuning schedule). α's E is the
+pre-training stage's length in epochs as planned (fractional under ``budget=updates``: quick
+2.5), so the PKD weight's cosine spans the stage as it is trained. Val curves at ``t_obs`` (OAF
+alone) for both OAF stages; the TBM stage has none (it does not forecast).
 
 Known limitation: with ``--windows all-ends`` a window ending at e < t_obs is also trained at
 lengths τ > e (its steps before the recording began are simply unobserved), whereas the public
@@ -57,6 +68,7 @@ from lengthbench.backbones.multilength import (
     slice_batch,
     stack_views,
 )
+from lengthbench.core.budget import StagePlan
 from lengthbench.core.errors import UserError
 from lengthbench.core.method import Method, MethodContext, Prediction, output_prediction
 from lengthbench.core.registry import register_method
@@ -94,13 +106,17 @@ class _TaPDBase(Method):
                                             num_modes=int(self.options["tbm_modes"]),
                                             norm_lengths=self.tbm_lengths)
             self.tbm = TBM(config)
-        self.stage1_epochs = 0  # set in fit (α's E)
-        self.stage_epochs: dict[str, int] = {}
+        self.stage1_epochs: float = 0.0  # set in fit: α's E, the pre-training stage's planned epochs
+        self.stage_epochs: dict[str, float] = {}
 
     def _check_options(self) -> None:
         for key in ("stage1_epochs", "stage2_epochs", "stage3_epochs"):
             if key in self.options and int(self.options[key]) < 0:
                 raise UserError(f"--set {key}={self.options[key]}: give 0 (the preset's epochs) or more")
+        share = float(self.options.get("pretrain_share", 0.0))
+        if not 0.0 <= share < 1.0:
+            raise UserError(f"--set pretrain_share={share}: give 0 (in proportion to the stages' epochs) or a share "
+                            "of the OAF's updates in (0, 1)")
 
     # ------------------------------------------------------------------ Method API
     def modules(self) -> dict[str, nn.Module]:
@@ -109,21 +125,36 @@ class _TaPDBase(Method):
             parts["tbm"] = self.tbm
         return parts
 
+    def training_stages(self) -> tuple[StagePlan, ...]:
+        """OAF pre-training; with the TBM, then the TBM (auxiliary) and OAF fine-tuning. The OAF's stages
+        share its updates by ``pretrain_share`` (0: in proportion to their epochs)."""
+        def epochs(key: str) -> int | None:
+            return int(self.options.get(key, 0)) or None
+
+        share = float(self.options.get("pretrain_share", 0.0)) or None
+        pretrain = StagePlan("oaf_pretrain", model="oaf", epochs=epochs("stage1_epochs"), weight=share)
+        if self.tbm is None:
+            return (pretrain,)
+        return (pretrain, StagePlan("tbm", model="tbm", deployed=False, epochs=epochs("stage2_epochs")),
+                StagePlan("oaf_finetune", model="oaf", epochs=epochs("stage3_epochs"),
+                          weight=1.0 - share if share else None))
+
     def fit(self, data: Any, trainer: Trainer) -> None:
-        epochs = trainer.default_epochs
-        self.stage1_epochs = int(self.options.get("stage1_epochs", 0)) or epochs
+        plan = trainer.plan(self.training_stages(), data.train)
+        if float(self.options.get("pretrain_share", 0.0)) and plan.protocol.value != "updates":
+            raise UserError(f"--set pretrain_share={self.options['pretrain_share']}: splits the OAF's updates under "
+                            "preset.budget=updates only; under budget=paper each stage has its own epochs")
+        self.stage_epochs = {budget.stage: budget.epochs for budget in plan.stages}
+        self.stage1_epochs = self.stage_epochs["oaf_pretrain"]
         self._alpha = alpha_schedule(self.options.get("alpha_schedule", AlphaSchedule.PAPER), self.stage1_epochs)
-        self.stage_epochs = {"oaf_pretrain": self.stage1_epochs}
-        trainer.fit(TrainTask(modules={"oaf": self.oaf}, loss=self.stage1_loss), data.train,
-                    stage="oaf_pretrain", epochs=self.stage1_epochs)
+        full = self.protocol.t_obs
+        trainer.fit(TrainTask(modules={"oaf": self.oaf}, loss=self.stage1_loss, val_predict=self.predict,
+                              val_length=full), data.train, stage="oaf_pretrain")
         if self.tbm is None:
             return
-        self.stage_epochs["tbm"] = int(self.options["stage2_epochs"]) or epochs
-        self.stage_epochs["oaf_finetune"] = int(self.options["stage3_epochs"]) or epochs
-        trainer.fit(TrainTask(modules={"tbm": self.tbm}, loss=self.stage2_loss), data.train,
-                    stage="tbm", epochs=self.stage_epochs["tbm"])
-        trainer.fit(TrainTask(modules={"oaf": self.oaf}, loss=self.stage3_loss, frozen={"tbm": self.tbm}),
-                    data.train, stage="oaf_finetune", epochs=self.stage_epochs["oaf_finetune"])
+        trainer.fit(TrainTask(modules={"tbm": self.tbm}, loss=self.stage2_loss), data.train, stage="tbm")
+        trainer.fit(TrainTask(modules={"oaf": self.oaf}, loss=self.stage3_loss, frozen={"tbm": self.tbm},
+                              val_predict=self.predict, val_length=full), data.train, stage="oaf_finetune")
 
     def predict(self, batch: dict, obs_len: int) -> Prediction:
         """``obs_len < H`` (full method): TBM → completed history → OAF; else OAF alone."""
@@ -257,6 +288,7 @@ def _per_length_terms(lengths: Sequence[int], values: Sequence[Tensor]) -> dict[
 
 
 _COMMON_OPTIONS = {"length_reduction": LengthReduction.SUM, "stage1_epochs": 0}
+_SPLIT_OPTIONS = {"stage2_epochs": 0, "stage3_epochs": 0, "pretrain_share": 0.0}  # the three-stage method's
 
 
 @register_method("tapd")
@@ -268,8 +300,8 @@ class TaPD(_TaPDBase):
     order = 90
     use_pkd = True
     use_tbm = True
-    default_options = {**_COMMON_OPTIONS, "alpha_schedule": AlphaSchedule.PAPER, "finetune_norm": FinetuneNorm.OBSERVED,
-                       "stage2_epochs": 0, "stage3_epochs": 0, "tbm_modes": 6, "tbm_focal_weight": 1.0}
+    default_options = {**_COMMON_OPTIONS, **_SPLIT_OPTIONS, "alpha_schedule": AlphaSchedule.PAPER,
+                       "finetune_norm": FinetuneNorm.OBSERVED, "tbm_modes": 6, "tbm_focal_weight": 1.0}
 
 
 @register_method("tapd-oaf")

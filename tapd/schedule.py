@@ -2,7 +2,8 @@
 
 ``paper`` (default): cosine annealing, exactly the paper's formula
 ``α(e) = ½ (1 − cos(e π / E))`` with ``e`` the current epoch and ``E`` the number of
-pre-training (stage-1) epochs. The paper does not say whether ``e`` counts from 0 or 1; we use
+pre-training (stage-1) epochs — the stage's planned length, fractional when an update budget ends
+inside an epoch (``budget=updates``). The paper does not say whether ``e`` counts from 0 or 1; we use
 the trainer's 0-based epoch index (PyTorch Lightning's ``current_epoch``, which the public code's
 trainer also reads), so α = 0 during the first epoch and α → 1 as e → E. α is constant within an
 epoch (the paper's schedule is per epoch).
@@ -35,7 +36,7 @@ CODE_ALPHA_END: Final = 0.5
 CODE_ALPHA_WARMUP_EPOCHS: Final = 10
 
 
-def paper_alpha(epoch: float, total_epochs: int) -> float:
+def paper_alpha(epoch: float, total_epochs: float) -> float:
     """``½ (1 − cos(e π / E))``, with ``e`` clipped to ``[0, E]``."""
     if total_epochs <= 0:
         raise ValueError(f"paper_alpha: total_epochs must be positive, got {total_epochs}")
@@ -43,7 +44,7 @@ def paper_alpha(epoch: float, total_epochs: int) -> float:
     return 0.5 * (1.0 - math.cos(e * math.pi / total_epochs))
 
 
-def code_alpha(epoch: float, total_epochs: int | None = None) -> float:
+def code_alpha(epoch: float, total_epochs: float | None = None) -> float:
     """The public code's ramp 0.05 → 0.5 over the first 10 epochs, then 0.5 (``total_epochs`` unused)."""
     e = max(float(epoch), 0.0)
     if e >= CODE_ALPHA_WARMUP_EPOCHS:
@@ -56,7 +57,7 @@ ALPHA_SCHEDULES: Final[dict[AlphaSchedule, Callable[..., float]]] = {
     AlphaSchedule.PAPER: paper_alpha, AlphaSchedule.CODE: code_alpha}
 
 
-def alpha_schedule(name: "AlphaSchedule | str", total_epochs: int) -> Callable[[int], float]:
+def alpha_schedule(name: "AlphaSchedule | str", total_epochs: float) -> Callable[[int], float]:
     """``epoch -> α`` for a schedule (``paper`` | ``code``) over ``total_epochs`` stage-1 epochs."""
     fn = ALPHA_SCHEDULES[AlphaSchedule.parse(name, "alpha_schedule")]
     return lambda epoch: fn(epoch, total_epochs)

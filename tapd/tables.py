@@ -19,6 +19,7 @@ from __future__ import annotations
 from typing import Final, Optional, Sequence
 
 from lengthbench.reporting.methods import declare_ablation_variants, method_label
+from lengthbench.reporting.tables.budget import setup_section
 from lengthbench.reporting.tables.groups import RunGroup, choose_configs, on_demo_with_default_lengths, require_groups
 from lengthbench.reporting.tables.kinds import register_table_kind
 from lengthbench.reporting.tables.model import Table
@@ -31,6 +32,7 @@ from lengthbench.reporting.tables.rows import (
     length_columns,
     method_rows,
     rows_by,
+    several_setups,
 )
 from tapd.method import TaPD, TaPDOAF, TaPDPS
 
@@ -60,8 +62,10 @@ def build_ablation(groups: Sequence[RunGroup], metrics: tuple[str, ...] = DEFAUL
     require_groups(groups, f"ablation: no records of {', '.join(order[:-1])} or {order[-1]}; "
                            f"`lengthbench compare --methods {','.join(order)} --dataset sim-av2` writes them")
     rows = rows_by(groups, lambda g: (order.index(g.method),))
+    several = several_setups(rows)
     specs = [RowSpec([CHECK if on else "" for on in ABLATION_SWITCHES[order[i]]], order[i], by,
-                     setting=_setting(ABLATION_SWITCHES[order[i]])) for (i,), by in rows.items()]
+                     section=setup_section("", setup, several), setting=_setting(ABLATION_SWITCHES[order[i]]))
+             for (setup, (i,)), by in rows.items()]
     columns = length_columns(groups, metrics, backfill=False, all_lengths=False)
     table = Table("ablation", f"Ablation of TaPD ({caption_metrics(metrics)}): PS parameter sharing, "
                   "PKD progressive distillation (OAF), TBM temporal backfilling", list(COMPONENTS), columns,
@@ -94,12 +98,13 @@ def build_combination(groups: Sequence[RunGroup], metrics: tuple[str, ...] = DEF
               + choose_configs(tapd, lambda g: (g.train_lengths,), notes))
     rows = rows_by(chosen, lambda g: (g.method != BASELINE, len(_combination_key(g)), _combination_key(g))
                    if g.method != BASELINE else (False, 0, ()))
-    specs = []
-    for (is_tapd, _, positions), by in rows.items():
+    specs, several = [], several_setups(rows)
+    for (setup, (is_tapd, _, positions)), by in rows.items():
         label = method_label(TaPD.name, "demo") + f"-{len(positions)}" if is_tapd else method_label(BASELINE, "demo")
         texts = list(dict.fromkeys(_combination_text(g.train_lengths) for g in by.values()))
         text = "; ".join(texts) if is_tapd else "-"
-        specs.append(RowSpec([label, text], TaPD.name if is_tapd else BASELINE, by, setting=text))
+        specs.append(RowSpec([label, text], TaPD.name if is_tapd else BASELINE, by, setting=text,
+                             section=setup_section("", setup, several)))
     columns = length_columns(chosen, metrics, backfill=False, all_lengths=False)
     table = Table("combination", f"TaPD trained on different length combinations ({caption_metrics(metrics)})",
                   ["Method", "Combination"], columns, build_rows(specs, columns, backfill=False))

@@ -115,3 +115,11 @@ def test_threads_are_split_between_jobs() -> None:
     from lengthbench.engine.sweep import threads_per_job
 
     assert [threads_per_job(jobs, cpus=8) for jobs in (1, 2, 3, 16)] == [8, 4, 2, 1]
+
+
+def test_seeds_default_to_three_on_built_in_data_and_one_on_real_data(tmp_path) -> None:
+    configs = compare_module.compare_configs(_args(tmp_path).__class__(**{**vars(_args(tmp_path)),
+                                                                          "dataset": "sim-av2,av2"}))
+    assert sorted((c.dataset, c.seed) for c in configs) == [("av2", 0), ("sim-av2", 0), ("sim-av2", 1),
+                                                           ("sim-av2", 2)]
+    assert [c.seed for c in compare_module.compare_configs(_args(tmp_path, "--seeds", "5"))] == [5]

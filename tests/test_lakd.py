@@ -31,6 +31,7 @@ from baselines.lakd import (
     soft_mask_xi,
 )
 from lengthbench.backbones.demo import CONFIGS, DeMoConfig
+from lengthbench.core.budget import plan_budget
 from lengthbench.core.errors import UserError
 from lengthbench.core.method import MethodContext, truncated_loss
 from lengthbench.core.presets import PRESETS
@@ -48,6 +49,8 @@ TINY = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_
 SMOKE_SMALLER = ["--set", "preset.train_size=8", "--set", "preset.batch_size=4", "--set", "preset.val_size=4",
                  "--set", "preset.eval_batch_size=4"]
 PRESET = PRESETS["smoke"].with_overrides({"batch_size": "4"})
+# The paper's schedule (each epoch whole, M updates per batch): the per-epoch tests below need whole epochs.
+PAPER = PRESET.with_overrides({"budget": "paper"})
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -208,6 +211,7 @@ class RecordingControl:
     around the hook."""
 
     stage, step = "main", 0
+    updates_left = 3  # a budget with room for every copy of the batch
 
     def __init__(self, method: LaKD) -> None:
         self.method = method
@@ -258,21 +262,24 @@ def test_focal_error_and_latent_kl() -> None:
     assert float(latent_kl(v, torch.zeros(3, 8), torch.zeros(3, dtype=torch.bool))) == 0.0
 
 
-def test_fit_takes_m_optimizer_steps_per_batch(context, tmp_path, monkeypatch) -> None:
+@pytest.mark.parametrize("preset, updates, batches", [(PAPER, 2 * 3, 2), (PRESET, 2, 1)], ids=["paper", "updates"])
+def test_fit_takes_m_optimizer_steps_per_batch(context, tmp_path, monkeypatch, preset, updates, batches) -> None:
+    """Paper: 2 batches × M = 3 copies. Updates: U = 1 epoch × 2 steps = 2 updates, one batch of 2 copies."""
     method = LaKD(context)
-    run = EpochTrainer(PRESET, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2", log=lambda s: None)
+    run = EpochTrainer(preset, tmp_path, torch.device("cpu"), seed=0, protocol_name="av2", log=lambda s: None)
     steps = []
     original = torch.optim.AdamW.step
     monkeypatch.setattr(torch.optim.AdamW, "step", lambda self, *a, **k: (steps.append(1), original(self, *a, **k))[1])
     method.fit(TrainData(train=FakeSamples(8, t_obs=8, t_fut=6, lanes=5, points=10), val=None), run)
-    assert len(steps) == 2 * 3  # 2 batches x M = 3 copies
+    assert len(steps) == updates and len(run.log_rows("main")) == batches
+    assert run.training_record()["models"]["backbone"]["updates"] == updates
     assert method.gates is None  # hooks removed after training
     assert method.predict(tiny_batch(), 3).traj.shape == (4, 6, 6, 2)
 
 
 def test_record_notes_hold_xi_per_epoch_and_a_caveat_when_the_mask_never_activates(context, tmp_path) -> None:
     method = LaKD(context)
-    run = EpochTrainer(PRESET.with_overrides({"epochs": "2"}), tmp_path, torch.device("cpu"), seed=0,
+    run = EpochTrainer(PAPER.with_overrides({"epochs": "2"}), tmp_path, torch.device("cpu"), seed=0,
                        protocol_name="av2",
                   log=lambda s: None)
     method.fit(TrainData(train=FakeSamples(8, t_obs=8, t_fut=6, lanes=5, points=10), val=None), run)
@@ -291,7 +298,7 @@ class _Killed(Exception):
 def test_xi_history_survives_a_resume(context, tmp_path, monkeypatch) -> None:
     """Killed at the first step of epoch 2, resumed from the epoch-1 checkpoint: epoch 1's ξ stays."""
     data = TrainData(train=FakeSamples(8, t_obs=8, t_fut=6, lanes=5, points=10), val=None)  # 2 steps per epoch
-    preset = PRESET.with_overrides({"epochs": "2"})
+    preset = PAPER.with_overrides({"epochs": "2"})
     monkeypatch.setattr(lakd_module, "soft_mask_xi", lambda l_reg, gamma: 0.25)
     first = LaKD(context)
     step = first.train_step
@@ -348,6 +355,9 @@ def test_the_xi_history_comes_from_the_trainers_step_log(context) -> None:
 
         def __init__(self, rows):
             self.rows = rows
+
+        def plan(self, stages, data):
+            return plan_budget(stages, "paper", epochs=1, steps_per_epoch=1)
 
         def fit(self, task, data, stage="main", epochs=None):
             assert task.custom_step is not None and stage == "main"

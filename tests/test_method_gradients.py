@@ -171,6 +171,7 @@ class _Control:
 
     def __init__(self, probe: StageProbe, task: TrainTask, stage: str) -> None:
         self.probe, self.task, self.stage, self.step = probe, task, stage, 0
+        self.updates_left = task.updates_per_batch  # one batch: every update the task takes per batch
 
     def autocast(self):
         return contextlib.nullcontext()

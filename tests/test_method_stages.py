@@ -143,6 +143,9 @@ class StageSnapshots:
     def _state(self) -> dict[str, dict]:
         return {name: {k: v.detach().clone() for k, v in m.state_dict().items()} for name, m in self._modules.items()}
 
+    def plan(self, stages, data):
+        return self._trainer.plan(stages, data)
+
     def fit(self, task, data, stage="main", epochs=None) -> None:
         self.tasks[stage] = task
         self.before[stage] = self._state()
@@ -171,7 +174,8 @@ def test_tapd_stage3_trains_the_oaf_and_leaves_the_tbm_bitwise_unchanged(backbon
     probe = StageSnapshots(trainer, {"oaf": method.oaf, "tbm": method.tbm})
     method.fit(TrainData(train=FakeSamples(8, seed=1, **SHAPE), val=None), probe)
     assert list(probe.tasks) == ["oaf_pretrain", "tbm", "oaf_finetune"]
-    assert len(trainer.log_rows("oaf_finetune")) == 4  # 2 epochs × 2 steps: stage 3 really optimised
+    # U = 2 epochs × 2 steps = 4 OAF updates, half of them fine-tuning: stage 3 really optimised
+    assert len(trainer.log_rows("oaf_finetune")) == 2 and len(trainer.log_rows("tbm")) == 4
 
     before, after = probe.before["oaf_finetune"], probe.after["oaf_finetune"]
     assert _changed_keys(before["oaf"], after["oaf"]), "stage 3 did not train the OAF"

@@ -21,7 +21,8 @@ from lengthbench.engine.trainer_protocol import Trainer
 
 TINY = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
 SHAPE = dict(agents=4, lanes=6, t_obs=TINY.t_obs, t_fut=TINY.t_fut)
-PRESET = PRESETS["smoke"].with_overrides({"batch_size": "4", "eval_batch_size": "4"})
+# Two epochs of one batch: U = 2 updates, one for each of TaPD's two OAF stages.
+PRESET = PRESETS["smoke"].with_overrides({"batch_size": "4", "eval_batch_size": "4", "epochs": "2"})
 BACKBONE_CLASSES = {"demo": DeMo, "hivt": HiVT}
 LEARNED = ("ori", "it", "dto", "fln", "lakd", "clls", "tapd", "tapd-oaf", "tapd-ps")
 
@@ -46,6 +47,9 @@ class ProtocolOnly:
     @property
     def default_epochs(self) -> int:
         return self._trainer.default_epochs
+
+    def plan(self, stages, data):
+        return self._trainer.plan(stages, data)
 
     def fit(self, task, data, stage="main", epochs=None) -> None:
         self._trainer.fit(task, data, stage=stage, epochs=epochs)

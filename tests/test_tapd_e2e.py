@@ -17,7 +17,8 @@ from lengthbench.engine.evaluate import evaluate
 from lengthbench.engine.runner import TrainData
 from lengthbench.engine.trainer import EpochTrainer
 
-PRESET = PRESETS["smoke"].with_overrides({"batch_size": "4", "eval_batch_size": "4"})
+# Two epochs of one batch: U = 2 OAF updates under the update budget, one per OAF stage.
+PRESET = PRESETS["smoke"].with_overrides({"batch_size": "4", "eval_batch_size": "4", "epochs": "2"})
 SHAPE = dict(agents=4, lanes=6, t_obs=TINY.t_obs, t_fut=TINY.t_fut)
 
 

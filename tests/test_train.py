@@ -1,5 +1,6 @@
 """The trainer on a toy task: determinism, exact resume, NaN stop, weight-decay grouping, schedule,
-a stage's epoch budget, and the seam methods use (the ``Trainer`` protocol, ``StepControl``)."""
+a stage's budget (epochs under the paper protocol, U updates under the update-matched one), and the
+seam methods use (the ``Trainer`` protocol, ``StepControl``)."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from lengthbench.engine.trainer import EpochTrainer, TrainingDivergedError
 from lengthbench.engine.trainer_protocol import StepControl, Trainer, TrainTask
 
 PRESET = PRESETS["smoke"].with_overrides({"epochs": "3", "batch_size": "4", "warmup_epochs": "1"})
+PAPER = PRESET.with_overrides({"budget": "paper"})
 
 
 class Toy(nn.Module):
@@ -42,7 +44,7 @@ def _trainer(tmp_path, resume=False, preset=PRESET) -> EpochTrainer:
                         identity={"method": "toy"}, log=lambda s: None)
 
 
-def _train(tmp_path, resume=False, epochs=None, data=None, killed_at_epoch=None):
+def _train(tmp_path, resume=False, epochs=None, data=None, killed_at_epoch=None, preset=PRESET):
     torch.manual_seed(123)  # identical initial weights for every call
 
     def on_epoch_start(epoch: int) -> None:
@@ -51,7 +53,7 @@ def _train(tmp_path, resume=False, epochs=None, data=None, killed_at_epoch=None)
 
     model = Toy()
     task = TrainTask(modules={"toy": model}, loss=model.loss, on_epoch_start=on_epoch_start)
-    _trainer(tmp_path, resume).fit(task, data or FakeSamples(24), stage="main", epochs=epochs)
+    _trainer(tmp_path, resume, preset).fit(task, data or FakeSamples(24), stage="main", epochs=epochs)
     return model
 
 
@@ -157,27 +159,37 @@ def _logged_lrs(tmp_path) -> list[float]:
 
 
 @pytest.mark.parametrize("epochs", [2, 3, 5], ids=["shorter", "preset", "longer"])
-def test_a_stage_budget_spans_the_whole_schedule(tmp_path, epochs) -> None:
-    """A stage of its own length gets the preset's warm-up (capped) and a cosine decay ending at its epochs."""
-    _train(tmp_path, epochs=epochs)
+def test_a_stage_schedule_spans_its_own_updates(tmp_path, epochs) -> None:
+    """Under budget=paper a stage of its own epochs takes epochs × steps updates; its warm-up is the
+    preset's fraction of them (1 of 3 epochs) and its cosine decays to min_lr at its last update."""
+    _train(tmp_path, epochs=epochs, preset=PAPER)
     lrs = _logged_lrs(tmp_path)
     steps = 24 // 4
-    assert len(lrs) == epochs * steps
-    schedule = LRSchedule.for_stage(PRESET, epochs)
-    assert schedule.warmup_epochs == min(PRESET.warmup_epochs, epochs) and schedule.epochs == epochs
-    assert lrs == pytest.approx([schedule.at(e + s / steps) for e in range(epochs) for s in range(steps)])
-    if epochs == PRESET.epochs:  # the preset's own schedule, unchanged
-        assert lrs == pytest.approx([warmup_cosine_lr(i / steps, PRESET) for i in range(len(lrs))])
-    assert warmup_cosine_lr(epochs, schedule) == pytest.approx(PRESET.min_lr)
+    updates = epochs * steps
+    assert len(lrs) == updates
+    schedule = LRSchedule.for_stage(PAPER, updates)
+    assert schedule.warmup_updates == round(updates / 3) and schedule.updates == updates
+    assert lrs == pytest.approx([schedule.at(u) for u in range(updates)])
+    assert lrs[schedule.warmup_updates - 1] == pytest.approx(PAPER.lr), "the warm-up ends at the peak rate"
+    assert max(lrs) == pytest.approx(PAPER.lr) and schedule.at(updates) == pytest.approx(PAPER.min_lr)
+    if epochs == PAPER.epochs:  # after the warm-up: the preset's own (per-epoch) cosine, sampled per update
+        assert lrs[steps:] == pytest.approx([warmup_cosine_lr(u / steps, PAPER) for u in range(steps, updates)])
+
+
+@pytest.mark.parametrize("epochs", [2, 5], ids=["shorter", "longer"])
+def test_an_update_budget_gives_a_stage_u_updates_whatever_its_epochs(tmp_path, epochs) -> None:
+    """Under budget=updates an unplanned stage is one deployed forecaster: U = epochs × steps of the preset."""
+    _train(tmp_path, epochs=epochs)
+    assert len(_logged_lrs(tmp_path)) == PRESET.epochs * (24 // 4)
 
 
 def test_the_trainer_is_what_methods_see(tmp_path) -> None:
     trainer = _trainer(tmp_path)
     assert isinstance(trainer, Trainer) and trainer.default_epochs == PRESET.epochs
     assert trainer.log_rows("main") == []
-    _train(tmp_path, epochs=1)
+    _train(tmp_path, epochs=1, preset=PAPER)
     rows = trainer.log_rows("main")
-    assert [int(r["step"]) for r in rows] == list(range(1, 7)) and {"epoch", "lr", "total"} <= set(rows[0])
+    assert [int(r["step"]) for r in rows] == list(range(1, 7)) and {"epoch", "lr", "updates", "total"} <= set(rows[0])
 
 
 def test_a_custom_step_steps_through_the_control(tmp_path) -> None:
@@ -199,7 +211,8 @@ def test_a_custom_step_steps_through_the_control(tmp_path) -> None:
         assert any(not torch.equal(a, b) for a, b in zip(before, model.parameters(), strict=True))
         return {"total": float(loss.detach())}
 
-    _trainer(tmp_path).fit(TrainTask(modules={"toy": model}, custom_step=two_updates), FakeSamples(24), epochs=1)
+    task = TrainTask(modules={"toy": model}, custom_step=two_updates, updates_per_batch=2)
+    _trainer(tmp_path, preset=PAPER).fit(task, FakeSamples(24), epochs=1)
     assert seen == list(range(6))
 
 

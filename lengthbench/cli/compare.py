@@ -55,6 +55,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=command)
 
 
+BUILTIN_SEEDS = (0, 1, 2)
+
+
 def parse_names(text: str, flag: str) -> list[str]:
     """``"ori, it,tapd"`` → ``["ori", "it", "tapd"]`` (order kept, duplicates dropped)."""
     names = list(dict.fromkeys(x.strip() for x in text.split(",") if x.strip()))
@@ -78,13 +81,19 @@ def compare_configs(args: argparse.Namespace) -> list[RunConfig]:
     """One RunConfig per dataset × method × seed (every name checked first, so a typo trains nothing)."""
     methods = parse_names(args.methods, "--methods")
     datasets = parse_names(args.dataset, "--dataset")
-    seeds = parse_seeds(args.seeds)
     for name in methods:
         METHODS.get(name)  # an unknown name raises the registry's "did you mean" error
     for name in datasets:
         DATASETS.get(name)
     return [run_config(args, method=method, dataset=dataset, seed=seed)
-            for dataset in datasets for method in methods for seed in seeds]
+            for dataset in datasets for method in methods for seed in default_seeds(args.seeds, dataset)]
+
+
+def default_seeds(text: Optional[str], dataset: str) -> list[int]:
+    """``--seeds``, or the default: 3 seeds on built-in data (a comparison needs seeds as its unit), 1 on real."""
+    if text is not None:
+        return parse_seeds(text)
+    return list(BUILTIN_SEEDS) if DATASETS.get(dataset).kind == "sim" else [0]
 
 
 def requested_lengths(configs: Sequence[RunConfig]) -> dict[str, tuple[int, ...]]:

@@ -50,7 +50,8 @@ def add_run_options(parser: argparse.ArgumentParser, many_methods: bool = False)
     if many_methods:
         parser.add_argument("--methods", required=True, help="comma-separated method names, e.g. ori,it,fln,tapd")
         parser.add_argument("--dataset", default="sim-av2", help="dataset name(s), comma-separated (default sim-av2)")
-        parser.add_argument("--seeds", default="0", help="comma-separated seeds (default 0)")
+        parser.add_argument("--seeds", default=None,
+                            help="comma-separated seeds (default: 0,1,2 on built-in data, 0 on real data)")
     else:
         parser.add_argument("--method", required=True, help="method name (see `lengthbench list`)")
         parser.add_argument("--dataset", required=True, help="dataset name (see `lengthbench list`)")

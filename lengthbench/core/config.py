@@ -127,7 +127,8 @@ class RunConfig:
         BACKBONES.get(rest.get("backbone", "demo"))
         preset_text, option_text = split_preset_options(parse_set_options(list(set_options)))
         base = get_preset(rest.get("preset") or default_preset_name(spec.kind))
-        preset_values = {k: getattr(base.with_overrides({k: v}), k) for k, v in preset_text.items()}
+        overridden = base.with_overrides(preset_text)  # together: settings are checked against each other
+        preset_values = {k: getattr(overridden, k) for k in preset_text}
         options = {}
         for key, value in option_text.items():
             defaults = method_cls.default_options

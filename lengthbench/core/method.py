@@ -2,8 +2,10 @@
 
 A method is built from a ``MethodContext`` (protocol, backbone name and size, options, and a way
 to find another run's record), may train one or several models in ``fit`` through the engine's
-``Trainer`` protocol (``lengthbench.engine.trainer_protocol``: it calls the trainer with a task, a
-stage and its budget, and never reads the trainer's internals), and answers
+``Trainer`` protocol (``lengthbench.engine.trainer_protocol``: it declares its stages with
+``training_stages()`` — which model each updates, deployed forecaster or auxiliary, its paper
+epochs, its updates per batch (``core.budget.StagePlan``) — lets the trainer plan their budgets,
+calls the trainer with a task per stage, and never reads the trainer's internals), and answers
 ``predict(batch, obs_len)`` for any observation length in ``1..t_obs``. The evaluator truncates the
 batch before calling ``predict``; a method must not look at steps its ``obs_len`` hides (the
 evaluator hands it the truncated history, so it cannot).
@@ -165,9 +167,14 @@ class Method(abc.ABC):
         """Train every model the method needs (``data`` holds train/val datasets).
 
         ``trainer`` is a ``lengthbench.engine.trainer_protocol.Trainer``: the method calls
-        ``trainer.fit(task, data.train, stage=..., epochs=...)`` per stage and may use
+        ``trainer.plan(self.training_stages(), data.train)`` (each stage's budget, by the preset's
+        protocol), then ``trainer.fit(task, data.train, stage=...)`` per planned stage, and may use
         ``trainer.log``, ``trainer.log_rows`` and ``trainer.default_epochs``, nothing else.
         """
+
+    def training_stages(self) -> tuple[Any, ...]:
+        """The stages ``fit`` trains, in order, as ``core.budget.StagePlan``s (empty: it trains nothing)."""
+        return ()
 
     @abc.abstractmethod
     def predict(self, batch: dict, obs_len: int) -> Prediction:

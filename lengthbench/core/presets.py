@@ -12,6 +12,25 @@
   clipping (5.0) are not given by the TaPD paper and follow DeMo's code.
 
 The default preset is ``quick`` on built-in datasets and ``paper`` on real data.
+
+**Budget** (``budget``, ``updates``; ``lengthbench.core.budget`` has the rules): ``smoke`` and
+``quick`` are update-matched (``budget="updates"``): every deployed forecaster gets the same U
+optimiser updates — ``updates``, or (0) ``epochs`` × the steps per epoch of a plain method (quick on
+the built-in data: 5 × 62 = 310) — multi-stage methods split their forecaster's U across its
+stages, auxiliary models (DTO's teacher, TaPD's TBM) get their own U, and LaKD's M updates per batch
+count as M. ``paper`` follows the papers' schedules (``budget="paper"``: every stage its full
+epochs, LaKD M updates per batch). ``--set preset.budget=paper`` (or ``=updates``) switches any
+preset; the budget is part of the config hash, so both comparisons can be kept side by side. Every
+stage's learning-rate schedule spans the stage's own updates: warm-up over the first
+``warmup_epochs / epochs`` of them, then cosine decay to ``min_lr``.
+
+**Val curve** (``val_curve``, on for ``smoke`` and ``quick``): at the end of every epoch the
+trainer scores the model being trained on the run's val split at its deployed length (minADE_6 /
+minFDE_6 at t_obs; IT's models at their own lengths), logs a line and keeps the curve in the
+record (``record.training["models"][model]["val_curve"]``). It costs one forward pass of the val
+split at one length per epoch (quick, estimated from a recorded run: about 7 s — a fifth of the 36 s
+its 5-length evaluation took — per 75 s epoch of Ori on 2 cores; each record holds the measured
+``val_seconds``) and leaves training bitwise unchanged (the RNG state is restored afterwards).
 """
 
 from __future__ import annotations
@@ -19,6 +38,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Mapping, Optional
 
+from lengthbench.core.budget import BudgetProtocol
 from lengthbench.core.errors import UserError
 from lengthbench.core.options import coerce
 
@@ -39,8 +59,11 @@ class Preset:
         grad_clip: gradient-norm clip (0 disables).
         train_size, val_size: scenes per split for built-in datasets (None: the whole split).
         eval_batch_size: batch size for evaluation.
-        checkpoint_every_steps: also checkpoint every N optimiser steps (0: only per epoch).
+        checkpoint_every_steps: also checkpoint every N batches (0: only per epoch).
         amp: mixed precision on GPU.
+        budget: ``updates`` (every deployed forecaster U updates) or ``paper`` (each stage its epochs).
+        updates: U under ``budget="updates"`` (0: ``epochs`` × the steps per epoch of a plain method).
+        val_curve: score the model on the val split at the end of every epoch (the record's curve).
     """
 
     name: str
@@ -57,12 +80,22 @@ class Preset:
     eval_batch_size: int = 64
     checkpoint_every_steps: int = 0
     amp: bool = False
+    budget: str = BudgetProtocol.UPDATES.value
+    updates: int = 0
+    val_curve: bool = True
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
             raise UserError(f"preset {self.name}: epochs and batch_size must be at least 1")
         if not 0 <= self.warmup_epochs <= self.epochs:
             raise UserError(f"preset {self.name}: warmup_epochs must be in 0..epochs")
+        budget = BudgetProtocol.parse(self.budget, f"preset {self.name}: budget")
+        object.__setattr__(self, "budget", budget.value)  # a plain string in records and hashes
+        if self.updates < 0:
+            raise UserError(f"preset {self.name}: updates must be 0 (epochs x steps per epoch) or more")
+        if self.updates and budget is BudgetProtocol.PAPER:
+            raise UserError(f"preset {self.name}: updates={self.updates} applies to budget=updates only; "
+                            "drop it or set preset.budget=updates")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -92,7 +125,7 @@ PRESETS: dict[str, Preset] = {
                     warmup_epochs=1, min_lr=1e-5, grad_clip=5.0, train_size=1000, val_size=300, eval_batch_size=64),
     "paper": Preset(name="paper", backbone_size="paper", epochs=60, batch_size=16, lr=6e-4, weight_decay=0.01,
                     warmup_epochs=10, min_lr=1e-5, grad_clip=5.0, train_size=None, val_size=None,
-                    eval_batch_size=32, checkpoint_every_steps=2000, amp=False),
+                    eval_batch_size=32, checkpoint_every_steps=2000, amp=False, budget="paper", val_curve=False),
 }
 
 

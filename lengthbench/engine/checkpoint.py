@@ -3,7 +3,9 @@
 A training checkpoint (``checkpoints/<stage>/latest.pt`` after every epoch and every N steps,
 ``final.pt`` when the stage is done) holds the modules, the optimiser, the GradScaler, every RNG
 state and where in the epoch training stopped, plus the run's identity (method, config hash) and
-protocol, so that a checkpoint of another run is refused rather than silently resumed.
+protocol, so that a checkpoint of another run is refused rather than silently resumed, and the
+stage's progress (updates, samples, seconds and val curve so far), so that a resumed run counts
+the work its model holds exactly once.
 """
 
 from __future__ import annotations
@@ -94,9 +96,10 @@ class StageCheckpoints:
 
     def save(self, path: Path, stage: str, modules: Mapping[str, nn.Module], optimizer: torch.optim.Optimizer,
              scaler: Optional[torch.amp.GradScaler], epoch: int, step_in_epoch: int,
-             rng_by_rank: Optional[list] = None) -> None:
+             rng_by_rank: Optional[list] = None, progress: Optional[Mapping[str, Any]] = None) -> None:
         """Everything a resume needs, at the start of ``(epoch, step_in_epoch)``; ``rng_by_rank``:
-        every process's RNG state (multi-process runs), else this process's."""
+        every process's RNG state (multi-process runs), else this process's; ``progress``: the
+        stage's counts so far (plain numbers, lists and dicts)."""
         state = {
             "checkpoint_version": CHECKPOINT_VERSION,
             "stage": stage,
@@ -109,6 +112,7 @@ class StageCheckpoints:
             "scaler": scaler.state_dict() if scaler is not None else {},
             "rng": rng_state(),
             "rng_by_rank": rng_by_rank or [],
+            "progress": dict(progress or {}),
         }
         atomic_torch_save(state, path)
 
@@ -129,13 +133,13 @@ class StageCheckpoints:
         return state
 
     def restore(self, path: Path, modules: Mapping[str, nn.Module], optimizer: torch.optim.Optimizer,
-                scaler: Optional[torch.amp.GradScaler], rank: int = 0) -> tuple[int, int]:
+                scaler: Optional[torch.amp.GradScaler], rank: int = 0) -> tuple[int, int, dict[str, Any]]:
         """Load modules, optimiser, scaler and this ``rank``'s RNG states; returns ``(epoch,
-        step_in_epoch)`` to continue at."""
+        step_in_epoch, progress)``: where to continue and the stage's counts at that point."""
         state = self.load_modules(path, modules)
         optimizer.load_state_dict(state["optimizer"])
         if scaler is not None and state.get("scaler"):
             scaler.load_state_dict(state["scaler"])
         by_rank = state.get("rng_by_rank") or []
         set_rng_state(by_rank[rank] if rank < len(by_rank) else state["rng"])
-        return int(state["epoch"]), int(state["step_in_epoch"])
+        return int(state["epoch"]), int(state["step_in_epoch"]), dict(state.get("progress") or {})

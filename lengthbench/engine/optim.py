@@ -1,4 +1,4 @@
-"""The optimiser's settings: DeMo's weight-decay grouping and the warm-up + cosine schedule."""
+"""The optimiser's settings: DeMo's weight-decay grouping and the warm-up + cosine schedule (per update)."""
 
 from __future__ import annotations
 
@@ -38,31 +38,38 @@ def param_groups(modules: Mapping[str, nn.Module], weight_decay: float) -> list[
 
 @dataclass(frozen=True)
 class LRSchedule:
-    """Linear warm-up over ``warmup_epochs``, then cosine decay from ``lr`` to ``min_lr`` at ``epochs``."""
+    """Per optimiser update: linear warm-up over ``warmup_updates``, then cosine decay from ``lr`` to
+    ``min_lr`` at ``updates`` (the stage's own number of updates)."""
 
     lr: float
     min_lr: float
-    warmup_epochs: int
-    epochs: int
+    warmup_updates: int
+    updates: int
 
     @classmethod
-    def for_stage(cls, preset: Preset, epochs: int) -> "LRSchedule":
-        """The preset's schedule spanning a stage of ``epochs`` epochs (warm-up capped at them)."""
-        return cls(lr=preset.lr, min_lr=preset.min_lr, warmup_epochs=min(preset.warmup_epochs, epochs), epochs=epochs)
+    def for_stage(cls, preset: Preset, updates: int) -> "LRSchedule":
+        """The preset's schedule stretched over a stage of ``updates`` updates: warm-up over the same
+        fraction of them as the preset's ``warmup_epochs`` of its ``epochs``, then cosine decay."""
+        warmup = round(updates * preset.warmup_epochs / preset.epochs)
+        return cls(lr=preset.lr, min_lr=preset.min_lr, warmup_updates=min(warmup, updates), updates=updates)
 
-    def at(self, epoch_float: float) -> float:
-        return warmup_cosine_lr(epoch_float, self)
+    def at(self, update: int) -> float:
+        """The learning rate of update ``update`` (0-based): ``lr · (u + 1) / warmup`` during the warm-up, then
+        the cosine from ``lr`` at the warm-up's end towards ``min_lr`` at ``updates``."""
+        if update < self.warmup_updates:
+            return self.lr * (update + 1) / self.warmup_updates
+        return _cosine(update - self.warmup_updates, self.updates - self.warmup_updates, self.lr, self.min_lr)
 
 
-def warmup_cosine_lr(epoch_float: float, schedule: "LRSchedule | Preset") -> float:
-    """Learning rate at a fractional epoch: linear warm-up, then cosine decay to ``min_lr``.
+def _cosine(done: float, span: float, lr: float, min_lr: float) -> float:
+    progress = min(max(done / max(span, 1e-9), 0.0), 1.0)
+    return min_lr + 0.5 * (lr - min_lr) * (1.0 + math.cos(math.pi * progress))
 
-    ``schedule`` is an ``LRSchedule`` or a ``Preset`` (its whole-run schedule). DeMo steps its
-    schedule per epoch; stepping it per optimiser step (fractional epochs) gives the same curve,
-    sampled finer, which matters for the few epochs of the CPU presets.
-    """
-    if schedule.warmup_epochs > 0 and epoch_float < schedule.warmup_epochs:
-        return schedule.lr * (epoch_float + 1e-3) / schedule.warmup_epochs
-    span = max(schedule.epochs - schedule.warmup_epochs, 1e-9)
-    progress = min(max((epoch_float - schedule.warmup_epochs) / span, 0.0), 1.0)
-    return schedule.min_lr + 0.5 * (schedule.lr - schedule.min_lr) * (1.0 + math.cos(math.pi * progress))
+
+def warmup_cosine_lr(epoch_float: float, preset: Preset) -> float:
+    """A preset's whole-run schedule at a fractional epoch (its warm-up and decay in epochs, as DeMo
+    writes it): linear warm-up over ``warmup_epochs``, then cosine decay to ``min_lr`` at ``epochs``.
+    Training uses ``LRSchedule`` (per update, over each stage's own updates); this is the reference curve."""
+    if preset.warmup_epochs > 0 and epoch_float < preset.warmup_epochs:
+        return preset.lr * (epoch_float + 1e-3) / preset.warmup_epochs
+    return _cosine(epoch_float - preset.warmup_epochs, preset.epochs - preset.warmup_epochs, preset.lr, preset.min_lr)

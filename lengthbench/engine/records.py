@@ -39,7 +39,8 @@ __all__ = [
 ]
 
 # 2: checkpoint relative to the record's folder, with checkpoint_sha256.
-SCHEMA_VERSION = 2
+# 3: training (the budget protocol and every trained model's updates, samples, seconds, val curve).
+SCHEMA_VERSION = 3
 
 
 def _canonical(value: Any) -> Any:
@@ -110,6 +111,15 @@ class RunRecord:
     ``metrics`` maps an observation length (as a string key in JSON, an int here) to
     ``{metric: mean}``, plus ``"count"`` samples; ``backfill_metrics`` likewise for methods
     that reconstruct the past.
+
+    ``training`` is what the trainer counted (``engine.progress.training_record``): ``protocol``
+    (``updates`` or ``paper``), ``target_updates`` (U), ``steps_per_epoch``, ``batch_size``,
+    ``world_size``, ``warmup_fraction`` and ``models``: per trained model (``"oaf"``, ``"tbm"``,
+    ``"backbone"``, ``"len10"`` …) ``deployed`` (a forecaster at evaluation, or auxiliary),
+    ``updates``, ``samples``, ``seconds``, ``val_seconds``, its ``stages`` (each with its planned and
+    taken updates, batches, samples, epochs and seconds) and its ``val_curve`` (one point per epoch:
+    stage, epoch, updates, samples, obs_len, minADE_6, minFDE_6). ``{}`` for a run that trains
+    nothing and in records written before schema 3.
     """
 
     method: str
@@ -123,6 +133,7 @@ class RunRecord:
     git_revision: str = field(default_factory=git_revision)
     versions: dict[str, str] = field(default_factory=package_versions)
     timings: dict[str, float] = field(default_factory=dict)
+    training: dict[str, Any] = field(default_factory=dict)
     checkpoint: Optional[str] = None
     checkpoint_sha256: Optional[str] = None
     notes: dict[str, Any] = field(default_factory=dict)
@@ -200,7 +211,7 @@ class RunRecord:
 _FIELD_TYPES: dict[str, tuple[type, ...]] = {
     "method": (str,), "dataset": (str,), "protocol": (dict,), "config": (dict,), "seed": (int,),
     "metrics": (dict,), "backfill_metrics": (dict,), "config_hash": (str,), "git_revision": (str,),
-    "versions": (dict,), "timings": (dict,), "checkpoint": (str, type(None)),
+    "versions": (dict,), "timings": (dict,), "training": (dict,), "checkpoint": (str, type(None)),
     "checkpoint_sha256": (str, type(None)), "notes": (dict,),
     "status": (str,), "created_at": (str,), "schema_version": (int,),
 }

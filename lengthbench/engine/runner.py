@@ -258,7 +258,8 @@ def _train_and_evaluate(spec: RunConfig, method: Method, dataset, preset: Preset
     val = _split_rank0_first(spec, "val", *splits["val"], workers)
     run_dir = store.run_dir(spec.dataset, spec.method, hash_, spec.seed)
     trainer = Trainer(preset, run_dir, device, seed=spec.seed, resume=spec.resume, protocol_name=protocol.name,
-                      identity={"method": spec.method, "config_hash": hash_}, log=log)
+                      identity={"method": spec.method, "config_hash": hash_}, log=log, val_data=val,
+                      val_protocol=protocol)
     checkpoint: Optional[Path] = None
     checkpoint_sha256: Optional[str] = None
     if method.needs_training:
@@ -280,7 +281,7 @@ def _train_and_evaluate(spec: RunConfig, method: Method, dataset, preset: Preset
     timings["total_s"] = time.perf_counter() - started
     record = RunRecord(method=spec.method, dataset=spec.dataset, protocol=_protocol_dict(protocol),
                        config=config, seed=spec.seed, metrics=result.metrics, backfill_metrics=result.backfill,
-                       config_hash=hash_, timings=timings,
+                       config_hash=hash_, timings=timings, training=trainer.training_record(),
                        checkpoint=checkpoint.name if checkpoint else None,  # relative to the record's folder
                        checkpoint_sha256=checkpoint_sha256,
                        notes={**method.record_notes(), "world_size": world, "device": str(device),

@@ -22,7 +22,7 @@ from lengthbench.reporting.tables.groups import (
 )
 from lengthbench.reporting.tables.model import Column, Entry, Row, Stat, Table, rank_table
 from lengthbench.reporting.tables.reference import load_reference, reference_metric
-from lengthbench.reporting.tables.rows import build_rows, method_rows, seed_note
+from lengthbench.reporting.tables.rows import budget_notes, build_rows, check_setups, method_rows, seed_note
 from lengthbench.reporting.tables.significance import attach_tests
 
 __all__ = ["FIXED_LENGTH_METRICS", "build_fixed_length"]
@@ -74,15 +74,17 @@ def build_fixed_length(groups: Sequence[RunGroup], metrics: Sequence[str] = FIXE
     table = Table("fixed-length", "Full-history accuracy: our runs above the TaPD paper's published numbers "
                   "(minADE in the paper's convention, min over modes, in both)",
                   ["Method"], columns, build_rows(method_rows(groups, section="ours"), columns, backfill=False))
+    check_setups(table)
     rank_table(table)
     attach_tests(table)
+    training = budget_notes(table, groups)  # our rows only, before the published ones join
     shown: set[str] = set()
     for dataset in datasets:
         protocol = next(g.protocol_name for g in groups if g.dataset == dataset)
         if protocol in _PUBLISHED_SOURCES and protocol not in shown:
             shown.add(protocol)
             table.rows += _published_rows(protocol, dataset, columns)
-    table.notes = [n for n in [seed_note(groups)] if n] + table.notes + notes
+    table.notes = [n for n in [seed_note(groups)] if n] + training + table.notes + notes
     if shown:
         table.notes.append("[paper]: published numbers (leaderboards/reference) on the real validation sets with "
                            "the paper's training; not comparable with runs on other data. Their minADE_6 is the "

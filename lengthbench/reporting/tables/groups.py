@@ -3,7 +3,9 @@
 A ``RunGroup`` holds the seeds of one (dataset, method, config hash); its ``stat`` is the seed
 statistic a cell shows. When a dataset holds several configs of one method for a table,
 ``choose_configs`` keeps the one with the most seeds (then the newest) and names the others in a
-note. ``NoRecords`` is what a table kind raises when it has nothing to show.
+note — per training setup (preset and budget protocol, ``tables.budget``), so runs of another
+setup are kept for their own section, never swapped in silently. ``NoRecords`` is what a table
+kind raises when it has nothing to show.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Callable, Iterable, Optional, Sequence
 
 from lengthbench.core.errors import DataError, UserError
 from lengthbench.engine.records import ResultStore, RunRecord
+from lengthbench.reporting.tables.budget import TrainingSetup, record_setup
 from lengthbench.reporting.tables.model import Caveat, SeedRun, Stat
 
 __all__ = ["NoRecords", "RunGroup", "record_caveats", "group_records", "load_records", "require_groups",
@@ -69,6 +72,11 @@ class RunGroup:
     def default_lengths(self) -> bool:
         """Trained on the protocol's standard lengths (or trains nothing)."""
         return self.train_lengths is None or not self.standard_lengths or self.train_lengths == self.standard_lengths
+
+    @property
+    def setup(self) -> Optional[TrainingSetup]:
+        """The preset and budget protocol the seeds trained under (None: the method trains nothing)."""
+        return record_setup(self.records[0])
 
     @property
     def newest(self) -> str:
@@ -156,18 +164,20 @@ def on_demo_with_default_lengths(group: RunGroup) -> bool:
 
 
 def choose_configs(groups: Sequence[RunGroup], key: Callable[[RunGroup], tuple], notes: list[str]) -> list[RunGroup]:
-    """One group per ``(dataset, key(group))``: most seeds, then newest; the others are named in ``notes``."""
+    """One group per ``(dataset, key(group), training setup)``: most seeds, then newest; the others
+    are named in ``notes``."""
     chosen: dict[tuple, list[RunGroup]] = {}
     for group in groups:
-        chosen.setdefault((group.dataset, key(group)), []).append(group)
+        chosen.setdefault((group.dataset, key(group), group.setup), []).append(group)
     kept = []
-    for (dataset, _), candidates in chosen.items():
+    for (dataset, _, _), candidates in chosen.items():
         candidates.sort(key=lambda g: (len(g.records), g.newest), reverse=True)
         kept.append(candidates[0])
         if len(candidates) > 1:
             others = ", ".join(g.config_hash for g in candidates[1:])
+            seeds = len(candidates[0].records)
             notes.append(f"{candidates[0].method} on {dataset}: showing config {candidates[0].config_hash} "
-                         f"({len(candidates[0].records)} seeds); also in the store: {others}")
+                         f"({seeds} seed{'s' if seeds != 1 else ''}); also in the store: {others}")
     return kept
 
 

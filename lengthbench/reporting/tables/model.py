@@ -153,6 +153,10 @@ class Row:
         source: ``"ours"`` or the paper table label of a published row.
         caveats: the caveats recorded by the runs behind the row (every dataset and seed).
         marks: footnote labels (``c1`` …) of those caveats, printed after the first stub cell.
+        setups: the training setups (``tables.budget.TrainingSetup``) of the row's trained runs;
+            one at most for a row built by ``build_rows``.
+        updates: each run's counted updates per model (``tables.budget.updates_text``), for the
+            budget footnote.
     """
 
     stub: list[str]
@@ -166,6 +170,8 @@ class Row:
     source: str = "ours"
     caveats: list[Caveat] = field(default_factory=list)
     marks: list[str] = field(default_factory=list)
+    setups: tuple = ()
+    updates: list[str] = field(default_factory=list)
 
 
 @dataclass

@@ -16,6 +16,8 @@
   ``p_value`` and Holm-adjusted ``p_adjusted``, the ``estimate`` (best − second) with its
   ``ci_low``/``ci_high``, the ``test`` (welch / paired-t), its ``unit`` (seeds / scenarios) and
   ``n_scenarios``; an untested one has the reason in ``notes``, as has a value over fewer seeds.
+  ``training`` is the row's training setup (preset and budget protocol, ``tables.budget``) and
+  ``updates`` its runs' counted updates per model (`` / ``-joined where seeds differ).
 """
 
 from __future__ import annotations
@@ -39,7 +41,8 @@ DAGGER: Final = "†"
 UNTESTED_MARK: Final = "°"
 CSV_COLUMNS: Final = ("kind", "section", "row", "method", "setting", "dataset", "config_hash", "obs_len",
                       "column", "metric", "mean", "std", "n_seeds", "rank", "lead", "p_value", "p_adjusted",
-                      "estimate", "ci_low", "ci_high", "test", "unit", "n_scenarios", "source", "notes")
+                      "estimate", "ci_low", "ci_high", "test", "unit", "n_scenarios", "source", "notes", "training",
+                      "updates")
 
 
 def format_stat(entry: Entry, digits: int) -> str:
@@ -225,10 +228,16 @@ def _caveat_notes(row: Row, dataset: str) -> list[str]:
     return out
 
 
+def _training(row: Row) -> dict[str, str]:
+    """The row's ``training`` and ``updates`` cells."""
+    return {"training": "; ".join(s.label for s in row.setups), "updates": " / ".join(dict.fromkeys(row.updates))}
+
+
 def csv_rows(table: Table) -> list[dict[str, str]]:
     """One dict per row × column × metric that has a value or is unavailable (keys ``CSV_COLUMNS``)."""
     out = []
     for row in table.rows:
+        training = _training(row)
         for column, entries in zip(table.columns, row.cells, strict=True):
             caveats = _caveat_notes(row, column.dataset)
             for entry in entries:
@@ -240,7 +249,8 @@ def csv_rows(table: Table) -> list[dict[str, str]]:
                                     "config_hash": row.config_hashes.get(column.dataset, ""),
                                     "obs_len": "" if column.obs_len is None else str(column.obs_len),
                                     "column": column.label, "metric": entry.metric, "source": row.source,
-                                    "notes": "; ".join([f"unavailable: {entry.unavailable}"] + caveats)})
+                                    "notes": "; ".join([f"unavailable: {entry.unavailable}"] + caveats),
+                                    **training})
                     continue
                 test = entry.test
                 notes = []
@@ -263,7 +273,7 @@ def csv_rows(table: Table) -> list[dict[str, str]]:
                     "ci_low": _number(test.ci_low) if test else "", "ci_high": _number(test.ci_high) if test else "",
                     "test": test.test if test else "", "unit": test.unit if test else "",
                     "n_scenarios": str(test.n_scenarios) if test else "",
-                    "source": row.source, "notes": "; ".join(notes + caveats),
+                    "source": row.source, "notes": "; ".join(notes + caveats), **training,
                 })
     return out
 

@@ -4,7 +4,12 @@ A kind picks its groups, describes its rows (``RowSpec``: stub cells, method, ``
 takes the length columns (``length_columns``: per dataset, AV2 left) and builds the rows
 (``build_rows``). ``finish_table`` ranks the cells (best bold, second underlined per column, metric
 and section), tests each best's lead where per-sample files allow (``significance``), and adds the
-seed note and the footnotes (``footnotes``). Plugins' table kinds (``tapd.tables``) use these too.
+seed note, the budget notes (``budget``: each training setup's protocol and every row's counted
+updates) and the footnotes (``footnotes``). Plugins' table kinds (``tapd.tables``) use these too.
+
+Training setups (preset and budget protocol) never mix in a ranking: ``rows_by`` keys every row by
+its setup, a kind puts each setup in its own section (``budget.setup_section``) when the table
+holds several, and ``finish_table`` refuses a section whose rows trained under different setups.
 """
 
 from __future__ import annotations
@@ -16,13 +21,15 @@ from lengthbench.core.errors import UserError
 from lengthbench.core.metrics import metric_keys
 from lengthbench.reporting.methods import method_label, method_sort_key
 from lengthbench.reporting.statistics import DEFAULT_ALPHA
-from lengthbench.reporting.tables.footnotes import add_footnotes
+from lengthbench.reporting.tables.budget import TrainingSetup, budget_note, setup_section, updates_text
+from lengthbench.reporting.tables.footnotes import add_footnotes, row_name
 from lengthbench.reporting.tables.groups import RunGroup, ordered_datasets
 from lengthbench.reporting.tables.model import Column, Entry, Row, Table, rank_table
 from lengthbench.reporting.tables.significance import attach_tests
 
 __all__ = ["DEFAULT_METRICS", "parse_metrics", "RowSpec", "length_columns", "build_rows", "rows_by",
-           "method_rows", "seed_note", "caption_metrics", "finish_table"]
+           "several_setups", "method_rows", "seed_note", "check_setups", "budget_notes", "caption_metrics",
+           "finish_table"]
 
 DEFAULT_METRICS: Final = ("minADE_6", "minFDE_6")
 
@@ -90,30 +97,81 @@ def build_rows(specs: Sequence[RowSpec], columns: Sequence[Column], backfill: bo
         rows.append(Row(stub=spec.stub, cells=cells, section=spec.section, method=spec.method, setting=spec.setting,
                         config_hashes={d: g.config_hash for d, g in spec.groups.items()},
                         run_dirs={d: list(g.run_dirs) for d, g in spec.groups.items()},
-                        caveats=[c for g in spec.groups.values() for c in g.caveats()]))
+                        caveats=[c for g in spec.groups.values() for c in g.caveats()],
+                        setups=tuple(dict.fromkeys(g.setup for g in spec.groups.values() if g.setup is not None)),
+                        updates=[updates_text(r) for g in spec.groups.values() if g.setup is not None
+                                 for r in g.records]))
     return rows
 
 
-def rows_by(groups: Sequence[RunGroup], key: Callable[[RunGroup], tuple]) -> dict[tuple, dict[str, RunGroup]]:
-    """``{row key: {dataset: group}}`` in the order of the sorted keys."""
-    rows: dict[tuple, dict[str, RunGroup]] = {}
+RowKey = tuple[Optional[TrainingSetup], tuple]
+
+
+def _setup_order(setup: Optional[TrainingSetup]) -> tuple:
+    return setup.sort_key if setup is not None else (-1,)
+
+
+def rows_by(groups: Sequence[RunGroup], key: Callable[[RunGroup], tuple]) -> dict[RowKey, dict[str, RunGroup]]:
+    """``{(training setup, row key): {dataset: group}}``, by setup, then key. Runs of two setups never
+    share a row; a run that trains nothing (no setup: cv) joins its row in every setup present."""
+    setups = sorted({g.setup for g in groups if g.setup is not None}, key=_setup_order) or [None]
+    rows: dict[RowKey, dict[str, RunGroup]] = {}
     for group in groups:
-        rows.setdefault(key(group), {})[group.dataset] = group
-    return dict(sorted(rows.items()))
+        for setup in [group.setup] if group.setup is not None else setups:
+            rows.setdefault((setup, key(group)), {})[group.dataset] = group
+    return dict(sorted(rows.items(), key=lambda item: (_setup_order(item[0][0]), item[0][1])))
+
+
+def several_setups(rows: Mapping[RowKey, object]) -> bool:
+    """Whether ``rows_by``'s rows span more than one training setup (each then needs its own section)."""
+    return len({setup for setup, _ in rows if setup is not None}) > 1
 
 
 def method_rows(groups: Sequence[RunGroup], section: str = "") -> list[RowSpec]:
-    """One row per method label (``DeMo_TaPD``), in the methods' order, datasets side by side."""
+    """One row per method label (``DeMo_TaPD``) and training setup, in the methods' order, datasets
+    side by side; a section per setup when there are several."""
     rows = rows_by(groups, lambda g: (method_sort_key(g.method), method_label(g.method, g.backbone)))
-    return [RowSpec([label], next(iter(by.values())).method, by, section=section) for (_, label), by in rows.items()]
+    several = several_setups(rows)
+    return [RowSpec([label], next(iter(by.values())).method, by, section=setup_section(section, setup, several))
+            for (setup, (_, label)), by in rows.items()]
 
 
 def seed_note(groups: Sequence[RunGroup]) -> Optional[str]:
-    """How many seeds each row averages."""
+    """How many seeds each row averages: ``mean ± std over 3 seeds per row``, ``one seed per row (no
+    std)``, or for rows of different counts ``mean ± std over seeds: 1 or 3 per row``."""
     counts = sorted({len(g.records) for g in groups})
+    if not counts:
+        return None
     if counts == [1]:
-        return "one seed per run"
-    return f"mean ± std over seeds ({'/'.join(map(str, counts))} seeds per row; n_seeds in the CSV)"
+        return "one seed per row (no std)"
+    if len(counts) == 1:
+        return f"mean ± std over {counts[0]} seeds per row (n_seeds in the CSV)"
+    listed = ", ".join(map(str, counts[:-1])) + f" or {counts[-1]}"
+    return f"mean ± std over seeds: {listed} per row, a row of one seed without std (n_seeds in the CSV)"
+
+
+def check_setups(table: Table) -> None:
+    """A ``UserError`` when a section's rows trained under different setups (a ranking across budget
+    protocols or presets would compare updates, not methods)."""
+    for section in table.sections:
+        setups = list(dict.fromkeys(s for row in table.rows_in(section) for s in row.setups))
+        if len(setups) > 1:
+            where = f"section {section!r} of " if section else ""
+            raise UserError(f"{where}table {table.kind} mixes training setups ({'; '.join(s.label for s in setups)}); "
+                            "its kind must give each setup its own section, or keep one setup in the runs folder")
+
+
+def budget_notes(table: Table, groups: Sequence[RunGroup]) -> list[str]:
+    """One note per training setup in the table: protocol, U and every row's counted updates."""
+    setups = sorted({s for row in table.rows for s in row.setups}, key=lambda s: s.sort_key)
+    notes = []
+    for setup in setups:
+        rows = [(row_name(row), row.updates) for row in table.rows if setup in row.setups]
+        records = [r for g in groups if g.setup == setup for r in g.records]
+        notes.append(budget_note(setup, rows, records))
+    if len(setups) > 1:
+        notes.append("rows of different training setups are ranked and tested only within their own section")
+    return notes
 
 
 def caption_metrics(metrics: Sequence[str]) -> str:
@@ -123,8 +181,9 @@ def caption_metrics(metrics: Sequence[str]) -> str:
 def finish_table(table: Table, groups: Sequence[RunGroup], notes: Sequence[str], backfill: bool = False,
                  alpha: float = DEFAULT_ALPHA) -> Table:
     """Rank, test the leads, and add the seed note, ``notes`` and the footnotes."""
+    check_setups(table)
     rank_table(table)
     attach_tests(table, backfill=backfill, alpha=alpha)
     note = seed_note(groups)
-    table.notes = ([note] if note else []) + table.notes + list(notes)
+    table.notes = ([note] if note else []) + budget_notes(table, groups) + table.notes + list(notes)
     return add_footnotes(table)

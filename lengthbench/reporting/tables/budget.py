@@ -1,0 +1,133 @@
+"""Training setups in tables: which preset and budget protocol a run trained under, and its updates.
+
+A ``TrainingSetup`` is what must be equal for two runs to share a ranking: the preset (its name and
+any setting that shapes training and differs from the named preset) and the budget protocol
+(``updates``: update-matched; ``paper``: the papers' schedules; ``""``: a record written before
+budgets were recorded). The table kinds never put runs of two setups in one section
+(``tables.rows.rows_by`` keys rows by setup; ``finish_table`` checks), and ``budget_notes`` writes
+one footnote per setup: the protocol, U and each row's counted updates per model
+(``record.training``), e.g. ``DeMo_TaPD 310 (oaf: oaf_pretrain 155 + oaf_finetune 155) + tbm 310``.
+A run that trains nothing (cv) has no setup and joins every section.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Final, Iterable, Mapping, Optional, Sequence
+
+from lengthbench.core.presets import PRESETS
+from lengthbench.engine.records import RunRecord
+
+__all__ = ["TrainingSetup", "record_setup", "updates_text", "budget_note", "setup_section"]
+
+# Preset settings that change no trained weight (how often to checkpoint, evaluation batch, the val curve).
+NOT_SHAPING: Final = frozenset({"name", "eval_batch_size", "checkpoint_every_steps", "val_curve"})
+_PROTOCOL_TEXT: Final = {
+    "updates": "budget updates (update-matched: every deployed forecaster gets the same U optimiser updates, "
+               "multi-stage methods split it across the stages that update it, auxiliary models get their own U)",
+    "paper": "budget paper (the papers' schedules: every stage its full epochs, LaKD M updates per batch)",
+    "": "budget not recorded (records written before budgets were; each stage trained its full epochs)",
+}
+_ORDER: Final = {"updates": 0, "paper": 1, "": 2}
+
+
+@dataclass(frozen=True, order=True)
+class TrainingSetup:
+    """A run's preset and budget protocol (see the module docstring).
+
+    Attributes:
+        budget: ``updates``, ``paper`` or ``""`` (not recorded).
+        preset: the preset's name.
+        overrides: the settings that shape training and differ from the named preset (``epochs=10``).
+    """
+
+    budget: str
+    preset: str
+    overrides: str = ""
+
+    @property
+    def sort_key(self) -> tuple:
+        return (_ORDER.get(self.budget, 3), self.preset, self.overrides)
+
+    @property
+    def preset_label(self) -> str:
+        """``preset quick`` (``, epochs=10`` for overridden settings)."""
+        return ", ".join(p for p in (f"preset {self.preset}", self.overrides) if p)
+
+    @property
+    def label(self) -> str:
+        """``preset quick, budget updates`` (``, epochs=10`` for overridden settings)."""
+        return f"{self.preset_label}, budget {self.budget or 'not recorded'}"
+
+
+def record_setup(record: RunRecord) -> Optional[TrainingSetup]:
+    """The record's setup; None for a run that trains nothing (its config holds no preset)."""
+    preset = record.config.get("preset")
+    if not isinstance(preset, Mapping):
+        return None
+    name = str(preset.get("name", "?"))
+    named = PRESETS[name].to_dict() if name in PRESETS else {}
+    differing = [f"{key}={preset[key]}" for key in sorted(preset)
+                 if key not in NOT_SHAPING and key != "budget" and key in named and preset[key] != named[key]]
+    budget = str(record.training.get("protocol") or preset.get("budget") or "")
+    return TrainingSetup(budget=budget, preset=name, overrides=", ".join(differing))
+
+
+def _model_text(name: str, model: Mapping[str, Any], named: bool) -> str:
+    """``310`` for a one-stage model, ``310 (oaf: oaf_pretrain 155 + oaf_finetune 155)`` for several,
+    ``(3 per batch)`` where a stage takes several updates per batch; ``named``: prefixed by its name
+    (auxiliary models, and deployed ones when there are several)."""
+    stages = model.get("stages") or []
+    text = str(model.get("updates", "?"))
+    if len(stages) > 1:
+        text += f" ({name}: " + " + ".join(f"{s.get('stage')} {s.get('updates')}" for s in stages) + ")"
+    per_batch = sorted({int(s.get("updates_per_batch", 1)) for s in stages} - {1})
+    if per_batch:
+        text += f" ({'/'.join(map(str, per_batch))} per batch)"
+    return f"{name} {text}" if named and len(stages) <= 1 else text
+
+
+def updates_text(record: RunRecord) -> str:
+    """A record's counted updates per model: deployed forecasters first, then ``+`` auxiliary ones;
+    several deployed models of equal counts (IT) as ``5 × 310 (len10, …)``."""
+    models = (record.training or {}).get("models")
+    if not models:
+        return "not recorded"
+    deployed = {n: m for n, m in models.items() if m.get("deployed", True)}
+    auxiliary = {n: m for n, m in models.items() if not m.get("deployed", True)}
+    counts = {m.get("updates") for m in deployed.values()}
+    if len(deployed) > 1 and len(counts) == 1 and all(len(m.get("stages") or []) <= 1 for m in deployed.values()):
+        parts = [f"{len(deployed)} × {counts.pop()} ({', '.join(deployed)})"]
+    else:
+        parts = [_model_text(n, m, named=len(deployed) > 1) for n, m in deployed.items()]
+    parts += [_model_text(n, m, named=True) for n, m in auxiliary.items()]
+    return " + ".join(parts)
+
+
+def _targets(records: Iterable[RunRecord]) -> str:
+    """``sim-av2 U=310`` per dataset (``U=310/312`` where seeds differ)."""
+    by_dataset: dict[str, list[int]] = {}
+    for record in records:
+        target = (record.training or {}).get("target_updates")
+        if target is not None and target not in by_dataset.setdefault(record.dataset, []):
+            by_dataset[record.dataset].append(int(target))
+    return "; ".join(f"{d} U={'/'.join(map(str, sorted(u)))}" for d, u in by_dataset.items() if u)
+
+
+def budget_note(setup: TrainingSetup, rows: Sequence[tuple[str, Sequence[str]]], records: Sequence[RunRecord]) -> str:
+    """One footnote for a setup: its protocol and U (from ``records``, the setup's runs), then each
+    row's counted updates per model (``rows``: row name and its runs' ``updates_text``, every dataset
+    and seed; differing counts joined by `` / ``)."""
+    targets = _targets(records)
+    head = f"training: {setup.preset_label}; {_PROTOCOL_TEXT.get(setup.budget, 'budget ' + setup.budget)}"
+    if targets and setup.budget == "updates":
+        head += f"; {targets}"
+    texts = [f"{name} {' / '.join(dict.fromkeys(counted))}" for name, counted in rows if counted]
+    return head + (". Updates counted per row: " + "; ".join(texts) if texts else "")
+
+
+def setup_section(base: str, setup: Optional[TrainingSetup], several: bool) -> str:
+    """A row's section: ``base`` alone when the table holds one setup, else the setup's label after it."""
+    if not several or setup is None:
+        return base
+    return f"{base}, {setup.label}" if base else setup.label

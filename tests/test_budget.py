@@ -1,0 +1,370 @@
+"""Training budgets: the update-matched protocol (``budget=updates``) and the papers' schedules
+(``budget=paper``) — the plan of every registered method, the updates the trainer really counts in
+real runs on a tiny built-in split (LaKD's M per batch, TaPD's split, IT's models, DTO's teacher),
+the record's per-model fields and val curve, resume, the config hash, and the tables' footnotes,
+sections and refusals."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from lengthbench.core.budget import StagePlan, plan_budget, split_in_proportion
+from lengthbench.core.config import RunConfig
+from lengthbench.core.errors import UserError
+from lengthbench.core.method import MethodContext
+from lengthbench.core.presets import PRESETS
+from lengthbench.core.registry import DATASETS, METHODS
+from lengthbench.engine.optim import LRSchedule
+from lengthbench.engine.records import ResultStore, config_hash
+from lengthbench.engine.runner import build_method, run_method
+
+LEARNED = ("ori", "it", "dto", "fln", "lakd", "clls", "tapd", "tapd-oaf", "tapd-ps")
+SIM = DATASETS.get("sim-av2").protocol
+
+# Quick on the built-in data: 1000 scenes, batch 16 → 62 steps per epoch, 5 epochs → U = 310.
+QUICK_STEPS, QUICK_EPOCHS = 62, 5
+# method → {model: (deployed, updates under "updates", updates under "paper")} at quick.
+QUICK_TABLE = {
+    "ori": {"backbone": (True, 310, 310)},
+    "it": {f"len{n}": (True, 310, 310) for n in SIM.lengths},
+    "dto": {"teacher": (False, 310, 310), "student": (True, 310, 310)},
+    "fln": {"net": (True, 310, 310)},
+    "lakd": {"backbone": (True, 310, 930)},
+    "clls": {"backbone": (True, 310, 310)},
+    "tapd": {"oaf": (True, 310, 620), "tbm": (False, 310, 310)},
+    "tapd-oaf": {"oaf": (True, 310, 310)},
+    "tapd-ps": {"oaf": (True, 310, 310)},
+}
+
+
+def test_the_table_covers_every_registered_learned_method() -> None:
+    learned = {name for name in METHODS.names() if METHODS.get(name).needs_training}
+    assert learned == set(LEARNED) == set(QUICK_TABLE), "a new learned method: give it a row here"
+
+
+@pytest.mark.parametrize("name", LEARNED)
+def test_the_plan_of_every_method_at_quick(name: str, tiny_backbones) -> None:
+    """Under ``updates`` every deployed forecaster gets U = 310 and auxiliary models their own U; under
+    ``paper`` every stage its full epochs (LaKD 3 updates per batch)."""
+    method = METHODS.get(name)(MethodContext(protocol=SIM, dataset="sim-av2", backbone_size="tiny"))
+    stages = method.training_stages()
+    for column, protocol in ((1, "updates"), (2, "paper")):
+        plan = plan_budget(stages, protocol, epochs=QUICK_EPOCHS, steps_per_epoch=QUICK_STEPS)
+        totals: dict[str, list] = {}
+        for budget in plan.stages:
+            entry = totals.setdefault(budget.model, [budget.deployed, 0])
+            entry[1] += budget.updates
+        assert {m: tuple(v) for m, v in totals.items()} == {m: (row[0], row[column])
+                                                              for m, row in QUICK_TABLE[name].items()}
+    if name == "tapd":  # the OAF's U split in proportion to the stages' epochs (1:1), or by pretrain_share
+        split = {b.stage: b.updates for b in plan_budget(stages, "updates", epochs=5, steps_per_epoch=62).stages}
+        assert split == {"oaf_pretrain": 155, "tbm": 310, "oaf_finetune": 155}
+        shared = METHODS.get(name)(MethodContext(protocol=SIM, dataset="sim-av2", backbone_size="tiny",
+                                                 options={"pretrain_share": 0.8}))
+        split = {b.stage: b.updates for b in plan_budget(shared.training_stages(), "updates", epochs=5,
+                                                          steps_per_epoch=62).stages}
+        assert split == {"oaf_pretrain": 248, "tbm": 310, "oaf_finetune": 62}
+
+
+def test_splits_add_up_and_bad_plans_are_one_line_errors() -> None:
+    assert split_in_proportion(310, [1, 1]) == [155, 155]
+    assert split_in_proportion(311, [1, 1]) == [156, 155] and sum(split_in_proportion(7, [1, 2, 4])) == 7
+    two = [StagePlan("a", model="m"), StagePlan("b", model="m")]
+    with pytest.raises(UserError, match="cannot give each of the 2 stages"):
+        plan_budget(two, "updates", epochs=1, steps_per_epoch=1)
+    with pytest.raises(UserError, match="gets no update"):
+        plan_budget([StagePlan("a", model="m", weight=1000.0), StagePlan("b", model="m", weight=1.0)],
+                    "updates", epochs=1, steps_per_epoch=2)
+    with pytest.raises(UserError, match="stage names repeat"):
+        plan_budget([StagePlan("a", model="m"), StagePlan("a", model="n")], "paper", epochs=1, steps_per_epoch=1)
+    with pytest.raises(UserError, match="choose one of updates, paper"):
+        PRESETS["quick"].with_overrides({"budget": "fair"})
+    with pytest.raises(UserError, match="applies to budget=updates only"):
+        PRESETS["quick"].with_overrides({"budget": "paper", "updates": "100"})
+    assert PRESETS["paper"].with_overrides({"budget": "updates", "updates": "100"}).updates == 100
+    assert plan_budget([StagePlan("a", model="m")], "updates", epochs=5, steps_per_epoch=62,
+                       updates=1000).stages[0].updates == 1000
+    config = RunConfig.parse("ori", "sim-av2", set_options=["preset.budget=paper"])
+    assert config.resolved_preset().budget == "paper"
+    with pytest.raises(UserError, match="applies to budget=updates only"):
+        RunConfig.parse("ori", "sim-av2", set_options=["preset.budget=paper", "preset.updates=5"])
+    with pytest.raises(UserError, match="pretrain_share"):
+        METHODS.get("tapd")(MethodContext(protocol=SIM, dataset="sim-av2", options={"pretrain_share": 1.0}))
+
+
+def test_presets_budgets_and_the_hash_differs_between_protocols(tmp_path) -> None:
+    assert (PRESETS["smoke"].budget, PRESETS["quick"].budget, PRESETS["paper"].budget) == ("updates", "updates",
+                                                                                          "paper")
+    assert PRESETS["quick"].val_curve and not PRESETS["paper"].val_curve
+    hashes = set()
+    for budget in ("updates", "paper"):
+        spec = RunConfig(method="ori", dataset="sim-av2", preset="smoke", preset_overrides={"budget": budget},
+                         runs_dir=str(tmp_path))
+        hashes.add(config_hash(build_method(spec)[3]))
+    assert len(hashes) == 2
+
+
+# ------------------------------------------------------------------------------ real runs, tiny
+# 8 training scenes in batches of 4 → 2 steps per epoch; 2 epochs → U = 4; warm-up 1 of 2 epochs.
+TINY_PRESET = {"backbone_size": "tiny", "train_size": 8, "val_size": 4, "batch_size": 4, "eval_batch_size": 4,
+               "epochs": 2, "warmup_epochs": 1}
+TRAIN_LENGTHS = (10, 30, 50)  # three keep IT, FLN and TaPD small, and give LaKD its M = 3 copies
+# method → {model: (deployed, updates under "updates", under "paper")} at TINY_PRESET.
+TINY_TABLE = {
+    "ori": {"backbone": (True, 4, 4)},
+    "it": {"len10": (True, 4, 4), "len30": (True, 4, 4), "len50": (True, 4, 4)},
+    "dto": {"teacher": (False, 4, 4), "student": (True, 4, 4)},
+    "fln": {"net": (True, 4, 4)},
+    "lakd": {"backbone": (True, 4, 12)},
+    "clls": {"backbone": (True, 4, 4)},
+    "tapd": {"oaf": (True, 4, 8), "tbm": (False, 4, 4)},
+    "tapd-oaf": {"oaf": (True, 4, 4)},
+    "tapd-ps": {"oaf": (True, 4, 4)},
+}
+
+
+@pytest.fixture(scope="module")
+def tiny_demo():
+    """The ``tiny`` DeMo size (a few thousand parameters) for this module's in-process runs, on one thread."""
+    from lengthbench.backbones import CONFIGS, DeMoConfig
+
+    config = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
+                        mode_cross=1, mode_self=1, hybrid_cross=1, hybrid_self=1, hybrid_mode_self=1, hybrid_mamba=1,
+                        d_state=4, embed_hidden=8, lane_hidden=(16, 16), head_hidden=16, dense_hidden=8)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setitem(CONFIGS, "tiny", config)
+        yield
+    torch.set_num_threads(threads)
+
+
+def _spec(method: str, root: Path, budget: str, **overrides) -> RunConfig:
+    return RunConfig(method=method, dataset="sim-av2", preset="smoke",
+                     preset_overrides={**TINY_PRESET, "budget": budget, **overrides}, train_lengths=TRAIN_LENGTHS,
+                     lengths=(10, 50), runs_dir=str(root / "runs"), cache_dir=str(root / "cache"), device="cpu")
+
+
+@pytest.fixture(scope="module")
+def runs(tiny_demo, tmp_path_factory):
+    """Every registered method (and cv) trained under both protocols: ``{(method, budget): record}``."""
+    root = tmp_path_factory.mktemp("budget")
+    records = {}
+    for budget in ("updates", "paper"):
+        for method in ("cv", *LEARNED):
+            records[method, budget] = run_method(_spec(method, root, budget), log=lambda line: None)
+    return root, records
+
+
+@pytest.mark.parametrize("budget", ["updates", "paper"])
+@pytest.mark.parametrize("method", LEARNED)
+def test_counted_updates_per_model(runs, method: str, budget: str) -> None:
+    """What the trainer counted equals the protocol's rule for every model of every method."""
+    _, records = runs
+    training = records[method, budget].training
+    column = 1 if budget == "updates" else 2
+    assert training["protocol"] == budget and training["target_updates"] == 4 and training["steps_per_epoch"] == 2
+    counted = {name: (model["deployed"], model["updates"]) for name, model in training["models"].items()}
+    assert counted == {name: (row[0], row[column]) for name, row in TINY_TABLE[method].items()}
+    for name, model in training["models"].items():
+        assert set(model) >= {"deployed", "updates", "samples", "seconds", "val_seconds", "stages", "val_curve"}
+        assert model["seconds"] > 0
+        stages = model["stages"]
+        assert sum(s["updates"] for s in stages) == model["updates"]
+        assert all(s["updates"] == s["planned_updates"] and not s["loaded"] for s in stages)
+        assert model["samples"] == sum(s["samples"] for s in stages) == 4 * sum(s["batches"] for s in stages)
+        if budget == "updates" and model["deployed"]:
+            assert model["updates"] == training["target_updates"], f"{method}/{name} is not update-matched"
+
+
+def test_lakd_counts_m_updates_per_batch(runs) -> None:
+    _, records = runs
+    paper = records["lakd", "paper"].training["models"]["backbone"]["stages"][0]
+    assert (paper["updates"], paper["batches"], paper["updates_per_batch"]) == (12, 4, 3)  # 2 epochs x 2 x M
+    matched = records["lakd", "updates"].training["models"]["backbone"]["stages"][0]
+    assert (matched["updates"], matched["batches"]) == (4, 2)  # 3 copies, then the 1 update left
+    assert records["lakd", "updates"].notes["optimizer_steps_per_batch"] == 3
+
+
+def test_the_val_curve_is_in_the_record_per_epoch(runs) -> None:
+    _, records = runs
+    oaf = records["tapd", "paper"].training["models"]["oaf"]
+    assert [(p["stage"], p["epoch"], p["updates"], p["model_updates"]) for p in oaf["val_curve"]] == [
+        ("oaf_pretrain", 1, 2, 2), ("oaf_pretrain", 2, 4, 4), ("oaf_finetune", 1, 2, 6), ("oaf_finetune", 2, 4, 8)]
+    assert all(p["obs_len"] == 50 and p["minFDE_6"] >= p["minADE_6"] > 0 for p in oaf["val_curve"])
+    assert records["tapd", "paper"].training["models"]["tbm"]["val_curve"] == [], "the TBM does not forecast"
+    it = records["it", "updates"].training["models"]
+    assert {p["obs_len"] for p in it["len10"]["val_curve"]} == {10}, "IT's models are scored at their own length"
+    # under the update budget TaPD's pre-training is one epoch of the data: one point per stage
+    matched = records["tapd", "updates"].training["models"]["oaf"]["val_curve"]
+    assert [(p["stage"], p["updates"]) for p in matched] == [("oaf_pretrain", 2), ("oaf_finetune", 2)]
+
+
+def test_the_hash_differs_between_protocols_in_real_runs(runs) -> None:
+    _, records = runs
+    for method in LEARNED:
+        assert records[method, "updates"].config_hash != records[method, "paper"].config_hash
+    assert records["cv", "updates"].config_hash == records["cv", "paper"].config_hash  # trains nothing
+    assert records["cv", "updates"].training == {}
+
+
+def _logged_lrs(root: Path, record, stage: str) -> list[float]:
+    store = ResultStore(root / "runs")
+    path = store.run_dir(record.dataset, record.method, record.config_hash, record.seed) / "logs" / f"{stage}.csv"
+    with path.open() as handle:
+        return [float(row["lr"]) for row in csv.DictReader(handle)]
+
+
+def test_each_stages_schedule_follows_its_own_updates(runs) -> None:
+    """Warm-up over half of each stage's updates (1 of 2 epochs), then the cosine; LaKD's log shows each
+    batch's first update (updates 0, 3 under paper)."""
+    root, records = runs
+    preset = RunConfig(method="ori", dataset="sim-av2", preset="smoke",
+                       preset_overrides=TINY_PRESET).resolved_preset()
+    for stage in ("oaf_pretrain", "oaf_finetune"):
+        schedule = LRSchedule.for_stage(preset, 2)
+        assert _logged_lrs(root, records["tapd", "updates"], stage) == pytest.approx([schedule.at(0), schedule.at(1)])
+    schedule = LRSchedule.for_stage(preset, 12)
+    assert _logged_lrs(root, records["lakd", "paper"], "main") == pytest.approx([schedule.at(u) for u in (0, 3, 6, 9)])
+
+
+def test_the_val_curve_leaves_training_unchanged(runs) -> None:
+    root, records = runs
+    quiet = run_method(_spec("ori", root, "updates", val_curve=False), log=lambda line: None)
+    assert quiet.metrics == records["ori", "updates"].metrics
+    assert quiet.training["models"]["backbone"]["val_curve"] == []
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_a_resumed_multi_stage_run_counts_each_update_once(runs, monkeypatch) -> None:
+    """TaPD stopped inside its fine-tuning (checkpoints every batch), resumed: the finished stages are loaded
+    with the counts of the run that trained them, the stopped one continues, and the record equals the
+    uninterrupted run's (updates, samples, batches, val curve)."""
+    import lengthbench.engine.trainer as trainer_module
+
+    root, records = runs
+    spec = _spec("tapd", root / "killed", "paper", checkpoint_every_steps=1)
+    append = trainer_module.StepLog.append
+
+    def dies(self, stage, row):
+        append(self, stage, row)
+        if stage == "oaf_finetune" and row["step"] == 3:  # after 3 of its 4 batches (checkpointed at 2)
+            raise _Killed
+
+    monkeypatch.setattr(trainer_module.StepLog, "append", dies)
+    with pytest.raises(_Killed):
+        run_method(spec, log=lambda line: None)
+    monkeypatch.undo()
+    resumed = run_method(spec.replace(resume=True), log=lambda line: None)
+    expected = records["tapd", "paper"]
+    assert resumed.metrics == expected.metrics
+
+    def counts(record):
+        return {name: ([(s["stage"], s["updates"], s["batches"], s["samples"]) for s in model["stages"]],
+                       model["val_curve"]) for name, model in record.training["models"].items()}
+
+    assert counts(resumed) == counts(expected)
+    loaded = {s["stage"]: s["loaded"] for m in resumed.training["models"].values() for s in m["stages"]}
+    assert loaded == {"oaf_pretrain": True, "tbm": True, "oaf_finetune": False}
+
+
+def test_a_killed_process_resumes_with_its_counts(tmp_path) -> None:
+    """``kill -9`` in the middle of a run (see tests/test_resume.py), then ``--resume``: the record counts
+    U updates exactly, and one val point per epoch."""
+    settings = {"train_size": 16, "val_size": 6, "batch_size": 4, "eval_batch_size": 6, "epochs": 3,
+                "checkpoint_every_steps": 1}
+    argv = [sys.executable, "-m", "lengthbench.cli", "run", "--method", "ori", "--dataset", "sim-av2",
+            "--preset", "smoke", *[a for k, v in settings.items() for a in ("--set", f"preset.{k}={v}")],
+            "--lengths", "50", "--runs-dir", str(tmp_path / "runs"), "--cache-dir", str(tmp_path / "cache")]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    deadline = time.time() + 300
+    try:
+        while time.time() < deadline:
+            logs = list(tmp_path.glob("runs/sim-av2/ori/*/logs/main.csv"))
+            if logs and len(logs[0].read_text().splitlines()) > 6:  # into the second epoch
+                break
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=60)
+    assert not list(tmp_path.glob("runs/sim-av2/ori/*/record.json"))
+    done = subprocess.run(argv + ["--resume"], capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "resuming from" in done.stdout + done.stderr
+    (record,) = ResultStore(tmp_path / "runs").find(method="ori")
+    model = record.training["models"]["backbone"]
+    assert (model["updates"], model["samples"], model["stages"][0]["batches"]) == (12, 48, 12)
+    assert [(p["epoch"], p["updates"]) for p in model["val_curve"]] == [(1, 4), (2, 8), (3, 12)]
+
+
+# ------------------------------------------------------------------------------ tables
+def test_tables_keep_protocols_apart_and_say_the_updates(runs) -> None:
+    from lengthbench.reporting.tables.compare import build_compare
+    from lengthbench.reporting.tables.groups import group_records
+    from lengthbench.reporting.tables.render import render
+
+    root, records = runs  # the table `lengthbench compare` prints of exactly these records
+    table = build_compare(group_records(records.values(), ResultStore(root / "runs")), select_default=False)
+    sections = table.sections
+    assert len(sections) == 2 and "budget updates" in sections[0] and "budget paper" in sections[1]
+    for section in sections:  # each ranked on its own; cv (trains nothing) joins both
+        methods = {row.method for row in table.rows_in(section)}
+        assert {"cv", "ori", "lakd", "tapd"} <= methods
+        assert len({s for row in table.rows_in(section) for s in row.setups}) == 1
+    text = render(table, "md")
+    assert "training: preset smoke, backbone_size=tiny" in text and "sim-av2 U=4" in text
+    assert "DeMo_TaPD (tapd) 4 (oaf: oaf_pretrain 2 + oaf_finetune 2) + tbm 4" in text
+    assert "DeMo_TaPD (tapd) 8 (oaf: oaf_pretrain 4 + oaf_finetune 4) + tbm 4" in text
+    assert "DeMo_LaKD (lakd) 12 (3 per batch)" in text and "DeMo_DTO (dto) 4 + teacher 4" in text
+    assert "ranked and tested only within their own section" in text
+    rows = list(csv.DictReader(io.StringIO(render(table, "csv"))))
+    tapd = [row for row in rows if row["method"] == "tapd"]
+    assert {row["training"].rsplit("budget ", 1)[-1] for row in tapd} == {"updates", "paper"}
+    assert {row["updates"] for row in tapd} == {"4 (oaf: oaf_pretrain 2 + oaf_finetune 2) + tbm 4",
+                                                "8 (oaf: oaf_pretrain 4 + oaf_finetune 4) + tbm 4"}
+
+
+def test_a_section_mixing_setups_is_refused() -> None:
+    from lengthbench.reporting.tables.budget import TrainingSetup
+    from lengthbench.reporting.tables.model import Row, Table
+    from lengthbench.reporting.tables.rows import check_setups
+
+    table = Table("compare", "", ["Method"], [], [Row(["a"], [], setups=(TrainingSetup("updates", "quick"),)),
+                                                  Row(["b"], [], setups=(TrainingSetup("paper", "quick"),))])
+    with pytest.raises(UserError, match="mixes training setups"):
+        check_setups(table)
+
+
+def test_seed_notes_count_correctly() -> None:
+    from types import SimpleNamespace
+
+    from lengthbench.reporting.tables.rows import seed_note
+
+    def groups(*counts):
+        return [SimpleNamespace(records=[None] * n) for n in counts]
+
+    assert seed_note(groups(3, 3)) == "mean ± std over 3 seeds per row (n_seeds in the CSV)"
+    assert seed_note(groups(1)) == "one seed per row (no std)"
+    assert "1 or 3 per row" in seed_note(groups(1, 3))
+
+
+def test_compare_defaults_to_three_seeds() -> None:
+    from lengthbench.cli.app import build_parser
+
+    args = build_parser().parse_args(["compare", "--methods", "ori"])
+    assert args.seeds == "0,1,2"
