@@ -4,8 +4,8 @@ folder, and the eval sets ``lengthbench eval`` stores beside a record.
 - ``load_results(runs_dir, dataset, method, preset)``: one row per run × length × metric
   (``RESULT_COLUMNS``) from the complete records, optionally with the stored eval sets.
 - ``list_runs(runs_dir, dataset, method)``: every run folder's ``RunStatus``: ``done`` (a complete
-  record), ``partial`` (checkpoints or logs but no record: a run that was stopped; ``--resume``
-  continues it), ``running`` (no record yet, and the run's lock names a live process on this
+  record), ``partial`` (checkpoints or logs but no record: a run that was stopped; rerunning
+  the same command continues it), ``running`` (no record yet, and the run's lock names a live process on this
   host) or ``invalid`` (a record that does not load). ``stages`` say which stages (models) are
   finished: a stage is done when its ``checkpoints/<stage>/final.pt`` exists; an unfinished one
   shows the epoch and step of the last row of its step log ``logs/<stage>.csv``.

@@ -8,7 +8,7 @@ Registered names:
 * ``tapd-oaf`` — PS + PKD: stage 1 only, no TBM.
 * ``tapd-ps`` — PS only: stage 1 without PKD (prediction loss at every length), no TBM.
 
-Stages (``Trainer.fit`` stage names; a finished stage is loaded on ``--resume``):
+Stages (``Trainer.fit`` stage names; a finished stage is loaded when a stopped run is rerun):
 
 1. ``oaf_pretrain`` — ``L_OAF = α·L_f + Σ_τ (L_reg^τ + L_cls^τ)`` on native truncated
    histories at every trained length τ, all lengths of one window in one batched forward pass

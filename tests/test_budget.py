@@ -365,6 +365,8 @@ def test_seed_notes_count_correctly() -> None:
 
 def test_compare_defaults_to_three_seeds() -> None:
     from lengthbench.cli.app import build_parser
+    from lengthbench.cli.compare import compare_configs
 
     args = build_parser().parse_args(["compare", "--methods", "ori"])
-    assert args.seeds == "0,1,2"
+    assert args.seeds is None  # resolved per dataset: 0,1,2 on built-in data, 0 on real data
+    assert [c.seed for c in compare_configs(args)] == [0, 1, 2]

@@ -217,8 +217,10 @@ def test_efficiency_command_on_a_builtin_scene(tmp_path, capsys) -> None:
             "--scenes", "1", "--repeats", "1", "--warmup", "0", "--runs-dir", str(runs),
             "--cache-dir", str(tmp_path / "cache")]
     assert main(argv) == 0
-    out = capsys.readouterr().out
-    assert "tapd/it at 10" in out and "wrote" in out
+    captured = capsys.readouterr()
+    out = captured.out  # the report; what happens while it runs goes to stderr
+    assert "tapd/it at 10" in out and "wrote" not in out and "wrote" in captured.err
+    assert "M params" in captured.err and "M params" not in out  # each case counted: progress
     assert "untrained weights for it, tapd" in out  # said in the header, not only in a column
     record = json.loads((runs / "sim-av2" / "efficiency" / "demo-small-cpu-b1.json").read_text())
     assert record["scenes"]["identity"]["kind"] == "sim" and len(record["scenes"]["agents"]) == 1

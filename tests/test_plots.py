@@ -81,3 +81,48 @@ def test_cli_plots_everything_for_a_cv_record(tmp_path, monkeypatch) -> None:
 def test_cli_plot_without_records_is_a_user_error(tmp_path, capsys) -> None:
     assert main(["plot", "--runs-dir", str(tmp_path), "--out", str(tmp_path / "p")]) == 2
     assert "lengthbench compare" in capsys.readouterr().err
+
+
+def _setup_store(tmp_path) -> ResultStore:
+    """ori under preset quick with both budget protocols, tapd under updates only; seeds 0, 1."""
+    store = ResultStore(tmp_path / "setups")
+    for method, budget, base in (("ori", "updates", 0.9), ("ori", "paper", 0.85), ("tapd", "updates", 0.5)):
+        for seed in (0, 1):
+            metrics = {n: {"minADE_6": base + 1 / n, "minFDE_6": 2 * base + 2 / n} for n in PROTOCOL["lengths"]}
+            store.save(RunRecord(method=method, dataset="sim-av2", protocol=PROTOCOL, seed=seed, metrics=metrics,
+                                 config={"method": method, "backbone": "demo", "train_lengths": PROTOCOL["lengths"],
+                                         "preset": {"name": "quick", "budget": budget}},
+                                 training={"protocol": budget}))
+    return store
+
+
+def _drawn(monkeypatch) -> list:
+    figures = []
+    monkeypatch.setattr(plots, "save_figure", lambda figure, stem: figures.append(figure) or [])
+    return figures
+
+
+def test_a_method_of_several_setups_gets_a_curve_per_setup_and_titles_name_them(tmp_path, monkeypatch) -> None:
+    store = _setup_store(tmp_path)
+    figures = _drawn(monkeypatch)
+    plots.write_plots(store, "sim-av2", None, tmp_path / "out", kinds=("length", "gap"))
+    length, gap = figures
+    labels = length.axes[0].get_legend_handles_labels()[1]
+    assert labels == ["DeMo_Ori (preset quick, budget updates)", "DeMo_Ori (preset quick, budget paper)",
+                      "DeMo_TaPD"]
+    assert [t.get_text() for t in gap.axes[0].get_xticklabels()] == labels
+    for figure in figures:
+        assert figure.get_suptitle().endswith("\npreset quick, budget updates | preset quick, budget paper; seeds 0, 1")
+
+
+def test_plot_filters_by_budget_and_preset(tmp_path, monkeypatch, capsys) -> None:
+    store = _setup_store(tmp_path)
+    figures = _drawn(monkeypatch)
+    assert main(["plot", "--kind", "length", "--dataset", "sim-av2", "--budget", "paper", "--out",
+                 str(tmp_path / "out"), "--runs-dir", str(store.root)]) == 0
+    (figure,) = figures
+    assert figure.axes[0].get_legend_handles_labels()[1] == ["DeMo_Ori"]
+    assert figure.get_suptitle().endswith("\npreset quick, budget paper; seeds 0, 1")
+    assert main(["plot", "--kind", "length", "--dataset", "sim-av2", "--preset", "paper", "--out",
+                 str(tmp_path / "out"), "--runs-dir", str(store.root)]) == 2
+    assert "no run records of preset paper" in capsys.readouterr().err

@@ -47,7 +47,9 @@ def test_a_job_resumes_its_run_and_is_requeued_with_the_same_call(monkeypatch, t
     config = RunConfig.parse("ori", "sim-av2", preset="smoke")
     job = RunJob()
     assert job(config) == str(tmp_path / "record.json")
-    assert seen[0].resume and seen[0].replace(resume=False) == config
+    assert seen[0].resume and seen[0] == config  # resuming is the default
+    job(config.replace(resume=False))
+    assert seen[1].resume and seen[1] == config, "a (requeued) job always resumes, --restart or not"
     delayed = job.checkpoint(config, 1)  # what submitit resubmits on time-out / preemption
     assert delayed.function is job and delayed.args == (config, 1)
 

@@ -589,3 +589,57 @@ def test_records_without_caveats_add_no_marks(store) -> None:
     assert not any(row.marks for row in table.rows) and not any("caveat" in n for n in table.notes)
     assert all(r["notes"] in ("", "lead untested: no per-sample file beside a run's record")
                for r in csv.DictReader(io.StringIO(render(table, "csv"))))
+
+
+# --- training setups named, filters, printed Markdown --------------------------------------------
+
+
+@pytest.fixture
+def setup_store(tmp_path) -> ResultStore:
+    """ori and it under preset quick with both budget protocols (seeds 0, 1), cv trained nothing."""
+    store = ResultStore(tmp_path / "setups")
+    for budget, shift in (("updates", 0.0), ("paper", 0.05)):
+        for method, base in (("ori", 0.9), ("it", 0.7), ("tapd", 0.5)):
+            for seed in (0, 1):
+                save(store, method, base + shift + 0.001 * seed, seed=seed, preset={"name": "quick", "budget": budget})
+    save(store, "cv", 1.5, backbone=None)
+    return store
+
+
+def test_captions_name_the_setups_and_the_seeds(setup_store) -> None:
+    (both,) = build_tables(setup_store, ["compare"])
+    assert both.caption.endswith(" — 2 training setups, each in its own section: preset quick, budget updates | "
+                                 "preset quick, budget paper; seeds 0, 1")
+    assert len(both.sections) == 2
+    (paper,) = build_tables(setup_store, ["compare"], preset="quick", budget="paper")
+    assert paper.caption.endswith(" — preset quick, budget paper; seeds 0, 1")
+    assert {s.label for row in paper.rows for s in row.setups} == {"preset quick, budget paper"}
+    assert {row.method for row in paper.rows} == {"cv", "ori", "it", "tapd"}, "cv (no training) joins every setup"
+    tapd = next(row for row in paper.rows if row.method == "tapd")
+    assert tapd.cells[0][0].stat.mean == pytest.approx(0.5 + 0.05 + 0.0005 + 0.1), "the paper runs' values"
+
+
+def test_cli_filters_by_preset_and_budget_and_prints_no_html(setup_store, tmp_path, capsys) -> None:
+    assert main(["tables", "--runs-dir", str(setup_store.root), "--budget", "updates"]) == 0
+    printed = capsys.readouterr().out
+    assert "budget updates; seeds 0, 1" in printed and "budget paper" not in printed
+    assert "<u>" not in printed, "printed Markdown carries no HTML tags"
+    assert "| DeMo_IT | 0.800 ± 0.001*/1.601 ± 0.001* | 0.750 ± 0.001*/1.501 ± 0.001* |" in printed, printed
+    assert "best in **bold**, second best marked * after the value" in printed
+    out = tmp_path / "written"
+    assert main(["tables", "--runs-dir", str(setup_store.root), "--preset", "quick", "--budget", "paper",
+                 "--out", str(out)]) == 0
+    written = (out / "compare.md").read_text()
+    assert "<u>" in written and "second best <u>underlined</u>" in written and "* after the value" not in written
+    assert "--preset quick --budget paper" in (out / "README.md").read_text()
+    assert "budget paper" in (out / "README.md").read_text()
+    assert main(["tables", "--runs-dir", str(setup_store.root), "--preset", "paper"]) == 2
+    err = capsys.readouterr().err
+    assert "no run records of preset paper" in err and "preset quick, budget updates; preset quick, budget paper" in err
+
+
+def test_latex_says_how_ranks_are_marked(setup_store) -> None:
+    (table,) = build_tables(setup_store, ["compare"], budget="updates")
+    tex = render(table, "tex")
+    check_latex_structure(tex)
+    assert "best in bold, second best underlined" in tex

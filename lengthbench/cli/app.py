@@ -50,7 +50,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     except KeyboardInterrupt:
-        print("error: interrupted; rerun with --resume to continue from the last checkpoint", file=sys.stderr)
+        print("error: interrupted; rerun the same command to continue from the last checkpoint "
+              "(--restart starts over)", file=sys.stderr)
         return 130
 
 

@@ -141,6 +141,9 @@ def command(args: argparse.Namespace) -> int:
     from lengthbench.reporting.tables.output import write_tables
     from lengthbench.reporting.tables.rows import DEFAULT_METRICS, parse_metrics
 
+    if args.launcher != "process" and getattr(args, "restart", False):
+        raise UserError(f"--restart with --launcher {args.launcher}: a requeued job must continue its run, so jobs "
+                        "always resume; run `lengthbench compare --restart` here (or delete the run folders) first")
     configs = compare_configs(args)
     metrics = parse_metrics(args.metric) if args.metric else DEFAULT_METRICS
     if args.launcher == "process":

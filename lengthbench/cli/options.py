@@ -7,7 +7,8 @@ from typing import Optional
 
 from lengthbench.core.config import RunConfig, WindowMode
 
-__all__ = ["add_run_options", "add_run_identity_options", "run_config", "positive_int", "non_negative_int"]
+__all__ = ["add_run_options", "add_run_identity_options", "add_setup_filters", "run_config", "positive_int",
+           "non_negative_int"]
 
 
 def _int_at_least(minimum: int):
@@ -45,6 +46,16 @@ def add_run_identity_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs-dir", default=None, help="where run records go (or LENGTHBENCH_RUNS; default ./runs)")
 
 
+def add_setup_filters(parser: argparse.ArgumentParser) -> None:
+    """``--preset`` and ``--budget``: only the runs of one training setup (tables and plots)."""
+    parser.add_argument("--preset", default=None,
+                        help="only runs of this preset (smoke | quick | paper; default: every preset, each in its "
+                             "own section)")
+    parser.add_argument("--budget", choices=("updates", "paper"), default=None,
+                        help="only runs of this budget protocol: updates (update-matched) or paper (the papers' "
+                             "schedules); default both, each in its own section")
+
+
 def add_run_options(parser: argparse.ArgumentParser, many_methods: bool = False) -> None:
     """The options of ``run`` (one method, dataset, seed) or ``compare`` (lists of each)."""
     if many_methods:
@@ -61,7 +72,14 @@ def add_run_options(parser: argparse.ArgumentParser, many_methods: bool = False)
                         help="observation lengths to evaluate, e.g. 10,20,30 or 1-50 (default: the protocol's)")
     parser.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
     parser.add_argument("--workers", type=positive_int, default=None, help="data-preparation processes")
-    parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint of this config")
+    again = parser.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true",
+                       help="the default, kept for old scripts: a rerun of a stopped run (same config and seed, "
+                            "checkpoints but no complete record) continues from its last checkpoint, finished "
+                            "stages kept")
+    again.add_argument("--restart", action="store_true",
+                       help="delete a stopped run's checkpoints and logs and train it from scratch "
+                            "(a complete record is still reused)")
 
 
 def run_config(args: argparse.Namespace, method: Optional[str] = None, dataset: Optional[str] = None,
@@ -73,4 +91,4 @@ def run_config(args: argparse.Namespace, method: Optional[str] = None, dataset: 
         seed=args.seed if seed is None else seed, preset=args.preset, backbone=args.backbone,
         data_root=args.data_root, cache_dir=args.cache_dir, runs_dir=args.runs_dir,
         device=getattr(args, "device", None), workers=getattr(args, "workers", None),
-        resume=getattr(args, "resume", False))
+        resume=not getattr(args, "restart", False))

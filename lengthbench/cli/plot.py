@@ -5,14 +5,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from lengthbench.cli.options import positive_int
+from lengthbench.cli.options import add_setup_filters, positive_int
 
 __all__ = ["add_parser", "command"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("plot", help="error-versus-length plots and qualitative figures",
-                            description="Plot minADE/minFDE versus observation length, gaps, and scenes. "
+                            description="Plot minADE/minFDE versus observation length, gaps, and scenes; titles name "
+                                        "the runs' preset, budget and seeds, and a method with runs of several "
+                                        "setups gets a curve per setup (--preset/--budget keep one). "
                                         "The length curves also run through the lengths of the eval sets "
                                         "`lengthbench eval --lengths` stored beside the records.")
     parser.add_argument("--kind", choices=("length", "gap", "scene", "all"), default="all",
@@ -27,6 +29,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         help="validation scenes in the scene figure (default 4)")
     parser.add_argument("--data-root", default=None, help="root of a real dataset")
     parser.add_argument("--cache-dir", default=None, help="feature cache folder")
+    add_setup_filters(parser)
     parser.set_defaults(func=command)
 
 
@@ -36,5 +39,6 @@ def command(args: argparse.Namespace) -> int:
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
     write_plots(ResultStore(args.runs_dir), args.dataset, methods, Path(args.out),
-                None if args.kind == "all" else (args.kind,), args.obs_len, args.scenes, args.data_root, args.cache_dir)
+                None if args.kind == "all" else (args.kind,), args.obs_len, args.scenes, args.data_root, args.cache_dir,
+                preset=args.preset, budget=args.budget)
     return 0

@@ -13,7 +13,8 @@ __all__ = ["add_parser", "command", "format_runs"]
 def add_parser(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("runs", help="list run folders and their state",
                             description="List every run folder under the runs root: done (a complete record), "
-                                        "partial (checkpoints but no record: continue it with `run ... --resume`), "
+                                        "partial (checkpoints but no record: rerunning its `run` command "
+                                        "continues it), "
                                         "running (its lock is held by a live process here) or invalid, with "
                                         "the stages (models) finished.")
     parser.add_argument("--runs-dir", default=None, help="runs root (or LENGTHBENCH_RUNS; default ./runs)")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from lengthbench.cli.options import add_setup_filters
+
 __all__ = ["add_parser", "command"]
 
 
@@ -19,6 +21,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--metric", default="minADE_6,minFDE_6", help="cell metric(s), comma-separated")
     parser.add_argument("--out", default=None, help="folder to write tables into (default: print)")
     parser.add_argument("--runs-dir", default=None, help="where run records are (or LENGTHBENCH_RUNS; default ./runs)")
+    add_setup_filters(parser)
     parser.set_defaults(func=command)
 
 
@@ -30,10 +33,11 @@ def command(args: argparse.Namespace) -> int:
     datasets = [x.strip() for x in args.dataset.split(",") if x.strip()] if args.dataset else None
     kinds = None if args.kind == "all" else (table_kind(args.kind) and (args.kind,))
     invocation = ["tables"]  # as options, from the parsed arguments, so it is true however it was called
-    for key in ("dataset", "kind", "format", "metric", "runs_dir", "out"):
+    for key in ("dataset", "kind", "format", "metric", "preset", "budget", "runs_dir", "out"):
         value = getattr(args, key, None)
         if value not in (None, ""):
             invocation += [f"--{key.replace('_', '-')}", str(value)]
     make_tables(ResultStore(args.runs_dir), kinds, datasets, parse_metrics(args.metric), args.format,
-                None if args.out is None else Path(args.out), invocation)
+                None if args.out is None else Path(args.out), invocation, preset=args.preset,
+                budget=args.budget)
     return 0

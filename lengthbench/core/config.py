@@ -80,7 +80,10 @@ class RunConfig:
         train_lengths: observation lengths to train on (None: the protocol's).
         windows: training windows.
         data_root, cache_dir, runs_dir: where real data, the feature cache and records live.
-        device, workers, resume: how to run (not part of the run's identity).
+        device, workers: how to run (not part of the run's identity).
+        resume: a run folder without a complete record continues from its checkpoints, finished
+            stages kept (the default; ``--resume``); False (``--restart``): its checkpoints and logs
+            are deleted and it trains from scratch. Not part of the run's identity.
     """
 
     method: str
@@ -98,7 +101,7 @@ class RunConfig:
     runs_dir: Optional[str] = None
     device: Optional[str] = None
     workers: Optional[int] = None
-    resume: bool = False
+    resume: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "windows", WindowMode.parse(self.windows))

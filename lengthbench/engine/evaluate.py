@@ -6,7 +6,8 @@ truncation function), the method predicts from the truncated batch only, and per
 ranks under ``torch.distributed``): every key of ``metric_keys(EVAL_KS)``, i.e. the official
 minADE/minFDE/MR/brier-minFDE and the paper-convention ``minADE_6_indep``, at every length, in the
 means and in the per-sample arrays. Methods that return a backfilled past are also scored on it
-against the hidden true past (``backfill_metrics``).
+against the hidden true past (``backfill_metrics``). Progress (batches, each at every length) goes
+to stderr (``core.progress``).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from lengthbench.core.method import Method, Prediction
 from lengthbench.core.metrics import MetricAccumulator, forecast_metrics
+from lengthbench.core.progress import Progress
 from lengthbench.core.protocol import TruncationProtocol, truncate_batch
 from lengthbench.data.sample import collate, to_device
 
@@ -104,15 +106,47 @@ def backfill_metrics(backfill: torch.Tensor, prob: Optional[torch.Tensor], true_
     return keep, true_valid[:, :hidden].all(dim=1)
 
 
+def _lengths_text(lengths: Sequence[int]) -> str:
+    """``at 10`` or ``at 5 lengths (10..50)``."""
+    values = [int(n) for n in lengths]
+    if len(values) == 1:
+        return f"at {values[0]}"
+    return f"at {len(values)} lengths ({min(values)}..{max(values)})" if values else ""
+
+
+def _score_batch(method: Method, batch: dict, protocol: TruncationProtocol, lengths: Sequence[int],
+                 forecast: dict[int, MetricAccumulator], backfill: dict[int, MetricAccumulator],
+                 per_sample: dict[str, list[np.ndarray]]) -> None:
+    """One batch at every length: predictions from the truncated batch, accumulated metrics."""
+    gt = batch["agent_fut_pos"][:, 0]
+    scored = batch["agent_fut_valid"][:, 0].all(dim=1)
+    ids = batch.get("scenario_id") or [""] * len(scored)
+    per_sample["scenario_id"].append(np.asarray([i for i, keep in zip(ids, scored.tolist()) if keep], dtype=str))
+    for length in lengths:
+        prediction = method.predict(truncate_batch(batch, int(length), protocol), int(length))
+        padded = pad_modes(prediction, max(EVAL_KS))
+        values = forecast_metrics(padded.traj, padded.prob, gt, ks=EVAL_KS)
+        forecast[length].update(values, mask=scored)
+        for key, value in values.items():
+            per_sample.setdefault(f"{int(length)}/{key}", []).append(value[scored].double().cpu().numpy())
+        if prediction.backfill is not None and length < protocol.t_obs:
+            values, mask = backfill_metrics(prediction.backfill, prediction.backfill_prob,
+                                            batch["agent_hist_pos"][:, 0], batch["agent_hist_valid"][:, 0],
+                                            int(length))
+            backfill[length].update(values, mask=mask)
+
+
 @torch.inference_mode()
 def evaluate(method: Method, data: Dataset | Iterable[dict], protocol: TruncationProtocol,
              lengths: Sequence[int], batch_size: int = 64, device: torch.device | str = "cpu",
-             rank: int = 0, world: int = 1) -> EvalResult:
+             rank: int = 0, world: int = 1, progress: Optional[str] = "eval", announce: bool = True) -> EvalResult:
     """Per-length metrics of ``method`` on ``data``.
 
     Args:
         data: a Dataset of Samples (rank ``r`` of ``world`` takes samples ``r, r+world, …``).
         lengths: observation lengths, each in ``1..protocol.t_obs``.
+        progress: the phase's name on stderr (None: none); ``announce``: a line when it starts
+            (off for the trainer's val curve, which says something only when it takes long).
     Returns:
         ``EvalResult`` with one metric table per length (means over focal agents whose future is
         fully observed) and backfill tables for lengths where the method backfills.
@@ -127,24 +161,12 @@ def evaluate(method: Method, data: Dataset | Iterable[dict], protocol: Truncatio
     backfill = {length: MetricAccumulator() for length in lengths}
     per_sample: dict[str, list[np.ndarray]] = {"scenario_id": []}
     started = time.perf_counter()
-    for batch in DataLoader(data, batch_sampler=batches, collate_fn=collate, num_workers=0):
-        batch = to_device(batch, device)
-        gt = batch["agent_fut_pos"][:, 0]
-        scored = batch["agent_fut_valid"][:, 0].all(dim=1)
-        ids = batch.get("scenario_id") or [""] * len(scored)
-        per_sample["scenario_id"].append(np.asarray([i for i, keep in zip(ids, scored.tolist()) if keep], dtype=str))
-        for length in lengths:
-            prediction = method.predict(truncate_batch(batch, int(length), protocol), int(length))
-            padded = pad_modes(prediction, max(EVAL_KS))
-            values = forecast_metrics(padded.traj, padded.prob, gt, ks=EVAL_KS)
-            forecast[length].update(values, mask=scored)
-            for key, value in values.items():
-                per_sample.setdefault(f"{int(length)}/{key}", []).append(value[scored].double().cpu().numpy())
-            if prediction.backfill is not None and length < protocol.t_obs:
-                values, mask = backfill_metrics(prediction.backfill, prediction.backfill_prob,
-                                                batch["agent_hist_pos"][:, 0], batch["agent_hist_valid"][:, 0],
-                                                int(length))
-                backfill[length].update(values, mask=mask)
+    shown = Progress(progress or "eval", len(batches), unit="batch", enabled=progress is not None and rank == 0,
+                     detail=_lengths_text(lengths), announce=announce)
+    with shown:
+        for batch in DataLoader(data, batch_sampler=batches, collate_fn=collate, num_workers=0):
+            _score_batch(method, to_device(batch, device), protocol, lengths, forecast, backfill, per_sample)
+            shown.update(1, samples=len(batch["agent_hist_pos"]) * world)
     local = {k: np.concatenate(v) if v else np.zeros(0) for k, v in per_sample.items()}
     result = EvalResult(seconds=time.perf_counter() - started,
                         per_sample=gather_per_sample(local) if world > 1 else local)

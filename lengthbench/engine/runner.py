@@ -2,7 +2,10 @@
 
 ``run_method`` is the single path from a (method, dataset, preset, seed, options) choice to a run
 record; ``compare`` calls it for each method × seed. A complete record with the same config hash
-and seed is reused, never retrained.
+and seed is reused, never retrained. A run folder without a complete record (a run that was
+stopped) is continued from its checkpoints by default, finished stages loaded, not retrained;
+``RunConfig.resume=False`` (``--restart``) removes its training state first and trains anew.
+Message lines go to stderr (``core.progress.say``); stdout is left to the tables and records.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +29,7 @@ from lengthbench.core.errors import DataError, UserError
 from lengthbench.core.io import atomic_write_with
 from lengthbench.core.method import Method, MethodContext
 from lengthbench.core.presets import Preset
+from lengthbench.core.progress import say
 from lengthbench.core.protocol import TruncationProtocol
 from lengthbench.core.registry import BACKBONES, DATASETS, METHODS
 from lengthbench.engine.distributed import barrier, broadcast_from_rank0
@@ -42,7 +47,11 @@ from lengthbench.engine.trainer import (
 )
 
 __all__ = ["TrainData", "run_method", "format_record", "build_method", "model_configs", "data_identity",
-           "load_trained_method", "resolve_device", "save_per_sample", "evaluate_record", "run_splits"]
+           "load_trained_method", "resolve_device", "save_per_sample", "evaluate_record", "run_splits",
+           "TRAINING_STATE", "remove_training_state"]
+
+# What a run folder holds of an unfinished training, removed by ``--restart``.
+TRAINING_STATE = ("checkpoints", "logs", "tensorboard", "model.pt", "per_sample.npz")
 
 
 @dataclass
@@ -104,7 +113,7 @@ def record_finder(spec: RunConfig):
 
     def find(method: str, *, train_lengths: Sequence[int], windows: Optional[str] = None) -> Optional[Path]:
         other = spec.replace(method=method, options={}, train_lengths=tuple(train_lengths),
-                             windows=windows or spec.windows, lengths=None, resume=False)
+                             windows=windows or spec.windows, lengths=None)
         try:
             _, _, _, config = build_method(other)
         except UserError:
@@ -154,11 +163,33 @@ def build_method(spec: RunConfig, data: Optional[dict[str, Any]] = None) -> tupl
     return method, dataset, preset, config
 
 
-def run_method(spec: RunConfig, log=print) -> RunRecord:
+def remove_training_state(run_dir: Path, log=say) -> list[Path]:
+    """``--restart``: delete what an unfinished run left in ``run_dir`` (``TRAINING_STATE``: its
+    checkpoints, step logs, TensorBoard files, model and per-sample files), each removal logged;
+    the removed paths."""
+    removed = []
+    for name in TRAINING_STATE:
+        path = run_dir / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
+        else:
+            continue
+        removed.append(path)
+    if removed:
+        log(f"--restart: deleted the unfinished run's {', '.join(p.name for p in removed)} in {run_dir}; "
+            "training from scratch")
+    return removed
+
+
+def run_method(spec: RunConfig, log=say) -> RunRecord:
     """Train (unless a record exists), evaluate at every length, save and return the record.
 
     A complete record with the same config hash and seed is reused; lengths it lacks are
-    evaluated from its checkpoint and added to it, without retraining.
+    evaluated from its checkpoint and added to it, without retraining. Without one, training
+    continues from the run folder's checkpoints (``spec.resume``, the default), or, with
+    ``spec.resume=False`` (``--restart``), starts over after ``remove_training_state``.
     """
     method, dataset, preset, config = build_method(spec)
     protocol = dataset.protocol
@@ -177,11 +208,15 @@ def run_method(spec: RunConfig, log=print) -> RunRecord:
     with run_lock(run_dir, log=log):
         existing = store.get(spec.method, spec.dataset, hash_, spec.seed)
         reuse = existing is not None and existing.status == "complete"
+        if not reuse and not spec.resume:
+            remove_training_state(run_dir, log)
         broadcast_from_rank0("reuse" if reuse else "train")
         if not reuse:
             return _train_and_evaluate(spec, method, dataset, preset, config, hash_, lengths, device, store, log)
         missing = [n for n in lengths if n not in existing.metrics]
         log(f"reusing {record_path} (same config hash {hash_})")
+        if not spec.resume:
+            log(f"--restart: the run is complete, nothing to restart; delete {run_dir} to train it again")
         record = _extend_record(existing, method, spec, preset, missing, device, store, log) if missing else existing
         barrier()
         return record
@@ -214,7 +249,8 @@ def _extend_record(record: RunRecord, method: Method, spec: RunConfig, preset: P
     windows, size = run_splits(spec, preset, trained=False)["val"]
     val = load_split(spec.dataset, "val", data_root=spec.data_root, cache_dir=spec.cache_dir, windows=windows,
                      size=size, workers=spec.workers or 1)
-    result = evaluate(method, val, method.protocol, missing, batch_size=preset.eval_batch_size, device=device)
+    result = evaluate(method, val, method.protocol, missing, batch_size=preset.eval_batch_size, device=device,
+                      progress="eval val")
     record.metrics.update(result.metrics)
     record.backfill_metrics.update(result.backfill)
     record.notes["lengths_evaluated"] = sorted(record.metrics)
@@ -275,7 +311,7 @@ def _train_and_evaluate(spec: RunConfig, method: Method, dataset, preset: Preset
     method.to(device)
     rank, world = dist_info()
     result = evaluate(method, val, protocol, lengths, batch_size=preset.eval_batch_size, device=device,
-                      rank=rank, world=world)
+                      rank=rank, world=world, progress="eval val")
     timings.update(trainer.timings)
     timings["eval_s"] = result.seconds
     timings["total_s"] = time.perf_counter() - started
@@ -369,7 +405,7 @@ def evaluate_record(record: RunRecord, lengths: Optional[Sequence[int]] = None, 
     data = load_split(record.dataset, split, data_root=data_root, cache_dir=cache_dir,
                       windows=WindowMode.END.value, size=preset.val_size if split == "val" else None)
     result = evaluate(method, data, protocol, tuple(lengths or protocol.lengths), batch_size=preset.eval_batch_size,
-                      device=target)
+                      device=target, progress=f"eval {split}")
     return RunRecord(method=record.method, dataset=record.dataset, protocol=record.protocol, config=record.config,
                      seed=record.seed, metrics=result.metrics, backfill_metrics=result.backfill,
                      config_hash=record.config_hash)

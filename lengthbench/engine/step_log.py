@@ -2,19 +2,29 @@
 
 The CSV is the durable training history (a resumed run first drops the rows its checkpoint does
 not hold, then appends); TensorBoard (``tensorboard/<stage>``) is written too when the optional
-``tensorboard`` package is installed. Only rank 0 writes.
+``tensorboard`` package is installed. Only rank 0 writes. Columns: ``epoch``, ``step``, ``lr``,
+``updates``, then the step's values in natural order (``natural_key``: ``pred_L5`` before
+``pred_L10``); a stage's columns are those of its first row (later rows fill them by name).
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import re
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 from lengthbench.core.io import atomic_write_text
 
-__all__ = ["StepLog"]
+__all__ = ["StepLog", "natural_key"]
+
+_LEADING: tuple[str, ...] = ("epoch", "step", "lr", "updates")
+
+
+def natural_key(name: str) -> tuple:
+    """Sort key that orders the numbers inside names by value: ``pred_L5 < pred_L10 < pred_L15``."""
+    return tuple((0, int(part), "") if part.isdigit() else (1, 0, part) for part in re.split(r"(\d+)", name) if part)
 
 
 class StepLog:
@@ -29,6 +39,7 @@ class StepLog:
         self.run_dir = Path(run_dir)
         self.enabled = enabled
         self._tb_writers: dict[str, Any] = {}
+        self._fields: dict[str, list[str]] = {}
 
     def path(self, stage: str) -> Path:
         return self.run_dir / "logs" / f"{stage}.csv"
@@ -50,7 +61,7 @@ class StepLog:
         kept = [row for row in rows if int(row["step"]) <= last_step]
         if len(kept) == len(rows):
             return
-        fields = list(rows[0]) if rows else []
+        fields = self._header(stage) or (list(rows[0]) if rows else [])
         buffer = io.StringIO()
         writer = csv.DictWriter(buffer, fieldnames=fields)
         writer.writeheader()
@@ -64,12 +75,29 @@ class StepLog:
         self._tensorboard(stage, row)
         path = self.path(stage)
         path.parent.mkdir(parents=True, exist_ok=True)
-        new = not path.exists()
+        fields = self._header(stage)
+        new = fields is None
+        if fields is None:
+            fields = [k for k in _LEADING if k in row] + sorted((k for k in row if k not in _LEADING), key=natural_key)
+            self._fields[stage] = fields
         with path.open("a", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(row), extrasaction="ignore")
+            writer = csv.DictWriter(handle, fieldnames=fields, extrasaction="ignore")
             if new:
                 writer.writeheader()
             writer.writerow(row)
+
+    def _header(self, stage: str) -> Optional[list[str]]:
+        """The stage's columns: as first written (kept in memory), or the existing file's header."""
+        if stage not in self._fields:
+            path = self.path(stage)
+            if not path.is_file() or path.stat().st_size == 0:
+                return None
+            with path.open(newline="") as handle:
+                header = next(csv.reader(handle), None)
+            if not header:
+                return None
+            self._fields[stage] = header
+        return self._fields[stage]
 
     def flush(self, stage: str) -> None:
         """Flush the stage's TensorBoard writer (once per epoch, not on every step)."""

@@ -5,14 +5,15 @@ With ``jobs > 1`` each run goes to its own process (spawned, so no torch state i
 same record reuse by config hash as ``run_method``). The feature caches every run needs are
 prepared first, in this process, so that no two workers build the same cache. Records come back
 in the order of the configs. A run that fails stops the sweep with its error; the runs that
-finished keep their records, and rerunning the sweep reuses them.
+finished keep their records, and rerunning the sweep reuses them. Workers report progress as
+lines tagged with their run (``[2/6 ori s1] [train main] …``), never as bars: several bars on one
+terminal would overwrite each other.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
-import sys
 from concurrent.futures import ProcessPoolExecutor
 from typing import Callable, Optional, Sequence
 
@@ -20,6 +21,7 @@ import torch
 
 from lengthbench.core.config import RunConfig
 from lengthbench.core.errors import UserError
+from lengthbench.core.progress import configure, say
 from lengthbench.engine.records import ResultStore, RunRecord
 
 __all__ = ["run_many", "prepare_data", "threads_per_job"]
@@ -55,15 +57,12 @@ def _run_one(config: RunConfig, threads: int, number: int, total: int) -> str:
 
     torch.set_num_threads(threads)
     tag = f"[{number}/{total} {config.method} s{config.seed}]"
-
-    def log(message: str) -> None:
-        print(f"{tag} {message}", file=sys.stderr, flush=True)
-
-    record = run_method(config, log=log)
+    configure(mode="off" if os.environ.get("LENGTHBENCH_PROGRESS") == "off" else "lines", prefix=f"{tag} ")
+    record = run_method(config, log=say)
     return str(record.location)
 
 
-def run_many(configs: Sequence[RunConfig], log: Log = print, jobs: int = 1) -> list[RunRecord]:
+def run_many(configs: Sequence[RunConfig], log: Log = say, jobs: int = 1) -> list[RunRecord]:
     """``run_method`` for each config (records reused by config hash); the records in config order."""
     from lengthbench.engine.runner import run_method
 

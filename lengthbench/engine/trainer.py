@@ -6,8 +6,8 @@ under the preset's protocol, ``core.budget``) and describes *what* to optimise w
 weight-decay grouping (``optim``), a learning rate per update (linear warm-up, then cosine decay
 over the stage's own updates), gradient clipping, optional AMP on GPU, single process or several
 under ``torchrun`` (``distributed``), checkpoints every epoch (and every N batches) holding
-everything needed to resume exactly (``checkpoint``), CSV logs (``step_log``), progress bars on a
-TTY, and a clear stop on a NaN/inf loss.
+everything needed to resume exactly (``checkpoint``), CSV logs (``step_log``), progress on stderr
+(``core.progress``), and a clear stop on a NaN/inf loss.
 
 A stage runs for exactly its planned updates: whole passes over the training data, the last one
 partial when the budget ends inside it. The trainer counts what it does (``progress``: updates
@@ -17,19 +17,21 @@ RNG state of training restored afterwards, so the curve changes nothing. ``train
 the run record's ``training`` section.
 
 Multi-stage methods call ``fit`` once per stage with a distinct ``stage`` name; a stage whose
-final checkpoint exists is loaded, not retrained (its counts come from that checkpoint), so
-``--resume`` continues a killed run in whatever stage it died. Each rank takes a disjoint slice of
+final checkpoint exists is loaded, not retrained (its counts come from that checkpoint), so a
+rerun (``resume``, the default) continues a killed run in whatever stage it died; the runner's
+``--restart`` removes the checkpoints first. Progress goes to stderr (``core.progress``): a bar per
+epoch on a terminal, a line at least every minute elsewhere. Each rank takes a disjoint slice of
 one seeded permutation per epoch, like ``DistributedSampler``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import random
-import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, ContextManager, Iterable, Optional, Sequence
+from typing import Any, Callable, ContextManager, Iterator, Optional, Sequence
 
 import numpy as np
 import torch
@@ -39,6 +41,7 @@ from torch.utils.data import DataLoader, Dataset
 from lengthbench.core.budget import StageBudget, StagePlan, TrainingPlan, plan_budget
 from lengthbench.core.errors import UserError
 from lengthbench.core.presets import Preset
+from lengthbench.core.progress import Progress, say
 from lengthbench.core.protocol import TruncationProtocol
 from lengthbench.data.sample import collate, to_device
 from lengthbench.engine.checkpoint import (
@@ -53,7 +56,7 @@ from lengthbench.engine.distributed import ReplicaSync, dist_info, gather_to_ran
 from lengthbench.engine.evaluate import evaluate
 from lengthbench.engine.optim import LRSchedule, param_groups, warmup_cosine_lr
 from lengthbench.engine.progress import StageProgress, training_record
-from lengthbench.engine.step_log import StepLog
+from lengthbench.engine.step_log import StepLog, natural_key
 from lengthbench.engine.trainer_protocol import TrainTask
 
 __all__ = [
@@ -78,6 +81,15 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+@contextlib.contextmanager
+def _restart_hint() -> Iterator[None]:
+    """A checkpoint that cannot be resumed from (another run's, corrupt): its error says how to start over."""
+    try:
+        yield
+    except UserError as error:
+        raise UserError(f"{error}; or rerun with --restart to start this run over") from None
+
+
 class _EpochOrder:
     """The deterministic sample order of one epoch: a permutation seeded by (seed, stage, epoch),
     sliced per rank, so a resumed run replays exactly the batches it had not seen."""
@@ -91,14 +103,6 @@ class _EpochOrder:
         order = torch.randperm(self.size, generator=generator).tolist()
         per_rank = len(order) // self.world  # equal shares: every rank takes the same number of steps
         return order[self.rank * per_rank:(self.rank + 1) * per_rank]
-
-
-def _progress(iterable: Iterable, total: int, desc: str, enabled: bool):
-    if not enabled:
-        return iterable
-    from tqdm import tqdm
-
-    return tqdm(iterable, total=total, desc=desc, leave=False, dynamic_ncols=True)
 
 
 class _Stage:
@@ -205,17 +209,18 @@ class EpochTrainer:
         run_dir: the run's folder (``checkpoints/`` and ``logs/`` go inside).
         device: where to train.
         seed: the run's seed.
-        resume: continue from the newest checkpoint of each stage instead of starting over.
+        resume: continue from the newest checkpoint of each stage (a finished stage is loaded); False
+            ignores existing checkpoints (the runner's ``--restart`` removes them first).
         protocol_name: stored in checkpoints so one of another protocol is refused.
         identity: a dict (method, config hash) stored in checkpoints and checked on resume.
-        log: where progress lines go.
+        log: where message lines go (default stderr, ``core.progress.say``).
         val_data: the val split the val curve is scored on (None: no curve, whatever the preset).
         val_protocol: the dataset's ``TruncationProtocol`` (truncates the val batches).
     """
 
     def __init__(self, preset: Preset, run_dir: Path, device: torch.device, seed: int = 0,
                  resume: bool = False, protocol_name: str = "", identity: Optional[dict] = None,
-                 log: Callable[[str], None] = print, val_data: Optional[Dataset] = None,
+                 log: Callable[[str], None] = say, val_data: Optional[Dataset] = None,
                  val_protocol: Optional[TruncationProtocol] = None) -> None:
         self.preset = preset
         self.device = device
@@ -261,10 +266,11 @@ class EpochTrainer:
                 param.requires_grad_(False)
         final = self.checkpoints.final(stage)
         if self.resume and final.exists():
-            state = self.checkpoints.load_modules(final, modules)
+            with _restart_hint():
+                state = self.checkpoints.load_modules(final, modules)
             self._progress[stage] = StageProgress.start(budget, state.get("progress"))
             self._progress[stage].loaded = True
-            self.log(f"[{stage}] already trained; loaded {final}")
+            self.log(f"[{stage}] already trained; loaded {final} (--restart retrains)")
             return
 
         seed_everything(self.seed)
@@ -275,11 +281,12 @@ class EpochTrainer:
         start_epoch, start_step = 0, 0
         latest = self.checkpoints.latest(stage)
         if self.resume and latest.exists():
-            start_epoch, start_step, saved = self.checkpoints.restore(latest, modules, run.optimizer, run.scaler,
-                                                                      rank=self.rank)
+            with _restart_hint():
+                start_epoch, start_step, saved = self.checkpoints.restore(latest, modules, run.optimizer,
+                                                                          run.scaler, rank=self.rank)
             run.progress = progress = StageProgress.start(budget, saved)
             self.log(f"[{stage}] resuming from {latest} at epoch {start_epoch}, step {start_step} "
-                     f"({progress.updates} of {budget.updates} updates done)")
+                     f"({progress.updates} of {budget.updates} updates done; --restart starts over)")
         else:
             self.sync.broadcast_parameters(modules.values())
             if self.world > 1:  # equal weights, independent dropout: every rank its own RNG stream
@@ -287,44 +294,16 @@ class EpochTrainer:
 
         run.step = start_epoch * steps_per_epoch + start_step
         self.step_log.truncate(stage, run.step)
-        show_bar = sys.stderr.isatty() and self.rank == 0
         started = time.perf_counter()
         epochs_total = budget.num_epochs
-        for epoch in range(start_epoch, epochs_total):
-            segment = time.perf_counter()
-            if task.on_epoch_start is not None:
-                task.on_epoch_start(epoch)
-            for module in modules.values():
-                module.train()
-            first = start_step if epoch == start_epoch else 0
-            in_epoch = budget.batches_in_epoch(epoch)
-            loader = self._loader(train_data, order.indices(epoch), first, in_epoch)
-            epoch_losses: dict[str, float] = {}
-            for offset, batch in enumerate(_progress(loader, len(loader), f"{stage} epoch {epoch + 1}/{epochs_total}",
-                                                     show_bar)):
-                step_in_epoch = first + offset
-                lr = run.schedule.at(progress.updates)  # the batch's (first) update's rate, for the log
-                values = run.run(task, to_device(batch, self.device), epoch)
-                run.step += 1
-                progress.batches += 1
-                progress.samples += self.preset.batch_size * self.world
-                for key, value in values.items():
-                    epoch_losses[key] = epoch_losses.get(key, 0.0) + float(value)
-                self.step_log.append(stage, {"epoch": epoch, "step": run.step, "lr": lr, "updates": progress.updates,
-                                             **values})
-                every = self.preset.checkpoint_every_steps
-                if every and run.step % every == 0 and step_in_epoch + 1 < in_epoch:
-                    progress.seconds += time.perf_counter() - segment
-                    segment = time.perf_counter()
-                    run.save(latest, epoch, step_in_epoch + 1)
-            self.sync.average_buffers(modules)
-            self.step_log.flush(stage)
-            progress.seconds += time.perf_counter() - segment
-            point = self._val_point(task, modules, progress, epoch)
-            self._log_epoch(stage, epoch, epochs_total, epoch_losses, len(loader), progress, point)
-            segment = time.perf_counter()
-            run.save(latest, epoch + 1, 0)
-            progress.seconds += time.perf_counter() - segment
+        shown = Progress(f"train {stage}", budget.batches, initial=run.step, enabled=self.rank == 0,
+                         detail=f"epoch {min(start_epoch + 1, epochs_total)}/{epochs_total}")
+        with shown:
+            for epoch in range(start_epoch, epochs_total):
+                first = start_step if epoch == start_epoch else 0
+                in_epoch = budget.batches_in_epoch(epoch)
+                shown.segment(f"epoch {epoch + 1}/{epochs_total}", total=in_epoch, initial=first)
+                self._train_epoch(task, run, train_data, order, epoch, first, in_epoch, latest, shown)
         if progress.updates != budget.updates:
             raise RuntimeError(f"[{stage}] took {progress.updates} optimiser updates, planned {budget.updates}: a "
                                f"custom step must take updates_per_batch={budget.updates_per_batch} per batch "
@@ -332,6 +311,45 @@ class EpochTrainer:
         self.timings[f"train_{stage}_s"] = self.timings.get(f"train_{stage}_s", 0.0) + time.perf_counter() - started
         run.save(final, epochs_total, 0)
         self._progress[stage] = progress
+
+    def _train_epoch(self, task: TrainTask, run: _Stage, train_data: Dataset, order: _EpochOrder, epoch: int,
+                     first: int, in_epoch: int, latest: Path, shown: Progress) -> None:
+        """Epoch ``epoch`` from its batch ``first`` to ``in_epoch``: steps, step log, mid-epoch
+        checkpoints, the val point, the epoch's log line and its checkpoint."""
+        stage, progress, modules = run.stage, run.progress, run.modules
+        segment = time.perf_counter()
+        if task.on_epoch_start is not None:
+            task.on_epoch_start(epoch)
+        for module in modules.values():
+            module.train()
+        loader = self._loader(train_data, order.indices(epoch), first, in_epoch)
+        epoch_losses: dict[str, float] = {}
+        samples = self.preset.batch_size * self.world
+        for offset, batch in enumerate(loader):
+            step_in_epoch = first + offset
+            lr = run.schedule.at(progress.updates)  # the batch's (first) update's rate, for the log
+            values = run.run(task, to_device(batch, self.device), epoch)
+            run.step += 1
+            progress.batches += 1
+            progress.samples += samples
+            for key, value in values.items():
+                epoch_losses[key] = epoch_losses.get(key, 0.0) + float(value)
+            self.step_log.append(stage, {"epoch": epoch, "step": run.step, "lr": lr, "updates": progress.updates,
+                                         **values})
+            shown.update(1, samples=samples, **({"loss": values["total"]} if "total" in values else {}))
+            every = self.preset.checkpoint_every_steps
+            if every and run.step % every == 0 and step_in_epoch + 1 < in_epoch:
+                progress.seconds += time.perf_counter() - segment
+                segment = time.perf_counter()
+                run.save(latest, epoch, step_in_epoch + 1)
+        self.sync.average_buffers(modules)
+        self.step_log.flush(stage)
+        progress.seconds += time.perf_counter() - segment
+        point = self._val_point(task, modules, progress, epoch)
+        self._log_epoch(stage, epoch, run.budget.num_epochs, epoch_losses, len(loader), progress, point)
+        segment = time.perf_counter()
+        run.save(latest, epoch + 1, 0)
+        progress.seconds += time.perf_counter() - segment
 
     # ----------------------------------------------------------------- for the runner and tests
     def final_checkpoint(self, stage: str) -> Path:
@@ -385,7 +403,7 @@ class EpochTrainer:
         try:
             result = evaluate(_StageModel(task, modules), self.val_data, self.val_protocol,
                               (task.val_length,), batch_size=self.preset.eval_batch_size, device=self.device,
-                              rank=self.rank, world=self.world)
+                              rank=self.rank, world=self.world, progress=f"val curve {progress.stage}", announce=False)
         finally:
             set_rng_state(saved)
         metrics = result.metrics[int(task.val_length)]
@@ -408,7 +426,8 @@ class EpochTrainer:
         if self.rank != 0:
             return
         means = {k: v / max(batches, 1) for k, v in sums.items()}
-        summary = " ".join(f"{k}={v:.4f}" for k, v in sorted(means.items()) if k == "total" or len(means) <= 6)
+        shown = sorted(means, key=lambda k: (k != "total", natural_key(k)))  # total, then pred_L5 before pred_L10
+        summary = " ".join(f"{k}={means[k]:.4f}" for k in shown if k == "total" or len(means) <= 6)
         line = f"[{stage}] epoch {epoch + 1}/{epochs} {summary} (updates {progress.updates}/{progress.planned_updates})"
         if point is not None:
             line += f" val@{point['obs_len']} minADE_6={point['minADE_6']:.3f} minFDE_6={point['minFDE_6']:.3f}"

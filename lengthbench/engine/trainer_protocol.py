@@ -6,7 +6,7 @@ batch); the trainer turns them into each stage's budget in optimiser updates und
 protocol (``core.budget``). Then, per stage, it describes *what* to optimise with a ``TrainTask``
 and hands it to ``Trainer.fit`` with the stage's name. Everything else — the optimiser, the
 learning-rate schedule, mixed precision, distributed gradient averaging, checkpoints and
-``--resume``, the step log, counting updates, samples and time, the val curve — stays inside the
+resuming (the default), the step log, counting updates, samples and time, the val curve — stays inside the
 trainer. A method never reads a trainer's attributes; it uses only what ``Trainer`` and
 ``StepControl`` below declare.
 
@@ -103,8 +103,8 @@ class Trainer(Protocol):
     ``plan(stages, data)`` fixes every stage's budget (``core.budget.plan_budget`` under the
     preset's protocol, the steps per epoch from ``data``) and returns it; a method with a plan
     calls ``fit`` for exactly its stages. ``fit(task, data, stage, epochs)`` trains ``task`` on
-    ``data`` as the stage ``stage`` (a distinct name per stage; a finished stage is loaded on
-    ``--resume``, an interrupted one continues where it stopped) for the stage's planned updates;
+    ``data`` as the stage ``stage`` (a distinct name per stage; a finished stage is loaded when a
+    stopped run is rerun, an interrupted one continues where it stopped) for the stage's planned updates;
     the learning-rate schedule (linear warm-up, then cosine decay) spans them. ``epochs`` is for a
     stage without a plan only (a one-stage method that declares none: it is planned as one
     deployed forecaster, with ``epochs`` as its paper epochs; None: ``default_epochs``).

@@ -17,6 +17,12 @@ session's backend alone.
 The CLI's scene figure loads each method from its run record the way ``lengthbench eval`` does
 (``engine.runner.load_trained_method``) and predicts the first validation scenes
 at the shortest standard length.
+
+Runs come through ``tables.compare.compare_groups``: one group per method and training setup
+(preset and budget protocol). A method with runs of several setups has one curve per setup, its
+label naming the setup (``curve_labels``); ``write_plots(preset=..., budget=...)`` (``plot
+--preset/--budget``) keeps one setup. Every figure's title names the setups and the seeds
+(``setup_title``).
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
+from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING, Mapping, Optional, Sequence
 
@@ -34,8 +41,8 @@ from lengthbench.core.errors import UserError
 from lengthbench.engine.records import ResultStore, RunRecord
 from lengthbench.reporting.methods import method_label, method_sort_key
 from lengthbench.reporting.tables.compare import compare_groups
-from lengthbench.reporting.tables.groups import RunGroup, group_records
-from lengthbench.reporting.tables.rows import DEFAULT_METRICS
+from lengthbench.reporting.tables.groups import RunGroup, group_records, select_setup, setups_in
+from lengthbench.reporting.tables.rows import DEFAULT_METRICS, seeds_text
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -44,7 +51,8 @@ if TYPE_CHECKING:
     from lengthbench.core.method import Method, Prediction
 
 __all__ = ["save_figure", "plot_error_vs_length", "plot_gap", "plot_scenes", "scene_predictions",
-           "load_trained_method", "write_plots", "with_stored_eval_sets", "SCENE_COUNT", "PLOT_KINDS"]
+           "load_trained_method", "write_plots", "with_stored_eval_sets", "curve_labels", "setup_title",
+           "SCENE_COUNT", "PLOT_KINDS"]
 
 SCENE_COUNT = 4
 PLOT_KINDS = ("length", "gap", "scene")
@@ -84,6 +92,26 @@ def _lengths(groups: Sequence[RunGroup]) -> list[int]:
     return sorted(set().union(*(g.lengths() for g in groups)))
 
 
+def curve_labels(groups: Sequence[RunGroup]) -> list[str]:
+    """Each group's label (``DeMo_Ori``); a method with groups of several training setups gets the
+    setup after it (``DeMo_Ori (preset quick, budget paper)``), so no two curves share a label."""
+    base = [method_label(g.method, g.backbone) for g in groups]
+    counts = Counter(base)
+    return [f"{label} ({g.setup.label})" if counts[label] > 1 and g.setup is not None else label
+            for label, g in zip(base, groups, strict=True)]
+
+
+def setup_title(groups: Sequence[RunGroup]) -> str:
+    """The training setups and seeds of the plotted runs: ``preset quick, budget updates; seeds 0, 1, 2``
+    (setups joined by `` | ``; ``no training`` when only methods that train nothing are shown)."""
+    setups = sorted({g.setup for g in groups if g.setup is not None}, key=lambda s: s.sort_key)
+    parts = [" | ".join(s.label for s in setups) if setups else "no training"]
+    seeds = [r.seed for g in groups for r in g.records]
+    if seeds:
+        parts.append(seeds_text(seeds))
+    return "; ".join(parts)
+
+
 def plot_error_vs_length(groups: Sequence[RunGroup], stem: str | Path,
                          metrics: Sequence[str] = DEFAULT_METRICS) -> list[Path]:
     """One panel per metric: mean over seeds against obs_len per method (error bars: std over seeds).
@@ -96,17 +124,19 @@ def plot_error_vs_length(groups: Sequence[RunGroup], stem: str | Path,
     lengths = _lengths(groups)
     figure = _figure(4.2 * len(metrics), 3.4)
     axes = figure.subplots(1, len(metrics), squeeze=False)[0]
+    labels = curve_labels(groups)
     for ax, metric in zip(axes, metrics, strict=True):
-        for group in groups:
+        for group, label in zip(groups, labels, strict=True):
             mean, std = _series(group, metric, lengths)
             has = np.isfinite(mean)  # a method's own lengths: its line is not broken by another's
             ax.errorbar(np.asarray(lengths)[has], mean[has], yerr=std[has], marker="o", markersize=3, capsize=3,
-                        label=method_label(group.method, group.backbone))
+                        label=label)
         ax.set_xlabel("observed steps")
         ax.set_ylabel(metric)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize="small")
-    figure.suptitle(f"{groups[0].dataset}: error versus observation length")
+    figure.suptitle(f"{groups[0].dataset}: error versus observation length (error bars: std over seeds)\n"
+                    f"{setup_title(groups)}", fontsize="medium")
     return save_figure(figure, stem)
 
 
@@ -118,7 +148,7 @@ def plot_gap(groups: Sequence[RunGroup], stem: str | Path, metrics: Sequence[str
     full = groups[0].t_obs if groups[0].t_obs in lengths else lengths[-1]
     figure = _figure(4.2 * len(metrics), 3.4)
     axes = figure.subplots(1, len(metrics), squeeze=False)[0]
-    labels = [method_label(g.method, g.backbone) for g in groups]
+    labels = curve_labels(groups)
     for ax, metric in zip(axes, metrics, strict=True):
         gaps = []
         for group in groups:
@@ -129,7 +159,8 @@ def plot_gap(groups: Sequence[RunGroup], stem: str | Path, metrics: Sequence[str
         ax.set_ylabel(f"{metric}({short}) − {metric}({full})")
         ax.axhline(0.0, color="black", linewidth=0.8)
         ax.grid(alpha=0.3, axis="y")
-    figure.suptitle(f"{groups[0].dataset}: short-to-full gap ({short} vs {full} observed steps)")
+    figure.suptitle(f"{groups[0].dataset}: short-to-full gap ({short} vs {full} observed steps)\n"
+                    f"{setup_title(groups)}", fontsize="medium")
     return save_figure(figure, stem)
 
 
@@ -216,7 +247,7 @@ def _frame(ax: "Axes", parts: Sequence[np.ndarray], margin: float = 10.0) -> Non
 
 
 def plot_scenes(batch: Mapping, predictions: Mapping[str, "Prediction"], obs_len: int, stem: str | Path,
-                indices: Optional[Sequence[int]] = None) -> list[Path]:
+                indices: Optional[Sequence[int]] = None, subtitle: str = "") -> list[Path]:
     """Scenes (rows) × methods (columns) in the focal agent's frame.
 
     Args:
@@ -225,6 +256,7 @@ def plot_scenes(batch: Mapping, predictions: Mapping[str, "Prediction"], obs_len
             (``traj [B, K, T_f, 2]``, optional ``backfill [B, K_b, T_h, 2]``).
         obs_len: observed steps.
         indices: samples to draw (default: the first ``min(B, SCENE_COUNT)``).
+        subtitle: a second title line (the CLI: the runs' setups and seeds, ``setup_title``).
     """
     if not predictions:
         raise UserError("plot scene: no predictions to draw")
@@ -248,7 +280,8 @@ def plot_scenes(batch: Mapping, predictions: Mapping[str, "Prediction"], obs_len
                 handles.append(handle)
                 names.append(name)
     figure.legend(handles, names, loc="outside lower center", ncols=min(3, max(1, len(names))), fontsize="small")
-    figure.suptitle(f"{obs_len} observed steps: history black, future red, modes green dashed")
+    figure.suptitle(f"{obs_len} observed steps: history black, future red, modes green dashed"
+                    + (f"\n{subtitle}" if subtitle else ""), fontsize="medium")
     return save_figure(figure, stem)
 
 
@@ -298,11 +331,11 @@ def _scene_figure(groups: Sequence[RunGroup], store: ResultStore, out: Path, obs
 
     protocol = DATASETS.get(groups[0].dataset).protocol
     methods, size = {}, None
-    for group in groups:
+    for group, label in zip(groups, curve_labels(groups), strict=True):
         record = group.records[0]
         path = store.record_path(record.dataset, record.method, record.config_hash, record.seed)
         method, preset = load_trained_method(record, path, data_root=data_root, cache_dir=cache_dir)
-        methods[method_label(group.method, group.backbone)] = method
+        methods[label] = method
         size = preset.val_size if size is None else size
     obs_len = int(protocol.lengths[0]) if obs_len is None else int(obs_len)
     if not 1 <= obs_len <= protocol.t_obs:
@@ -311,13 +344,22 @@ def _scene_figure(groups: Sequence[RunGroup], store: ResultStore, out: Path, obs
         raise UserError(f"--scenes {scenes}: draw at least one scene")
     batch = _validation_batch(groups[0].dataset, scenes, size, data_root, cache_dir)
     predictions = scene_predictions(methods, batch, obs_len, protocol)
+    shown = [dataclasses.replace(g, records=g.records[:1]) for g in groups]  # each method's first seed
     return plot_scenes(batch, predictions, obs_len, out / f"scene_{groups[0].dataset}_{obs_len}",
-                       indices=range(batch["agent_hist_pos"].shape[0]))
+                       indices=range(batch["agent_hist_pos"].shape[0]), subtitle=setup_title(shown))
 
 
-def _plot_groups(store: ResultStore, dataset: str, methods: Optional[Sequence[str]]) -> list[RunGroup]:
-    groups = compare_groups(group_records(store.find(dataset=dataset), store), methods=methods)
-    groups.sort(key=lambda g: method_sort_key(g.method))
+def _plot_groups(store: ResultStore, dataset: str, methods: Optional[Sequence[str]], preset: Optional[str] = None,
+                 budget: Optional[str] = None) -> list[RunGroup]:
+    everything = store.find(dataset=dataset)
+    records = select_setup(everything, preset, budget)
+    if (preset or budget) and everything and not any(g.setup for g in group_records(records, store)):
+        wanted = ", ".join(p for p in (preset and f"preset {preset}", budget and f"budget {budget}") if p)
+        there = "; ".join(setups_in(everything)) or "none (only methods that train nothing)"
+        raise UserError(f"plot: no run records of {wanted} on {dataset} under {store.root}; the training setups "
+                        f"there: {there}")
+    groups = compare_groups(group_records(records, store), methods=methods)
+    groups.sort(key=lambda g: (method_sort_key(g.method), g.setup.sort_key if g.setup is not None else ()))
     if methods:
         missing = [m for m in methods if m not in {g.method for g in groups}]
         if missing:
@@ -331,10 +373,12 @@ def _plot_groups(store: ResultStore, dataset: str, methods: Optional[Sequence[st
 
 def write_plots(store: ResultStore, dataset: str, methods: Optional[Sequence[str]], out: Path,
                 kinds: Optional[Sequence[str]] = None, obs_len: Optional[int] = None, scenes: int = SCENE_COUNT,
-                data_root: Optional[str] = None, cache_dir: Optional[str] = None) -> list[Path]:
+                data_root: Optional[str] = None, cache_dir: Optional[str] = None, preset: Optional[str] = None,
+                budget: Optional[str] = None) -> list[Path]:
     """``lengthbench plot``: the figures of ``kinds`` (None: every kind in ``PLOT_KINDS``, skipping the
-    scene figure with a line on stderr when it cannot be drawn) into ``out``; the written paths."""
-    groups = _plot_groups(store, dataset, methods)
+    scene figure with a line on stderr when it cannot be drawn) into ``out``; the written paths.
+    ``preset``/``budget``: only the runs of that preset and budget protocol (None: every setup)."""
+    groups = _plot_groups(store, dataset, methods, preset, budget)
     chosen = PLOT_KINDS if kinds is None else tuple(kinds)
     paths: list[Path] = []
     if "length" in chosen:

@@ -2,7 +2,8 @@
 
 A full prepare is part 0 of 1; ``--shard i/N`` prepares every N-th source starting at i. Every
 file is written atomically (``lengthbench.core.io``). Each skipped source is printed as a
-warning line, and a summary line counts good and bad sources.
+warning line, and a summary line counts good and bad sources. While shards build, a bar on a
+terminal (``shards.run_tasks``), else a progress line at least every minute (``core.progress``).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from tqdm import tqdm
 
 from lengthbench.core.errors import DataError, UserError
 from lengthbench.core.io import atomic_write_json
+from lengthbench.core.progress import Progress
 from lengthbench.data.cache.keys import (
     MANIFEST,
     SETTINGS,
@@ -51,6 +53,10 @@ SAMPLES_PER_SHARD: Final = 256
 
 def stderr_log(message: str) -> None:
     tqdm.write(message, file=sys.stderr)
+
+
+def _silent(message: str) -> None:
+    """``log=None``: no lines, and no progress either."""
 
 
 def _resolve(dataset: DatasetSpec | str, split: str, windows: str, feature_config: Optional[FeatureConfig]):
@@ -85,18 +91,27 @@ def _reusable(part_dir: Path, settings: dict, part: tuple[int, int], part_source
             log(f"warning: {part_dir}: {problem}; rebuilding this part")
         return None, set(), {}
     bad, loaded = set(), {}
-    for entry in manifest["shards"]:
-        path = part_dir / entry["file"]
-        shard_issue = shard_problem(part_dir, entry)
-        if not shard_issue and entry["samples"]:
-            try:
-                loaded[path] = load_shard(path, ShardLayout.of(settings, entry))
-            except DataError as error:
-                shard_issue = error.reason
-        if shard_issue:
-            log(f"warning: {path}: {shard_issue}; rebuilding this shard")
-            bad.add(entry["file"])
+    # Checking a large cache reads every shard: quiet when quick, a line a minute when not.
+    with Progress(f"verify {settings['dataset']}/{settings['split']}", len(manifest["shards"]),
+                  unit="shard", announce=False, enabled=_reporting(log)) as shown:
+        for entry in manifest["shards"]:
+            path = part_dir / entry["file"]
+            shard_issue = shard_problem(part_dir, entry)
+            if not shard_issue and entry["samples"]:
+                try:
+                    loaded[path] = load_shard(path, ShardLayout.of(settings, entry))
+                except DataError as error:
+                    shard_issue = error.reason
+            if shard_issue:
+                log(f"warning: {path}: {shard_issue}; rebuilding this shard")
+                bad.add(entry["file"])
+            shown.update(1, samples=int(entry["samples"] or 0))
     return manifest, bad, loaded
+
+
+def _reporting(log: Log) -> bool:
+    """Progress is shown by the process that logs (not ``log=None``) and, under torchrun, by rank 0."""
+    return log is not _silent and os.environ.get("RANK", "0") == "0"
 
 
 def prepare_split(dataset_spec: DatasetSpec | str, split: str, data_root: Optional[os.PathLike | str] = None,
@@ -123,7 +138,7 @@ def prepare_split(dataset_spec: DatasetSpec | str, split: str, data_root: Option
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise UserError(f"--workers must be a positive integer, got {workers!r}")
     job = resolve_job(dataset_spec, split, data_root, cache_dir, feature_config, windows, size)
-    return prepare_part(job, part, workers, log or (lambda message: None))
+    return prepare_part(job, part, workers, log or _silent)
 
 
 @dataclass(frozen=True)
@@ -186,10 +201,14 @@ def prepare_checked(job: Job, part: tuple[int, int], workers: int, log: Log) -> 
             else:
                 path.unlink(missing_ok=True)
     desc = f"prepare {spec.name}/{split}" + (f" {part[0]}/{part[1]}" if part[1] > 1 else "")
-    for result in run_tasks(tasks, workers, desc):
-        results[result.file] = result
-        for bad in result.bad:
-            log(f"warning: skipped {bad['path']}: {bad['reason']}")
+    # A bar on a terminal is run_tasks' own; elsewhere lines, at least one a minute (core.progress).
+    with Progress(desc, sum(len(t.sources) for t in tasks), unit="scene", bar=False,
+                  enabled=_reporting(log)) as shown:
+        for result in run_tasks(tasks, workers, desc):
+            results[result.file] = result
+            shown.update(len(result.source_indices))
+            for bad in result.bad:
+                log(f"warning: skipped {bad['path']}: {bad['reason']}")
     manifest = build_manifest(job.settings, part, job.data_root, part_sources, results, time.perf_counter() - started)
     atomic_write_json(part_dir / MANIFEST, manifest, indent=1, sort_keys=True)
     summary = summary_of(spec.name, split, job.key_dir, part_dir, part, manifest, False, len(bad_shards), started)

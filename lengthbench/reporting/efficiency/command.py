@@ -16,6 +16,7 @@ import torch
 
 from lengthbench.core.config import RunConfig
 from lengthbench.core.errors import UserError
+from lengthbench.core.progress import say
 from lengthbench.core.registry import DATASETS
 from lengthbench.reporting.efficiency.probe import EfficiencyRow, probe_methods, write_record
 from lengthbench.reporting.efficiency.scenes import DEFAULT_SCENES, SCENES_VERSION, load_scene_set
@@ -63,9 +64,12 @@ def _summary(rows: Sequence[EfficiencyRow]) -> str:
 def run_efficiency(configs: Sequence[RunConfig], lengths: Optional[Sequence[int]] = None, device: str = "cpu",
                    batch_size: int = 1, scenes: int = DEFAULT_SCENES, repeats: int = 20, warmup: int = 3,
                    threads: Optional[int] = None, ratio_reference: Optional[str] = None,
-                   log: Callable[[str], None] = print) -> Path:
+                   log: Callable[[str], None] = print, progress: Callable[[str], None] = say) -> Path:
     """Probe the method of each config (one per method; all on one dataset, backbone, preset and seed,
-    which find each method's run record) at ``lengths`` (None: the protocol's); the record's path."""
+    which find each method's run record) at ``lengths`` (None: the protocol's); the record's path.
+
+    ``log`` gets the report (its header, the summary table, the ratios: stdout by default),
+    ``progress`` the lines while it runs (each case counted, the timing, the file written: stderr)."""
     from lengthbench.engine.records import ResultStore, config_hash
     from lengthbench.engine.runner import build_method, load_trained_method, resolve_device
 
@@ -101,7 +105,7 @@ def run_efficiency(configs: Sequence[RunConfig], lengths: Optional[Sequence[int]
             "parameters and FLOPs do not depend on the weights; latency hardly does")
     log(f"scenes {SCENES_VERSION}: {scene_set.info['count']} {first.dataset}/val windows, agents "
         f"{scene_set.info['agents']}, lanes {scene_set.info['lanes']}; batches of {batch_size}")
-    rows = probe_methods(methods, scene_set, lengths, repeats, target, warmup, log=log)
+    rows = probe_methods(methods, scene_set, lengths, repeats, target, warmup, log=progress)
     settings = {"dataset": first.dataset, "backbone": first.backbone, "backbone_size": size, "preset": first.preset,
                 "batch_size": batch_size, "repeats": repeats, "warmup": warmup, "seed": first.seed,
                 "lengths": list(map(int, lengths)), "methods": [c.method for c in configs],
@@ -115,5 +119,5 @@ def run_efficiency(configs: Sequence[RunConfig], lengths: Optional[Sequence[int]
         log(line)
     log(f"device {rows[0].device}, dtype {rows[0].dtype}, threads {torch.get_num_threads()}, "
         f"torch {torch.__version__}; {repeats} timed runs per scene batch after {warmup} warm-up")
-    log(f"wrote {out}")
+    progress(f"wrote {out}")
     return out

@@ -9,13 +9,16 @@ from __future__ import annotations
 
 import statistics
 import time
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
+from lengthbench.core.progress import Progress
+
 __all__ = ["time_interleaved", "summarise", "measure_latency"]
+
 
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
@@ -23,17 +26,21 @@ def _sync(device: torch.device) -> None:
 
 
 def time_interleaved(calls: Sequence[Callable[[], Any]], repeats: int, device: torch.device,
-                     warmup: int = 3) -> list[list[float]]:
+                     warmup: int = 3, progress: Optional[str] = None) -> list[list[float]]:
     """Milliseconds of each call, ``repeats`` times, interleaved (round r runs every call once).
 
     Runs under ``torch.inference_mode`` after ``warmup`` untimed rounds; on a GPU each timed
-    call is bracketed by ``torch.cuda.synchronize``.
+    call is bracketed by ``torch.cuda.synchronize``. ``progress``: a phase name for rounds done on
+    stderr (``core.progress``; counted between rounds, outside every timed call).
     """
     times: list[list[float]] = [[] for _ in calls]
-    with torch.inference_mode():
+    shown = Progress(progress or "timing", warmup + repeats, unit="round", enabled=progress is not None,
+                     detail=f"{len(calls)} cases, {warmup} warm-up + {repeats} timed rounds")
+    with torch.inference_mode(), shown:
         for _ in range(warmup):
             for call in calls:
                 call()
+            shown.update(1)
         _sync(device)
         for _ in range(repeats):
             for i, call in enumerate(calls):
@@ -41,6 +48,7 @@ def time_interleaved(calls: Sequence[Callable[[], Any]], repeats: int, device: t
                 call()
                 _sync(device)
                 times[i].append((time.perf_counter() - start) * 1e3)
+            shown.update(1)
     return times
 
 

@@ -20,6 +20,7 @@ from typing import Any, Callable, Final, Optional, Sequence
 import torch
 from torch import nn
 
+from lengthbench.core.progress import Progress
 from lengthbench.core.protocol import truncate_batch
 from lengthbench.reporting.efficiency.flops import FlopCount, count_flops
 from lengthbench.reporting.efficiency.latency import summarise, time_interleaved
@@ -78,17 +79,21 @@ def probe_methods(methods: Sequence[tuple[Any, bool]], scenes: SceneSet, lengths
     """
     say = log or (lambda message: None)
     static: list[tuple[Any, bool, int, ParamCount, list[FlopCount], nn.Module]] = []
-    for method, trained in methods:
-        method.to("cpu")
-        method.train_mode(False)
-        for length in lengths:
-            module = method.inference_module(int(length)).eval()
-            truncated = [truncate_batch(b, int(length), method.protocol) for b in scenes.batches]
-            params = parameter_usage(method, int(length), truncated[0])
-            flops = [count_flops(lambda b=b, m=module: m(b)) for b in truncated]
-            static.append((method, trained, int(length), params, flops, module))
-            say(f"  {method.name} at {length}: {params.on_path / 1e6:.3f}M params, "
-                f"{statistics.fmean(f.total for f in flops) / 1e9:.3f} GFLOPs")
+    counting = Progress("efficiency counting", len(methods) * len(lengths), unit="case", announce=False,
+                        enabled=log is not None)
+    with counting:
+        for method, trained in methods:
+            method.to("cpu")
+            method.train_mode(False)
+            for length in lengths:
+                module = method.inference_module(int(length)).eval()
+                truncated = [truncate_batch(b, int(length), method.protocol) for b in scenes.batches]
+                params = parameter_usage(method, int(length), truncated[0])
+                flops = [count_flops(lambda b=b, m=module: m(b)) for b in truncated]
+                static.append((method, trained, int(length), params, flops, module))
+                say(f"  {method.name} at {length}: {params.on_path / 1e6:.3f}M params, "
+                    f"{statistics.fmean(f.total for f in flops) / 1e9:.3f} GFLOPs")
+                counting.update(1)
     from lengthbench.data.sample import to_device
 
     on_device = [to_device(b, device) for b in scenes.batches]
@@ -100,7 +105,7 @@ def probe_methods(methods: Sequence[tuple[Any, bool]], scenes: SceneSet, lengths
             calls.append(lambda m=module, b=truncated: m(b))
             owners.append(index)
     say(f"  timing {len(calls)} cases × {repeats} repeats (interleaved, {warmup} warm-up rounds)")
-    times = time_interleaved(calls, repeats, device, warmup)
+    times = time_interleaved(calls, repeats, device, warmup, progress="efficiency timing" if log else None)
     pooled: list[list[float]] = [[] for _ in static]
     for owner, values in zip(owners, times, strict=True):
         pooled[owner] += values

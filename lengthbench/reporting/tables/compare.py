@@ -45,8 +45,7 @@ def build_compare(groups: Sequence[RunGroup], metrics: tuple[str, ...] = DEFAULT
     require_groups(groups, "compare: no records of methods on the demo backbone with the default training lengths; "
                            "`lengthbench compare --methods ori,it,tapd --dataset sim-av2` writes them")
     columns = length_columns(groups, metrics, backfill=False, all_lengths=all_lengths, only=lengths)
-    table = Table("compare", f"{caption_metrics(metrics)} by observation length (Ts = observed steps); "
-                  "best bold, second underlined (lower is better)", ["Method"], columns,
-                  build_rows(method_rows(groups), columns, backfill=False))
+    table = Table("compare", f"{caption_metrics(metrics)} by observation length (Ts = observed steps)", ["Method"],
+                  columns, build_rows(method_rows(groups), columns, backfill=False))
     notes.append("the paper's numbers (real Argoverse data): leaderboards/reference/compare.csv (tab:av2_av1_compare)")
     return finish_table(table, groups, notes)

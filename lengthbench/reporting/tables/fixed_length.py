@@ -22,7 +22,14 @@ from lengthbench.reporting.tables.groups import (
 )
 from lengthbench.reporting.tables.model import Column, Entry, Row, Stat, Table, rank_table
 from lengthbench.reporting.tables.reference import load_reference, reference_metric
-from lengthbench.reporting.tables.rows import budget_notes, build_rows, check_setups, method_rows, seed_note
+from lengthbench.reporting.tables.rows import (
+    add_training_caption,
+    budget_notes,
+    build_rows,
+    check_setups,
+    method_rows,
+    seed_note,
+)
 from lengthbench.reporting.tables.significance import attach_tests
 
 __all__ = ["FIXED_LENGTH_METRICS", "build_fixed_length"]
@@ -75,6 +82,7 @@ def build_fixed_length(groups: Sequence[RunGroup], metrics: Sequence[str] = FIXE
                   "(minADE in the paper's convention, min over modes, in both)",
                   ["Method"], columns, build_rows(method_rows(groups, section="ours"), columns, backfill=False))
     check_setups(table)
+    add_training_caption(table, groups)  # our runs' setup and seeds
     rank_table(table)
     attach_tests(table)
     training = budget_notes(table, groups)  # our rows only, before the published ones join

@@ -20,7 +20,8 @@ from lengthbench.engine.records import ResultStore, RunRecord
 from lengthbench.reporting.tables.budget import TrainingSetup, record_setup
 from lengthbench.reporting.tables.model import Caveat, SeedRun, Stat
 
-__all__ = ["NoRecords", "RunGroup", "record_caveats", "group_records", "load_records", "require_groups",
+__all__ = ["NoRecords", "RunGroup", "record_caveats", "group_records", "load_records", "select_setup", "setups_in",
+           "require_groups",
            "choose_configs", "ordered_datasets", "on_demo_with_default_lengths"]
 
 
@@ -145,11 +146,31 @@ def group_records(records: Iterable[RunRecord], store: ResultStore) -> list[RunG
     return list(groups.values())
 
 
-def load_records(store: ResultStore, datasets: Optional[Sequence[str]] = None) -> list[RunRecord]:
-    """Complete records of the given datasets (all when None); may be empty."""
-    if not datasets:
-        return store.find()
-    return [record for dataset in datasets for record in store.find(dataset=dataset)]
+def load_records(store: ResultStore, datasets: Optional[Sequence[str]] = None, preset: Optional[str] = None,
+                 budget: Optional[str] = None) -> list[RunRecord]:
+    """Complete records of the given datasets (all when None), of one preset and budget protocol
+    when given (``select_setup``); may be empty."""
+    records = store.find() if not datasets else [r for dataset in datasets for r in store.find(dataset=dataset)]
+    return select_setup(records, preset, budget)
+
+
+def select_setup(records: Iterable[RunRecord], preset: Optional[str] = None,
+                 budget: Optional[str] = None) -> list[RunRecord]:
+    """The records trained under preset ``preset`` and budget protocol ``budget`` (None: any), and
+    those of methods that train nothing (cv: no setup, they join every table)."""
+    kept = []
+    for record in records:
+        setup = record_setup(record)
+        if setup is None or ((preset is None or setup.preset == preset)
+                             and (budget is None or setup.budget == budget)):
+            kept.append(record)
+    return kept
+
+
+def setups_in(records: Iterable[RunRecord]) -> list[str]:
+    """The training setups of ``records`` (labels, sorted), for a message that names what there is."""
+    setups = {s for s in map(record_setup, records) if s is not None}
+    return [s.label for s in sorted(setups, key=lambda s: s.sort_key)]
 
 
 def require_groups(groups: Sequence[RunGroup], message: str) -> None:

@@ -15,8 +15,10 @@ first imports the registry's plugin modules (``lengthbench.core.registry.load_pl
 
 Choices shared by the kinds built from run records: when a dataset holds several configs of one
 method for a table, the one with the most seeds (then the newest) is shown and a note names the
-others (``tables.groups``). Cells are ``mean ± std`` over seeds (sample std). Best is bold and
-second underlined per column, metric and section (lower is better, compared at the printed
+others (``tables.groups``); ``--preset``/``--budget`` keep the runs of one training setup, and a
+table of several setups gives each its own section (its caption names them and the seeds). Cells
+are ``mean ± std`` over seeds (sample std). Best is bold and second underlined (``x*`` when
+printed) per column, metric and section (lower is better, compared at the printed
 precision; ties share a mark). Each best's lead over the second is tested on the runs' per-sample
 files (``tables.significance``: seeds as the unit with ≥ 2 seeds of each, Holm-adjusted within the
 table): an unmarked best leads significantly, ``†`` marks a lead that is not significant and ``°``
@@ -36,10 +38,11 @@ from typing import Callable, Optional, Sequence
 from lengthbench.core.errors import UserError
 from lengthbench.core.registry import Registry, load_plugins
 from lengthbench.engine.records import ResultStore
+from lengthbench.reporting.tables.budget import record_setup
 from lengthbench.reporting.tables.compare import build_compare
 from lengthbench.reporting.tables.efficiency import build_efficiency
 from lengthbench.reporting.tables.fixed_length import build_fixed_length
-from lengthbench.reporting.tables.groups import NoRecords, RunGroup, group_records, load_records
+from lengthbench.reporting.tables.groups import NoRecords, RunGroup, group_records, load_records, setups_in
 from lengthbench.reporting.tables.model import Table
 from lengthbench.reporting.tables.output import write_index, write_tables
 from lengthbench.reporting.tables.plugplay import build_plugplay
@@ -123,11 +126,20 @@ def _stderr(text: str) -> None:
 
 def build_tables(store: ResultStore, kinds: Sequence[str], datasets: Optional[Sequence[str]] = None,
                  metrics: tuple[str, ...] = DEFAULT_METRICS, strict: bool = True,
-                 log: Callable[[str], None] = _stderr) -> list[Table]:
+                 log: Callable[[str], None] = _stderr, preset: Optional[str] = None,
+                 budget: Optional[str] = None) -> list[Table]:
     """Build each kind from the store. ``strict``: a kind without data is an error (else it is skipped
-    with a line on ``log``). An unknown kind is the registry's error, naming the known ones."""
+    with a line on ``log``). ``preset``/``budget``: only runs of that preset and budget protocol
+    (``--preset``, ``--budget``; runs that train nothing join them). An unknown kind is the
+    registry's error, naming the known ones."""
     chosen = [table_kind(kind) for kind in kinds]
-    records = load_records(store, datasets)
+    records = load_records(store, datasets, preset, budget)
+    if (preset or budget) and not any(record_setup(r) for r in records):
+        everything = load_records(store, datasets)
+        if everything:
+            wanted = ", ".join(p for p in (preset and f"preset {preset}", budget and f"budget {budget}") if p)
+            there = "; ".join(setups_in(everything)) or "none (only methods that train nothing)"
+            raise UserError(f"no run records of {wanted} under {store.root}; the training setups there: {there}")
     groups = group_records(records, store)
     with_efficiency = {p.parent.name for p in store.root.glob("*/efficiency")}
     all_datasets = list(datasets or sorted(with_efficiency | {g.dataset for g in groups}))
@@ -150,13 +162,16 @@ def build_tables(store: ResultStore, kinds: Sequence[str], datasets: Optional[Se
 
 def make_tables(store: ResultStore, kinds: Optional[Sequence[str]], datasets: Optional[Sequence[str]],
                 metrics: tuple[str, ...], fmt: str, out: Optional[Path], invocation: Sequence[str],
-                log: Callable[[str], None] = _stderr) -> list[Path]:
-    """``lengthbench tables``: build ``kinds`` (None: every kind, skipping those without data), print
-    them or write them into ``out`` with a README naming ``invocation``; the written paths."""
-    tables = build_tables(store, kinds or table_kinds(), datasets, metrics, strict=kinds is not None, log=log)
+                log: Callable[[str], None] = _stderr, preset: Optional[str] = None,
+                budget: Optional[str] = None) -> list[Path]:
+    """``lengthbench tables``: build ``kinds`` (None: every kind, skipping those without data) of the
+    runs of ``preset``/``budget`` (None: all), print them or write them into ``out`` with a README
+    naming ``invocation``; the written paths."""
+    tables = build_tables(store, kinds or table_kinds(), datasets, metrics, strict=kinds is not None, log=log,
+                          preset=preset, budget=budget)
     written = write_tables(tables, fmt, out)
     if out is not None:
-        written.append(write_index(Path(out), load_records(store, datasets), invocation))
+        written.append(write_index(Path(out), load_records(store, datasets, preset, budget), invocation))
     for path in written:
         log(f"wrote {path}")
     return written

@@ -18,14 +18,15 @@ __all__ = ["write_tables", "provenance_lines", "write_index"]
 
 
 def write_tables(tables: Sequence[Table], fmt: str, out: Optional[str | Path]) -> list[Path]:
-    """Write ``<kind>.<fmt>`` files into ``out`` (returns their paths), or print when ``out`` is None."""
+    """Write ``<kind>.<fmt>`` files into ``out`` (returns their paths), or print when ``out`` is None
+    (Markdown then without HTML tags: ``render(..., terminal=True)``)."""
     if fmt not in FORMATS:
         raise UserError(f"--format {fmt}: choose one of {', '.join(FORMATS)}")
     if out is None:
         if fmt == "csv":
             print(render_csv(tables), end="")
         else:
-            print("\n".join(render(t, fmt) for t in tables), end="")
+            print("\n".join(render(t, fmt, terminal=True) for t in tables), end="")
         return []
     folder = Path(out)
     if folder.exists() and not folder.is_dir():
@@ -34,7 +35,7 @@ def write_tables(tables: Sequence[Table], fmt: str, out: Optional[str | Path]) -
 
 
 def provenance_lines(records: Sequence[RunRecord]) -> list[str]:
-    """One Markdown bullet per (dataset, method, config): preset, backbone, seeds, dates, revisions."""
+    """One Markdown bullet per (dataset, method, config): preset, budget, backbone, seeds, dates, revisions."""
     lines = []
     groups = group_records(records, ResultStore(None))
     for group in sorted(groups, key=lambda g: (g.dataset, method_sort_key(g.method))):
@@ -43,8 +44,10 @@ def provenance_lines(records: Sequence[RunRecord]) -> list[str]:
         seeds = ",".join(str(r.seed) for r in group.records)
         dates = sorted({r.created_at[:10] for r in group.records})
         revisions = sorted({str(r.git_revision)[:12] for r in group.records})
+        setup = group.setup
+        budget = f", budget {setup.budget or 'not recorded'}" if setup is not None else ""
         lines.append(f"- {group.dataset} / {group.method}: config {group.config_hash}, preset "
-                     f"{preset.get('name', '?') if isinstance(preset, dict) else preset}, backbone "
+                     f"{preset.get('name', '?') if isinstance(preset, dict) else preset}{budget}, backbone "
                      f"{first.config.get('backbone', '-')}, windows {first.config.get('windows', '-')}, "
                      f"seeds {seeds}, trained {' '.join(dates)}, git {' '.join(revisions)}")
     return lines

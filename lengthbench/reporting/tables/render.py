@@ -1,10 +1,13 @@
 """Render a ``Table`` as Markdown (GitHub), LaTeX (a booktabs ``tabular``) or long-format CSV.
 
-- Markdown: best ``**x**``, second ``<u>x</u>``; after a best, ``†`` when its lead over the second
-  best is not significant and ``°`` when it is untested (no mark: a significant lead; see
-  ``tables.significance``); a value over fewer seeds than its row has says so (``0.6 (2 of 3
-  seeds)``); ``–`` no value, ``—`` a value the record lacks (footnoted); a row's caveat marks
-  (``[c1]``) after its first stub cell; sections as italic rows; caption above, notes below.
+- Markdown: best ``**x**``, second ``<u>x</u>`` in a written file; printed (``terminal=True``: to a
+  terminal, where HTML tags show as text) the second is ``x*`` instead, and a note says so. After a
+  best, ``†`` when its lead over the second best is not significant and ``°`` when it is untested
+  (no mark: a significant lead; see ``tables.significance``); a value over fewer seeds than its
+  row has says so (``0.6 (2 of 3 seeds)``); ``–`` no value, ``—`` a value the record lacks
+  (footnoted); a row's caveat marks (``[c1]``) after its first stub cell; sections as italic rows;
+  caption above, notes below, the first note saying how best and second are marked (every ranked
+  table).
 - LaTeX: one ``tabular`` environment (``\\toprule``/``\\midrule``/``\\bottomrule``, grouped
   headers with ``\\multicolumn`` and ``\\cmidrule``, ``\\textbf``/``\\underline``); notes are
   full-width rows after ``\\bottomrule``, so the output is a complete table body for a
@@ -30,7 +33,8 @@ from typing import Callable, Final, Sequence
 
 from lengthbench.reporting.tables.model import NOT_SIGNIFICANT, UNTESTED, Column, Entry, Row, Table
 
-__all__ = ["FORMATS", "CSV_COLUMNS", "DAGGER", "UNTESTED_MARK", "render", "render_markdown", "render_latex",
+__all__ = ["FORMATS", "CSV_COLUMNS", "DAGGER", "UNTESTED_MARK", "SECOND_MARK", "render", "render_markdown",
+           "render_latex",
            "render_csv", "latex_escape",
            "format_stat"]
 
@@ -39,6 +43,7 @@ MISSING: Final = "–"
 UNAVAILABLE: Final = "—"
 DAGGER: Final = "†"
 UNTESTED_MARK: Final = "°"
+SECOND_MARK: Final = "*"  # the second best in printed (terminal) Markdown, where <u> would show as text
 CSV_COLUMNS: Final = ("kind", "section", "row", "method", "setting", "dataset", "config_hash", "obs_len",
                       "column", "metric", "mean", "std", "n_seeds", "rank", "lead", "p_value", "p_adjusted",
                       "estimate", "ci_low", "ci_high", "test", "unit", "n_scenarios", "source", "notes", "training",
@@ -81,8 +86,25 @@ def _md_escape(text: str) -> str:
     return text.replace("|", "\\|")
 
 
-def _md_cell(entries: Sequence[Entry], digits: int) -> str:
-    return _cell(entries, digits, _md_escape, lambda t: f"**{t}**", lambda t: f"<u>{t}</u>", DAGGER, UNTESTED_MARK)
+def _md_cell(entries: Sequence[Entry], digits: int, terminal: bool = False) -> str:
+    under = (lambda t: f"{t}{SECOND_MARK}") if terminal else (lambda t: f"<u>{t}</u>")
+    return _cell(entries, digits, _md_escape, lambda t: f"**{t}**", under, DAGGER, UNTESTED_MARK)
+
+
+def _ranked(table: Table) -> bool:
+    return any(entry.rank for row in table.rows for entries in row.cells for entry in entries)
+
+
+def rank_legend(table: Table, fmt: str, terminal: bool = False) -> str:
+    """How the renderer marks the best and second (``""`` for a table without ranks)."""
+    if not table.ranked or not _ranked(table):
+        return ""
+    scope = "in its column, metric and section; lower is better"
+    if fmt == "md" and terminal:
+        return f"best in **bold**, second best marked {SECOND_MARK} after the value ({scope})"
+    if fmt == "md":
+        return f"best in **bold**, second best <u>underlined</u> ({scope})"
+    return f"best in bold, second best underlined ({scope})"
 
 
 def _tex_cell(entries: Sequence[Entry], digits: int) -> str:
@@ -103,8 +125,9 @@ def _header_labels(table: Table) -> list[str]:
     return [f"{c.group} {c.label}".strip() for c in table.columns]
 
 
-def render_markdown(table: Table) -> str:
-    """GitHub-flavoured Markdown; ``|`` inside cells is escaped."""
+def render_markdown(table: Table, terminal: bool = False) -> str:
+    """GitHub-flavoured Markdown; ``|`` inside cells is escaped. ``terminal``: for printing, no HTML
+    (the second best ``x*``, explained in the first note)."""
     esc = _md_escape
     header = [esc(h) for h in table.stub_headers] + [esc(h) for h in _header_labels(table)]
     lines = [f"**{esc(table.caption)}**", "", "| " + " | ".join(header) + " |",
@@ -114,10 +137,12 @@ def render_markdown(table: Table) -> str:
         if show_sections:
             lines.append("| " + " | ".join([f"*{esc(section)}*"] + [""] * (len(header) - 1)) + " |")
         for row in table.rows_in(section):
-            cells = _stub(row, lambda m: m, esc) + [_md_cell(entries, table.digits) for entries in row.cells]
+            cells = _stub(row, lambda m: m, esc) + [_md_cell(entries, table.digits, terminal)
+                                                    for entries in row.cells]
             lines.append("| " + " | ".join(cells) + " |")
-    if table.notes:
-        lines += [""] + [f"{note}  " for note in table.notes]
+    notes = [n for n in [rank_legend(table, "md", terminal)] if n] + list(table.notes)
+    if notes:
+        lines += [""] + [f"{note}  " for note in notes]
     return "\n".join(lines) + "\n"
 
 
@@ -203,7 +228,8 @@ def render_latex(table: Table) -> str:
             lines.append(rf"\multicolumn{{{width}}}{{l}}{{\textit{{{latex_escape(section)}}}}} \\")
         lines += [_latex_row(table, row) for row in table.rows_in(section)]
     lines.append(r"\bottomrule")
-    lines += [rf"\multicolumn{{{width}}}{{l}}{{\footnotesize {latex_escape(note)}}} \\" for note in table.notes]
+    notes = [n for n in [rank_legend(table, "tex")] if n] + list(table.notes)
+    lines += [rf"\multicolumn{{{width}}}{{l}}{{\footnotesize {latex_escape(note)}}} \\" for note in notes]
     lines.append(r"\end{tabular}")
     return "\n".join(lines) + "\n"
 
@@ -288,10 +314,10 @@ def render_csv(tables: Sequence[Table]) -> str:
     return buffer.getvalue()
 
 
-def render(table: Table, fmt: str) -> str:
-    """The table in ``fmt`` (``md``, ``tex`` or ``csv``)."""
+def render(table: Table, fmt: str, terminal: bool = False) -> str:
+    """The table in ``fmt`` (``md``, ``tex`` or ``csv``); ``terminal``: Markdown for printing (no HTML)."""
     if fmt == "md":
-        return render_markdown(table)
+        return render_markdown(table, terminal)
     if fmt == "tex":
         return render_latex(table)
     if fmt == "csv":

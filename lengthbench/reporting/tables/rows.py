@@ -3,9 +3,10 @@
 A kind picks its groups, describes its rows (``RowSpec``: stub cells, method, ``{dataset: group}``),
 takes the length columns (``length_columns``: per dataset, AV2 left) and builds the rows
 (``build_rows``). ``finish_table`` ranks the cells (best bold, second underlined per column, metric
-and section), tests each best's lead where per-sample files allow (``significance``), and adds the
-seed note, the budget notes (``budget``: each training setup's protocol and every row's counted
-updates) and the footnotes (``footnotes``). Plugins' table kinds (``tapd.tables``) use these too.
+and section), tests each best's lead where per-sample files allow (``significance``), names the
+training setups and seeds in the caption (``training_caption``), and adds the seed note, the
+budget notes (``budget``: each training setup's protocol and every row's counted updates) and the
+footnotes (``footnotes``). Plugins' table kinds (``tapd.tables``) use these too.
 
 Training setups (preset and budget protocol) never mix in a ranking: ``rows_by`` keys every row by
 its setup, a kind puts each setup in its own section (``budget.setup_section``) when the table
@@ -29,7 +30,7 @@ from lengthbench.reporting.tables.significance import attach_tests
 
 __all__ = ["DEFAULT_METRICS", "parse_metrics", "RowSpec", "length_columns", "build_rows", "rows_by",
            "several_setups", "method_rows", "seed_note", "check_setups", "budget_notes", "caption_metrics",
-           "finish_table"]
+           "seeds_text", "training_caption", "add_training_caption", "finish_table"]
 
 DEFAULT_METRICS: Final = ("minADE_6", "minFDE_6")
 
@@ -178,10 +179,46 @@ def caption_metrics(metrics: Sequence[str]) -> str:
     return "/".join(metrics)
 
 
+def seeds_text(seeds: Sequence[int]) -> str:
+    """``seed 0``, ``seeds 0, 1, 2``, ``seeds 0–9`` (a run of more than three)."""
+    values = sorted(set(int(s) for s in seeds))
+    if len(values) == 1:
+        return f"seed {values[0]}"
+    if len(values) > 3 and values == list(range(values[0], values[-1] + 1)):
+        return f"seeds {values[0]}–{values[-1]}"
+    return "seeds " + ", ".join(map(str, values))
+
+
+def training_caption(table: Table, groups: Sequence[RunGroup]) -> str:
+    """What the caption says of the runs behind the table: the training setup (preset and budget
+    protocol; each setup when sections hold several) and the seeds, e.g. ``preset quick, budget
+    updates; seeds 0, 1, 2``; ``""`` without runs."""
+    setups = sorted({s for row in table.rows for s in row.setups}, key=lambda s: s.sort_key)
+    parts = []
+    if len(setups) == 1:
+        parts.append(setups[0].label)
+    elif setups:
+        parts.append(f"{len(setups)} training setups, each in its own section: "
+                     + " | ".join(s.label for s in setups))
+    seeds = [r.seed for g in groups for r in g.records]
+    if seeds:
+        parts.append(seeds_text(seeds))
+    return "; ".join(parts)
+
+
+def add_training_caption(table: Table, groups: Sequence[RunGroup]) -> None:
+    """Append ``training_caption`` to the table's caption (`` — preset quick, budget updates; seeds 0, 1, 2``)."""
+    text = training_caption(table, groups)
+    if text:
+        table.caption = f"{table.caption} — {text}"
+
+
 def finish_table(table: Table, groups: Sequence[RunGroup], notes: Sequence[str], backfill: bool = False,
                  alpha: float = DEFAULT_ALPHA) -> Table:
-    """Rank, test the leads, and add the seed note, ``notes`` and the footnotes."""
+    """Rank, test the leads, name the training setups and seeds in the caption, and add the seed
+    note, ``notes`` and the footnotes."""
     check_setups(table)
+    add_training_caption(table, groups)
     rank_table(table)
     attach_tests(table, backfill=backfill, alpha=alpha)
     note = seed_note(groups)
