@@ -8,11 +8,7 @@ from __future__ import annotations
 
 import csv
 import io
-import os
-import signal
 import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -27,6 +23,7 @@ from lengthbench.core.registry import DATASETS, METHODS
 from lengthbench.engine.optim import LRSchedule
 from lengthbench.engine.records import ResultStore, config_hash
 from lengthbench.engine.runner import build_method, run_method
+from tests.helpers_kill import killed_ori_run
 
 LEARNED = ("ori", "it", "dto", "fln", "lakd", "clls", "tapd", "tapd-oaf", "tapd-ps")
 SIM = DATASETS.get("sim-av2").protocol
@@ -284,25 +281,7 @@ def test_a_resumed_multi_stage_run_counts_each_update_once(runs, monkeypatch) ->
 def test_a_killed_process_resumes_with_its_counts(tmp_path) -> None:
     """``kill -9`` in the middle of a run (see tests/test_resume.py), then ``--resume``: the record counts
     U updates exactly, and one val point per epoch."""
-    settings = {"train_size": 16, "val_size": 6, "batch_size": 4, "eval_batch_size": 6, "epochs": 3,
-                "checkpoint_every_steps": 1}
-    argv = [sys.executable, "-m", "lengthbench.cli", "run", "--method", "ori", "--dataset", "sim-av2",
-            "--preset", "smoke", *[a for k, v in settings.items() for a in ("--set", f"preset.{k}={v}")],
-            "--lengths", "50", "--runs-dir", str(tmp_path / "runs"), "--cache-dir", str(tmp_path / "cache")]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
-    deadline = time.time() + 300
-    try:
-        while time.time() < deadline:
-            logs = list(tmp_path.glob("runs/sim-av2/ori/*/logs/main.csv"))
-            if logs and len(logs[0].read_text().splitlines()) > 6:  # into the second epoch
-                break
-            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
-            time.sleep(0.05)
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        proc.wait(timeout=60)
-    assert not list(tmp_path.glob("runs/sim-av2/ori/*/record.json"))
+    argv, env = killed_ori_run(tmp_path)
     done = subprocess.run(argv + ["--resume"], capture_output=True, text=True, timeout=300, env=env)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "resuming from" in done.stdout + done.stderr

@@ -8,11 +8,8 @@ from __future__ import annotations
 import csv
 import os
 import re
-import signal
 import stat
 import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -22,6 +19,7 @@ from lengthbench.cli import main
 from lengthbench.core.config import RunConfig
 from lengthbench.engine.records import ResultStore
 from lengthbench.engine.runner import run_method
+from tests.helpers_kill import killed_ori_run
 
 # 8 training scenes in batches of 4 → 2 steps per epoch, 2 epochs → 4 updates per stage; a checkpoint
 # after every step. IT on two lengths: two stages (len10, then len50).
@@ -167,25 +165,7 @@ def test_compare_on_slurm_refuses_restart(tmp_path, capsys) -> None:
 def test_a_killed_process_continues_on_a_plain_rerun(tmp_path) -> None:
     """``kill -9`` inside the second epoch, then the same command without flags: it resumes, and the
     record counts the stage's U updates exactly once."""
-    settings = {"train_size": 16, "val_size": 6, "batch_size": 4, "eval_batch_size": 6, "epochs": 3,
-                "checkpoint_every_steps": 1}
-    argv = [sys.executable, "-m", "lengthbench.cli", "run", "--method", "ori", "--dataset", "sim-av2",
-            "--preset", "smoke", *[a for k, v in settings.items() for a in ("--set", f"preset.{k}={v}")],
-            "--lengths", "50", "--runs-dir", str(tmp_path / "runs"), "--cache-dir", str(tmp_path / "cache")]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "LENGTHBENCH_PROGRESS": "lines"}
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
-    deadline = time.time() + 300
-    try:
-        while time.time() < deadline:
-            logs = list(tmp_path.glob("runs/sim-av2/ori/*/logs/main.csv"))
-            if logs and len(logs[0].read_text().splitlines()) > 6:  # into the second epoch
-                break
-            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
-            time.sleep(0.05)
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        proc.wait(timeout=60)
-    assert not list(tmp_path.glob("runs/sim-av2/ori/*/record.json"))
+    argv, env = killed_ori_run(tmp_path, LENGTHBENCH_PROGRESS="lines")
     done = subprocess.run(argv, capture_output=True, text=True, timeout=300, env=env)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "[main] resuming from" in done.stderr and "resuming" not in done.stdout
