@@ -24,6 +24,7 @@ from lengthbench.engine.optim import LRSchedule
 from lengthbench.engine.records import ResultStore, config_hash
 from lengthbench.engine.runner import build_method, run_method
 from tests.helpers_kill import killed_ori_run
+from tests.tiny_models import TINY_DEMO
 
 LEARNED = ("ori", "it", "dto", "fln", "lakd", "clls", "tapd", "tapd-oaf", "tapd-ps")
 SIM = DATASETS.get("sim-av2").protocol
@@ -133,11 +134,9 @@ TINY_TABLE = {
 @pytest.fixture(scope="module")
 def tiny_demo():
     """The ``tiny`` DeMo size (a few thousand parameters) for this module's in-process runs, on one thread."""
-    from lengthbench.backbones import CONFIGS, DeMoConfig
+    from lengthbench.backbones import CONFIGS
 
-    config = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
-                        mode_cross=1, mode_self=1, hybrid_cross=1, hybrid_self=1, hybrid_mode_self=1, hybrid_mamba=1,
-                        d_state=4, embed_hidden=8, lane_hidden=(16, 16), head_hidden=16, dense_hidden=8)
+    config = TINY_DEMO
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     with pytest.MonkeyPatch.context() as patch:

@@ -11,7 +11,7 @@ from fake_samples import FakeSamples
 from helpers_batch import random_batch
 
 from baselines.fln import FLN, masked_token_mse, prob_kl
-from lengthbench.backbones.demo import CONFIGS, DeMoConfig
+from lengthbench.backbones.demo import CONFIGS
 from lengthbench.backbones.layers.norms import LengthNorm
 from lengthbench.backbones.multilength import stack_views
 from lengthbench.core.method import MethodContext
@@ -21,11 +21,10 @@ from lengthbench.core.registry import DATASETS
 from lengthbench.engine.records import ResultStore
 from lengthbench.engine.runner import TrainData
 from lengthbench.engine.trainer import EpochTrainer
+from tests.tiny_models import TINY_DEMO
 
 TINY_PROTOCOL = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
-TINY = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
-                  mode_cross=1, mode_self=1, hybrid_cross=1, hybrid_self=1, hybrid_mode_self=1, hybrid_mamba=1,
-                  d_state=4, embed_hidden=8, lane_hidden=(16, 16), head_hidden=16, dense_hidden=8)
+TINY = TINY_DEMO
 # The smoke preset, shrunk further so that the CLI smoke test stays within seconds.
 SMOKE_SMALLER = ["--set", "preset.train_size=8", "--set", "preset.batch_size=4", "--set", "preset.val_size=4",
                  "--set", "preset.eval_batch_size=4"]

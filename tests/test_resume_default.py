@@ -20,6 +20,7 @@ from lengthbench.core.config import RunConfig
 from lengthbench.engine.records import ResultStore
 from lengthbench.engine.runner import run_method
 from tests.helpers_kill import killed_ori_run
+from tests.tiny_models import TINY_DEMO
 
 # 8 training scenes in batches of 4 → 2 steps per epoch, 2 epochs → 4 updates per stage; a checkpoint
 # after every step. IT on two lengths: two stages (len10, then len50).
@@ -30,11 +31,9 @@ CLI_TINY = [a for key, value in TINY.items() for a in ("--set", f"preset.{key}={
 
 @pytest.fixture(scope="module")
 def tiny_demo():
-    from lengthbench.backbones import CONFIGS, DeMoConfig
+    from lengthbench.backbones import CONFIGS
 
-    config = DeMoConfig(hidden=16, num_heads=2, agent_blocks=1, scene_blocks=1, state_cross=1, state_mamba=1,
-                        mode_cross=1, mode_self=1, hybrid_cross=1, hybrid_self=1, hybrid_mode_self=1, hybrid_mamba=1,
-                        d_state=4, embed_hidden=8, lane_hidden=(16, 16), head_hidden=16, dense_hidden=8)
+    config = TINY_DEMO
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     with pytest.MonkeyPatch.context() as patch:
