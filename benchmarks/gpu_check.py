@@ -10,6 +10,8 @@ measures and prints one table:
 - ``step_ms``: median training step (forward, backward, clip, AdamW) over ``--steps`` after warm-up;
 - ``peak_mib``: peak allocated device memory of a step;
 - ``loss``: the first step's loss, and ``vs_fp32``: its difference from the fp32 run without kernel;
+- ``host_reads``: device-to-host synchronisations of one more (untimed) forward + backward
+  (``lengthbench.engine.host_reads``; the training loop adds one per step for its logged losses);
 - ``mask=trunc``: the largest difference between predictions of a batch whose hidden steps were
   filled with noise and of the original, both truncated to 10 steps (0 means masking equals
   truncation on this device).
@@ -36,6 +38,7 @@ from lengthbench.core.method import truncated_loss
 from lengthbench.core.protocol import truncate_batch
 from lengthbench.data.cache import load_split
 from lengthbench.data.sample import collate, to_device
+from lengthbench.engine.host_reads import count_host_reads
 from lengthbench.engine.runner import build_method
 
 
@@ -81,6 +84,11 @@ def _step_case(preset: str, batch: dict, device: torch.device, amp: bool, kernel
             times.append(time.perf_counter() - started)
         if first_loss is None:
             first_loss = float(total.detach())
+    optimiser.zero_grad(set_to_none=True)
+    with count_host_reads() as reads:  # one more forward + backward, untimed: what they make the device wait for
+        with autocast:
+            total = truncated_loss(backbone, batch, protocol.t_obs, protocol)["total"]
+        total.backward()
     backbone.eval()
     noisy = dict(batch)
     hidden = torch.ones_like(batch["agent_hist_valid"])
@@ -92,7 +100,7 @@ def _step_case(preset: str, batch: dict, device: torch.device, amp: bool, kernel
         clean = backbone(truncate_batch(batch, 10, protocol), 10).traj.float()
         dirty = backbone(truncate_batch(noisy, 10, protocol), 10).traj.float()
     peak = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else float("nan")
-    return {"step_ms": 1000 * statistics.median(times), "peak_mib": peak, "loss": first_loss,
+    return {"step_ms": 1000 * statistics.median(times), "peak_mib": peak, "loss": first_loss, "reads": reads.total,
             "mask=trunc": float((clean - dirty).abs().max())}
 
 
@@ -125,10 +133,11 @@ def main(argv=None) -> None:
             reference = result["loss"] if reference is None else reference
             rows.append(["bf16" if amp else "fp32", "on" if kernel else "off", f"{result['step_ms']:.1f}",
                          f"{result['peak_mib']:.0f}", f"{result['loss']:.4f}", f"{result['loss'] - reference:+.2e}",
-                         f"{result['mask=trunc']:.2e}"])
+                         result["reads"], f"{result['mask=trunc']:.2e}"])
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
     print(f"{name}, torch {torch.__version__}, preset {args.preset}, batch {args.batch}, {args.steps} timed steps")
-    print(tabulate(rows, headers=["precision", "kernel", "step_ms", "peak_mib", "loss", "vs_fp32", "mask=trunc"]))
+    print(tabulate(rows, headers=["precision", "kernel", "step_ms", "peak_mib", "loss", "vs_fp32", "host_reads",
+                                   "mask=trunc"]))
     if args.record:
         print(f"CPU vs {name} metrics of {args.record}: largest difference {_record_check(args.record, device):.2e}")
 

@@ -53,7 +53,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lengthbench.backbones.base import LaneEncoding, ObsLen, init_linear_and_norms_, obs_len_tensor
+from lengthbench.backbones.base import LaneEncoding, ObsLen, init_linear_and_norms_, resolve_lengths
 from lengthbench.backbones.layers.attention import SelfAttentionBlock
 from lengthbench.backbones.layers.mamba import SSMInit, apply_ssm_init
 from lengthbench.backbones.layers.mlp import mlp
@@ -183,8 +183,8 @@ class TBM(nn.Module):
     def forward(self, batch: dict, obs_len: ObsLen, lanes: LaneEncoding | None = None) -> TBMOutput:
         pos, valid = batch["agent_hist_pos"], batch["agent_hist_valid"].bool()
         size, _, steps, _ = pos.shape
-        lengths = obs_len_tensor(obs_len, size, steps, pos.device)
-        encoding = self.encoder(batch, lengths, lanes)
+        lengths, host = resolve_lengths(obs_len, size, steps, pos.device)
+        encoding = self.encoder(batch, lengths, lanes, host_lengths=host)
         agent_mask = encoding.agent_mask
         offsets, logits = self.decoder(encoding.agent_tokens)
         kept = valid & keep_mask(lengths, steps, device=pos.device)[:, None, :]

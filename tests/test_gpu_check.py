@@ -20,3 +20,4 @@ def test_gpu_check_runs_on_the_cpu_and_prints_its_table(tmp_path, capsys, one_th
     assert len(lines) == 2
     for line in lines:  # masking equals truncation on this device, in both precisions
         assert float(line.split()[-1]) == 0.0
+        assert int(line.split()[-2]) <= 2  # host reads of a forward + backward (the encoder's, at most 2)

@@ -67,6 +67,23 @@ def test_same_seed_same_weights(tmp_path) -> None:
     assert torch.equal(_weights(first), _weights(second))
 
 
+def test_loader_processes_give_the_same_training(tmp_path, monkeypatch) -> None:
+    """Batches collated by 2 loader processes (the CUDA default) train exactly like in-process ones."""
+    reference = _train(tmp_path / "a")
+    monkeypatch.setenv("LENGTHBENCH_LOADER_WORKERS", "2")
+    assert torch.equal(_weights(_train(tmp_path / "b")), _weights(reference))
+
+
+def test_loader_options_follow_the_device(monkeypatch) -> None:
+    from lengthbench.data.sample import loader_options
+
+    assert loader_options("cpu") == {"num_workers": 0, "pin_memory": False}
+    assert loader_options("cuda") == {"num_workers": 2, "pin_memory": True}
+    monkeypatch.setenv("LENGTHBENCH_LOADER_WORKERS", "x")
+    with pytest.raises(ValueError, match="LENGTHBENCH_LOADER_WORKERS='x'"):
+        loader_options("cpu")
+
+
 def test_killed_run_resumes_to_identical_weights(tmp_path) -> None:
     uninterrupted = _train(tmp_path / "full")
     with pytest.raises(_Killed):  # killed as epoch 2 of 3 begins

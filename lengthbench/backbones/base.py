@@ -24,26 +24,50 @@ from typing import Any, Mapping, Union
 import torch
 from torch import Tensor, nn
 
-__all__ = ["ObsLen", "LaneEncoding", "SceneEncoding", "DecoderOutput", "Backbone", "obs_len_tensor", "sized_config",
+__all__ = ["ObsLen", "LaneEncoding", "SceneEncoding", "DecoderOutput", "Backbone", "obs_len_tensor", "resolve_lengths",
+           "norm_len_tensor", "sized_config",
            "init_linear_and_norms_"]
 
 ObsLen = Union[int, Tensor]
 
 
-def obs_len_tensor(obs_len: ObsLen, batch_size: int, num_steps: int, device: torch.device) -> Tensor:
-    """``obs_len`` as a LongTensor ``[B]``, checked to lie in ``1..num_steps``."""
+def resolve_lengths(obs_len: ObsLen, batch_size: int, num_steps: int,
+                    device: torch.device) -> tuple[Tensor, tuple[int, ...]]:
+    """``obs_len`` as a LongTensor ``[B]`` on ``device`` and as host ints (one per sample), checked
+    to lie in ``1..num_steps``.
+
+    An int costs no host read; a tensor exactly one (its values, read once here so that the
+    encoders' length checks, trimming and grouping need none of their own)."""
     if isinstance(obs_len, Tensor):
         lengths = obs_len.to(device=device, dtype=torch.long).reshape(-1)
         if lengths.numel() != batch_size:
             raise ValueError(f"obs_len has {lengths.numel()} entries for a batch of {batch_size}; give one per sample")
+        host = tuple(obs_len.reshape(-1).tolist())  # the one host read
     elif isinstance(obs_len, bool) or not isinstance(obs_len, int):
         raise ValueError(f"obs_len must be an int or a LongTensor [B], got {type(obs_len).__name__}")
     else:
         lengths = torch.full((batch_size,), obs_len, dtype=torch.long, device=device)
-    if lengths.numel() and (int(lengths.min()) < 1 or int(lengths.max()) > num_steps):
-        raise ValueError(f"observation lengths {sorted(set(lengths.tolist()))} are impossible for a history of "
+        host = (obs_len,) * batch_size
+    if host and (min(host) < 1 or max(host) > num_steps):
+        raise ValueError(f"observation lengths {sorted(set(host))} are impossible for a history of "
                          f"{num_steps} steps: each must be in 1..{num_steps}")
-    return lengths
+    return lengths, host
+
+
+def obs_len_tensor(obs_len: ObsLen, batch_size: int, num_steps: int, device: torch.device) -> Tensor:
+    """``obs_len`` as a LongTensor ``[B]``, checked to lie in ``1..num_steps`` (``resolve_lengths``)."""
+    return resolve_lengths(obs_len, batch_size, num_steps, device)[0]
+
+
+def norm_len_tensor(norm_len: ObsLen, batch_size: int, device: torch.device) -> Tensor:
+    """The lengths whose norms a pass uses, as a LongTensor ``[B]``, without a host read: the
+    length-specific norms take the nearest trained length of any value, so nothing to check."""
+    if isinstance(norm_len, Tensor):
+        if norm_len.numel() != batch_size:
+            raise ValueError(f"norm_len has {norm_len.numel()} entries for a batch of {batch_size}; "
+                             "give one per sample")
+        return norm_len.to(device=device, dtype=torch.long).reshape(-1)
+    return torch.full((batch_size,), int(norm_len), dtype=torch.long, device=device)
 
 
 @dataclass

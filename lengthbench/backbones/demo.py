@@ -51,7 +51,8 @@ from .base import (
     ObsLen,
     SceneEncoding,
     init_linear_and_norms_,
-    obs_len_tensor,
+    norm_len_tensor,
+    resolve_lengths,
     sized_config,
 )
 from .layers.mamba import SSMInit, apply_ssm_init
@@ -170,9 +171,9 @@ class DeMo(Backbone):
         """Encode the scene from the newest ``obs_len`` history steps (int or LongTensor ``[B]``),
         normalised with the norms of ``norm_len`` (default: ``obs_len``)."""
         pos = batch["agent_hist_pos"]
-        lengths = obs_len_tensor(obs_len, pos.shape[0], pos.shape[2], pos.device)
-        norms = None if norm_len is None else obs_len_tensor(norm_len, pos.shape[0], pos.shape[2], pos.device)
-        return self.encoder(batch, lengths, lanes, norm_len=norms)
+        lengths, host = resolve_lengths(obs_len, pos.shape[0], pos.shape[2], pos.device)
+        norms = None if norm_len is None else norm_len_tensor(norm_len, pos.shape[0], pos.device)
+        return self.encoder(batch, lengths, lanes, norm_len=norms, host_lengths=host)
 
     # ------------------------------------------------------------------ decoder
     def decode(self, encoding: SceneEncoding, return_attention: bool = False) -> DecoderOutput:

@@ -123,7 +123,8 @@ from .base import (
     ObsLen,
     SceneEncoding,
     init_linear_and_norms_,
-    obs_len_tensor,
+    norm_len_tensor,
+    resolve_lengths,
     sized_config,
 )
 from .layers.hivt_attention import dense_attention
@@ -248,10 +249,10 @@ class HiVT(Backbone):
         normalised with the norms of ``norm_len`` (default: ``obs_len``)."""
         pos, valid = batch["agent_hist_pos"], batch["agent_hist_valid"].bool()
         size, agents, steps, _ = pos.shape
-        lengths = obs_len_tensor(obs_len, size, steps, pos.device)
-        norms = lengths if norm_len is None else obs_len_tensor(norm_len, size, steps, pos.device)
-        start = steps - int(lengths.max()) if self.trim_hidden_steps else 0
-        pos, valid = truncate(pos[:, :, start:], valid[:, :, start:], lengths)
+        lengths, host = resolve_lengths(obs_len, size, steps, pos.device)
+        norms = lengths if norm_len is None else norm_len_tensor(norm_len, size, pos.device)
+        start = steps - max(host) if self.trim_hidden_steps else 0
+        pos, valid = truncate(pos[:, :, start:], valid[:, :, start:], lengths, checked=True)
         valid = valid & batch["agent_mask"].bool().unsqueeze(-1)
         heading = batch["agent_hist_heading"][:, :, start:] * valid.to(pos.dtype)
 

@@ -175,7 +175,8 @@ def _check_tensor_lengths(obs_len: ObsLen, num_steps: int) -> None:
 
 
 def truncate(history: torch.Tensor, valid: torch.Tensor, obs_len: ObsLen,
-             protocol: TruncationProtocol | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+             protocol: TruncationProtocol | None = None, *,
+             checked: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """Hide all but the newest ``obs_len`` history steps of every agent.
 
     Args:
@@ -184,6 +185,7 @@ def truncate(history: torch.Tensor, valid: torch.Tensor, obs_len: ObsLen,
         obs_len: int, or LongTensor ``[B]`` giving each sample its own length.
         protocol: when given, ``obs_len`` is checked against ``1..protocol.t_obs`` and T must equal
             ``t_obs``; otherwise against ``1..T``.
+        checked: the caller has checked a tensor ``obs_len`` already (skips the check's host read).
     Returns:
         ``(history, valid)`` of the same shapes, with hidden steps zeroed and marked invalid.
     """
@@ -200,7 +202,8 @@ def truncate(history: torch.Tensor, valid: torch.Tensor, obs_len: ObsLen,
             )
         if isinstance(obs_len, int):
             protocol.check_length(obs_len)
-    _check_tensor_lengths(obs_len, num_steps)
+    if not checked:
+        _check_tensor_lengths(obs_len, num_steps)
     keep = keep_mask(obs_len, num_steps, batch, history.device)  # [B, T]
     keep = keep[:, None, :]  # [B, 1, T]
     new_valid = valid & keep

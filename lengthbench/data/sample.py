@@ -36,11 +36,12 @@ Non-tensor metadata (``scenario_id``, ``city``) is carried in a Batch as lists u
 
 from __future__ import annotations
 
-from typing import Final, Sequence
+import os
+from typing import Any, Final, Sequence
 
 import torch
 
-__all__ = ["TENSOR_KEYS", "META_KEYS", "AGENT_TYPE_IDS", "LANE_TYPE_IDS", "collate", "batch_size", "to_device"]
+__all__ = ["TENSOR_KEYS", "META_KEYS", "AGENT_TYPE_IDS", "LANE_TYPE_IDS", "collate", "batch_size", "to_device", "loader_options"]
 
 TENSOR_KEYS: Final = (
     "agent_hist_pos", "agent_hist_heading", "agent_hist_vel", "agent_hist_valid",
@@ -93,3 +94,26 @@ def batch_size(batch: dict) -> int:
 def to_device(batch: dict, device: torch.device | str) -> dict:
     """Move every tensor of a Batch to ``device`` (metadata untouched)."""
     return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+LOADER_WORKERS_ENV: Final = "LENGTHBENCH_LOADER_WORKERS"
+
+
+def loader_options(device: torch.device | str) -> dict[str, Any]:
+    """``DataLoader`` settings for batches bound to ``device``.
+
+    On CUDA, batches are collated by 2 worker processes (``LENGTHBENCH_LOADER_WORKERS`` overrides)
+    into pinned memory, so the host prepares the next batch while the GPU computes and
+    ``to_device``'s ``non_blocking`` copies really overlap. On the CPU collating in the training
+    process is cheaper than handing batches between processes, so 0 workers unless overridden."""
+    device = torch.device(device)
+    default = 2 if device.type == "cuda" else 0
+    raw = os.environ.get(LOADER_WORKERS_ENV, "")
+    try:
+        workers = int(raw) if raw.strip() else default
+    except ValueError:
+        raise ValueError(f"{LOADER_WORKERS_ENV}={raw!r}: give a whole number of loader processes (0: none)") from None
+    if workers < 0:
+        raise ValueError(f"{LOADER_WORKERS_ENV}={raw!r}: give 0 or more loader processes")
+    return {"num_workers": workers, "pin_memory": device.type == "cuda"}
+

@@ -24,7 +24,7 @@ from lengthbench.core.method import Method, Prediction
 from lengthbench.core.metrics import MetricAccumulator, forecast_metrics
 from lengthbench.core.progress import Progress
 from lengthbench.core.protocol import TruncationProtocol, truncate_batch
-from lengthbench.data.sample import collate, to_device
+from lengthbench.data.sample import collate, loader_options, to_device
 
 __all__ = ["EvalResult", "evaluate", "pad_modes", "backfill_metrics", "gather_per_sample"]
 
@@ -114,26 +114,78 @@ def _lengths_text(lengths: Sequence[int]) -> str:
     return f"at {len(values)} lengths ({min(values)}..{max(values)})" if values else ""
 
 
+class _LengthValues:
+    """One length's per-sample values, kept on the device until the evaluation ends.
+
+    Each batch adds its forecasting values ``{key: [B]}`` with the scored mask ``[B]`` and, where
+    the method backfills, the backfill values with their mask; ``read`` brings all of them to the
+    host in one transfer (one host read per length for the whole evaluation, none per batch)."""
+
+    def __init__(self) -> None:
+        self.forecast_keys: Optional[list[str]] = None
+        self.backfill_keys: Optional[list[str]] = None
+        self.forecast: list[torch.Tensor] = []  # [Kf + 1, B] per batch: values, then the mask
+        self.backfill: list[torch.Tensor] = []  # [Kb + 1, B] per batch (only batches that backfill)
+
+    @staticmethod
+    def _rows(values: dict[str, torch.Tensor], mask: torch.Tensor) -> torch.Tensor:
+        rows = [values[k].detach().double().reshape(-1) for k in values] + [mask.reshape(-1).double()]
+        return torch.stack(rows)
+
+    def add(self, values: dict[str, torch.Tensor], scored: torch.Tensor,
+            backfill: Optional[tuple[dict[str, torch.Tensor], torch.Tensor]] = None) -> None:
+        self.forecast_keys = self.forecast_keys or list(values)
+        self.forecast.append(self._rows({k: values[k] for k in self.forecast_keys}, scored))
+        if backfill is not None:
+            self.backfill_keys = self.backfill_keys or list(backfill[0])
+            self.backfill.append(self._rows({k: backfill[0][k] for k in self.backfill_keys}, backfill[1]))
+
+    def read(self) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray], np.ndarray]:
+        """``(forecast values {key: [N]}, scored [N] bool, backfill values {key: [M]}, backfill mask [M])``."""
+        parts = [torch.cat(self.forecast, dim=1)] if self.forecast else []
+        if self.backfill:
+            parts.append(torch.cat(self.backfill, dim=1))
+        if not parts:
+            return {}, np.zeros(0, dtype=bool), {}, np.zeros(0, dtype=bool)
+        widths = [part.shape[1] for part in parts]
+        rows = max(part.shape[0] for part in parts)
+        packed = torch.cat([torch.nn.functional.pad(part, (0, 0, 0, rows - part.shape[0])) for part in parts], dim=1)
+        host = packed.cpu().numpy()  # the one host read
+        forecast_block = host[:, :widths[0]]
+        nf = len(self.forecast_keys or [])
+        forecast = {k: forecast_block[i] for i, k in enumerate(self.forecast_keys or [])}
+        scored = forecast_block[nf] > 0.5
+        if len(parts) == 1:
+            return forecast, scored, {}, np.zeros(0, dtype=bool)
+        backfill_block = host[:, widths[0]:]
+        nb = len(self.backfill_keys or [])
+        backfill = {k: backfill_block[i] for i, k in enumerate(self.backfill_keys or [])}
+        return forecast, scored, backfill, backfill_block[nb] > 0.5
+
+
+def _accumulated(values: dict[str, np.ndarray], mask: np.ndarray) -> MetricAccumulator:
+    """The exact sums and counts of ``values`` where ``mask``."""
+    acc = MetricAccumulator()
+    for key, row in values.items():
+        acc.sums[key] = float(row[mask].sum())
+        acc.counts[key] = int(mask.sum())
+    return acc
+
+
 def _score_batch(method: Method, batch: dict, protocol: TruncationProtocol, lengths: Sequence[int],
-                 forecast: dict[int, MetricAccumulator], backfill: dict[int, MetricAccumulator],
-                 per_sample: dict[str, list[np.ndarray]]) -> None:
-    """One batch at every length: predictions from the truncated batch, accumulated metrics."""
+                 collected: dict[int, _LengthValues]) -> None:
+    """One batch at every length: predictions from the truncated batch, values kept on the device."""
     gt = batch["agent_fut_pos"][:, 0]
     scored = batch["agent_fut_valid"][:, 0].all(dim=1)
-    ids = batch.get("scenario_id") or [""] * len(scored)
-    per_sample["scenario_id"].append(np.asarray([i for i, keep in zip(ids, scored.tolist()) if keep], dtype=str))
     for length in lengths:
         prediction = method.predict(truncate_batch(batch, int(length), protocol), int(length))
         padded = pad_modes(prediction, max(EVAL_KS))
         values = forecast_metrics(padded.traj, padded.prob, gt, ks=EVAL_KS)
-        forecast[length].update(values, mask=scored)
-        for key, value in values.items():
-            per_sample.setdefault(f"{int(length)}/{key}", []).append(value[scored].double().cpu().numpy())
+        backfilled = None
         if prediction.backfill is not None and length < protocol.t_obs:
-            values, mask = backfill_metrics(prediction.backfill, prediction.backfill_prob,
-                                            batch["agent_hist_pos"][:, 0], batch["agent_hist_valid"][:, 0],
-                                            int(length))
-            backfill[length].update(values, mask=mask)
+            backfilled = backfill_metrics(prediction.backfill, prediction.backfill_prob,
+                                          batch["agent_hist_pos"][:, 0], batch["agent_hist_valid"][:, 0], int(length))
+        collected[length].add(values, scored, backfilled)
 
 
 @torch.inference_mode()
@@ -157,17 +209,28 @@ def evaluate(method: Method, data: Dataset | Iterable[dict], protocol: Truncatio
     method.train_mode(False)
     indices = list(range(rank, len(data), world))
     batches = [indices[i:i + batch_size] for i in range(0, len(indices), batch_size)]
-    forecast = {length: MetricAccumulator() for length in lengths}
-    backfill = {length: MetricAccumulator() for length in lengths}
-    per_sample: dict[str, list[np.ndarray]] = {"scenario_id": []}
+    collected = {length: _LengthValues() for length in lengths}
+    ids: list[str] = []
     started = time.perf_counter()
     shown = Progress(progress or "eval", len(batches), unit="batch", enabled=progress is not None and rank == 0,
                      detail=_lengths_text(lengths), announce=announce)
     with shown:
-        for batch in DataLoader(data, batch_sampler=batches, collate_fn=collate, num_workers=0):
-            _score_batch(method, to_device(batch, device), protocol, lengths, forecast, backfill, per_sample)
-            shown.update(1, samples=len(batch["agent_hist_pos"]) * world)
-    local = {k: np.concatenate(v) if v else np.zeros(0) for k, v in per_sample.items()}
+        for batch in DataLoader(data, batch_sampler=batches, collate_fn=collate, **loader_options(device)):
+            size = len(batch["agent_hist_pos"])
+            ids.extend(batch.get("scenario_id") or [""] * size)
+            _score_batch(method, to_device(batch, device), protocol, lengths, collected)
+            shown.update(1, samples=size * world)
+    local: dict[str, np.ndarray] = {}
+    forecast: dict[int, MetricAccumulator] = {}
+    backfill: dict[int, MetricAccumulator] = {}
+    for length in lengths:
+        values, scored, backfill_values, backfill_mask = collected[length].read()
+        if "scenario_id" not in local:
+            local["scenario_id"] = np.asarray([i for i, keep in zip(ids, scored.tolist()) if keep], dtype=str)
+        local.update({f"{int(length)}/{key}": row[scored] for key, row in values.items()})
+        forecast[length] = _accumulated(values, scored)
+        backfill[length] = _accumulated(backfill_values, backfill_mask)
+    local.setdefault("scenario_id", np.zeros(0, dtype=str))
     result = EvalResult(seconds=time.perf_counter() - started,
                         per_sample=gather_per_sample(local) if world > 1 else local)
     for length in lengths:

@@ -43,7 +43,7 @@ from lengthbench.core.errors import UserError
 from lengthbench.core.presets import Preset
 from lengthbench.core.progress import Progress, say
 from lengthbench.core.protocol import TruncationProtocol
-from lengthbench.data.sample import collate, to_device
+from lengthbench.data.sample import collate, loader_options, to_device
 from lengthbench.engine.checkpoint import (
     CHECKPOINT_VERSION,
     StageCheckpoints,
@@ -419,7 +419,8 @@ class EpochTrainer:
         batches = [indices[i * size:(i + 1) * size] for i in range(first, steps)]
         # A private generator: creating the loader's iterator draws a base seed, and from the
         # global RNG that draw would shift dropout after a mid-epoch resume.
-        return DataLoader(data, batch_sampler=batches, collate_fn=collate, num_workers=0, generator=torch.Generator())
+        return DataLoader(data, batch_sampler=batches, collate_fn=collate, generator=torch.Generator(),
+                          **loader_options(self.device))
 
     def _log_epoch(self, stage: str, epoch: int, epochs: int, sums: dict[str, float], batches: int,
                    progress: StageProgress, point: Optional[dict[str, Any]]) -> None:

@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Sequence
 
 import torch
 from torch import Tensor, nn
 
 from ...core.protocol import keep_mask, truncate
-from ..base import LaneEncoding, SceneEncoding
+from ..base import LaneEncoding, SceneEncoding, resolve_lengths
 from ..layers.attention import SelfAttentionBlock
 from ..layers.lane_encoder import LaneEncoder
 from ..layers.mamba import MambaBlock, run_mamba_stack
@@ -157,13 +157,17 @@ class DeMoSceneEncoder(nn.Module):
         return LaneEncoding(tokens=tokens, mask=mask)
 
     def forward(self, batch: dict, lengths: Tensor, lanes: LaneEncoding | None = None,
-                norm_len: Tensor | None = None) -> SceneEncoding:
+                norm_len: Tensor | None = None, host_lengths: Sequence[int] | None = None) -> SceneEncoding:
         """Encode the scene from the newest ``lengths`` ``[B]`` history steps of each sample,
-        normalised with the norms of ``norm_len`` ``[B]`` (default: ``lengths``)."""
+        normalised with the norms of ``norm_len`` ``[B]`` (default: ``lengths``). ``host_lengths``:
+        the same lengths as host ints, checked (``backbones.base.resolve_lengths``); without them
+        they are read from ``lengths`` (one host read) and checked here."""
         norm_len = lengths if norm_len is None else norm_len
         pos = batch["agent_hist_pos"]
         agents = pos.shape[1]
-        history, agent_mask = self.encode_agents(batch, lengths, norm_len)
+        if host_lengths is None:
+            lengths, host_lengths = resolve_lengths(lengths, pos.shape[0], pos.shape[2], pos.device)
+        history, agent_mask = self.encode_agents(batch, lengths, norm_len, host_lengths)
 
         heading = batch["agent_hist_heading"][:, :, -1]  # the last step is always kept
         pose = torch.cat([pos[:, :, -1], heading.cos().unsqueeze(-1), heading.sin().unsqueeze(-1)], dim=-1)
@@ -178,32 +182,36 @@ class DeMoSceneEncoder(nn.Module):
         return SceneEncoding(agent_tokens=tokens[:, :agents], lane_tokens=tokens[:, agents:], agent_mask=agent_mask,
                              lane_mask=lanes.mask, obs_len=lengths, agent_history=history)
 
-    def encode_agents(self, batch: dict, lengths: Tensor, norm_len: Tensor) -> tuple[Tensor, Tensor]:
-        """Agent history tokens ``[B, N, D]`` (zero for agents without a kept valid step) and their mask."""
+    def encode_agents(self, batch: dict, lengths: Tensor, norm_len: Tensor,
+                      host_lengths: Sequence[int]) -> tuple[Tensor, Tensor]:
+        """Agent history tokens ``[B, N, D]`` (zero for agents without a kept valid step) and their mask.
+
+        ``host_lengths`` (checked host ints of ``lengths``) decide the trimming and the length
+        groups on the host, so the pass reads the device once: the number of real agents per group."""
         pos, vel, valid = batch["agent_hist_pos"], batch["agent_hist_vel"], batch["agent_hist_valid"].bool()
         batch_size, agents, steps, _ = pos.shape
         # Steps older than the longest obs_len are hidden for every sample, so dropping them is exact
         # and saves scan steps; the rest is masked per sample (masking equals truncation).
-        start = steps - int(lengths.max())
+        start = steps - max(host_lengths)
         pos, vel, valid = pos[:, :, start:], vel[:, :, start:], valid[:, :, start:]
-        pos, valid = truncate(pos, valid, lengths)
+        pos, valid = truncate(pos, valid, lengths, checked=True)
         vel = vel * valid.unsqueeze(-1).to(vel.dtype)
         feat = history_features(pos, vel, valid)  # [B, N, T', 4]
 
         agent_mask = batch["agent_mask"].bool() & valid.any(dim=-1)  # [B, N]
         feat = feat.reshape(batch_size * agents, -1, 4)
-        row_len_all = lengths.repeat_interleave(agents)  # [B·N]
         row_norm_all = norm_len.repeat_interleave(agents)
-        distinct = torch.unique(lengths).tolist()
+        distinct = sorted(set(host_lengths))
         if len(distinct) <= self.MAX_LENGTH_GROUPS:
             # One pass per distinct length, each on its own newest steps only: with several lengths
             # in a batch (TaPD, FLN, DTO, CLLS stack them) short rows do not scan the masked steps.
             # Exact, because masking equals truncation; the tokens are scattered back in row order.
-            groups = [(agent_mask.reshape(-1) & (row_len_all == n)).nonzero().squeeze(-1) for n in distinct]
-            groups = [(rows, n) for rows, n in zip(groups, distinct, strict=True) if rows.numel()]
+            groups = [(rows, n) for rows, n in zip(_rows_by_group(agent_mask, host_lengths, distinct), distinct,
+                                                   strict=True) if rows.numel()]
             parts = [self._agent_tokens(feat[rows, -n:], row_norm_all[rows], None) for rows, n in groups]
         else:  # many lengths: one masked pass over the longest window
             rows = agent_mask.reshape(-1).nonzero().squeeze(-1)
+            row_len_all = lengths.repeat_interleave(agents)  # [B·N]
             keep = keep_mask(row_len_all[rows], feat.shape[1], device=pos.device)  # [R, T']
             groups, parts = [(rows, None)], [self._agent_tokens(feat[rows], row_norm_all[rows], keep)]
         tokens = feat.new_zeros(batch_size * agents, self.actor_type_embed.shape[-1])
@@ -216,3 +224,23 @@ class DeMoSceneEncoder(nn.Module):
         with the norms of ``row_norm`` ``[R]``)."""
         return run_mamba_stack(self.hist_embed_mamba, self.hist_embed_mlp(feat), self.norm_f, self.drop_path,
                                keep=keep, obs_len=row_norm, last_only=True)
+
+
+def _rows_by_group(agent_mask: Tensor, host_lengths: Sequence[int], distinct: Sequence[int]) -> list[Tensor]:
+    """The flat rows (``b·N + i``) of the real agents of each length in ``distinct``, ascending.
+
+    agent_mask ``[B, N]``; ``host_lengths`` one host int per sample. One host read (the group
+    sizes) instead of one ``nonzero`` per group: rows are sorted by group (padding last, stable,
+    so each group's rows stay ascending) and the sorted order is cut at the group sizes."""
+    batch_size, agents = agent_mask.shape
+    group_of = {n: g for g, n in enumerate(distinct)}
+    sample_group = torch.tensor([group_of[n] for n in host_lengths], dtype=torch.long)
+    row_group = sample_group.to(agent_mask.device, non_blocking=True).repeat_interleave(agents)  # [B·N]
+    key = torch.where(agent_mask.reshape(-1), row_group, len(distinct))  # padding: a group of its own
+    order = torch.argsort(key, stable=True)
+    # (not bincount: on CUDA it reads the maximum back first)
+    counts = torch.zeros(len(distinct) + 1, dtype=torch.long, device=key.device)
+    counts = counts.scatter_add_(0, key, torch.ones_like(key))
+    sizes = counts[:-1].tolist()  # the one host read
+    return list(order[:sum(sizes)].split(sizes))
+
