@@ -65,3 +65,28 @@ def test_backfill_metrics_carry_the_paper_minade(one_thread) -> None:
     fill = result.backfill[10]
     assert {"minADE_6", "minFDE_6", "minADE_6_indep", "minADE_1"} <= set(fill)
     assert fill["minADE_6_indep"] <= fill["minADE_6"] + 1e-12
+
+
+@pytest.mark.parametrize("method_name", ["ori", "tapd"])
+def test_the_lengths_of_a_batch_share_each_models_lane_encoding(method_name, monkeypatch, tiny_backbones) -> None:
+    """Evaluation encodes a batch's lanes once per model (not once per length) and scores exactly
+    as encoding them for every length does."""
+    from lengthbench.backbones.modules.demo_encoder import DeMoSceneEncoder
+    from lengthbench.core.config import RunConfig
+    from lengthbench.engine.runner import build_method
+
+    method = build_method(RunConfig.parse(method=method_name, dataset="sim-av2", preset="smoke",
+                                          set_options=["preset.backbone_size=tiny"]))[0]
+    data, lengths = FakeSamples(8), (10, 30, 50)
+    calls = []
+    original = DeMoSceneEncoder._encode_lanes
+    monkeypatch.setattr(DeMoSceneEncoder, "_encode_lanes", lambda self, batch: calls.append(id(self)) or
+                        original(self, batch))
+    shared = evaluate(method, data, AV2, lengths, batch_size=4, progress=None)
+    encoders = len(set(calls))
+    assert len(calls) == 2 * encoders  # 2 batches, once per model each
+    monkeypatch.setattr("lengthbench.engine.evaluate.LANE_MEMO_KEY", "no memo")
+    calls.clear()
+    alone = evaluate(method, data, AV2, lengths, batch_size=4, progress=None)
+    assert len(calls) > 2 * encoders
+    assert shared.metrics == alone.metrics

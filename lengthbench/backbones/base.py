@@ -19,12 +19,13 @@ from __future__ import annotations
 import dataclasses
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Union
+from typing import Any, Callable, Final, Mapping, Union
 
 import torch
 from torch import Tensor, nn
 
 __all__ = ["ObsLen", "LaneEncoding", "SceneEncoding", "DecoderOutput", "Backbone", "obs_len_tensor", "resolve_lengths",
+           "shared_lanes", "LANE_MEMO_KEY",
            "norm_len_tensor", "sized_config",
            "init_linear_and_norms_"]
 
@@ -68,6 +69,29 @@ def norm_len_tensor(norm_len: ObsLen, batch_size: int, device: torch.device) -> 
                              "give one per sample")
         return norm_len.to(device=device, dtype=torch.long).reshape(-1)
     return torch.full((batch_size,), int(norm_len), dtype=torch.long, device=device)
+
+
+LANE_MEMO_KEY: Final = "lane_memo"
+
+
+def shared_lanes(module: nn.Module, batch: dict, encode: Callable[[dict], "LaneEncoding"]) -> "LaneEncoding":
+    """``encode(batch)``, computed once per module for all the lengths of an evaluation batch.
+
+    The lanes do not depend on the observation length, so ``evaluate`` puts an empty dict under
+    ``LANE_MEMO_KEY`` in each batch and every truncated copy of it (truncation keeps the lane
+    tensors) finds the encoding there. An entry counts only for the very ``lane_points`` tensor it
+    was computed from (a stacked or sliced batch has its own) and only without autograd, so
+    training never sees a memo."""
+    memo = batch.get(LANE_MEMO_KEY)
+    if memo is None or torch.is_grad_enabled():
+        return encode(batch)
+    points = batch["lane_points"]
+    hit = memo.get(id(module))
+    if hit is not None and hit[0] is points:
+        return hit[1]
+    lanes = encode(batch)
+    memo[id(module)] = (points, lanes)
+    return lanes
 
 
 @dataclass

@@ -41,7 +41,8 @@ from typing import Any, Final, Sequence
 
 import torch
 
-__all__ = ["TENSOR_KEYS", "META_KEYS", "AGENT_TYPE_IDS", "LANE_TYPE_IDS", "collate", "batch_size", "to_device", "loader_options"]
+__all__ = ["TENSOR_KEYS", "META_KEYS", "AGENT_TYPE_IDS", "LANE_TYPE_IDS", "collate", "batch_size", "to_device",
+           "loader_options"]
 
 TENSOR_KEYS: Final = (
     "agent_hist_pos", "agent_hist_heading", "agent_hist_vel", "agent_hist_valid",

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from lengthbench.backbones.base import LANE_MEMO_KEY
 from lengthbench.core.method import Method, Prediction
 from lengthbench.core.metrics import MetricAccumulator, forecast_metrics
 from lengthbench.core.progress import Progress
@@ -174,7 +175,9 @@ def _accumulated(values: dict[str, np.ndarray], mask: np.ndarray) -> MetricAccum
 
 def _score_batch(method: Method, batch: dict, protocol: TruncationProtocol, lengths: Sequence[int],
                  collected: dict[int, _LengthValues]) -> None:
-    """One batch at every length: predictions from the truncated batch, values kept on the device."""
+    """One batch at every length: predictions from the truncated batch, values kept on the device.
+    The lengths share each model's lane encoding of the batch (``backbones.base.shared_lanes``)."""
+    batch = {**batch, LANE_MEMO_KEY: {}}
     gt = batch["agent_fut_pos"][:, 0]
     scored = batch["agent_fut_valid"][:, 0].all(dim=1)
     for length in lengths:

@@ -23,7 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from ...core.protocol import keep_mask, truncate
-from ..base import LaneEncoding, SceneEncoding, resolve_lengths
+from ..base import LaneEncoding, SceneEncoding, resolve_lengths, shared_lanes
 from ..layers.attention import SelfAttentionBlock
 from ..layers.lane_encoder import LaneEncoder
 from ..layers.mamba import MambaBlock, run_mamba_stack
@@ -140,7 +140,11 @@ class DeMoSceneEncoder(nn.Module):
         nn.init.normal_(self.lane_type_embed, std=0.02)
 
     def encode_lanes(self, batch: dict) -> LaneEncoding:
-        """Lane tokens ``[B, M, D]`` (PointNet feature + type + pose embedding) and mask ``[B, M]``."""
+        """Lane tokens ``[B, M, D]`` (PointNet feature + type + pose embedding) and mask ``[B, M]``;
+        shared by every length of an evaluation batch (``backbones.base.shared_lanes``)."""
+        return shared_lanes(self, batch, self._encode_lanes)
+
+    def _encode_lanes(self, batch: dict) -> LaneEncoding:
         points, valid = batch["lane_points"], batch["lane_valid"]  # [B, M, P, 2], [B, M, P]
         batch_size, lanes, num_points, _ = points.shape
         mid = num_points // 2
