@@ -1,5 +1,6 @@
 """Multi-process paths on gloo that the CPU can show (issue 20): a rank without validation samples,
-gradients a loss reaches on one rank only, and the scan and heads under bf16 autocast."""
+gradients a loss reaches on one rank only, per-rank dropout, exact resume on two ranks, and the
+scan and heads under bf16 autocast."""
 
 from __future__ import annotations
 
@@ -114,3 +115,62 @@ def test_every_rank_draws_its_own_dropout_while_weights_stay_equal(tmp_path) -> 
     first, second = _on_two_ranks(_dropout_draws, tmp_path, str(tmp_path / "run"))
     assert first["draws"] and first["draws"] != second["draws"]  # independent streams per rank
     assert torch.equal(first["weight"], second["weight"])  # replicas stay equal
+
+
+class _Stopped(Exception):
+    pass
+
+
+def _train_two_ranks(rank: int, world: int, store: str, out: str, run_dir: str) -> None:
+    """Each rank trains 3 epochs uninterrupted (``run_dir``/whole) and, separately, stopped before
+    epoch 2 then resumed (``run_dir``/resumed); saves both runs' dropout draws and weights."""
+    from pathlib import Path
+
+    from fake_samples import FakeSamples
+
+    from lengthbench.core.presets import PRESETS
+    from lengthbench.engine.trainer import EpochTrainer
+    from lengthbench.engine.trainer_protocol import TrainTask
+
+    _init(rank, world, store)
+    preset = PRESETS["smoke"].with_overrides({"batch_size": "2", "epochs": "3"})
+    data = FakeSamples(8, seed=1, agents=3, lanes=2)
+
+    def train(folder: str, resume: bool, stop_at: int | None) -> tuple[list, torch.Tensor]:
+        torch.manual_seed(11)  # the same initial weights for every run
+        weight, draws = torch.nn.Linear(2, 1), []
+
+        def loss(batch, epoch, step):
+            draws.append(float(torch.rand(())))  # what dropout would draw this step
+            return {"total": weight(batch["agent_hist_pos"][:, 0, -1]).pow(2).mean()}
+
+        def on_epoch_start(epoch: int) -> None:
+            if epoch == stop_at:
+                raise _Stopped
+
+        trainer = EpochTrainer(preset, Path(run_dir) / folder, torch.device("cpu"), seed=3, resume=resume,
+                               log=lambda s: None)
+        try:
+            trainer.fit(TrainTask(modules={"w": weight}, loss=loss, on_epoch_start=on_epoch_start), data,
+                        stage="main")
+        except _Stopped:
+            pass
+        return draws, weight.weight.detach().clone()
+
+    whole_draws, whole = train("whole", False, None)
+    first_draws, _ = train("resumed", False, 2)
+    dist.barrier()  # as a restart would: rank 0 has written the last checkpoint before any rank reads it
+    later_draws, resumed = train("resumed", True, None)
+    torch.save({"whole_draws": whole_draws, "whole": whole, "resumed_draws": first_draws + later_draws,
+                "resumed": resumed}, f"{out}.{rank}")
+    dist.destroy_process_group()
+
+
+def test_a_stopped_two_rank_run_resumes_exactly(tmp_path) -> None:
+    """Under torchrun each rank restores its own RNG state: the resumed run draws the same dropout
+    on every rank as the uninterrupted one and ends with the same weights."""
+    ranks = _on_two_ranks(_train_two_ranks, tmp_path, str(tmp_path / "runs"))
+    for rank in ranks:
+        assert rank["resumed_draws"] == rank["whole_draws"]
+        assert torch.equal(rank["resumed"], rank["whole"])
+    assert ranks[0]["whole_draws"] != ranks[1]["whole_draws"]
