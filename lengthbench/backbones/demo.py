@@ -127,6 +127,17 @@ CONFIGS: dict[str, DeMoConfig] = {
         d_state=8, expand=1,
         embed_hidden=32, lane_hidden=(64, 128), head_hidden=128, dense_hidden=32,
     ),
+    # The ``bench`` preset's size: ``small``'s structure at a quarter of DeMo's width, one agent and
+    # one scene block, no dropout (a small model that converges within the update budget a 10-method
+    # x 3-seed sweep can afford on 2 CPU cores). The decoder's 6 x 60 hybrid queries dominate its
+    # step (measured: decoder 0.14 of a 0.20 s forward at batch 32), so a narrower width is what
+    # makes it cheap: 0.41 s per Ori step at batch 32, 1 thread (``small``: 1.9 s).
+    "compact": DeMoConfig(
+        hidden=16, num_heads=2, dropout=0.0, attn_dropout=0.0, drop_path=0.0, agent_blocks=1, scene_blocks=1,
+        state_cross=1, state_mamba=1, mode_cross=1, mode_self=1, hybrid_cross=1, hybrid_self=1,
+        hybrid_mode_self=1, hybrid_mamba=1, d_state=8, expand=1,
+        embed_hidden=16, lane_hidden=(16, 32), head_hidden=32, dense_hidden=16,
+    ),
 }
 
 

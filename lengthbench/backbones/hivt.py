@@ -181,6 +181,10 @@ CONFIGS: dict[str, HiVTConfig] = {
     # CPU-friendly: half HiVT-64's width, fewer layers, and locations in units of 10 m (few optimiser
     # steps in the CPU presets; see the module docstring).
     "small": HiVTConfig(hidden=32, num_heads=4, num_temporal_layers=2, num_global_layers=2, loc_scale=10.0),
+    # The ``bench`` preset's size (DeMo's ``compact`` counterpart): a quarter of HiVT-64's width,
+    # one temporal and one global layer, no dropout.
+    "compact": HiVTConfig(hidden=16, num_heads=2, dropout=0.0, num_temporal_layers=1, num_global_layers=1,
+                          loc_scale=10.0),
 }
 
 

@@ -6,6 +6,9 @@ import argparse
 from typing import Optional
 
 from lengthbench.core.config import RunConfig, WindowMode
+from lengthbench.core.presets import PRESETS
+
+_PRESET_NAMES = " | ".join(PRESETS)
 
 __all__ = ["add_run_options", "add_run_identity_options", "add_setup_filters", "run_config", "positive_int",
            "non_negative_int"]
@@ -31,7 +34,7 @@ non_negative_int = _int_at_least(0)  # argparse type: a whole number >= 0
 def add_run_identity_options(parser: argparse.ArgumentParser) -> None:
     """What identifies a trained run besides method, dataset and seed (also used to find a record)."""
     parser.add_argument("--preset", default=None,
-                        help="smoke | quick | paper (default: quick on built-in data, paper on real data)")
+                        help=f"{_PRESET_NAMES} (default: quick on built-in data, paper on real data)")
     parser.add_argument("--backbone", default="demo", help="backbone name (default demo)")
     parser.add_argument("--train-lengths", default=None,
                         help="observation lengths to train on (default: the protocol's)")
@@ -49,7 +52,7 @@ def add_run_identity_options(parser: argparse.ArgumentParser) -> None:
 def add_setup_filters(parser: argparse.ArgumentParser) -> None:
     """``--preset`` and ``--budget``: only the runs of one training setup (tables and plots)."""
     parser.add_argument("--preset", default=None,
-                        help="only runs of this preset (smoke | quick | paper; default: every preset, each in its "
+                        help=f"only runs of this preset ({_PRESET_NAMES}; default: every preset, each in its "
                              "own section)")
     parser.add_argument("--budget", choices=("updates", "paper"), default=None,
                         help="only runs of this budget protocol: updates (update-matched) or paper (the papers' "

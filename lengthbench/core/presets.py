@@ -7,6 +7,13 @@
   steps) Ori stayed behind constant velocity on sim-av2 (minFDE_6 15.45 vs 11.52 m, it
   under-predicted the speed of fast agents); batch 16 (the paper's batch, 310 steps, same compute)
   gives 8.36 m. Measured once each, seed 0, before any method comparison was run.
+- ``bench``: the built-in benchmark (``leaderboards/sim-av2``, ``sim-av1``): the ``compact`` backbones
+  (DeMo: width 16, one block per stage, no dropout, 48,704 parameters), batch 32, 16 epochs of the
+  8,000-scene train split = U 4,000 updates, the val curve on. Sized on Ori's val minFDE_6 at 50
+  steps (sim-av2, seed 0, before any other method was run at this preset; ``runs/sim-av2/ori``):
+  U 1,000 → 7.13 m, 2,000 → 4.51 m (−37 %), 4,000 → see ``docs/benchmark.md`` (the doubling
+  check). An Ori step costs 0.41 s on one core (``small``: 1.9 s at batch 32), so one seed of the
+  10 methods is about 25 Ori-runs of U updates.
 - ``paper``: the TaPD paper's settings (60 epochs, AdamW lr 6e-4, weight decay 0.01, batch 16,
   150 m radius, ``paper``-size DeMo). Warm-up (10 epochs), cosine floor (1e-5) and gradient
   clipping (5.0) are not given by the TaPD paper and follow DeMo's code.
@@ -123,6 +130,8 @@ PRESETS: dict[str, Preset] = {
                     warmup_epochs=0, min_lr=1e-5, grad_clip=5.0, train_size=24, val_size=16, eval_batch_size=16),
     "quick": Preset(name="quick", backbone_size="small", epochs=5, batch_size=16, lr=2e-3, weight_decay=0.01,
                     warmup_epochs=1, min_lr=1e-5, grad_clip=5.0, train_size=1000, val_size=300, eval_batch_size=64),
+    "bench": Preset(name="bench", backbone_size="compact", epochs=16, batch_size=32, lr=2e-3, weight_decay=0.01,
+                    warmup_epochs=1, min_lr=1e-5, grad_clip=5.0, train_size=None, val_size=None, eval_batch_size=64),
     "paper": Preset(name="paper", backbone_size="paper", epochs=60, batch_size=16, lr=6e-4, weight_decay=0.01,
                     warmup_epochs=10, min_lr=1e-5, grad_clip=5.0, train_size=None, val_size=None,
                     eval_batch_size=32, checkpoint_every_steps=2000, amp=False, budget="paper", val_curve=False),
