@@ -20,9 +20,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def command(args: argparse.Namespace) -> int:
     from lengthbench.engine.distributed import dist_info, shutdown
     from lengthbench.engine.runner import format_record, run_method
+    from lengthbench.reporting.published import format_beside_published
 
     record = run_method(run_config(args))
     if dist_info()[0] == 0:
         print(format_record(record))
+        print(format_beside_published(record))
     shutdown()  # on success only: after an error a barrier could wait for a rank that is gone
     return 0

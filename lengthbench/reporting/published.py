@@ -1,0 +1,79 @@
+"""A run's numbers beside the published leaderboard rows of the same setup.
+
+The repository's ``leaderboards/<dataset>/compare.csv`` (written by ``lengthbench tables``) holds,
+per method, config hash and observation length, the mean and std over seeds of every metric.
+``lengthbench run`` ends by printing its own per-length minADE_6 / minFDE_6 beside the row of
+the same method and **config hash** (same preset, budget, model, data — any seed) and how far it
+is from that mean, in metres and in the leaderboard's seed standard deviations. A run of another
+setup is compared with nothing (its hash is named, with the hashes the leaderboard has).
+
+``LENGTHBENCH_LEADERBOARDS`` points at another leaderboards folder (default: the one beside the
+package, present in a clone).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from pathlib import Path
+from typing import Optional
+
+__all__ = ["leaderboards_dir", "published_rows", "format_beside_published"]
+
+_METRICS = ("minADE_6", "minFDE_6")
+
+
+def leaderboards_dir() -> Path:
+    override = os.environ.get("LENGTHBENCH_LEADERBOARDS")
+    return Path(override) if override else Path(__file__).resolve().parents[2] / "leaderboards"
+
+
+def published_rows(dataset: str, method: str) -> list[dict[str, str]]:
+    """The compare rows of ``method`` on ``dataset`` (empty when there is no such file or row)."""
+    path = leaderboards_dir() / dataset / "compare.csv"
+    try:
+        with path.open(newline="") as handle:
+            return [row for row in csv.DictReader(handle) if row.get("method") == method]
+    except (OSError, csv.Error):
+        return []
+
+
+def _number(text: Optional[str]) -> float:
+    try:
+        return float(text) if text not in (None, "") else math.nan
+    except ValueError:
+        return math.nan
+
+
+def format_beside_published(record) -> str:
+    """Lines comparing ``record``'s per-length minADE_6 / minFDE_6 with the published row of its
+    method and config hash, or one line saying why there is none."""
+    where = leaderboards_dir() / record.dataset / "compare.csv"
+    rows = published_rows(record.dataset, record.method)
+    if not rows:
+        return f"published leaderboard: no {record.method} row in {where}"
+    same = [row for row in rows if row.get("config_hash") == record.config_hash]
+    if not same:
+        hashes = ", ".join(sorted({row.get("config_hash", "?") for row in rows}))
+        return (f"published leaderboard: {where} has {record.method} only for config(s) {hashes}, "
+                f"not this run's {record.config_hash} (another preset, budget or model): nothing to compare")
+    table = {(int(row["obs_len"]), row["metric"]): row for row in same if row.get("obs_len", "").isdigit()}
+    seeds = sorted({row.get("n_seeds", "?") for row in same})
+    lines = [f"beside the published leaderboard ({where}, same config {record.config_hash}, "
+             f"mean ± std over {'/'.join(seeds)} seed(s)):",
+             "  obs_len  metric     this run   published          difference"]
+    for length in sorted(record.metrics):
+        for metric in _METRICS:
+            row = table.get((int(length), metric))
+            mine = record.metrics[length].get(metric, math.nan)
+            if row is None:
+                lines.append(f"  {length:>7}  {metric:<9} {mine:>9.3f}   (no published value)")
+                continue
+            mean, std = _number(row.get("mean")), _number(row.get("std"))
+            spread = f" ± {std:.3f}" if math.isfinite(std) else "        "
+            diff = mine - mean
+            scaled = f" = {diff / std:+.1f} std" if math.isfinite(std) and std > 0 else ""
+            lines.append(f"  {length:>7}  {metric:<9} {mine:>9.3f}   {mean:>7.3f}{spread}   {diff:+.3f} m "
+                         f"({100 * diff / mean:+.1f} %){scaled}")
+    return "\n".join(lines)

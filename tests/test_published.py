@@ -1,0 +1,39 @@
+"""``lengthbench run`` prints its numbers beside the published leaderboard row of the same config."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+from lengthbench.reporting.published import format_beside_published
+
+HEADER = "kind,section,row,method,setting,dataset,config_hash,obs_len,column,metric,mean,std,n_seeds\n"
+
+
+def _board(tmp_path, monkeypatch) -> None:
+    folder = tmp_path / "boards" / "sim-av2"
+    folder.mkdir(parents=True)
+    rows = [f"compare,,DeMo_Ori,ori,,sim-av2,abc123,{n},{n}Ts,{metric},{mean},0.2,3\n"
+            for n in (10, 50) for metric, mean in (("minADE_6", 2.0), ("minFDE_6", 5.0))]
+    (folder / "compare.csv").write_text(HEADER + "".join(rows))
+    monkeypatch.setenv("LENGTHBENCH_LEADERBOARDS", str(tmp_path / "boards"))
+
+
+def _record(config_hash: str) -> SimpleNamespace:
+    return SimpleNamespace(dataset="sim-av2", method="ori", config_hash=config_hash,
+                           metrics={10: {"minADE_6": 2.1, "minFDE_6": 5.4}, 50: {"minADE_6": 2.0, "minFDE_6": 4.8}})
+
+
+def test_a_run_of_the_published_config_is_shown_beside_its_row(tmp_path, monkeypatch) -> None:
+    _board(tmp_path, monkeypatch)
+    text = format_beside_published(_record("abc123"))
+    assert "same config abc123" in text and "3 seed(s)" in text
+    line = next(line for line in text.splitlines() if line.split()[:2] == ["10", "minFDE_6"])
+    assert line.split()[2:] == ["5.400", "5.000", "±", "0.200", "+0.400", "m", "(+8.0", "%)", "=", "+2.0", "std"]
+
+
+def test_a_run_of_another_config_is_compared_with_nothing(tmp_path, monkeypatch) -> None:
+    _board(tmp_path, monkeypatch)
+    text = format_beside_published(_record("zzz999"))
+    assert "only for config(s) abc123" in text and "nothing to compare" in text
+    monkeypatch.setenv("LENGTHBENCH_LEADERBOARDS", str(tmp_path / "none"))
+    assert "no ori row" in format_beside_published(_record("abc123"))
