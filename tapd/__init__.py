@@ -8,6 +8,7 @@ Stacking several lengths of one window in a batch lives in ``lengthbench.backbon
 """
 
 from tapd import (  # noqa: F401
+    claims,  # registers the paper's claims (lengthbench claims)
     completion,
     oaf,
     pkd,

@@ -31,9 +31,9 @@ def test_a_run_of_the_published_config_is_shown_beside_its_row(tmp_path, monkeyp
     assert line.split()[2:] == ["5.400", "5.000", "±", "0.200", "+0.400", "m", "(+8.0", "%)", "=", "+2.0", "std"]
 
 
-def test_a_run_of_another_config_is_compared_with_nothing(tmp_path, monkeypatch) -> None:
+def test_a_run_of_another_config_is_shown_beside_the_published_setup_flagged(tmp_path, monkeypatch) -> None:
     _board(tmp_path, monkeypatch)
     text = format_beside_published(_record("zzz999"))
-    assert "only for config(s) abc123" in text and "nothing to compare" in text
+    assert "config abc123, ANOTHER SETUP than this run's zzz999" in text and "+0.400 m" in text
     monkeypatch.setenv("LENGTHBENCH_LEADERBOARDS", str(tmp_path / "none"))
     assert "no ori row" in format_beside_published(_record("abc123"))

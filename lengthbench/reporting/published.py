@@ -5,7 +5,8 @@ per method, config hash and observation length, the mean and std over seeds of e
 ``lengthbench run`` ends by printing its own per-length minADE_6 / minFDE_6 beside the row of
 the same method and **config hash** (same preset, budget, model, data — any seed) and how far it
 is from that mean, in metres and in the leaderboard's seed standard deviations. A run of another
-setup is compared with nothing (its hash is named, with the hashes the leaderboard has).
+setup (the README's quick demo beside the ``bench`` leaderboard) is shown beside the method's one
+published setup, flagged as such; with several published setups, beside none.
 
 ``LENGTHBENCH_LEADERBOARDS`` points at another leaderboards folder (default: the one beside the
 package, present in a clone).
@@ -54,14 +55,19 @@ def format_beside_published(record) -> str:
     if not rows:
         return f"published leaderboard: no {record.method} row in {where}"
     same = [row for row in rows if row.get("config_hash") == record.config_hash]
-    if not same:
-        hashes = ", ".join(sorted({row.get("config_hash", "?") for row in rows}))
-        return (f"published leaderboard: {where} has {record.method} only for config(s) {hashes}, "
-                f"not this run's {record.config_hash} (another preset, budget or model): nothing to compare")
+    if same:
+        setup = f"same config {record.config_hash}"
+    else:  # another setup (preset, budget, model): shown, but the difference is not the seed's alone
+        hashes = sorted({row.get("config_hash", "?") for row in rows})
+        if len(hashes) > 1:
+            return (f"published leaderboard: {where} has {record.method} for configs {', '.join(hashes)}, "
+                    f"not this run's {record.config_hash}: run with one of their presets to compare")
+        same = rows
+        setup = (f"config {hashes[0]}, ANOTHER SETUP than this run's {record.config_hash} (preset, budget or "
+                 "model differ; the difference is mostly the setup's)")
     table = {(int(row["obs_len"]), row["metric"]): row for row in same if row.get("obs_len", "").isdigit()}
     seeds = sorted({row.get("n_seeds", "?") for row in same})
-    lines = [f"beside the published leaderboard ({where}, same config {record.config_hash}, "
-             f"mean ± std over {'/'.join(seeds)} seed(s)):",
+    lines = [f"beside the published leaderboard ({where}, {setup}; mean ± std over {'/'.join(seeds)} seed(s)):",
              "  obs_len  metric     this run   published          difference"]
     for length in sorted(record.metrics):
         for metric in _METRICS:

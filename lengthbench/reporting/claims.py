@@ -1,0 +1,168 @@
+"""A paper's claims, each checked on the run records with a 95 % interval over seeds.
+
+A *claim set* (``register_claims``; TaPD's is ``tapd.claims``) turns the records of one dataset
+and training setup into ``ClaimResult``s: the quantity the claim is about (e.g. Ori's minFDE_6 at
+10 steps minus at 50), its estimate, a 95 % interval with **seeds as the unit**, and a verdict:
+
+- ``confirmed``: the interval lies entirely on the claimed side of the claim's threshold;
+- ``refuted``: it lies entirely on the other side;
+- ``not shown``: it contains the threshold (the seeds cannot tell);
+- ``not run``: a method it needs has fewer than 2 seeds of this setup (named in the detail).
+
+Intervals: the same model at two lengths is a per-seed paired difference (t interval over the
+seeds); two methods are independent samples of seeds (Welch); a ratio is a percentile bootstrap
+that resamples each method's seeds (with 3 seeds a coarse interval: the detail says so).
+
+``lengthbench claims --dataset D [--preset P] [--budget B]`` prints them (Markdown) or writes
+``claims.md`` / ``claims.csv`` (``--out DIR``), e.g. into ``leaderboards/<dataset>/``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import dataclass
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+from scipy import stats
+
+from lengthbench.reporting.statistics import welch_test
+from lengthbench.reporting.tables.groups import RunGroup
+
+__all__ = ["ClaimResult", "ClaimInputs", "CLAIM_SETS", "register_claims", "SeedValues", "paired_interval",
+           "welch_interval", "ratio_interval", "verdict", "render_claims", "LEVEL"]
+
+LEVEL = 0.95
+CONFIRMED, REFUTED, NOT_SHOWN, NOT_RUN = "confirmed", "refuted", "not shown", "not run"
+
+
+@dataclass(frozen=True)
+class ClaimResult:
+    """One claim checked: ``claim`` (the paper's statement), ``quantity`` (what is estimated, with
+    the side that confirms it), the estimate and its interval, the verdict and how it was tested."""
+
+    claim: str
+    quantity: str
+    estimate: float
+    low: float
+    high: float
+    verdict: str
+    detail: str
+
+
+@dataclass(frozen=True)
+class ClaimInputs:
+    """The run groups of one dataset and setup (one group per method: the one with most seeds)."""
+
+    dataset: str
+    groups: dict[str, RunGroup]
+    metric: str
+
+
+ClaimSet = Callable[[ClaimInputs], list[ClaimResult]]
+CLAIM_SETS: dict[str, ClaimSet] = {}
+
+
+def register_claims(name: str) -> Callable[[ClaimSet], ClaimSet]:
+    def add(function: ClaimSet) -> ClaimSet:
+        CLAIM_SETS[name] = function
+        return function
+    return add
+
+
+class SeedValues:
+    """Per-seed metric values of the methods in a ``ClaimInputs``."""
+
+    def __init__(self, inputs: ClaimInputs) -> None:
+        self.inputs = inputs
+
+    def seeds(self, method: str) -> int:
+        group = self.inputs.groups.get(method)
+        return len(group.records) if group else 0
+
+    def at(self, method: str, length: int) -> np.ndarray:
+        """``[seeds]`` the metric of ``method`` at ``length`` (seed order)."""
+        group = self.inputs.groups[method]
+        return np.asarray([r.metrics[length][self.inputs.metric] for r in group.records], dtype=np.float64)
+
+    def missing(self, methods: Sequence[str]) -> Optional[str]:
+        """None when every method has ≥ 2 seeds, else what is missing."""
+        short = [f"{m} ({self.seeds(m)} seed{'s' if self.seeds(m) != 1 else ''})" for m in methods
+                 if self.seeds(m) < 2]
+        return f"needs ≥ 2 seeds of {', '.join(short)}" if short else None
+
+
+def paired_interval(diffs: np.ndarray, level: float = LEVEL) -> tuple[float, float, float]:
+    """Mean of per-seed differences and its t interval (≥ 2 seeds)."""
+    diffs = np.asarray(diffs, dtype=np.float64)
+    mean = float(diffs.mean())
+    sd = float(diffs.std(ddof=1))
+    if sd == 0.0:
+        return mean, mean, mean
+    half = float(stats.t.ppf(0.5 + level / 2.0, diffs.shape[0] - 1)) * sd / math.sqrt(diffs.shape[0])
+    return mean, mean - half, mean + half
+
+
+def welch_interval(a: np.ndarray, b: np.ndarray, level: float = LEVEL) -> tuple[float, float, float]:
+    """mean(a) − mean(b) and its Welch interval (≥ 2 seeds each)."""
+    estimate, low, high, _, _ = welch_test(a, b, level)
+    return estimate, low, high
+
+
+def ratio_interval(numerator: Callable[[dict[str, np.ndarray]], float], samples: dict[str, np.ndarray],
+                   level: float = LEVEL, draws: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
+    """``numerator(means)`` at the seed means, and its percentile-bootstrap interval: every draw
+    resamples each method's seeds with replacement (``samples``: name → per-seed values)."""
+    estimate = numerator({k: float(v.mean()) for k, v in samples.items()})
+    rng = np.random.default_rng(seed)
+    values = []
+    for _ in range(draws):
+        means = {k: float(v[rng.integers(0, v.shape[0], v.shape[0])].mean()) for k, v in samples.items()}
+        value = numerator(means)
+        if math.isfinite(value):
+            values.append(value)
+    if not values:
+        return estimate, math.nan, math.nan
+    low, high = np.quantile(values, [(1 - level) / 2, (1 + level) / 2])
+    return estimate, float(low), float(high)
+
+
+def verdict(low: float, high: float, threshold: float = 0.0) -> str:
+    """``confirmed`` when the interval lies above ``threshold`` (every claim is phrased so that
+    larger confirms), ``refuted`` below, ``not shown`` across it."""
+    if not (math.isfinite(low) and math.isfinite(high)):
+        return NOT_SHOWN
+    if low > threshold:
+        return CONFIRMED
+    if high < threshold:
+        return REFUTED
+    return NOT_SHOWN
+
+
+def not_run(claim: str, quantity: str, why: str) -> ClaimResult:
+    return ClaimResult(claim, quantity, math.nan, math.nan, math.nan, NOT_RUN, why)
+
+
+def render_claims(results: Sequence[ClaimResult], fmt: str, caption: str) -> str:
+    """Markdown (a caption, then one row per claim) or CSV."""
+    if fmt == "csv":
+        out = io.StringIO()
+        writer = csv.writer(out, lineterminator="\n")
+        writer.writerow(["claim", "quantity", "estimate", "ci_low", "ci_high", "verdict", "detail"])
+        for r in results:
+            writer.writerow([r.claim, r.quantity, f"{r.estimate:.6g}", f"{r.low:.6g}", f"{r.high:.6g}", r.verdict,
+                             r.detail])
+        return out.getvalue()
+
+    def number(value: float) -> str:
+        return "—" if not math.isfinite(value) else f"{value:+.3f}"
+
+    lines = [f"**{caption}**", "",
+             "| claim | quantity (> threshold confirms) | estimate | 95 % interval | verdict | how |",
+             "|:--|:--|--:|:-:|:-:|:--|"]
+    for r in results:
+        interval = "—" if not math.isfinite(r.low) else f"[{r.low:+.3f}, {r.high:+.3f}]"
+        lines.append(f"| {r.claim} | {r.quantity} | {number(r.estimate)} | {interval} | **{r.verdict}** | {r.detail} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,97 @@
+"""The TaPD paper's claims about observation length, checked on run records (``lengthbench claims``).
+
+Each claim is phrased so that a quantity above its threshold confirms it (minFDE_6 by default,
+lower is better, so "A beats B" is B − A > 0); ``short`` is the protocol's shortest length (10
+on AV2-timed data, 5 on AV1-timed), ``full`` its t_obs. The methods: ``ori`` (trained at the
+full length), ``it`` (one model per length), ``tapd-ps`` (parameter sharing only), ``tapd-oaf``
+(PS + PKD), ``tapd`` (PS + PKD + TBM). Intervals and verdicts: ``lengthbench.reporting.claims``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from lengthbench.reporting.claims import (
+    ClaimInputs,
+    ClaimResult,
+    SeedValues,
+    not_run,
+    paired_interval,
+    ratio_interval,
+    register_claims,
+    verdict,
+    welch_interval,
+)
+
+CLOSED_SHARE = 0.7  # "TaPD closes at least 70 % of Ori's gap"
+
+
+@register_claims("tapd")
+def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
+    values = SeedValues(inputs)
+    some = next(iter(inputs.groups.values()), None)
+    if some is None:
+        return []
+    lengths = some.standard_lengths
+    short, full = min(lengths), some.t_obs
+    m = inputs.metric
+    results: list[ClaimResult] = []
+
+    def welch_claim(claim: str, quantity: str, methods, a, b, detail: str = "Welch over seeds") -> None:
+        missing = values.missing(methods)
+        if missing:
+            results.append(not_run(claim, quantity, missing))
+            return
+        estimate, low, high = welch_interval(a(), b())
+        seeds = "/".join(str(values.seeds(x)) for x in methods)
+        results.append(ClaimResult(claim, quantity, estimate, low, high, verdict(low, high),
+                                   f"{detail}, {seeds} seeds"))
+
+    def over_lengths(method: str) -> np.ndarray:
+        return np.mean([values.at(method, n) for n in lengths], axis=0)
+
+    quantity = f"Ori {m}({short}) − Ori({full}), m"
+    missing = values.missing(["ori"])
+    if missing:
+        results.append(not_run("Ori degrades as history shortens", quantity, missing))
+    else:
+        est, low, high = paired_interval(values.at("ori", short) - values.at("ori", full))
+        results.append(ClaimResult("Ori degrades as history shortens", quantity, est, low, high, verdict(low, high),
+                                   f"paired over {values.seeds('ori')} seeds (one model, two lengths)"))
+    welch_claim("IT recovers the short lengths", f"Ori {m}({short}) − IT({short}), m", ["ori", "it"],
+                lambda: values.at("ori", short), lambda: values.at("it", short))
+    welch_claim("Parameter sharing beats IT", f"IT − TaPD-PS, {m} averaged over {len(lengths)} lengths, m",
+                ["it", "tapd-ps"], lambda: over_lengths("it"), lambda: over_lengths("tapd-ps"))
+    welch_claim("PKD helps", f"TaPD-PS − TaPD-OAF, {m} averaged over {len(lengths)} lengths, m",
+                ["tapd-ps", "tapd-oaf"], lambda: over_lengths("tapd-ps"), lambda: over_lengths("tapd-oaf"))
+    welch_claim("PKD helps most at short lengths",
+                f"PKD's gain at {short} minus at {full}: (PS − OAF)({short}) − (PS − OAF)({full}), m",
+                ["tapd-ps", "tapd-oaf"],
+                lambda: values.at("tapd-ps", short) - values.at("tapd-ps", full),
+                lambda: values.at("tapd-oaf", short) - values.at("tapd-oaf", full),
+                detail="Welch over seeds of each model's own short − full difference")
+    welch_claim("TBM helps at short lengths", f"TaPD-OAF {m}({short}) − TaPD({short}), m", ["tapd-oaf", "tapd"],
+                lambda: values.at("tapd-oaf", short), lambda: values.at("tapd", short))
+
+    claim = f"TaPD closes at least {CLOSED_SHARE:.0%} of Ori's {short}-vs-{full} gap"
+    quantity = f"(Ori({short}) − TaPD({short})) / (Ori({short}) − Ori({full})) − {CLOSED_SHARE}"
+    missing = values.missing(["ori", "tapd"])
+    if missing:
+        results.append(not_run(claim, quantity, missing))
+    else:
+        samples = {"ori_short": values.at("ori", short), "ori_full": values.at("ori", full),
+                   "tapd_short": values.at("tapd", short)}
+
+        def closed(means: dict[str, float]) -> float:
+            gap = means["ori_short"] - means["ori_full"]
+            return (means["ori_short"] - means["tapd_short"]) / gap - CLOSED_SHARE if gap > 0 else math.nan
+
+        est, low, high = ratio_interval(closed, samples)
+        detail = (f"bootstrap over seeds ({values.seeds('ori')}/{values.seeds('tapd')}; coarse with so few); "
+                  "draws where Ori has no gap (≤ 0) are dropped")
+        if not math.isfinite(est):
+            detail = "Ori shows no gap (short ≤ full): nothing to close; " + detail
+        results.append(ClaimResult(claim, quantity, est, low, high, verdict(low, high), detail))
+    return results
