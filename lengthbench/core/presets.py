@@ -12,8 +12,9 @@
   8,000-scene train split = U 4,000 updates, the val curve on. Sized on Ori's val minFDE_6 at 50
   steps (sim-av2, seed 0, before any other method was run at this preset; ``runs/sim-av2/ori``):
   U 1,000 → 7.13 m, 2,000 → 4.51 m (−37 %), 4,000 → 4.11 m (−8.9 %: not yet the < 3 % of a
-  converged budget; ``docs/benchmark.md`` has the doubling check and what it costs). An Ori step costs 0.41 s on one core (``small``: 1.9 s at batch 32), so one seed of the
-  10 methods is about 25 Ori-runs of U updates.
+  converged budget; ``docs/benchmark.md`` has the doubling check and what it costs). An Ori
+  step costs 0.41 s on one core (``small``: 1.9 s at batch 32), so one seed of the 10 methods is
+  about 25 Ori-runs of U updates.
 - ``paper``: the TaPD paper's settings (60 epochs, AdamW lr 6e-4, weight decay 0.01, batch 16,
   150 m radius, ``paper``-size DeMo). Warm-up (10 epochs), cosine floor (1e-5) and gradient
   clipping (5.0) are not given by the TaPD paper and follow DeMo's code.

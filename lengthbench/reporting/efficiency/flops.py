@@ -51,7 +51,8 @@ _REDUCTIONS: Final = frozenset({"sum", "mean", "amax", "amin", "max", "min", "va
 _MOVEMENT: Final = frozenset({
     "view", "reshape", "_unsafe_view", "_reshape_alias", "permute", "transpose", "t", "expand", "clone", "copy_",
     "copy", "_to_copy", "cat", "stack", "slice", "select", "index_select", "gather", "scatter", "index",
-    "index_put", "index_copy", "index_add", "unsqueeze", "squeeze", "flip", "repeat", "split", "split_with_sizes",
+    "index_put", "index_copy", "index_add", "scatter_add", "unsqueeze", "squeeze", "flip", "repeat", "split",
+    "split_with_sizes",
     "unbind", "narrow", "zeros", "zeros_like", "empty", "empty_like", "empty_strided", "full", "full_like", "fill",
     "arange", "new_zeros", "new_ones", "new_empty", "new_empty_strided", "new_full", "detach", "alias", "lift_fresh",
     "lift_fresh_copy", "as_strided", "constant_pad_nd", "embedding", "scalar_tensor", "ones", "ones_like",

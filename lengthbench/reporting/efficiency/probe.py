@@ -58,6 +58,9 @@ class EfficiencyRow:
     batch_size: int
     trained: bool
     flops_by_op: dict[str, float] = field(default_factory=dict)
+    # Peak device memory a forward pass of the case allocates beyond what was allocated before it
+    # (MiB; CUDA only, None on the CPU, whose allocator keeps no such statistic).
+    peak_memory_mib: Optional[float] = None
 
 
 def _dtype_of(module: nn.Module) -> str:
@@ -106,11 +109,12 @@ def probe_methods(methods: Sequence[tuple[Any, bool]], scenes: SceneSet, lengths
             owners.append(index)
     say(f"  timing {len(calls)} cases × {repeats} repeats (interleaved, {warmup} warm-up rounds)")
     times = time_interleaved(calls, repeats, device, warmup, progress="efficiency timing" if log else None)
+    peaks = [_peak_memory_mib(calls[owners.index(index)], device) for index in range(len(static))]
     pooled: list[list[float]] = [[] for _ in static]
     for owner, values in zip(owners, times, strict=True):
         pooled[owner] += values
     rows = []
-    for (method, trained, length, params, flops, module), values in zip(static, pooled, strict=True):
+    for (method, trained, length, params, flops, module), values, peak in zip(static, pooled, peaks, strict=True):
         median, p90 = summarise(values)
         by_op: Counter = Counter()
         for f in flops:
@@ -128,8 +132,21 @@ def probe_methods(methods: Sequence[tuple[Any, bool]], scenes: SceneSet, lengths
             timed_runs=len(values), device=_device_name(device), dtype=_dtype_of(module),
             threads=torch.get_num_threads(), torch_version=torch.__version__,
             batch_size=int(scenes.batches[0]["agent_hist_pos"].shape[0]), trained=trained,
-            flops_by_op={k: v / len(flops) for k, v in by_op.most_common(12)}))
+            flops_by_op={k: v / len(flops) for k, v in by_op.most_common(12)}, peak_memory_mib=peak))
     return rows
+
+
+def _peak_memory_mib(call: Callable[[], Any], device: torch.device) -> Optional[float]:
+    """MiB that one ``call()`` allocates at its peak beyond what was allocated before (CUDA; None elsewhere)."""
+    if device.type != "cuda":
+        return None
+    torch.cuda.synchronize(device)
+    before = torch.cuda.memory_allocated(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    with torch.inference_mode():
+        call()
+    torch.cuda.synchronize(device)
+    return (torch.cuda.max_memory_allocated(device) - before) / 2**20
 
 
 def environment(device: torch.device) -> dict[str, Any]:
