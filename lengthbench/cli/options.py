@@ -50,7 +50,9 @@ def add_run_identity_options(parser: argparse.ArgumentParser) -> None:
 
 
 def add_setup_filters(parser: argparse.ArgumentParser) -> None:
-    """``--preset`` and ``--budget``: only the runs of one training setup (tables and plots)."""
+    """``--runs-dir``, ``--preset`` and ``--budget``: the records to read and only the runs of one
+    training setup (tables, claims and plots)."""
+    parser.add_argument("--runs-dir", default=None, help="where run records are (or LENGTHBENCH_RUNS; default ./runs)")
     parser.add_argument("--preset", default=None,
                         help=f"only runs of this preset ({_PRESET_NAMES}; default: every preset, each in its "
                              "own section)")

@@ -22,7 +22,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--dataset", default="sim-av2")
     parser.add_argument("--methods", default=None, help="comma-separated (default: every method with records)")
     parser.add_argument("--out", default="plots", help="output folder (default plots)")
-    parser.add_argument("--runs-dir", default=None)
     parser.add_argument("--obs-len", type=positive_int, default=None,
                         help="observed steps in the scene figure (default: the shortest length)")
     parser.add_argument("--scenes", type=positive_int, default=4,

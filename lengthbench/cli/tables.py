@@ -20,7 +20,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--format", choices=("md", "tex", "csv"), default="md")
     parser.add_argument("--metric", default="minADE_6,minFDE_6", help="cell metric(s), comma-separated")
     parser.add_argument("--out", default=None, help="folder to write tables into (default: print)")
-    parser.add_argument("--runs-dir", default=None, help="where run records are (or LENGTHBENCH_RUNS; default ./runs)")
     add_setup_filters(parser)
     parser.set_defaults(func=command)
 
