@@ -9,17 +9,15 @@ full length), ``it`` (one model per length), ``tapd-ps`` (parameter sharing only
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from lengthbench.reporting.claims import (
+    NOT_SHOWN,
     ClaimInputs,
     ClaimResult,
     SeedValues,
     not_run,
     paired_interval,
-    ratio_interval,
     register_claims,
     verdict,
     welch_interval,
@@ -75,23 +73,28 @@ def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
     welch_claim("TBM helps at short lengths", f"TaPD-OAF {m}({short}) − TaPD({short}), m", ["tapd-oaf", "tapd"],
                 lambda: values.at("tapd-oaf", short), lambda: values.at("tapd", short))
 
+    # Closing at least 70 % of a positive gap, (Ori(s) − TaPD(s)) ≥ 0.7·(Ori(s) − Ori(f)), is
+    # 0.3·Ori(s) + 0.7·Ori(f) − TaPD(s) ≥ 0: one value per Ori seed (its own two lengths stay
+    # paired) against TaPD's seeds, a Welch interval in metres like the other claims.
     claim = f"TaPD closes at least {CLOSED_SHARE:.0%} of Ori's {short}-vs-{full} gap"
-    quantity = f"(Ori({short}) − TaPD({short})) / (Ori({short}) − Ori({full})) − {CLOSED_SHARE}"
+    quantity = (f"{1 - CLOSED_SHARE:.1f}·Ori({short}) + {CLOSED_SHARE:.1f}·Ori({full}) − TaPD({short}), m "
+                f"(> 0 iff the share closed exceeds {CLOSED_SHARE:.0%})")
     missing = values.missing(["ori", "tapd"])
     if missing:
         results.append(not_run(claim, quantity, missing))
     else:
-        samples = {"ori_short": values.at("ori", short), "ori_full": values.at("ori", full),
-                   "tapd_short": values.at("tapd", short)}
-
-        def closed(means: dict[str, float]) -> float:
-            gap = means["ori_short"] - means["ori_full"]
-            return (means["ori_short"] - means["tapd_short"]) / gap - CLOSED_SHARE if gap > 0 else math.nan
-
-        est, low, high = ratio_interval(closed, samples)
-        detail = (f"bootstrap over seeds ({values.seeds('ori')}/{values.seeds('tapd')}; coarse with so few); "
-                  "draws where Ori has no gap (≤ 0) are dropped")
-        if not math.isfinite(est):
-            detail = "Ori shows no gap (short ≤ full): nothing to close; " + detail
-        results.append(ClaimResult(claim, quantity, est, low, high, verdict(low, high), detail))
+        ori_short, ori_full, tapd_short = values.at("ori", short), values.at("ori", full), values.at("tapd", short)
+        bar = (1 - CLOSED_SHARE) * ori_short + CLOSED_SHARE * ori_full
+        estimate, low, high = welch_interval(bar, tapd_short)
+        gap = float(ori_short.mean() - ori_full.mean())
+        seeds = f"{values.seeds('ori')}/{values.seeds('tapd')} seeds"
+        if gap > 0:
+            share = (float(ori_short.mean()) - float(tapd_short.mean())) / gap
+            results.append(ClaimResult(claim, quantity, estimate, low, high, verdict(low, high),
+                                       f"Welch over seeds, {seeds}; share closed at the seed means {share:.0%} "
+                                       f"of a {gap:.3f} m gap"))
+        else:  # no gap to close: a share of it means nothing, whatever the interval says
+            results.append(ClaimResult(claim, quantity, estimate, low, high, NOT_SHOWN,
+                                       f"Ori shows no gap ({short} − {full} = {gap:+.3f} m at the seed means): "
+                                       f"nothing to close; {seeds}"))
     return results

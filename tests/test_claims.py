@@ -7,7 +7,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from lengthbench.reporting.claims import ClaimInputs, paired_interval, ratio_interval, render_claims, verdict
+from lengthbench.reporting.claims import ClaimInputs, paired_interval, render_claims, verdict
 from tapd.claims import tapd_claims
 
 LENGTHS = (10, 20, 30, 40, 50)
@@ -40,7 +40,8 @@ def test_the_claims_on_records_where_they_hold() -> None:
     assert results["Ori degrades as history shortens"].estimate == pytest.approx(0.8)
     assert {r.verdict for r in results.values()} == {"confirmed"}, {k: r.verdict for k, r in results.items()}
     closed = results["TaPD closes at least 70% of Ori's 10-vs-50 gap"]
-    assert closed.estimate == pytest.approx((5.8 - 4.5) / 0.8 - 0.7)
+    assert closed.estimate == pytest.approx(0.3 * 5.8 + 0.7 * 5.0 - 4.5)  # the linear form, in metres
+    assert "share closed at the seed means 163%" in closed.detail
     assert "| **confirmed** |" in render_claims(list(results.values()), "md", "caption")
 
 
@@ -51,9 +52,11 @@ def test_a_claim_without_two_seeds_is_not_run_and_a_flat_ori_has_no_gap_to_close
     assert "it (0 seeds)" in results["IT recovers the short lengths"].detail
     assert results["Ori degrades as history shortens"].verdict == "not shown"
     assert "no gap" in results["TaPD closes at least 70% of Ori's 10-vs-50 gap"].detail
+    assert results["TaPD closes at least 70% of Ori's 10-vs-50 gap"].verdict == "not shown"
 
 
-def test_the_ratio_interval_resamples_seeds() -> None:
-    samples = {"a": np.array([1.0, 1.1, 0.9]), "b": np.array([2.0, 2.0, 2.0])}
-    estimate, low, high = ratio_interval(lambda m: m["a"] / m["b"], samples, draws=2000)
-    assert estimate == pytest.approx(0.5) and 0.45 <= low < 0.5 < high <= 0.55
+def test_closing_the_gap_needs_a_gap_even_when_the_interval_is_clear() -> None:
+    groups = {"ori": _group(_flat(5.0)), "tapd": _group(_flat(3.0))}  # TaPD far better, Ori flat
+    closed = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", groups, "minFDE_6"))}[
+        "TaPD closes at least 70% of Ori's 10-vs-50 gap"]
+    assert closed.low > 0 and closed.verdict == "not shown" and "no gap" in closed.detail

@@ -85,3 +85,11 @@ def test_evaluation_adds_no_host_read_per_batch(one_thread) -> None:
         result = evaluate(method, samples, AV2, lengths, batch_size=4, progress=None)
     assert reads.total == model_reads.total == 3 * len(lengths), (dict(reads.counts), dict(model_reads.counts))
     assert set(result.metrics) == set(lengths) and result.metrics[10]["count"] == 12
+
+
+def test_boolean_indexing_is_counted() -> None:
+    x = torch.arange(5.0)
+    with count_host_reads() as reads:
+        _ = x[x > 2]
+        x[x > 3] = 0.0
+    assert reads.counts["mask_index"] == 2

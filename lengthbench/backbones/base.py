@@ -43,7 +43,7 @@ def resolve_lengths(obs_len: ObsLen, batch_size: int, num_steps: int,
         lengths = obs_len.to(device=device, dtype=torch.long).reshape(-1)
         if lengths.numel() != batch_size:
             raise ValueError(f"obs_len has {lengths.numel()} entries for a batch of {batch_size}; give one per sample")
-        host = tuple(obs_len.reshape(-1).tolist())  # the one host read
+        host = tuple(obs_len.reshape(-1).long().tolist())  # the one host read
     elif isinstance(obs_len, bool) or not isinstance(obs_len, int):
         raise ValueError(f"obs_len must be an int or a LongTensor [B], got {type(obs_len).__name__}")
     else:

@@ -50,8 +50,8 @@ def command(args: argparse.Namespace) -> int:
         setup = record_setup(record)
         by_setup.setdefault(setup.label if setup else "", []).append(record)
     trained = {label: rs for label, rs in by_setup.items() if label}
-    if len(trained) > 1:  # the setup with most records (a sweep, not its sizing runs); the others named
-        label = max(trained, key=lambda k: (len(trained[k]), "=" not in k))  # ties: the named preset as is
+    if len(trained) > 1:  # the setup of the sweep, not of its sizing runs: most methods, then most records
+        label = max(trained, key=lambda k: (len({r.method for r in trained[k]}), len(trained[k]), "=" not in k))
         notes.append(f"setup {label} ({len(trained[label])} records); also in the store: "
                      + "; ".join(f"{k} ({len(v)})" for k, v in trained.items() if k != label))
         records = by_setup.get("", []) + trained[label]

@@ -25,6 +25,9 @@ def command(args: argparse.Namespace) -> int:
     record = run_method(run_config(args))
     if dist_info()[0] == 0:
         print(format_record(record))
-        print(format_beside_published(record))
+        try:  # a damaged leaderboard file must not fail the run (nor leave other ranks at the barrier)
+            print(format_beside_published(record))
+        except Exception as error:  # noqa: BLE001
+            print(f"published leaderboard: not compared ({type(error).__name__}: {error})")
     shutdown()  # on success only: after an error a barrier could wait for a rank that is gone
     return 0

@@ -33,6 +33,15 @@ _SYNCING = {
 }
 
 
+_INDEXING = {_aten.index.Tensor, _aten.index_put.default, _aten.index_put_.default,
+             _aten._index_put_impl_.default}
+
+
+def _has_mask_index(args) -> bool:
+    indices = args[1] if len(args) > 1 else ()
+    return any(isinstance(i, torch.Tensor) and i.dtype in (torch.bool, torch.uint8) for i in indices or ())
+
+
 def _device_to_cpu(args, kwargs) -> bool:
     target = kwargs.get("device")
     return args[0].device.type != "cpu" and target is not None and torch.device(target).type == "cpu"
@@ -52,6 +61,8 @@ class HostReads(TorchDispatchMode):
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
         kind = _SYNCING.get(func)
+        if kind is None and func in _INDEXING and _has_mask_index(args):
+            kind = "mask_index"  # x[mask], x[mask] = v: a nonzero inside, which the mode does not see
         if kind == "repeat_interleave" and kwargs.get("output_size") is not None:
             kind = None  # the output size is given: no read
         elif func is _aten._to_copy.default and _device_to_cpu(args, kwargs):

@@ -10,8 +10,10 @@ and training setup into ``ClaimResult``s: the quantity the claim is about (e.g. 
 - ``not run``: a method it needs has fewer than 2 seeds of this setup (named in the detail).
 
 Intervals: the same model at two lengths is a per-seed paired difference (t interval over the
-seeds); two methods are independent samples of seeds (Welch); a ratio is a percentile bootstrap
-that resamples each method's seeds (with 3 seeds a coarse interval: the detail says so).
+seeds); two methods are independent samples of seeds (Welch). A claim about a share ("closes
+70 % of the gap") is tested in its linear form (see ``tapd.claims``), which keeps each model's
+own lengths paired. With 3 seeds and 7 claims, no multiplicity correction is applied: each
+verdict is at its own 95 %.
 
 ``lengthbench claims --dataset D [--preset P] [--budget B]`` prints them (Markdown) or writes
 ``claims.md`` / ``claims.csv`` (``--out DIR``), e.g. into ``leaderboards/<dataset>/``.
@@ -26,13 +28,12 @@ from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
 
 import numpy as np
-from scipy import stats
 
-from lengthbench.reporting.statistics import welch_test
+from lengthbench.reporting.statistics import paired_t_test, welch_test
 from lengthbench.reporting.tables.groups import RunGroup
 
 __all__ = ["ClaimResult", "ClaimInputs", "CLAIM_SETS", "register_claims", "SeedValues", "paired_interval",
-           "welch_interval", "ratio_interval", "verdict", "render_claims", "LEVEL"]
+           "welch_interval", "verdict", "render_claims", "LEVEL"]
 
 LEVEL = 0.95
 CONFIRMED, REFUTED, NOT_SHOWN, NOT_RUN = "confirmed", "refuted", "not shown", "not run"
@@ -95,38 +96,15 @@ class SeedValues:
 
 
 def paired_interval(diffs: np.ndarray, level: float = LEVEL) -> tuple[float, float, float]:
-    """Mean of per-seed differences and its t interval (≥ 2 seeds)."""
-    diffs = np.asarray(diffs, dtype=np.float64)
-    mean = float(diffs.mean())
-    sd = float(diffs.std(ddof=1))
-    if sd == 0.0:
-        return mean, mean, mean
-    half = float(stats.t.ppf(0.5 + level / 2.0, diffs.shape[0] - 1)) * sd / math.sqrt(diffs.shape[0])
-    return mean, mean - half, mean + half
+    """Mean of per-seed differences and its t interval (≥ 2 seeds; ``statistics.paired_t_test``)."""
+    estimate, low, high, _, _ = paired_t_test(diffs, level)
+    return estimate, low, high
 
 
 def welch_interval(a: np.ndarray, b: np.ndarray, level: float = LEVEL) -> tuple[float, float, float]:
     """mean(a) − mean(b) and its Welch interval (≥ 2 seeds each)."""
     estimate, low, high, _, _ = welch_test(a, b, level)
     return estimate, low, high
-
-
-def ratio_interval(numerator: Callable[[dict[str, np.ndarray]], float], samples: dict[str, np.ndarray],
-                   level: float = LEVEL, draws: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
-    """``numerator(means)`` at the seed means, and its percentile-bootstrap interval: every draw
-    resamples each method's seeds with replacement (``samples``: name → per-seed values)."""
-    estimate = numerator({k: float(v.mean()) for k, v in samples.items()})
-    rng = np.random.default_rng(seed)
-    values = []
-    for _ in range(draws):
-        means = {k: float(v[rng.integers(0, v.shape[0], v.shape[0])].mean()) for k, v in samples.items()}
-        value = numerator(means)
-        if math.isfinite(value):
-            values.append(value)
-    if not values:
-        return estimate, math.nan, math.nan
-    low, high = np.quantile(values, [(1 - level) / 2, (1 + level) / 2])
-    return estimate, float(low), float(high)
 
 
 def verdict(low: float, high: float, threshold: float = 0.0) -> str:

@@ -65,7 +65,7 @@ def format_beside_published(record) -> str:
         same = rows
         setup = (f"config {hashes[0]}, ANOTHER SETUP than this run's {record.config_hash} (preset, budget or "
                  "model differ; the difference is mostly the setup's)")
-    table = {(int(row["obs_len"]), row["metric"]): row for row in same if row.get("obs_len", "").isdigit()}
+    table = {(int(row["obs_len"]), row.get("metric", "")): row for row in same if row.get("obs_len", "").isdigit()}
     seeds = sorted({row.get("n_seeds", "?") for row in same})
     lines = [f"beside the published leaderboard ({where}, {setup}; mean ± std over {'/'.join(seeds)} seed(s)):",
              "  obs_len  metric     this run   published          difference"]
@@ -80,6 +80,7 @@ def format_beside_published(record) -> str:
             spread = f" ± {std:.3f}" if math.isfinite(std) else "        "
             diff = mine - mean
             scaled = f" = {diff / std:+.1f} std" if math.isfinite(std) and std > 0 else ""
-            lines.append(f"  {length:>7}  {metric:<9} {mine:>9.3f}   {mean:>7.3f}{spread}   {diff:+.3f} m "
-                         f"({100 * diff / mean:+.1f} %){scaled}")
+            relative = f" ({100 * diff / mean:+.1f} %)" if mean else ""
+            lines.append(f"  {length:>7}  {metric:<9} {mine:>9.3f}   {mean:>7.3f}{spread}   {diff:+.3f} m"
+                         f"{relative}{scaled}")
     return "\n".join(lines)

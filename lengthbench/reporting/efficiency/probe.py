@@ -58,8 +58,8 @@ class EfficiencyRow:
     batch_size: int
     trained: bool
     flops_by_op: dict[str, float] = field(default_factory=dict)
-    # Peak device memory a forward pass of the case allocates beyond what was allocated before it
-    # (MiB; CUDA only, None on the CPU, whose allocator keeps no such statistic).
+    # Peak device memory a forward pass of the case's first batch allocates beyond what was
+    # allocated before it (MiB; CUDA only, None on the CPU, whose allocator keeps no such statistic).
     peak_memory_mib: Optional[float] = None
 
 
