@@ -405,3 +405,17 @@ def test_mamba_ssm_init_restores_mambas_delta_init():
             assert float(dt_proj.weight.abs().max()) <= mixer.dt_rank ** -0.5
     with pytest.raises(ValueError, match="ssm_init"):
         dataclasses_replace(CONFIGS["small"], ssm_init="xavier")
+
+
+def test_the_compact_sizes_of_the_bench_preset_build_and_predict(one_thread) -> None:
+    """``compact`` (the bench preset's size): DeMo 48,704 parameters, HiVT too; both predict 6 modes."""
+    from helpers_batch import random_batch
+
+    from lengthbench.backbones import build_demo, build_hivt
+
+    batch = random_batch(batch_size=2, agents=4, lanes=3, points=20, t_hist=50, t_fut=60, seed=1)
+    demo, hivt = build_demo("compact", t_fut=60).eval(), build_hivt("compact", t_fut=60).eval()
+    assert sum(p.numel() for p in demo.parameters()) == 48_704
+    with torch.no_grad():
+        for model in (demo, hivt):
+            assert model(batch, 20).traj.shape == (2, 6, 60, 2)
