@@ -360,3 +360,17 @@ def test_the_bench_preset_gives_every_deployed_forecaster_4000_updates(tiny_back
     split = {b.stage: b.updates for b in plan_budget(tapd.training_stages(), "updates", epochs=bench.epochs,
                                                       steps_per_epoch=steps).stages}
     assert split == {"oaf_pretrain": 2000, "tbm": 4000, "oaf_finetune": 2000}
+
+
+def test_a_dto_row_says_its_student_starts_from_the_teacher() -> None:
+    from types import SimpleNamespace
+
+    from lengthbench.reporting.tables.budget import updates_text
+
+    models = {"teacher": {"deployed": False, "updates": 310, "stages": [{"stage": "teacher", "updates": 310}]},
+              "student": {"deployed": True, "updates": 310, "stages": [{"stage": "student", "updates": 310}]}}
+    record = SimpleNamespace(training={"models": models}, notes={"student_init": "from the teacher"})
+    assert updates_text(record).endswith("(the student starts from the teacher's weights, so it deploys the "
+                                         "teacher's updates too)")
+    assert "starts from" not in updates_text(SimpleNamespace(training={"models": models},
+                                                             notes={"student_init": "fresh"}))

@@ -101,7 +101,10 @@ def updates_text(record: RunRecord) -> str:
     else:
         parts = [_model_text(n, m, named=len(deployed) > 1) for n, m in deployed.items()]
     parts += [_model_text(n, m, named=True) for n, m in auxiliary.items()]
-    return " + ".join(parts)
+    text = " + ".join(parts)
+    if (record.notes or {}).get("student_init") == "from the teacher" and auxiliary:
+        text += " (the student starts from the teacher's weights, so it deploys the teacher's updates too)"
+    return text
 
 
 def _targets(records: Iterable[RunRecord]) -> str:
