@@ -45,16 +45,29 @@ def test_the_tbm_pass_reads_the_device_at_most_twice(one_thread) -> None:
     assert reads.total <= 2, dict(reads.counts)
 
 
-def test_hivt_reads_no_scalar_back_only_its_graph_sizes(one_thread) -> None:
+def test_a_hivt_encoder_pass_reads_the_sizes_of_all_its_graphs_at_once(one_thread) -> None:
     """HiVT's sparse graphs (observed steps, agent–agent, agent–lane and global edges, real
-    agents) have data-dependent sizes, one ``nonzero`` each; no length check or trim reads."""
+    agents) have data-dependent sizes: one read for all of them (``nonzero_many``), no length read."""
     from lengthbench.backbones import HiVTConfig
 
     model = build_hivt(HiVTConfig(hidden=16, num_heads=2, num_temporal_layers=1, num_global_layers=1),
                        t_fut=60).eval()
     with torch.no_grad(), count_host_reads() as reads:
         model.encode(_batch(), 30)
-    assert set(reads.counts) == {"nonzero"} and reads.total == 5, dict(reads.counts)
+    assert reads.total == 1, dict(reads.counts)
+    with torch.no_grad(), count_host_reads() as reads:
+        model.encode(_batch(), MIXED)
+    assert reads.total == 2, dict(reads.counts)
+
+
+def test_nonzero_many_equals_one_nonzero_per_mask() -> None:
+    from lengthbench.backbones.layers.hivt_attention import nonzero_many
+
+    generator = torch.Generator().manual_seed(1)
+    masks = [torch.rand(3, 4, 5, generator=generator) > 0.5, torch.zeros(2, 3, dtype=torch.bool),
+             torch.rand(7, generator=generator) > 0.3]
+    for got, mask in zip(nonzero_many(masks), masks, strict=True):
+        assert all(torch.equal(a, b) for a, b in zip(got, torch.nonzero(mask, as_tuple=True), strict=True))
 
 
 def test_rows_by_group_equals_a_nonzero_per_group() -> None:

@@ -98,7 +98,9 @@ Choices where HiVT does not fit the agent-centric batch or where its paper/code 
   factor leaves the function class unchanged and only speeds up the start. The Laplace scales
   are not rescaled.
 * The graph is defined by dense masks (radius, validity); messages are computed only on the
-  mask's edges (``torch.nonzero``), per-query softmax and sums are segment operations.
+  mask's edges (``torch.nonzero``), per-query softmax and sums are segment operations. The
+  pass's five graphs are fixed by the input, so ``encode`` finds them together (``nonzero_many``:
+  one host read for all their sizes, bit-identical edges).
   ``HiVT.trim_hidden_steps = False`` keeps every hidden step in the tensors (for testing that the
   masks alone hide them).
 """
@@ -127,7 +129,7 @@ from .base import (
     resolve_lengths,
     sized_config,
 )
-from .layers.hivt_attention import dense_attention
+from .layers.hivt_attention import dense_attention, nonzero_many
 from .layers.hivt_embedding import rotate_to_local, rotate_to_scene
 from .modules.hivt_decoder import MLPDecoder
 from .modules.hivt_encoder import GlobalInteractor, LocalEncoder, agent_frames
@@ -269,16 +271,24 @@ class HiVT(Backbone):
         bos = valid & ~torch.cat([torch.zeros_like(valid[:, :, :1]), valid[:, :, :-1]], dim=2)
 
         enc = self.local_encoder
-        steps_tokens = enc.agent_agent(pos, disp, valid, bos, cos, sin)  # [B, N, T', D]
-        rows = agent_mask.reshape(-1).nonzero().squeeze(-1)
+        lanes = self.encode_lanes(batch) if lanes is None else lanes
+        # Every sparse graph of the pass is fixed by the input alone: found together, with one host
+        # read for all their sizes (``nonzero_many``), not one per graph.
+        aa_mask, rel = enc.agent_agent_mask(pos, valid)
+        al_mask, lane_start, lane_vectors = enc.agent_lane_mask(batch, lanes, position, now)
+        nodes, aa_index, al_index, global_index, (rows,) = nonzero_many(
+            [valid, aa_mask, al_mask, self.global_interactor.edge_mask(now), agent_mask.reshape(-1)])
+        steps_tokens = enc.agent_agent(pos, disp, valid, bos, cos, sin,
+                                       graph=(nodes, aa_mask, rel, aa_index))  # [B, N, T', D]
         row_norm = norms.repeat_interleave(agents)  # [B·N]: which norms each agent row uses
         cls = enc.temporal_encoder(steps_tokens.flatten(0, 1)[rows], valid.flatten(0, 1)[rows], row_norm[rows])
         history = cls.new_zeros(size * agents, cls.shape[-1]).index_copy(0, rows, cls).view(size, agents, -1)
 
-        lanes = self.encode_lanes(batch) if lanes is None else lanes
-        local, lane_attention = enc.agent_lane(history, batch, lanes, position, cos, sin, now, row_norm)
+        local, lane_attention = enc.agent_lane(history, batch, lanes, position, cos, sin, now, row_norm,
+                                               graph=(al_mask, lane_start, lane_vectors, al_index))
         local = local * agent_mask.unsqueeze(-1).to(local.dtype)
-        tokens, global_attention = self.global_interactor(local, position, cos, sin, theta, now, row_norm)
+        tokens, global_attention = self.global_interactor(local, position, cos, sin, theta, now, row_norm,
+                                                          edge_index=global_index)
         return HiVTEncoding(agent_tokens=tokens, lane_tokens=lanes.tokens, agent_mask=agent_mask,
                             lane_mask=lanes.mask, obs_len=lengths, agent_history=local, frame_position=position,
                             frame_heading=theta, attention_edges=[lane_attention] + global_attention)

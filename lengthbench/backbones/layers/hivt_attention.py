@@ -34,7 +34,8 @@ from torch import Tensor, nn
 
 from .norms import LengthNorm
 
-__all__ = ["Edges", "edges_from_mask", "segment_softmax", "segment_sum", "GatedGraphAttention", "dense_attention"]
+__all__ = ["Edges", "edges_from_mask", "nonzero_many", "segment_softmax", "segment_sum", "GatedGraphAttention",
+           "dense_attention"]
 
 
 @dataclass
@@ -52,10 +53,31 @@ class Edges:
         return int(self.query.numel())
 
 
-def edges_from_mask(mask: Tensor, query: Tensor | None = None, key: Tensor | None = None) -> Edges:
+def nonzero_many(masks: Sequence[Tensor]) -> list[tuple[Tensor, ...]]:
+    """``torch.nonzero(mask, as_tuple=True)`` of every mask, with one host read in all.
+
+    Each ``nonzero`` must learn its output size from the device; here the sizes of all masks
+    come back in one read, and the indices of all of them from one ``nonzero_static`` of the
+    concatenated masks (its size given, so no further read), each mask's flat indices then
+    unravelled into its own shape — the same indices in the same (row-major) order."""
+    if not masks:
+        return []
+    counts = torch.stack([m.reshape(-1).sum() for m in masks]).tolist()  # the one host read
+    flat = torch.cat([m.reshape(-1) for m in masks])
+    found = torch.nonzero_static(flat, size=int(sum(counts))).squeeze(1)
+    result, start = [], 0
+    for mask, part in zip(masks, found.split([int(c) for c in counts]), strict=True):
+        result.append(tuple(torch.unravel_index(part - start, mask.shape)))
+        start += mask.numel()
+    return result
+
+
+def edges_from_mask(mask: Tensor, query: Tensor | None = None, key: Tensor | None = None,
+                    index: tuple[Tensor, ...] | None = None) -> Edges:
     """Edges of a boolean adjacency ``mask`` (any shape). ``query``/``key``: integer tensors of
-    ``mask``'s shape (or broadcastable) holding the flat row id of each entry's query/key."""
-    index = torch.nonzero(mask, as_tuple=True)
+    ``mask``'s shape (or broadcastable) holding the flat row id of each entry's query/key.
+    ``index``: the mask's ``nonzero`` when already found (``nonzero_many``)."""
+    index = torch.nonzero(mask, as_tuple=True) if index is None else index
     q = query.expand_as(mask)[index] if query is not None else index[0]
     k = key.expand_as(mask)[index] if key is not None else index[-1]
     return Edges(index=index, query=q, key=k)

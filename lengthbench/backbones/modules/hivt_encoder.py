@@ -8,7 +8,7 @@ what is seen).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Optional
 
 import torch
 from torch import Tensor, nn
@@ -57,12 +57,30 @@ class LocalEncoder(nn.Module):
         self.lane_embed = MultipleInputEmbedding([2, 2], dim)
         self.al_layer = GatedGraphAttention(dim, c.num_heads, c.dropout, norm_lengths=lengths)
 
-    def agent_agent(self, pos: Tensor, disp: Tensor, valid: Tensor, bos: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    def agent_agent_mask(self, pos: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+        """The per-step graph: ``[B, T, i, j]`` True where j sends to i (both observed at the step,
+        within the radius, i ≠ j), and the offsets ``[B, T, i, j, 2]`` = pos_j − pos_i."""
+        agents = pos.shape[1]
+        pos_t = pos.transpose(1, 2)  # [B, T, N, 2]
+        valid_t = valid.transpose(1, 2)  # [B, T, N]
+        rel = pos_t.unsqueeze(2) - pos_t.unsqueeze(3)  # [B, T, i, j, 2]: pos_j - pos_i
+        near = torch.linalg.vector_norm(rel, dim=-1) < self.radius
+        not_self = ~torch.eye(agents, dtype=torch.bool, device=pos.device)
+        return valid_t.unsqueeze(3) & valid_t.unsqueeze(2) & near & not_self, rel
+
+    def agent_agent(self, pos: Tensor, disp: Tensor, valid: Tensor, bos: Tensor, cos: Tensor, sin: Tensor,
+                    graph: Optional[tuple] = None) -> Tensor:
         """Per-step interaction. pos, disp ``[B, N, T, 2]``; valid, bos ``[B, N, T]``; cos, sin ``[B, N]``.
+        ``graph``: ``(nodes, mask, rel, edge_index)`` — the ``nonzero`` of ``valid``, the
+        ``agent_agent_mask`` and its ``nonzero`` — when the caller found them (None: found here).
         Returns ``[B, N, T, D]`` step tokens (zero at unobserved steps)."""
         size, agents, steps, _ = pos.shape
         dim = self.bos_token.shape[-1]
-        nodes = torch.nonzero(valid, as_tuple=True)  # (b, i, s) of observed steps
+        if graph is None:
+            mask, rel = self.agent_agent_mask(pos, valid)
+            nodes, index = torch.nonzero(valid, as_tuple=True), None  # (b, i, s) of observed steps
+        else:
+            nodes, mask, rel, index = graph
         node_id = torch.full(valid.shape, -1, dtype=torch.long, device=pos.device)
         node_id[nodes] = torch.arange(nodes[0].numel(), device=pos.device)
         b, i, s = nodes
@@ -70,14 +88,8 @@ class LocalEncoder(nn.Module):
         ages_row = self.t_hist - steps + s
         center = torch.where(bos[nodes].unsqueeze(-1), self.bos_token[ages_row], center)  # [C, D]
 
-        pos_t = pos.transpose(1, 2)  # [B, T, N, 2]
-        valid_t = valid.transpose(1, 2)  # [B, T, N]
-        rel = pos_t.unsqueeze(2) - pos_t.unsqueeze(3)  # [B, T, i, j, 2]: pos_j - pos_i
-        near = torch.linalg.vector_norm(rel, dim=-1) < self.radius
-        not_self = ~torch.eye(agents, dtype=torch.bool, device=pos.device)
-        mask = valid_t.unsqueeze(3) & valid_t.unsqueeze(2) & near & not_self  # [B, T, i, j]
         ids = node_id.transpose(1, 2)  # [B, T, N]
-        edges = edges_from_mask(mask, query=ids.unsqueeze(3), key=ids.unsqueeze(2))
+        edges = edges_from_mask(mask, query=ids.unsqueeze(3), key=ids.unsqueeze(2), index=index)
         eb, es, ei, ej = edges.index
         ci, si = cos[eb, ei], sin[eb, ei]
         feat = self.nbr_embed([rotate_to_local(disp[eb, ej, es], ci, si), rotate_to_local(rel[eb, es, ei, ej], ci, si)])
@@ -86,21 +98,33 @@ class LocalEncoder(nn.Module):
         tokens[nodes] = out
         return tokens
 
-    def agent_lane(self, local: Tensor, batch: dict, lanes: LaneEncoding, position: Tensor, cos: Tensor,
-                   sin: Tensor, queries: Tensor, row_len: Tensor) -> tuple[Tensor, tuple]:
-        """Agents observed now (``queries`` ``[B, N]``) attend to lane vectors within the radius.
-        Returns the updated ``[B, N, D]`` and the attention edges (lane columns)."""
-        size, agents, dim = local.shape
+    def agent_lane_mask(self, batch: dict, lanes: LaneEncoding, position: Tensor,
+                        queries: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The agent–lane graph: ``[B, N, V]`` True where lane vector v is within the radius of an
+        agent observed now (``queries`` ``[B, N]``), and the vectors' starts and offsets ``[B, V, 2]``."""
         points, point_valid = batch["lane_points"], batch["lane_valid"].bool()
-        num_points = points.shape[2]
         start = points[:, :, :-1]  # [B, M, P-1, 2]
         vectors = points[:, :, 1:] - start
         vec_valid = point_valid[:, :, :-1] & point_valid[:, :, 1:] & lanes.mask.unsqueeze(-1)
         start, vectors, vec_valid = start.flatten(1, 2), vectors.flatten(1, 2), vec_valid.flatten(1, 2)  # [B, V, …]
         dist = torch.cdist(position, start)  # [B, N, V]
-        mask = queries.unsqueeze(-1) & vec_valid.unsqueeze(1) & (dist < self.radius)  # [B, N, V]
+        return queries.unsqueeze(-1) & vec_valid.unsqueeze(1) & (dist < self.radius), start, vectors
+
+    def agent_lane(self, local: Tensor, batch: dict, lanes: LaneEncoding, position: Tensor, cos: Tensor,
+                   sin: Tensor, queries: Tensor, row_len: Tensor,
+                   graph: Optional[tuple] = None) -> tuple[Tensor, tuple]:
+        """Agents observed now (``queries`` ``[B, N]``) attend to lane vectors within the radius.
+        ``graph``: ``(mask, start, vectors, edge_index)`` from ``agent_lane_mask`` and its
+        ``nonzero`` (None: found here). Returns the updated ``[B, N, D]`` and the attention edges
+        (lane columns)."""
+        size, agents, dim = local.shape
+        num_points = batch["lane_points"].shape[2]
+        if graph is None:
+            (mask, start, vectors), index = self.agent_lane_mask(batch, lanes, position, queries), None
+        else:
+            mask, start, vectors, index = graph
         rows = torch.arange(size * agents, device=mask.device).view(size, agents, 1)
-        edges = edges_from_mask(mask, query=rows)  # key: the lane vector's index
+        edges = edges_from_mask(mask, query=rows, index=index)  # key: the lane vector's index
         eb, ei, ev = edges.index
         ci, si = cos[eb, ei], sin[eb, ei]
         lane_of = torch.div(ev, num_points - 1, rounding_mode="floor")
@@ -122,13 +146,19 @@ class GlobalInteractor(nn.Module):
             for _ in range(c.num_global_layers))
         self.norm = LengthNorm(c.hidden, c.norm_lengths)
 
+    @staticmethod
+    def edge_mask(nodes: Tensor) -> Tensor:
+        """``[B, i, j]`` True where agent j sends to agent i: both observed now (``nodes`` ``[B, N]``), i ≠ j."""
+        not_self = ~torch.eye(nodes.shape[1], dtype=torch.bool, device=nodes.device)
+        return nodes.unsqueeze(2) & nodes.unsqueeze(1) & not_self
+
     def forward(self, x: Tensor, position: Tensor, cos: Tensor, sin: Tensor, theta: Tensor, nodes: Tensor,
-                row_len: Tensor) -> tuple[Tensor, list[tuple]]:
+                row_len: Tensor, edge_index: Optional[tuple] = None) -> tuple[Tensor, list[tuple]]:
+        """``edge_index``: the ``nonzero`` of ``edge_mask(nodes)`` when the caller found it."""
         size, agents, dim = x.shape
-        not_self = ~torch.eye(agents, dtype=torch.bool, device=x.device)
-        mask = nodes.unsqueeze(2) & nodes.unsqueeze(1) & not_self  # [B, i, j]
+        mask = self.edge_mask(nodes)  # [B, i, j]
         rows = torch.arange(size * agents, device=x.device).view(size, agents)
-        edges = edges_from_mask(mask, query=rows.unsqueeze(2), key=rows.unsqueeze(1))
+        edges = edges_from_mask(mask, query=rows.unsqueeze(2), key=rows.unsqueeze(1), index=edge_index)
         eb, ei, ej = edges.index
         ci, si = cos[eb, ei], sin[eb, ei]
         rel_theta = theta[eb, ej] - theta[eb, ei]
