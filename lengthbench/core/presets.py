@@ -11,8 +11,9 @@
   (DeMo: width 16, one block per stage, no dropout, 48,704 parameters), batch 32, 16 epochs of the
   8,000-scene train split = U 4,000 updates, the val curve on. Sized on Ori's val minFDE_6 at 50
   steps (sim-av2, seed 0, before any other method was run at this preset; ``runs/sim-av2/ori``):
-  U 1,000 → 7.13 m, 2,000 → 4.51 m (−37 %), 4,000 → 4.11 m (−8.9 %: not yet the < 3 % of a
-  converged budget; ``docs/benchmark.md`` has the doubling check and what it costs). An Ori
+  U 1,000 → 7.13 m, 2,000 → 4.51 m (−37 %), 4,000 → 4.11 m (−8.9 %), 8,000 → 3.59 m (−12.7 %):
+  **not converged** (a converged budget gains < 3 % per doubling; ``docs/benchmark.md`` has the
+  doubling check, what a longer budget costs and what a higher learning rate does). An Ori
   step costs 0.41 s on one core (``small``: 1.9 s at batch 32), so one seed of the 10 methods is
   about 25 Ori-runs of U updates.
 - ``paper``: the TaPD paper's settings (60 epochs, AdamW lr 6e-4, weight decay 0.01, batch 16,
