@@ -17,6 +17,20 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
+@pytest.fixture(scope="module")
+def tiny_demo():
+    """For a module's in-process runs: the ``tiny`` DeMo size registered, one thread, no progress lines."""
+    from lengthbench.backbones import CONFIGS
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setitem(CONFIGS, "tiny", TINY_DEMO)
+        patch.setenv("LENGTHBENCH_PROGRESS", "off")
+        yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture
 def tiny_backbones(monkeypatch, one_thread):
     """Registers the size ``tiny`` of both backbones (a few thousand parameters) for this test."""

@@ -12,7 +12,6 @@ import subprocess
 from pathlib import Path
 
 import pytest
-import torch
 
 from lengthbench.core.budget import StagePlan, plan_budget, split_in_proportion
 from lengthbench.core.config import RunConfig
@@ -24,7 +23,6 @@ from lengthbench.engine.optim import LRSchedule
 from lengthbench.engine.records import ResultStore, config_hash
 from lengthbench.engine.runner import build_method, run_method
 from tests.helpers_kill import killed_ori_run
-from tests.tiny_models import TINY_DEMO
 
 LEARNED = ("ori", "it", "dto", "fln", "lakd", "clls", "tapd", "tapd-oaf", "tapd-ps")
 SIM = DATASETS.get("sim-av2").protocol
@@ -129,20 +127,6 @@ TINY_TABLE = {
     "tapd-oaf": {"oaf": (True, 4, 4)},
     "tapd-ps": {"oaf": (True, 4, 4)},
 }
-
-
-@pytest.fixture(scope="module")
-def tiny_demo():
-    """The ``tiny`` DeMo size (a few thousand parameters) for this module's in-process runs, on one thread."""
-    from lengthbench.backbones import CONFIGS
-
-    config = TINY_DEMO
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setitem(CONFIGS, "tiny", config)
-        yield
-    torch.set_num_threads(threads)
 
 
 def _spec(method: str, root: Path, budget: str, **overrides) -> RunConfig:

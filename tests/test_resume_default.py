@@ -13,34 +13,18 @@ import subprocess
 from pathlib import Path
 
 import pytest
-import torch
 
 from lengthbench.cli import main
 from lengthbench.core.config import RunConfig
 from lengthbench.engine.records import ResultStore
 from lengthbench.engine.runner import run_method
 from tests.helpers_kill import killed_ori_run
-from tests.tiny_models import TINY_DEMO
 
 # 8 training scenes in batches of 4 → 2 steps per epoch, 2 epochs → 4 updates per stage; a checkpoint
 # after every step. IT on two lengths: two stages (len10, then len50).
 TINY = {"backbone_size": "tiny", "train_size": 8, "val_size": 4, "batch_size": 4, "eval_batch_size": 4,
         "epochs": 2, "warmup_epochs": 1, "checkpoint_every_steps": 1}
 CLI_TINY = [a for key, value in TINY.items() for a in ("--set", f"preset.{key}={value}")]
-
-
-@pytest.fixture(scope="module")
-def tiny_demo():
-    from lengthbench.backbones import CONFIGS
-
-    config = TINY_DEMO
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setitem(CONFIGS, "tiny", config)
-        patch.setenv("LENGTHBENCH_PROGRESS", "off")
-        yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

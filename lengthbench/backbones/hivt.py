@@ -284,7 +284,7 @@ class HiVT(Backbone):
         cls = enc.temporal_encoder(steps_tokens.flatten(0, 1)[rows], valid.flatten(0, 1)[rows], row_norm[rows])
         history = cls.new_zeros(size * agents, cls.shape[-1]).index_copy(0, rows, cls).view(size, agents, -1)
 
-        local, lane_attention = enc.agent_lane(history, batch, lanes, position, cos, sin, now, row_norm,
+        local, lane_attention = enc.agent_lane(history, batch, lanes, position, cos, sin, row_norm,
                                                graph=(al_mask, lane_start, lane_vectors, al_index))
         local = local * agent_mask.unsqueeze(-1).to(local.dtype)
         tokens, global_attention = self.global_interactor(local, position, cos, sin, theta, now, row_norm,

@@ -115,53 +115,34 @@ def _lengths_text(lengths: Sequence[int]) -> str:
     return f"at {len(values)} lengths ({min(values)}..{max(values)})" if values else ""
 
 
-class _LengthValues:
-    """One length's per-sample values, kept on the device until the evaluation ends.
-
-    Each batch adds its forecasting values ``{key: [B]}`` with the scored mask ``[B]`` and, where
-    the method backfills, the backfill values with their mask; ``read`` brings all of them to the
-    host in one transfer (one host read per length for the whole evaluation, none per batch)."""
+class _DeviceRows:
+    """Per-sample values ``{key: [B]}`` and a mask ``[B]`` of many batches, kept on the device
+    (one ``[K + 1, B]`` block per batch: the values in key order, then the mask)."""
 
     def __init__(self) -> None:
-        self.forecast_keys: Optional[list[str]] = None
-        self.backfill_keys: Optional[list[str]] = None
-        self.forecast: list[torch.Tensor] = []  # [Kf + 1, B] per batch: values, then the mask
-        self.backfill: list[torch.Tensor] = []  # [Kb + 1, B] per batch (only batches that backfill)
+        self.keys: Optional[list[str]] = None
+        self.blocks: list[torch.Tensor] = []
 
-    @staticmethod
-    def _rows(values: dict[str, torch.Tensor], mask: torch.Tensor) -> torch.Tensor:
-        rows = [values[k].detach().double().reshape(-1) for k in values] + [mask.reshape(-1).double()]
-        return torch.stack(rows)
+    def add(self, values: dict[str, torch.Tensor], mask: torch.Tensor) -> None:
+        self.keys = self.keys or list(values)
+        rows = [values[k].detach().double().reshape(-1) for k in self.keys] + [mask.reshape(-1).double()]
+        self.blocks.append(torch.stack(rows))
 
-    def add(self, values: dict[str, torch.Tensor], scored: torch.Tensor,
-            backfill: Optional[tuple[dict[str, torch.Tensor], torch.Tensor]] = None) -> None:
-        self.forecast_keys = self.forecast_keys or list(values)
-        self.forecast.append(self._rows({k: values[k] for k in self.forecast_keys}, scored))
-        if backfill is not None:
-            self.backfill_keys = self.backfill_keys or list(backfill[0])
-            self.backfill.append(self._rows({k: backfill[0][k] for k in self.backfill_keys}, backfill[1]))
 
-    def read(self) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray], np.ndarray]:
-        """``(forecast values {key: [N]}, scored [N] bool, backfill values {key: [M]}, backfill mask [M])``."""
-        parts = [torch.cat(self.forecast, dim=1)] if self.forecast else []
-        if self.backfill:
-            parts.append(torch.cat(self.backfill, dim=1))
-        if not parts:
-            return {}, np.zeros(0, dtype=bool), {}, np.zeros(0, dtype=bool)
-        widths = [part.shape[1] for part in parts]
-        rows = max(part.shape[0] for part in parts)
-        packed = torch.cat([torch.nn.functional.pad(part, (0, 0, 0, rows - part.shape[0])) for part in parts], dim=1)
-        host = packed.cpu().numpy()  # the one host read
-        forecast_block = host[:, :widths[0]]
-        nf = len(self.forecast_keys or [])
-        forecast = {k: forecast_block[i] for i, k in enumerate(self.forecast_keys or [])}
-        scored = forecast_block[nf] > 0.5
-        if len(parts) == 1:
-            return forecast, scored, {}, np.zeros(0, dtype=bool)
-        backfill_block = host[:, widths[0]:]
-        nb = len(self.backfill_keys or [])
-        backfill = {k: backfill_block[i] for i, k in enumerate(self.backfill_keys or [])}
-        return forecast, scored, backfill, backfill_block[nb] > 0.5
+def _read_together(parts: Sequence[_DeviceRows]) -> list[tuple[dict[str, np.ndarray], np.ndarray]]:
+    """Each part's ``({key: [N]}, mask [N] bool)`` on the host, all parts in one transfer."""
+    stacked = [torch.cat(p.blocks, dim=1) if p.blocks else None for p in parts]
+    present = [block.reshape(-1) for block in stacked if block is not None]
+    flat = torch.cat(present).cpu().numpy() if present else np.zeros(0)  # the one host read
+    out, start = [], 0
+    for part, block in zip(parts, stacked, strict=True):
+        if block is None:
+            out.append(({}, np.zeros(0, dtype=bool)))
+            continue
+        host = flat[start:start + block.numel()].reshape(block.shape)
+        start += block.numel()
+        out.append(({k: host[i] for i, k in enumerate(part.keys or [])}, host[-1] > 0.5))
+    return out
 
 
 def _accumulated(values: dict[str, np.ndarray], mask: np.ndarray) -> MetricAccumulator:
@@ -174,7 +155,7 @@ def _accumulated(values: dict[str, np.ndarray], mask: np.ndarray) -> MetricAccum
 
 
 def _score_batch(method: Method, batch: dict, protocol: TruncationProtocol, lengths: Sequence[int],
-                 collected: dict[int, _LengthValues]) -> None:
+                 forecast: dict[int, _DeviceRows], backfill: dict[int, _DeviceRows]) -> None:
     """One batch at every length: predictions from the truncated batch, values kept on the device.
     The lengths share each model's lane encoding of the batch (``backbones.base.shared_lanes``)."""
     batch = {**batch, LANE_MEMO_KEY: {}}
@@ -184,11 +165,11 @@ def _score_batch(method: Method, batch: dict, protocol: TruncationProtocol, leng
         prediction = method.predict(truncate_batch(batch, int(length), protocol), int(length))
         padded = pad_modes(prediction, max(EVAL_KS))
         values = forecast_metrics(padded.traj, padded.prob, gt, ks=EVAL_KS)
-        backfilled = None
+        forecast[length].add(values, scored)
         if prediction.backfill is not None and length < protocol.t_obs:
-            backfilled = backfill_metrics(prediction.backfill, prediction.backfill_prob,
-                                          batch["agent_hist_pos"][:, 0], batch["agent_hist_valid"][:, 0], int(length))
-        collected[length].add(values, scored, backfilled)
+            backfill[length].add(*backfill_metrics(prediction.backfill, prediction.backfill_prob,
+                                                   batch["agent_hist_pos"][:, 0], batch["agent_hist_valid"][:, 0],
+                                                   int(length)))
 
 
 @torch.inference_mode()
@@ -212,7 +193,8 @@ def evaluate(method: Method, data: Dataset | Iterable[dict], protocol: Truncatio
     method.train_mode(False)
     indices = list(range(rank, len(data), world))
     batches = [indices[i:i + batch_size] for i in range(0, len(indices), batch_size)]
-    collected = {length: _LengthValues() for length in lengths}
+    forecast_rows = {length: _DeviceRows() for length in lengths}
+    backfill_rows = {length: _DeviceRows() for length in lengths}
     ids: list[str] = []
     started = time.perf_counter()
     shown = Progress(progress or "eval", len(batches), unit="batch", enabled=progress is not None and rank == 0,
@@ -221,13 +203,14 @@ def evaluate(method: Method, data: Dataset | Iterable[dict], protocol: Truncatio
         for batch in DataLoader(data, batch_sampler=batches, collate_fn=collate, **loader_options(device)):
             size = len(batch["agent_hist_pos"])
             ids.extend(batch.get("scenario_id") or [""] * size)
-            _score_batch(method, to_device(batch, device), protocol, lengths, collected)
+            _score_batch(method, to_device(batch, device), protocol, lengths, forecast_rows, backfill_rows)
             shown.update(1, samples=size * world)
     local: dict[str, np.ndarray] = {}
     forecast: dict[int, MetricAccumulator] = {}
     backfill: dict[int, MetricAccumulator] = {}
     for length in lengths:
-        values, scored, backfill_values, backfill_mask = collected[length].read()
+        (values, scored), (backfill_values, backfill_mask) = _read_together([forecast_rows[length],
+                                                                             backfill_rows[length]])
         if "scenario_id" not in local:
             local["scenario_id"] = np.asarray([i for i, keep in zip(ids, scored.tolist()) if keep], dtype=str)
         local.update({f"{int(length)}/{key}": row[scored] for key, row in values.items()})

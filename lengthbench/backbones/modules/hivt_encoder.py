@@ -8,7 +8,7 @@ what is seen).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Optional
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
@@ -69,18 +69,15 @@ class LocalEncoder(nn.Module):
         return valid_t.unsqueeze(3) & valid_t.unsqueeze(2) & near & not_self, rel
 
     def agent_agent(self, pos: Tensor, disp: Tensor, valid: Tensor, bos: Tensor, cos: Tensor, sin: Tensor,
-                    graph: Optional[tuple] = None) -> Tensor:
+                    graph: tuple) -> Tensor:
         """Per-step interaction. pos, disp ``[B, N, T, 2]``; valid, bos ``[B, N, T]``; cos, sin ``[B, N]``.
-        ``graph``: ``(nodes, mask, rel, edge_index)`` — the ``nonzero`` of ``valid``, the
-        ``agent_agent_mask`` and its ``nonzero`` — when the caller found them (None: found here).
-        Returns ``[B, N, T, D]`` step tokens (zero at unobserved steps)."""
+        ``graph``: ``(nodes, mask, rel, edge_index)`` — the ``nonzero`` of ``valid`` ((b, i, s) of
+        observed steps), the ``agent_agent_mask`` and its ``nonzero`` (the caller finds all of a
+        pass's graphs at once, ``nonzero_many``). Returns ``[B, N, T, D]`` step tokens (zero at
+        unobserved steps)."""
         size, agents, steps, _ = pos.shape
         dim = self.bos_token.shape[-1]
-        if graph is None:
-            mask, rel = self.agent_agent_mask(pos, valid)
-            nodes, index = torch.nonzero(valid, as_tuple=True), None  # (b, i, s) of observed steps
-        else:
-            nodes, mask, rel, index = graph
+        nodes, mask, rel, index = graph
         node_id = torch.full(valid.shape, -1, dtype=torch.long, device=pos.device)
         node_id[nodes] = torch.arange(nodes[0].numel(), device=pos.device)
         b, i, s = nodes
@@ -111,18 +108,13 @@ class LocalEncoder(nn.Module):
         return queries.unsqueeze(-1) & vec_valid.unsqueeze(1) & (dist < self.radius), start, vectors
 
     def agent_lane(self, local: Tensor, batch: dict, lanes: LaneEncoding, position: Tensor, cos: Tensor,
-                   sin: Tensor, queries: Tensor, row_len: Tensor,
-                   graph: Optional[tuple] = None) -> tuple[Tensor, tuple]:
-        """Agents observed now (``queries`` ``[B, N]``) attend to lane vectors within the radius.
-        ``graph``: ``(mask, start, vectors, edge_index)`` from ``agent_lane_mask`` and its
-        ``nonzero`` (None: found here). Returns the updated ``[B, N, D]`` and the attention edges
-        (lane columns)."""
+                   sin: Tensor, row_len: Tensor, graph: tuple) -> tuple[Tensor, tuple]:
+        """Agents observed now attend to lane vectors within the radius. ``graph``: ``(mask,
+        start, vectors, edge_index)`` from ``agent_lane_mask`` and its ``nonzero``. Returns the
+        updated ``[B, N, D]`` and the attention edges (lane columns)."""
         size, agents, dim = local.shape
         num_points = batch["lane_points"].shape[2]
-        if graph is None:
-            (mask, start, vectors), index = self.agent_lane_mask(batch, lanes, position, queries), None
-        else:
-            mask, start, vectors, index = graph
+        mask, start, vectors, index = graph
         rows = torch.arange(size * agents, device=mask.device).view(size, agents, 1)
         edges = edges_from_mask(mask, query=rows, index=index)  # key: the lane vector's index
         eb, ei, ev = edges.index
@@ -153,8 +145,8 @@ class GlobalInteractor(nn.Module):
         return nodes.unsqueeze(2) & nodes.unsqueeze(1) & not_self
 
     def forward(self, x: Tensor, position: Tensor, cos: Tensor, sin: Tensor, theta: Tensor, nodes: Tensor,
-                row_len: Tensor, edge_index: Optional[tuple] = None) -> tuple[Tensor, list[tuple]]:
-        """``edge_index``: the ``nonzero`` of ``edge_mask(nodes)`` when the caller found it."""
+                row_len: Tensor, edge_index: tuple) -> tuple[Tensor, list[tuple]]:
+        """``edge_index``: the ``nonzero`` of ``edge_mask(nodes)`` (found by the caller)."""
         size, agents, dim = x.shape
         mask = self.edge_mask(nodes)  # [B, i, j]
         rows = torch.arange(size * agents, device=x.device).view(size, agents)
