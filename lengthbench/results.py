@@ -30,10 +30,11 @@ import json
 import math
 import os
 import re
+import shutil
 import socket
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final, Mapping, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Final, Iterable, Mapping, Optional, Sequence
 
 from lengthbench.core.errors import DataError
 from lengthbench.core.io import atomic_write_json, atomic_write_text
@@ -44,7 +45,7 @@ if TYPE_CHECKING:
 
 __all__ = ["RESULT_COLUMNS", "EVAL_FOLDER", "load_results", "StageState", "RunStatus", "list_runs",
            "eval_set_name", "eval_document", "record_split", "save_eval_set", "load_eval_set", "stored_eval_sets",
-           "merged_metrics", "write_eval_outputs", "eval_output_paths"]
+           "merged_metrics", "write_eval_outputs", "eval_output_paths", "drop_checkpoints"]
 
 RESULT_COLUMNS: Final = ("method", "dataset", "backbone", "preset", "seed", "config_hash", "split", "length", "metric",
                          "value", "source", "run_dir")
@@ -267,7 +268,8 @@ def load_results(runs_dir: str | os.PathLike | None = None, dataset: Optional[st
 class StageState:
     """One training stage (one model, or one phase of a method) of a run.
 
-    ``done``: its ``final.pt`` exists. ``epoch``/``step``: the last row of its step log (the
+    ``done``: its ``final.pt`` exists, or the run's record is complete (a done run whose
+    ``checkpoints/`` were dropped keeps only its logs). ``epoch``/``step``: the last row of its step log (the
     epoch index, 0-based, and the optimiser step reached), None without one.
     """
 
@@ -342,13 +344,13 @@ def _as_int(text: Optional[str]) -> Optional[int]:
         return None
 
 
-def _stages(run_dir: Path) -> tuple[StageState, ...]:
+def _stages(run_dir: Path, complete: bool = False) -> tuple[StageState, ...]:
     checkpoints = run_dir / "checkpoints"
     names = {p.name for p in checkpoints.iterdir() if p.is_dir()} if checkpoints.is_dir() else set()
     names |= {p.stem for p in (run_dir / "logs").glob("*.csv")}
     stages = []
     for name in sorted(names):
-        done = (checkpoints / name / "final.pt").is_file()
+        done = complete or (checkpoints / name / "final.pt").is_file()
         row = None if done else _last_log_row(run_dir / "logs" / f"{name}.csv")
         stages.append(StageState(name, done, _as_int((row or {}).get("epoch")), _as_int((row or {}).get("step"))))
     return tuple(stages)
@@ -401,9 +403,31 @@ def _status(store: ResultStore, dataset: str, method: str, config_hash: str, see
         return RunStatus(state="invalid", problem=str(error), **common)
     assert record is not None  # the file exists
     state = "done" if record.status == "complete" else record.status
+    if state == "done":
+        common["stages"] = _stages(run_dir, complete=True)
     wall = record.timings.get("total_s")
     return RunStatus(state=state, preset=_preset_name(record), wall_s=float(wall) if wall is not None else None,
                      lengths=tuple(sorted(record.metrics)), record=record, **common)
+
+
+def drop_checkpoints(statuses: Iterable[RunStatus]) -> list[tuple[Path, int]]:
+    """Delete the ``checkpoints/`` folder of every ``done`` run among ``statuses``: the training
+    state a finished run no longer needs (its record, ``model.pt``, logs and eval sets stay, so it
+    is still reused, evaluated and tabled). Partial and running runs are left alone: their
+    checkpoints are what a rerun resumes from. Returns (folder, bytes freed) per removed folder.
+
+    This is what makes a committed runs root small (``leaderboards/records``: the benchmark's
+    records travel with the repository, so the next session's sweep reuses them).
+    """
+    removed = []
+    for status in statuses:
+        folder = status.path / "checkpoints"
+        if status.state != "done" or not folder.is_dir():
+            continue
+        size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+        shutil.rmtree(folder)
+        removed.append((folder, size))
+    return removed
 
 
 def list_runs(runs_dir: str | os.PathLike | None = None, dataset: Optional[str] = None,

@@ -217,3 +217,52 @@ def test_generating_in_worker_processes_gives_the_same_histories() -> None:
     two, _ = _generated(spec, "val", _CHUNK + 3, ["reaction_lag"], workers=2)
     for field in dataclasses.fields(one):
         assert torch.equal(getattr(one, field.name), getattr(two, field.name)), field.name
+
+
+def _share_record(short_fdes, full_fdes, sim_off=(), dataset="sim-av2") -> dict:
+    """A minimal probe record: the MLP row's per-seed FDE at 10 and 50 steps."""
+    def stats(values):
+        return {"fde": {"mean": sum(values) / len(values), "std": 0.0, "per_seed": list(values)}}
+
+    return {"schema": "lengthbench.data.probe/1", "shortest_length": 10, "full_length": 50,
+            "settings": {"dataset": dataset, "lengths": [10, 50], "train_size": 8000, "val_size": 500,
+                         "sim_off": list(sim_off)},
+            "probes": [{"name": "mlp", "per_length": {"10": stats(short_fdes), "50": stats(full_fdes)}}]}
+
+
+def test_mechanism_shares_are_the_gap_that_goes_with_the_mechanism() -> None:
+    from lengthbench.data.probe.shares import format_shares, mechanism_shares
+
+    base = _share_record([5.5, 5.5, 5.5], [5.0, 5.0, 5.0])  # gap +10 %
+    half = _share_record([5.25, 5.25], [5.0, 5.0], sim_off=["speed_drift"])  # +5 %: share 0.5
+    none = _share_record([5.5, 5.5], [5.0, 5.0], sim_off=["reaction_lag"])  # +10 %: share 0
+    rows = mechanism_shares(base, [half, none])
+    assert rows[0].gap == pytest.approx(10.0) and rows[0].share is None
+    assert rows[1].share == pytest.approx(0.5) and rows[1].share_ci == pytest.approx((0.5, 0.5))
+    assert rows[1].verdict == "above" and rows[2].share == pytest.approx(0.0) and rows[2].verdict == "below"
+    noisy = _share_record([5.1, 5.5, 5.3, 5.2], [5.0, 5.0, 5.0, 5.0], sim_off=["style_visible"])  # +5.5 % ± seeds
+    (row,) = mechanism_shares(base, [noisy])[1:]
+    assert row.share_ci[0] < 1 / 3 < row.share_ci[1] and row.verdict == "undecided"
+    assert "off: speed_drift" in format_shares(rows) and "+0.50 [+0.50, +0.50]" in format_shares(rows)
+
+
+def test_mechanism_shares_refuse_records_that_do_not_compare(tmp_path, capsys) -> None:
+    base = _share_record([5.5], [5.0])
+    off = _share_record([5.2], [5.0], sim_off=["speed_drift"])
+    paths = {}
+    for name, record in {"base": base, "off": off, "av1": _share_record([5.2], [5.0], ["speed_drift"], "sim-av1"),
+                         "flat": _share_record([5.0], [5.0])}.items():
+        paths[name] = tmp_path / f"{name}.json"
+        paths[name].write_text(json.dumps(record))
+    (tmp_path / "broken.json").write_text("{")
+    assert main(["data", "shares", str(paths["base"]), str(paths["off"])]) == 0
+    assert "share of the base gap" in capsys.readouterr().out
+    for argv, message in [([paths["off"], paths["base"]], "the base record has mechanisms off"),
+                          ([paths["base"], paths["base"]], "has no mechanism off"),
+                          ([paths["base"], paths["av1"]], "dataset 'sim-av1' differs"),
+                          ([paths["flat"], paths["off"]], "a share of a gap that is not positive"),
+                          ([paths["base"], tmp_path / "broken.json"], "not a readable probe record"),
+                          ([paths["base"], tmp_path / "absent.json"], "no such probe record")]:
+        assert main(["data", "shares", *map(str, argv)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and message in err and err.count("\n") == 1

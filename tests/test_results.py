@@ -245,3 +245,25 @@ def test_runs_lists_done_partial_running_and_invalid(tiny_runs, tmp_path, capsys
     assert body[done.name[:12]].startswith("done") and "smoke" in body[done.name[:12]]
     assert main(["runs", "--runs-dir", str(tmp_path / "none")]) == 0
     assert "no run folders" in capsys.readouterr().err
+
+
+def test_drop_checkpoints_keeps_done_runs_usable_and_partial_runs_resumable(tiny_runs, tmp_path, capsys) -> None:
+    import shutil
+
+    from lengthbench.cli import main
+    from lengthbench.results import list_runs
+
+    runs, cache = _copy_runs(tiny_runs, tmp_path)
+    (done,) = runs.glob("sim-av2/ori/*-s0")
+    partial = done.parent / "0123456789ab-s3"
+    shutil.copytree(done, partial)
+    (partial / "record.json").unlink()
+    assert main(["runs", "--runs-dir", str(runs), "--drop-checkpoints"]) == 0
+    assert "dropped the checkpoints of 1 done run(s)" in capsys.readouterr().err
+    assert not (done / "checkpoints").exists() and (done / "model.pt").is_file()
+    assert (partial / "checkpoints" / "main" / "final.pt").is_file()  # what a rerun resumes from
+    statuses = {s.run_id: s for s in list_runs(runs, method="ori")}
+    assert [stage.describe() for stage in statuses[done.name].stages] == ["main done"]
+    # the done run is still evaluated from its model.pt
+    assert main(["eval", "--record", str(done / "record.json"), "--lengths", "5", "--cache-dir", cache,
+                 "--device", "cpu"]) == 0

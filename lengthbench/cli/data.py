@@ -1,4 +1,4 @@
-"""``lengthbench data sim | prepare | stats | probe``: the data subcommands of the CLI.
+"""``lengthbench data sim | prepare | stats | probe | shares``: the data subcommands of the CLI.
 
 ``add_parser`` adds the ``data`` command; ``add_data_commands(subparsers)`` adds them to the
 ``data`` command's subparsers; each sets
@@ -13,7 +13,7 @@ from pathlib import Path
 
 from lengthbench.cli.options import non_negative_int, positive_int
 
-__all__ = ["add_parser", "add_data_commands", "cmd_sim", "cmd_prepare", "cmd_stats", "cmd_probe"]
+__all__ = ["add_parser", "add_data_commands", "cmd_sim", "cmd_prepare", "cmd_stats", "cmd_probe", "cmd_shares"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -26,7 +26,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def add_data_commands(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``sim``, ``prepare``, ``stats`` and ``probe`` to the ``data`` command's subparsers."""
+    """Add ``sim``, ``prepare``, ``stats``, ``probe`` and ``shares`` to the ``data`` command's subparsers."""
     sim = subparsers.add_parser("sim", help="write procedural scenes in the AV2 or AV1 file format",
                                 description="Generate procedural scenes and write them as AV2 or AV1 files.")
     sim.add_argument("--out", required=True, type=Path, help="output folder (the dataset root)")
@@ -90,6 +90,18 @@ def add_data_commands(subparsers: argparse._SubParsersAction) -> None:
                             "LENGTHBENCH_RUNS or ./runs)")
     probe.set_defaults(func=cmd_probe)
 
+    shares = subparsers.add_parser("shares", help="each generator mechanism's share of a probe's length gap",
+                                   description="From probe records: the gap of the data as generated (BASE) and, "
+                                               "for each record of the same probe with mechanisms off (--sim-off), "
+                                               "the gap and the share of BASE's gap that goes with them, with 95 % "
+                                               "bootstrap intervals over the probe's seeds (docs/probe.md).")
+    shares.add_argument("base", type=Path, help="probe record of the data as generated")
+    shares.add_argument("ablations", type=Path, nargs="+", help="probe records with mechanisms off")
+    shares.add_argument("--probe", default="mlp", help="probe row (default mlp; also ridge)")
+    shares.add_argument("--threshold", type=float, default=1 / 3,
+                        help="share the verdict compares each interval with (default 1/3)")
+    shares.set_defaults(func=cmd_shares)
+
 
 def cmd_sim(args: argparse.Namespace) -> int:
     from lengthbench.data.sim import write_sim_dataset
@@ -128,4 +140,17 @@ def cmd_probe(args: argparse.Namespace) -> int:
                              threads=args.threads, mlp=mlp, out=args.out)
     record, path = run_probe(settings, log=stderr_log)
     print("\n".join(summary_lines(record, path)))
+    return 0
+
+
+def cmd_shares(args: argparse.Namespace) -> int:
+    from lengthbench.data.probe.shares import format_shares, load_probe_record, mechanism_shares
+
+    paths = [args.base, *args.ablations]
+    records = [load_probe_record(path) for path in paths]
+    rows = mechanism_shares(records[0], records[1:], probe=args.probe, threshold=args.threshold,
+                            sources=[str(path) for path in paths])
+    print(f"probe {args.probe} on {records[0]['settings']['dataset']}: gap "
+          f"{records[0]['shortest_length']}→{records[0]['full_length']} steps; share = 1 − gap(off) / gap(base)")
+    print(format_shares(rows, args.threshold))
     return 0

@@ -1,5 +1,6 @@
 """``lengthbench runs``: every run folder with its state (done, partial, running, invalid), stages,
-seed, preset, config hash and wall time (``lengthbench.results.list_runs``)."""
+seed, preset, config hash and wall time (``lengthbench.results.list_runs``); ``--drop-checkpoints``
+removes the training state of done runs (``lengthbench.results.drop_checkpoints``)."""
 
 from __future__ import annotations
 
@@ -20,6 +21,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--runs-dir", default=None, help="runs root (or LENGTHBENCH_RUNS; default ./runs)")
     parser.add_argument("--dataset", default=None, help="only this dataset")
     parser.add_argument("--method", default=None, help="only this method")
+    parser.add_argument("--drop-checkpoints", action="store_true",
+                        help="delete the checkpoints/ folder of every done run listed (record, model.pt, logs "
+                             "and eval sets stay); partial runs keep theirs to resume from")
     parser.set_defaults(func=command)
 
 
@@ -60,4 +64,10 @@ def command(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 0
     print(format_runs(statuses))
+    if args.drop_checkpoints:
+        from lengthbench.results import drop_checkpoints
+
+        removed = drop_checkpoints(statuses)
+        total = sum(size for _, size in removed)
+        print(f"dropped the checkpoints of {len(removed)} done run(s): {total / 2**20:.1f} MiB freed", file=sys.stderr)
     return 0
