@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Iterable, Mapping, Optional, Sequence
 
-from lengthbench.core.errors import DataError
+from lengthbench.core.errors import DataError, UserError
 from lengthbench.core.io import atomic_write_json, atomic_write_text
 from lengthbench.engine.records import ResultStore, RunRecord, runs_root
 
@@ -45,11 +45,14 @@ if TYPE_CHECKING:
 
 __all__ = ["RESULT_COLUMNS", "EVAL_FOLDER", "load_results", "StageState", "RunStatus", "list_runs",
            "eval_set_name", "eval_document", "record_split", "save_eval_set", "load_eval_set", "stored_eval_sets",
-           "merged_metrics", "write_eval_outputs", "eval_output_paths", "drop_checkpoints"]
+           "merged_metrics", "write_eval_outputs", "eval_output_paths", "drop_training_state", "TRAINING_STATE_FOLDERS"]
 
 RESULT_COLUMNS: Final = ("method", "dataset", "backbone", "preset", "seed", "config_hash", "split", "length", "metric",
                          "value", "source", "run_dir")
 EVAL_FOLDER: Final = "eval"
+# What a finished run no longer needs (``drop_training_state``); its record, model.pt,
+# per-sample file and eval sets stay.
+TRAINING_STATE_FOLDERS: Final = ("checkpoints", "logs", "tensorboard")
 EVAL_KIND: Final = "lengthbench-eval-set"
 EVAL_SCHEMA_VERSION: Final = 1
 _RUN_ID: Final = re.compile(r"^(?P<hash>[0-9a-f]{12})-s(?P<seed>\d+)$")
@@ -268,9 +271,10 @@ def load_results(runs_dir: str | os.PathLike | None = None, dataset: Optional[st
 class StageState:
     """One training stage (one model, or one phase of a method) of a run.
 
-    ``done``: its ``final.pt`` exists, or the run's record is complete (a done run whose
-    ``checkpoints/`` were dropped keeps only its logs). ``epoch``/``step``: the last row of its step log (the
-    epoch index, 0-based, and the optimiser step reached), None without one.
+    ``done``: its ``final.pt`` exists, or the run's record is complete (a done run may have had
+    its training state dropped: its stages are then the ones its record lists). ``epoch``/``step``:
+    the last row of its step log (the epoch index, 0-based, and the optimiser step reached), None
+    without one.
     """
 
     name: str
@@ -344,10 +348,16 @@ def _as_int(text: Optional[str]) -> Optional[int]:
         return None
 
 
-def _stages(run_dir: Path, complete: bool = False) -> tuple[StageState, ...]:
+def _stages(run_dir: Path, record: Optional[RunRecord] = None) -> tuple[StageState, ...]:
+    """The stages found in ``checkpoints/`` and ``logs/``; with a complete ``record``, also the
+    stages it lists, all done."""
     checkpoints = run_dir / "checkpoints"
     names = {p.name for p in checkpoints.iterdir() if p.is_dir()} if checkpoints.is_dir() else set()
     names |= {p.stem for p in (run_dir / "logs").glob("*.csv")}
+    complete = record is not None
+    if complete:
+        names |= {str(stage.get("stage")) for model in (record.training or {}).get("models", {}).values()
+                  for stage in model.get("stages", []) if isinstance(stage, dict) and stage.get("stage")}
     stages = []
     for name in sorted(names):
         done = complete or (checkpoints / name / "final.pt").is_file()
@@ -404,30 +414,43 @@ def _status(store: ResultStore, dataset: str, method: str, config_hash: str, see
     assert record is not None  # the file exists
     state = "done" if record.status == "complete" else record.status
     if state == "done":
-        common["stages"] = _stages(run_dir, complete=True)
+        common["stages"] = _stages(run_dir, record)
     wall = record.timings.get("total_s")
     return RunStatus(state=state, preset=_preset_name(record), wall_s=float(wall) if wall is not None else None,
                      lengths=tuple(sorted(record.metrics)), record=record, **common)
 
 
-def drop_checkpoints(statuses: Iterable[RunStatus]) -> list[tuple[Path, int]]:
-    """Delete the ``checkpoints/`` folder of every ``done`` run among ``statuses``: the training
-    state a finished run no longer needs (its record, ``model.pt``, logs and eval sets stay, so it
-    is still reused, evaluated and tabled). Partial and running runs are left alone: their
-    checkpoints are what a rerun resumes from. Returns (folder, bytes freed) per removed folder.
+def drop_training_state(statuses: Iterable[RunStatus]) -> tuple[list[tuple[Path, int]], list[tuple[Path, str]]]:
+    """Delete what a finished run no longer needs — its ``checkpoints/``, step ``logs/`` and
+    ``tensorboard/`` — for every ``done`` run among ``statuses`` whose ``model.pt`` verifies
+    against its record (so the record is still reused, evaluated and tabled, and the trained
+    weights are never left without a copy). Partial and running runs are left alone: their
+    checkpoints and logs are what a rerun resumes from (LaKD rebuilds its per-epoch history from
+    the step log). A record keeps each model's val curve and its training summary.
 
-    This is what makes a committed runs root small (``leaderboards/records``: the benchmark's
+    Returns ``(removed, skipped)``: (folder, bytes freed) per removed folder, and (run folder,
+    why) per done run left alone because its model did not verify.
+
+    This is what keeps a committed runs root small (``leaderboards/records``: the benchmark's
     records travel with the repository, so the next session's sweep reuses them).
     """
-    removed = []
+    removed, skipped = [], []
     for status in statuses:
-        folder = status.path / "checkpoints"
-        if status.state != "done" or not folder.is_dir():
+        if status.state != "done" or status.record is None:
             continue
-        size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
-        shutil.rmtree(folder)
-        removed.append((folder, size))
-    return removed
+        if status.record.checkpoint:
+            try:
+                status.record.verified_checkpoint()
+            except (DataError, UserError) as error:
+                skipped.append((status.path, getattr(error, "reason", str(error))))
+                continue
+        for name in TRAINING_STATE_FOLDERS:
+            folder = status.path / name
+            if folder.is_dir():
+                size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+                shutil.rmtree(folder)
+                removed.append((folder, size))
+    return removed, skipped
 
 
 def list_runs(runs_dir: str | os.PathLike | None = None, dataset: Optional[str] = None,

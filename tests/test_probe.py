@@ -219,48 +219,71 @@ def test_generating_in_worker_processes_gives_the_same_histories() -> None:
         assert torch.equal(getattr(one, field.name), getattr(two, field.name)), field.name
 
 
-def _share_record(short_fdes, full_fdes, sim_off=(), dataset="sim-av2") -> dict:
+def _share_record(short_fdes, full_fdes, sim_off=(), dataset="sim-av2", hidden=128) -> dict:
     """A minimal probe record: the MLP row's per-seed FDE at 10 and 50 steps."""
     def stats(values):
         return {"fde": {"mean": sum(values) / len(values), "std": 0.0, "per_seed": list(values)}}
 
+    sources = {"kind": "sim", "seed": 1, "count": 8000}
     return {"schema": "lengthbench.data.probe/1", "shortest_length": 10, "full_length": 50,
             "settings": {"dataset": dataset, "lengths": [10, 50], "train_size": 8000, "val_size": 500,
-                         "sim_off": list(sim_off)},
+                         "sim_off": list(sim_off), "seeds": list(range(len(short_fdes))), "mlp": {"hidden": hidden}},
+            "data": {"train": {"sources": sources}, "val": {"sources": dict(sources, count=500)}},
             "probes": [{"name": "mlp", "per_length": {"10": stats(short_fdes), "50": stats(full_fdes)}}]}
 
 
 def test_mechanism_shares_are_the_gap_that_goes_with_the_mechanism() -> None:
     from lengthbench.data.probe.shares import format_shares, mechanism_shares
 
-    base = _share_record([5.5, 5.5, 5.5], [5.0, 5.0, 5.0])  # gap +10 %
-    half = _share_record([5.25, 5.25], [5.0, 5.0], sim_off=["speed_drift"])  # +5 %: share 0.5
-    none = _share_record([5.5, 5.5], [5.0, 5.0], sim_off=["reaction_lag"])  # +10 %: share 0
+    base = _share_record([5.5] * 3, [5.0] * 3)  # gap +10 %
+    half = _share_record([5.25] * 3, [5.0] * 3, sim_off=["speed_drift"])  # +5 %: share 0.5
+    none = _share_record([5.5] * 3, [5.0] * 3, sim_off=["reaction_lag"])  # +10 %: share 0
     rows = mechanism_shares(base, [half, none])
     assert rows[0].gap == pytest.approx(10.0) and rows[0].share is None
     assert rows[1].share == pytest.approx(0.5) and rows[1].share_ci == pytest.approx((0.5, 0.5))
     assert rows[1].verdict == "above" and rows[2].share == pytest.approx(0.0) and rows[2].verdict == "below"
-    noisy = _share_record([5.1, 5.5, 5.3, 5.2], [5.0, 5.0, 5.0, 5.0], sim_off=["style_visible"])  # +5.5 % ± seeds
+    noisy = _share_record([5.1, 5.5, 5.3, 5.2], [5.0] * 4, sim_off=["style_visible"])  # +5.5 % ± seeds
     (row,) = mechanism_shares(base, [noisy])[1:]
     assert row.share_ci[0] < 1 / 3 < row.share_ci[1] and row.verdict == "undecided"
     assert "off: speed_drift" in format_shares(rows) and "+0.50 [+0.50, +0.50]" in format_shares(rows)
+    (few,) = mechanism_shares(base, [_share_record([5.25] * 2, [5.0] * 2, sim_off=["queue_dynamics"])])[1:]
+    assert few.verdict == "too few seeds"  # two seeds: an interval that says nothing
+
+
+def test_mechanism_shares_decide_without_dividing_by_a_base_gap_near_zero() -> None:
+    from lengthbench.data.probe.shares import format_shares, mechanism_shares
+
+    # one of three base seeds has no gap: a tenth of the draws have a base gap <= 0
+    base = _share_record([5.5, 5.5, 5.0], [5.0] * 3)
+    off = _share_record([5.6, 5.7, 5.8], [5.0] * 3, sim_off=["speed_drift"])  # a far larger gap: share < 0
+    rows = mechanism_shares(base, [off])
+    assert rows[1].share_ci is None and rows[1].verdict == "below"
+    assert "undefined" in format_shares(rows)
 
 
 def test_mechanism_shares_refuse_records_that_do_not_compare(tmp_path, capsys) -> None:
-    base = _share_record([5.5], [5.0])
-    off = _share_record([5.2], [5.0], sim_off=["speed_drift"])
+    base = _share_record([5.5] * 3, [5.0] * 3)
+    off = _share_record([5.2] * 3, [5.0] * 3, sim_off=["speed_drift"])
     paths = {}
-    for name, record in {"base": base, "off": off, "av1": _share_record([5.2], [5.0], ["speed_drift"], "sim-av1"),
-                         "flat": _share_record([5.0], [5.0])}.items():
+    for name, record in {"base": base, "off": off,
+                         "av1": _share_record([5.2] * 3, [5.0] * 3, ["speed_drift"], "sim-av1"),
+                         "wide": _share_record([5.2] * 3, [5.0] * 3, ["speed_drift"], hidden=256),
+                         "flat": _share_record([5.0] * 3, [5.0] * 3)}.items():
         paths[name] = tmp_path / f"{name}.json"
         paths[name].write_text(json.dumps(record))
+    no_lengths = dict(off, probes=[{"name": "mlp", "per_length": {}}])
+    paths["no-lengths"] = tmp_path / "no-lengths.json"
+    paths["no-lengths"].write_text(json.dumps(no_lengths))
     (tmp_path / "broken.json").write_text("{")
     assert main(["data", "shares", str(paths["base"]), str(paths["off"])]) == 0
-    assert "share of the base gap" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "share of the base gap" in out and "seed noise only" in out
     for argv, message in [([paths["off"], paths["base"]], "the base record has mechanisms off"),
                           ([paths["base"], paths["base"]], "has no mechanism off"),
-                          ([paths["base"], paths["av1"]], "dataset 'sim-av1' differs"),
+                          ([paths["base"], paths["av1"]], "probe setting dataset 'sim-av1' differs"),
+                          ([paths["base"], paths["wide"]], "probe setting mlp"),
                           ([paths["flat"], paths["off"]], "a share of a gap that is not positive"),
+                          ([paths["base"], paths["no-lengths"]], "no per-seed FDE at its shortest and full"),
                           ([paths["base"], tmp_path / "broken.json"], "not a readable probe record"),
                           ([paths["base"], tmp_path / "absent.json"], "no such probe record")]:
         assert main(["data", "shares", *map(str, argv)]) == 2

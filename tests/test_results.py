@@ -247,7 +247,7 @@ def test_runs_lists_done_partial_running_and_invalid(tiny_runs, tmp_path, capsys
     assert "no run folders" in capsys.readouterr().err
 
 
-def test_drop_checkpoints_keeps_done_runs_usable_and_partial_runs_resumable(tiny_runs, tmp_path, capsys) -> None:
+def test_drop_training_state_keeps_done_runs_usable_and_partial_runs_resumable(tiny_runs, tmp_path, capsys) -> None:
     import shutil
 
     from lengthbench.cli import main
@@ -258,12 +258,22 @@ def test_drop_checkpoints_keeps_done_runs_usable_and_partial_runs_resumable(tiny
     partial = done.parent / "0123456789ab-s3"
     shutil.copytree(done, partial)
     (partial / "record.json").unlink()
-    assert main(["runs", "--runs-dir", str(runs), "--drop-checkpoints"]) == 0
-    assert "dropped the checkpoints of 1 done run(s)" in capsys.readouterr().err
-    assert not (done / "checkpoints").exists() and (done / "model.pt").is_file()
-    assert (partial / "checkpoints" / "main" / "final.pt").is_file()  # what a rerun resumes from
+    other_root = tmp_path / "other"
+    shutil.copytree(runs, other_root)
+    (broken,) = other_root.glob("sim-av2/ori/*-s0")  # done, but its model.pt is not the one its record names
+    (broken / "model.pt").write_bytes(b"not this run's weights")
+    assert main(["runs", "--runs-dir", str(runs), "--drop-training-state"]) == 0
+    assert "dropped the training state of 1 done run(s)" in capsys.readouterr().err  # ori s0 (cv trains nothing)
+    assert not (done / "checkpoints").exists() and not (done / "logs").exists() and (done / "model.pt").is_file()
+    assert main(["runs", "--runs-dir", str(other_root), "--drop-training-state"]) == 0
+    err = capsys.readouterr().err
+    assert "dropped the training state of 0 done run(s)" in err
+    assert f"kept the training state of {broken}" in err and "SHA-256" in err
+    assert (broken / "checkpoints" / "main" / "final.pt").is_file()  # the only good copy of its weights
+    assert (partial / "checkpoints" / "main" / "final.pt").is_file() and (partial / "logs" / "main.csv").is_file()
     statuses = {s.run_id: s for s in list_runs(runs, method="ori")}
-    assert [stage.describe() for stage in statuses[done.name].stages] == ["main done"]
+    assert [stage.describe() for stage in statuses[done.name].stages] == ["main done"]  # from the record
+    assert statuses[partial.name].state == "partial"
     # the done run is still evaluated from its model.pt
     assert main(["eval", "--record", str(done / "record.json"), "--lengths", "5", "--cache-dir", cache,
                  "--device", "cpu"]) == 0

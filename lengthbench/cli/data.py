@@ -153,4 +153,5 @@ def cmd_shares(args: argparse.Namespace) -> int:
     print(f"probe {args.probe} on {records[0]['settings']['dataset']}: gap "
           f"{records[0]['shortest_length']}→{records[0]['full_length']} steps; share = 1 − gap(off) / gap(base)")
     print(format_shares(rows, args.threshold))
+    print("intervals: 95 % bootstrap over each record's seeds (seed noise only, not the sampling of the val scenes)")
     return 0

@@ -1,6 +1,6 @@
 """``lengthbench runs``: every run folder with its state (done, partial, running, invalid), stages,
-seed, preset, config hash and wall time (``lengthbench.results.list_runs``); ``--drop-checkpoints``
-removes the training state of done runs (``lengthbench.results.drop_checkpoints``)."""
+seed, preset, config hash and wall time (``lengthbench.results.list_runs``); ``--drop-training-state``
+removes what done runs no longer need (``lengthbench.results.drop_training_state``)."""
 
 from __future__ import annotations
 
@@ -21,9 +21,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--runs-dir", default=None, help="runs root (or LENGTHBENCH_RUNS; default ./runs)")
     parser.add_argument("--dataset", default=None, help="only this dataset")
     parser.add_argument("--method", default=None, help="only this method")
-    parser.add_argument("--drop-checkpoints", action="store_true",
-                        help="delete the checkpoints/ folder of every done run listed (record, model.pt, logs "
-                             "and eval sets stay); partial runs keep theirs to resume from")
+    parser.add_argument("--drop-training-state", action="store_true",
+                        help="delete checkpoints/, logs/ and tensorboard/ of every done run listed whose model.pt "
+                             "verifies (record, model.pt, per-sample file and eval sets stay); partial runs keep "
+                             "theirs to resume from")
     parser.set_defaults(func=command)
 
 
@@ -64,10 +65,13 @@ def command(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 0
     print(format_runs(statuses))
-    if args.drop_checkpoints:
-        from lengthbench.results import drop_checkpoints
+    if args.drop_training_state:
+        from lengthbench.results import drop_training_state
 
-        removed = drop_checkpoints(statuses)
+        removed, skipped = drop_training_state(statuses)
+        runs = len({folder.parent for folder, _ in removed})
         total = sum(size for _, size in removed)
-        print(f"dropped the checkpoints of {len(removed)} done run(s): {total / 2**20:.1f} MiB freed", file=sys.stderr)
+        print(f"dropped the training state of {runs} done run(s): {total / 2**20:.1f} MiB freed", file=sys.stderr)
+        for folder, why in skipped:
+            print(f"kept the training state of {folder}: its model does not verify ({why})", file=sys.stderr)
     return 0

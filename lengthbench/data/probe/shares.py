@@ -11,9 +11,16 @@ when M is off::
 Shares need not add up to 1 (mechanisms interact; switching one off can make the scenes less
 predictable at every length and the gap larger, a negative share). Their uncertainty comes from
 the probe's seeds: a 95 % percentile bootstrap that resamples each record's seeds with
-replacement, independently per record (the two lengths of one seed are resampled together), so a
-share measured with a handful of seeds shows how little it says. ``verdict`` compares the interval
-with a threshold (the generator issue's "no single mechanism gives more than a third of the gap").
+replacement, independently per record (the two lengths of one seed are resampled together; seeds
+of different records share only a number, their data differ). The intervals cover that seed
+noise only, not the sampling of the val scenes.
+
+``verdict`` compares the share with a threshold t (the generator issue's "no single mechanism
+gives more than a third of the gap") without dividing by a resampled base gap that may be near
+zero: share > t exactly when ``(1 − t)·gap(base) − gap(off) > 0``, so the verdict is ``above``
+when that difference's interval lies above zero, ``below`` when it lies below, else
+``undecided``; a record with fewer than ``MIN_SEEDS`` seeds gets ``too few seeds``. The share's own
+interval is left undefined when more than 2.5 % of the base draws are not positive.
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ __all__ = ["ShareRow", "load_probe_record", "mechanism_shares", "format_shares"]
 
 BOOTSTRAP_ROUNDS = 10_000
 BOOTSTRAP_SEED = 0
+MIN_SEEDS = 3  # fewer seeds: the bootstrap interval is little more than the range of the values
 
 
 @dataclass(frozen=True)
@@ -38,8 +46,9 @@ class ShareRow:
     """One record's gap and, for an ablation, its share of the base gap (fractions, not percent).
 
     ``gap``/``gap_ci``: the gap of means and its 95 % interval, in percent. ``share``/``share_ci``:
-    None for the base row. ``verdict``: ``below`` / ``above`` (the whole interval on one side of
-    the threshold) or ``undecided``; None for the base row.
+    None for the base row; ``share_ci`` also None when the base gap's draws are too often not
+    positive for a ratio to mean anything. ``verdict``: ``below`` / ``above`` / ``undecided`` /
+    ``too few seeds`` (module docstring); None for the base row.
     """
 
     label: str
@@ -73,10 +82,18 @@ def _probe_fdes(record: dict, probe: str, source: str) -> tuple[np.ndarray, np.n
     if not rows:
         names = ", ".join(row.get("name", "?") for row in record.get("probes", []))
         raise UserError(f"{source}: no probe {probe!r} in this record (it has: {names or 'none'})")
-    lengths = rows[0]["per_length"]
-    short, full = str(record["shortest_length"]), str(record["full_length"])
-    return (np.asarray(lengths[short]["fde"]["per_seed"], dtype=np.float64),
-            np.asarray(lengths[full]["fde"]["per_seed"], dtype=np.float64))
+    try:
+        lengths = rows[0]["per_length"]
+        short, full = str(record["shortest_length"]), str(record["full_length"])
+        values = (np.asarray(lengths[short]["fde"]["per_seed"], dtype=np.float64),
+                  np.asarray(lengths[full]["fde"]["per_seed"], dtype=np.float64))
+    except (KeyError, TypeError, ValueError) as error:
+        raise UserError(f"{source}: probe {probe!r} has no per-seed FDE at its shortest and full lengths "
+                        f"({error!r}); rerun the probe that wrote it") from None
+    if values[0].size == 0 or values[0].shape != values[1].shape:
+        raise UserError(f"{source}: probe {probe!r} has {values[0].size} and {values[1].size} per-seed values at its "
+                        "two lengths; rerun the probe that wrote it")
+    return values
 
 
 def _gap(short: np.ndarray, full: np.ndarray) -> np.ndarray:
@@ -95,12 +112,26 @@ def _interval(values: np.ndarray) -> tuple[float, float]:
     return float(low), float(high)
 
 
+# Settings that may differ between the records of one comparison: what is switched off, and the seeds.
+_FREE_SETTINGS = frozenset({"sim_off", "seeds"})
+
+
 def _same_setup(base: dict, other: dict, source: str, base_source: str) -> None:
-    keys = ("dataset", "lengths", "train_size", "val_size")
-    for key in keys:
+    """Every probe setting but ``sim_off`` and ``seeds`` equal, and the same scenes' seeds and counts."""
+    keys = (set(base["settings"]) | set(other["settings"])) - _FREE_SETTINGS
+    for key in sorted(keys):
         if base["settings"].get(key) != other["settings"].get(key):
-            raise UserError(f"{source}: {key} {other['settings'].get(key)!r} differs from {base_source}'s "
-                            f"{base['settings'].get(key)!r}; compare records of one probe setup")
+            raise UserError(f"{source}: probe setting {key} {other['settings'].get(key)!r} differs from "
+                            f"{base_source}'s {base['settings'].get(key)!r}; rerun it with {base_source}'s settings")
+    def scenes(record: dict, split: str) -> dict:
+        sources = record.get("data", {}).get(split, {}).get("sources") or {}
+        return {key: sources.get(key) for key in ("kind", "seed", "count")}
+
+    for split in ("train", "val"):
+        mine, theirs = scenes(other, split), scenes(base, split)
+        if mine != theirs:
+            raise UserError(f"{source}: its {split} scenes {mine} are not {base_source}'s {theirs}; rerun it on "
+                            "the same split")
 
 
 def mechanism_shares(base: dict, ablations: Sequence[dict], probe: str = "mlp", threshold: float = 1 / 3,
@@ -123,8 +154,9 @@ def mechanism_shares(base: dict, ablations: Sequence[dict], probe: str = "mlp", 
     base_gap = float(_gap(base_short, base_full))
     if not base_gap > 0:
         raise UserError(f"{names[0]}: the base gap is {base_gap:+.2f} %; a share of a gap that is not positive "
-                        "means nothing")
+                        "means nothing (more --train-size lets a probe use older history; see docs/probe.md)")
     base_draws = _bootstrap_gaps(base_short, base_full, rng, rounds)
+    ratio_defined = float(np.mean(base_draws <= 0)) <= 0.025
     rows = [ShareRow("as generated", base_short.size, base_gap, _interval(base_draws))]
     for record, source in zip(ablations, names[1:]):
         off = record["settings"].get("sim_off") or []
@@ -134,11 +166,17 @@ def mechanism_shares(base: dict, ablations: Sequence[dict], probe: str = "mlp", 
         short, full = _probe_fdes(record, probe, source)
         gap = float(_gap(short, full))
         draws = _bootstrap_gaps(short, full, rng, rounds)
-        shares = 1.0 - draws / base_draws
-        low, high = _interval(shares)
-        verdict = "below" if high < threshold else "above" if low > threshold else "undecided"
+        share_ci = None
+        if ratio_defined:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                share_ci = _interval(1.0 - draws / base_draws)
+        low, high = _interval((1.0 - threshold) * base_draws - draws)  # > 0 exactly where share > threshold
+        if min(short.size, base_short.size) < MIN_SEEDS:
+            verdict = "too few seeds"
+        else:
+            verdict = "above" if low > 0 else "below" if high < 0 else "undecided"
         rows.append(ShareRow("off: " + ", ".join(off), short.size, gap, _interval(draws),
-                             1.0 - gap / base_gap, (low, high), verdict))
+                             1.0 - gap / base_gap, share_ci, verdict))
     return rows
 
 
@@ -149,7 +187,12 @@ def format_shares(rows: Sequence[ShareRow], threshold: float = 1 / 3) -> str:
     table = []
     for row in rows:
         gap = f"{row.gap:+.1f} % [{row.gap_ci[0]:+.1f}, {row.gap_ci[1]:+.1f}]"
-        share = "—" if row.share is None else f"{row.share:+.2f} [{row.share_ci[0]:+.2f}, {row.share_ci[1]:+.2f}]"
+        if row.share is None:
+            share = "—"
+        elif row.share_ci is None:
+            share = f"{row.share:+.2f} [undefined: base gap draws ≤ 0]"
+        else:
+            share = f"{row.share:+.2f} [{row.share_ci[0]:+.2f}, {row.share_ci[1]:+.2f}]"
         table.append([row.label, row.seeds, gap, share, row.verdict or "—"])
     return tabulate(table, headers=["scenes", "seeds", "gap [95 % CI]", "share of the base gap [95 % CI]",
                                     f"vs {threshold:.2f}"], disable_numparse=True)
