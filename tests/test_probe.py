@@ -228,7 +228,8 @@ def _share_record(short_fdes, full_fdes, sim_off=(), dataset="sim-av2", hidden=1
     return {"schema": "lengthbench.data.probe/1", "shortest_length": 10, "full_length": 50,
             "settings": {"dataset": dataset, "lengths": [10, 50], "train_size": 8000, "val_size": 500,
                          "sim_off": list(sim_off), "seeds": list(range(len(short_fdes))), "mlp": {"hidden": hidden}},
-            "data": {"train": {"sources": sources}, "val": {"sources": dict(sources, count=500)}},
+            "data": ({"train": dict(sources, sim_off=list(sim_off)), "val": dict(sources, count=500)} if sim_off
+                     else {"train": {"sources": sources}, "val": {"sources": dict(sources, count=500)}}),
             "probes": [{"name": "mlp", "per_length": {"10": stats(short_fdes), "50": stats(full_fdes)}}]}
 
 

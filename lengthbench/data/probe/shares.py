@@ -124,7 +124,9 @@ def _same_setup(base: dict, other: dict, source: str, base_source: str) -> None:
             raise UserError(f"{source}: probe setting {key} {other['settings'].get(key)!r} differs from "
                             f"{base_source}'s {base['settings'].get(key)!r}; rerun it with {base_source}'s settings")
     def scenes(record: dict, split: str) -> dict:
-        sources = record.get("data", {}).get(split, {}).get("sources") or {}
+        # a cached split names its scenes under "sources"; a split generated with mechanisms off, directly
+        data = record.get("data", {}).get(split, {})
+        sources = data.get("sources") or data
         return {key: sources.get(key) for key in ("kind", "seed", "count")}
 
     for split in ("train", "val"):
