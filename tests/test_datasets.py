@@ -56,6 +56,7 @@ def test_sim_sources_fixed_seeds_and_sizes():
     assert spec.sources("train", size=5) == train[:5]  # a smaller size is a prefix
     assert len({s.seed for s in spec.sources("val", size=1) + spec.sources("test", size=1) + train[:1]}) == 3
     assert pickle.loads(pickle.dumps(train[3])) == train[3]
+    assert get_dataset("sim-av1").default_size("train") == 6000  # the probe calibration (docs/probe.md)
     assert scene_seed(1, 2) == scene_seed(1, 2) != scene_seed(2, 1)
     with pytest.raises(UserError, match="--size"):
         spec.sources("val", size=0)

@@ -9,8 +9,9 @@
   gives 8.36 m. Measured once each, seed 0, before any method comparison was run.
 - ``bench``: the built-in benchmark (``leaderboards/sim-av2``, ``sim-av1``): the ``compact`` backbones
   (DeMo: width 16, one block per stage, no dropout, 48,704 parameters), batch 32, 16 epochs of the
-  8,000-scene train split = U 4,000 updates, the val curve on. Sized on Ori's val minFDE_6 at 50
-  steps (sim-av2, seed 0, before any other method was run at this preset; ``runs/sim-av2/ori``):
+  train split = U 4,000 updates on sim-av2's 8,000 scenes (2,992 on sim-av1's 6,000), the val
+  curve on. Sized on Ori's val minFDE_6 at 50 steps (sim-av2, seed 0, before any other method was
+  run at this preset; the doubling check at lr 4e-3 is in ``leaderboards/sizing``):
   U 1,000 → 7.13 m, 2,000 → 4.51 m (−37 %), 4,000 → 4.11 m (−8.9 %), 8,000 → 3.59 m (−12.7 %):
   **not converged** (a converged budget gains < 3 % per doubling; ``docs/benchmark.md`` has the
   doubling check, what a longer budget costs and what a higher learning rate does). An Ori

@@ -274,10 +274,14 @@ def get_dataset(name: str) -> DatasetSpec:
 _REAL_AV2_CONFIG: Final = FeatureConfig(max_agents=64, max_lanes=256)
 _REAL_AV1_CONFIG: Final = FeatureConfig(max_agents=64, max_lanes=384)  # city maps: short, dense lanes
 _SIM_CONFIG: Final = FeatureConfig(max_agents=32, max_lanes=96)
-# 8,000 training scenes: where the history probes find the old steps informative (issue 16,
-# `lengthbench data probe`, 3 seeds: the per-length MLP loses 2.1 % FDE from 50 to 10 steps at
-# 2,000 scenes, 4.4 % at 4,000, 7.0 % at 8,000 on sim-av2; 14.9 % from 20 to 5 steps on sim-av1).
-_SIM_SIZES: Final = (("train", 8000), ("val", 500), ("test", 500))
+# Train split sizes: where the history probes find the old steps informative but not
+# overwhelmingly so (issue 16's calibration: the per-length MLP probe loses 5-15 % FDE from the full
+# history to the shortest length; `lengthbench data probe`, docs/probe.md). sim-av2, 50 -> 10 steps:
+# +2.1 % at 2,000 train scenes, +4.4 % at 4,000, +6.6 % at 8,000 (10 seeds) -> 8,000. sim-av1,
+# 20 -> 5 steps (10 seeds): +16.0 % at 8,000, +13.6 % at 6,000 -> 6,000. The probes are not
+# benchmarked methods, and no method's result entered this choice.
+_SIM_AV2_SIZES: Final = (("train", 8000), ("val", 500), ("test", 500))
+_SIM_AV1_SIZES: Final = (("train", 6000), ("val", 500), ("test", 500))
 
 AV2_SPEC: Final = DatasetSpec(
     name="av2", protocol=AV2, kind="real",
@@ -296,13 +300,13 @@ AV1_SPEC: Final = DatasetSpec(
 SIM_AV2_SPEC: Final = DatasetSpec(
     name="sim-av2", protocol=AV2, kind="sim",
     description="procedural scenes with AV2 timing (built in, fixed seeds)",
-    sizes=_SIM_SIZES, seeds=(("train", 2_000_001), ("val", 2_000_002), ("test", 2_000_003)),
+    sizes=_SIM_AV2_SIZES, seeds=(("train", 2_000_001), ("val", 2_000_002), ("test", 2_000_003)),
     feature_config=_SIM_CONFIG,
 )
 SIM_AV1_SPEC: Final = DatasetSpec(
     name="sim-av1", protocol=AV1, kind="sim",
     description="procedural scenes with AV1 timing (built in, fixed seeds)",
-    sizes=_SIM_SIZES, seeds=(("train", 1_000_001), ("val", 1_000_002), ("test", 1_000_003)),
+    sizes=_SIM_AV1_SIZES, seeds=(("train", 1_000_001), ("val", 1_000_002), ("test", 1_000_003)),
     feature_config=_SIM_CONFIG,
 )
 

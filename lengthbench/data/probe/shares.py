@@ -26,6 +26,7 @@ interval is left undefined when more than 2.5 % of the base draws are not positi
 from __future__ import annotations
 
 import json
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -107,6 +108,12 @@ def _bootstrap_gaps(short: np.ndarray, full: np.ndarray, rng: np.random.Generato
     return _gap(short[pick], full[pick])
 
 
+def _rng(label: str) -> np.random.Generator:
+    """The bootstrap's generator for one record, from its label: the same numbers whatever the
+    order or company the records are given in."""
+    return np.random.default_rng([BOOTSTRAP_SEED, zlib.crc32(label.encode())])
+
+
 def _interval(values: np.ndarray) -> tuple[float, float]:
     low, high = np.percentile(values, [2.5, 97.5])
     return float(low), float(high)
@@ -151,13 +158,12 @@ def mechanism_shares(base: dict, ablations: Sequence[dict], probe: str = "mlp", 
     if base["settings"].get("sim_off"):
         raise UserError(f"{names[0]}: the base record has mechanisms off ({', '.join(base['settings']['sim_off'])});"
                         " give the record of the data as generated first")
-    rng = np.random.default_rng(BOOTSTRAP_SEED)
     base_short, base_full = _probe_fdes(base, probe, names[0])
     base_gap = float(_gap(base_short, base_full))
     if not base_gap > 0:
         raise UserError(f"{names[0]}: the base gap is {base_gap:+.2f} %; a share of a gap that is not positive "
                         "means nothing (more --train-size lets a probe use older history; see docs/probe.md)")
-    base_draws = _bootstrap_gaps(base_short, base_full, rng, rounds)
+    base_draws = _bootstrap_gaps(base_short, base_full, _rng("as generated"), rounds)
     ratio_defined = float(np.mean(base_draws <= 0)) <= 0.025
     rows = [ShareRow("as generated", base_short.size, base_gap, _interval(base_draws))]
     for record, source in zip(ablations, names[1:]):
@@ -167,7 +173,7 @@ def mechanism_shares(base: dict, ablations: Sequence[dict], probe: str = "mlp", 
         _same_setup(base, record, source, names[0])
         short, full = _probe_fdes(record, probe, source)
         gap = float(_gap(short, full))
-        draws = _bootstrap_gaps(short, full, rng, rounds)
+        draws = _bootstrap_gaps(short, full, _rng(",".join(sorted(off))), rounds)
         share_ci = None
         if ratio_defined:
             with np.errstate(divide="ignore", invalid="ignore"):
