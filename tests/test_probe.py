@@ -246,6 +246,7 @@ def test_mechanism_shares_are_the_gap_that_goes_with_the_mechanism() -> None:
     noisy = _share_record([5.1, 5.5, 5.3, 5.2], [5.0] * 4, sim_off=["style_visible"])  # +5.5 % ± seeds
     (row,) = mechanism_shares(base, [noisy])[1:]
     assert row.share_ci[0] < 1 / 3 < row.share_ci[1] and row.verdict == "undecided"
+    assert mechanism_shares(base, [half, noisy])[2] == row  # each record's draws do not depend on its company
     assert "off: speed_drift" in format_shares(rows) and "+0.50 [+0.50, +0.50]" in format_shares(rows)
     (few,) = mechanism_shares(base, [_share_record([5.25] * 2, [5.0] * 2, sim_off=["queue_dynamics"])])[1:]
     assert few.verdict == "too few seeds"  # two seeds: an interval that says nothing

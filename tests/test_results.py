@@ -211,7 +211,7 @@ def test_runs_lists_done_partial_running_and_invalid(tiny_runs, tmp_path, capsys
     import socket
 
     from lengthbench.cli import main
-    from lengthbench.results import list_runs
+    from lengthbench.run_folders import list_runs
 
     runs, _ = _copy_runs(tiny_runs, tmp_path)
     (done,) = runs.glob("sim-av2/ori/*-s0")
@@ -251,7 +251,7 @@ def test_drop_training_state_keeps_done_runs_usable_and_partial_runs_resumable(t
     import shutil
 
     from lengthbench.cli import main
-    from lengthbench.results import list_runs
+    from lengthbench.run_folders import list_runs
 
     runs, cache = _copy_runs(tiny_runs, tmp_path)
     (done,) = runs.glob("sim-av2/ori/*-s0")

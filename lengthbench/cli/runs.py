@@ -1,6 +1,6 @@
 """``lengthbench runs``: every run folder with its state (done, partial, running, invalid), stages,
-seed, preset, config hash and wall time (``lengthbench.results.list_runs``); ``--drop-training-state``
-removes what done runs no longer need (``lengthbench.results.drop_training_state``)."""
+seed, preset, config hash and wall time (``lengthbench.run_folders.list_runs``); ``--drop-training-state``
+removes what done runs no longer need (``lengthbench.run_folders.drop_training_state``)."""
 
 from __future__ import annotations
 
@@ -56,7 +56,7 @@ def format_runs(statuses) -> str:
 
 def command(args: argparse.Namespace) -> int:
     from lengthbench.engine.records import runs_root
-    from lengthbench.results import list_runs
+    from lengthbench.run_folders import list_runs
 
     statuses = list_runs(args.runs_dir, dataset=args.dataset, method=args.method)
     if not statuses:
@@ -66,7 +66,7 @@ def command(args: argparse.Namespace) -> int:
         return 0
     print(format_runs(statuses))
     if args.drop_training_state:
-        from lengthbench.results import drop_training_state
+        from lengthbench.run_folders import drop_training_state
 
         removed, skipped = drop_training_state(statuses)
         runs = len({folder.parent for folder, _ in removed})

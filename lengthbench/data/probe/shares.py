@@ -123,6 +123,14 @@ def _interval(values: np.ndarray) -> tuple[float, float]:
 _FREE_SETTINGS = frozenset({"sim_off", "seeds"})
 
 
+def _scenes(record: dict, split: str) -> dict:
+    """Which scenes a record's split holds: kind, generator seed and count. A cached split names
+    them under ``sources``; a split generated with mechanisms off names them directly."""
+    data = record.get("data", {}).get(split, {})
+    sources = data.get("sources") or data
+    return {key: sources.get(key) for key in ("kind", "seed", "count")}
+
+
 def _same_setup(base: dict, other: dict, source: str, base_source: str) -> None:
     """Every probe setting but ``sim_off`` and ``seeds`` equal, and the same scenes' seeds and counts."""
     keys = (set(base["settings"]) | set(other["settings"])) - _FREE_SETTINGS
@@ -130,14 +138,8 @@ def _same_setup(base: dict, other: dict, source: str, base_source: str) -> None:
         if base["settings"].get(key) != other["settings"].get(key):
             raise UserError(f"{source}: probe setting {key} {other['settings'].get(key)!r} differs from "
                             f"{base_source}'s {base['settings'].get(key)!r}; rerun it with {base_source}'s settings")
-    def scenes(record: dict, split: str) -> dict:
-        # a cached split names its scenes under "sources"; a split generated with mechanisms off, directly
-        data = record.get("data", {}).get(split, {})
-        sources = data.get("sources") or data
-        return {key: sources.get(key) for key in ("kind", "seed", "count")}
-
     for split in ("train", "val"):
-        mine, theirs = scenes(other, split), scenes(base, split)
+        mine, theirs = _scenes(other, split), _scenes(base, split)
         if mine != theirs:
             raise UserError(f"{source}: its {split} scenes {mine} are not {base_source}'s {theirs}; rerun it on "
                             "the same split")
