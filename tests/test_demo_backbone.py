@@ -408,14 +408,41 @@ def test_mamba_ssm_init_restores_mambas_delta_init():
 
 
 def test_the_compact_sizes_of_the_bench_preset_build_and_predict(one_thread) -> None:
-    """``compact`` (the bench preset's size): DeMo 48,704 parameters, HiVT too; both predict 6 modes."""
+    """``compact`` (the bench preset's size): DeMo 49,112 parameters, HiVT too; both predict 6 modes."""
     from helpers_batch import random_batch
 
     from lengthbench.backbones import build_demo, build_hivt
 
     batch = random_batch(batch_size=2, agents=4, lanes=3, points=20, t_hist=50, t_fut=60, seed=1)
     demo, hivt = build_demo("compact", t_fut=60).eval(), build_hivt("compact", t_fut=60).eval()
-    assert sum(p.numel() for p in demo.parameters()) == 48_704
+    assert sum(p.numel() for p in demo.parameters()) == 49_112
     with torch.no_grad():
         for model in (demo, hivt):
             assert model(batch, 20).traj.shape == (2, 6, 60, 2)
+
+
+def test_steps_per_query_gives_one_state_query_per_s_future_steps(one_thread) -> None:
+    """With ``steps_per_query`` s the decoder has T/s state queries (timed at their last step) and
+    K·T/s hybrid tokens, and still predicts every one of the T steps; s must divide T; DeMo's own
+    sizes keep one query per step (``paper`` still has DeMo's 5,902,448 parameters)."""
+    from helpers_batch import random_batch
+
+    from lengthbench.backbones import build_demo
+
+    batch = random_batch(batch_size=2, agents=4, lanes=3, points=20, t_hist=50, t_fut=60, seed=1)
+    assert CONFIGS["paper"].steps_per_query == CONFIGS["small"].steps_per_query == 1
+    assert sum(p.numel() for p in build_demo("paper").parameters()) == 5_902_448
+    seen = {}
+    for stride in (1, 5):
+        model = build_demo(dataclasses_replace(CONFIGS["compact"], steps_per_query=stride), t_fut=60).eval()
+        model.time_decoder.self_block_dense[0].register_forward_hook(
+            lambda module, args, out, s=stride: seen.__setitem__(s, out.shape[1]))
+        with torch.no_grad():
+            out = model(batch, 20)
+        assert out.traj.shape == out.scale.shape == out.mode_traj.shape == (2, 6, 60, 2)
+        assert out.dense_traj.shape == (2, 60, 2) and torch.isfinite(out.traj).all()
+        # the 5 steps of one query come from one token: they differ (one output per step, not a copy)
+        assert not torch.allclose(out.traj[:, :, 0], out.traj[:, :, 1])
+    assert seen == {1: 6 * 60, 5: 6 * 12}
+    with pytest.raises(ValueError, match="steps_per_query=7 must divide t_fut=60"):
+        build_demo(dataclasses_replace(CONFIGS["compact"], steps_per_query=7), t_fut=60)

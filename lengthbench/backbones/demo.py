@@ -75,7 +75,8 @@ class DeMoConfig(DeMoEncoderConfig):
     The scene encoder's fields come from ``DeMoEncoderConfig`` (``encoder_config()`` gives that
     part); the rest sizes the decoder. ``norm_lengths``: the training lengths that get their own
     encoder norms (empty or one length = ordinary norms). ``hz`` sets the state queries' times
-    t = 1/hz … T_f/hz seconds.
+    t = 1/hz … T_f/hz seconds; ``steps_per_query`` (s, DeMo: 1) makes each state query stand for s
+    future steps (T_f/s queries at t = s/hz, 2s/hz, …; ``layers.time_decoder``).
 
     ``ssm_init`` — how every Mamba's Δ projection (``dt_proj``) starts; the selective scan updates
     ``h_t = exp(Δ_t·A)·h_{t−1} + Δ_t·B_t·x_t`` with A = −1 … −S and Δ = softplus(dt_proj(·)), so
@@ -106,11 +107,12 @@ class DeMoConfig(DeMoEncoderConfig):
     t_fut: int = 60
     num_modes: int = 6
     hz: int = 10
+    steps_per_query: int = 1
     ssm_init: SSMInit = SSMInit.DEMO
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name in ("hidden", "t_fut", "num_modes", "hz", "d_state", "d_conv", "expand"):
+        for name in ("hidden", "t_fut", "num_modes", "hz", "d_state", "d_conv", "expand", "steps_per_query"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DeMoConfig: {name} must be positive, got {getattr(self, name)}")
         object.__setattr__(self, "ssm_init", SSMInit.parse(self.ssm_init, "DeMoConfig: ssm_init"))
@@ -129,14 +131,16 @@ CONFIGS: dict[str, DeMoConfig] = {
     ),
     # The ``bench`` preset's size: ``small``'s structure at a quarter of DeMo's width, one agent and
     # one scene block, no dropout (a small model that converges within the update budget a 10-method
-    # x 3-seed sweep can afford on 2 CPU cores). The decoder's 6 x 60 hybrid queries dominate its
-    # step (measured: decoder 0.14 of a 0.20 s forward at batch 32), so a narrower width is what
-    # makes it cheap: 0.41 s per Ori step at batch 32, 1 thread (``small``: 1.9 s).
+    # x 3-seed sweep can afford on 2 CPU cores), and **one state query per 5 future steps**
+    # (``steps_per_query=5``: 12 state queries and 6 x 12 hybrid tokens for AV2's 60 steps, 6 and
+    # 36 for AV1's 30; not in DeMo). At this width the 6 x 60 hybrid tokens were most of the step
+    # (decoder 0.09 of a 0.15 s forward at batch 32); with 5 steps per query an Ori step at batch 32
+    # on 1 thread is 0.25 s instead of 0.46 s (measured side by side, Dec 24; ``small``: 1.9 s).
     "compact": DeMoConfig(
         hidden=16, num_heads=2, dropout=0.0, attn_dropout=0.0, drop_path=0.0, agent_blocks=1, scene_blocks=1,
         state_cross=1, state_mamba=1, mode_cross=1, mode_self=1, hybrid_cross=1, hybrid_self=1,
         hybrid_mode_self=1, hybrid_mamba=1, d_state=8, expand=1,
-        embed_hidden=16, lane_hidden=(16, 32), head_hidden=32, dense_hidden=16,
+        embed_hidden=16, lane_hidden=(16, 32), head_hidden=32, dense_hidden=16, steps_per_query=5,
     ),
 }
 
@@ -163,7 +167,7 @@ class DeMo(Backbone):
             hybrid_self=c.hybrid_self, hybrid_mode_self=c.hybrid_mode_self, hybrid_mamba=c.hybrid_mamba,
             mlp_ratio=c.mlp_ratio, qkv_bias=c.qkv_bias, dropout=c.dropout, attn_dropout=c.attn_dropout,
             drop_path=c.drop_path,
-            head_hidden=c.head_hidden, dense_hidden=c.dense_hidden, **ssm,
+            head_hidden=c.head_hidden, dense_hidden=c.dense_hidden, steps_per_query=c.steps_per_query, **ssm,
         )
         self.reset_parameters()
 
@@ -191,7 +195,9 @@ class DeMo(Backbone):
         scene = encoding.tokens
         batch_size, agents = encoding.agent_tokens.shape[:2]
         others = self.dense_predictor(encoding.agent_tokens[:, 1:]).view(batch_size, agents - 1, self.t_fut, 2)
-        times = (torch.arange(self.t_fut, device=scene.device, dtype=scene.dtype) + 1) / self.config.hz
+        stride = self.config.steps_per_query  # each state query stands for its last step's time
+        steps = torch.arange(self.t_fut // stride, device=scene.device, dtype=scene.dtype) + 1
+        times = steps * stride / self.config.hz
         queries = self.time_embedding_mlp(times.unsqueeze(-1)).unsqueeze(0).expand(batch_size, -1, -1)
         out = self.time_decoder(queries, scene, ~encoding.key_mask, return_attention=return_attention)
         return DecoderOutput(

@@ -133,7 +133,7 @@ PRESETS: dict[str, Preset] = {
                     warmup_epochs=0, min_lr=1e-5, grad_clip=5.0, train_size=24, val_size=16, eval_batch_size=16),
     "quick": Preset(name="quick", backbone_size="small", epochs=5, batch_size=16, lr=2e-3, weight_decay=0.01,
                     warmup_epochs=1, min_lr=1e-5, grad_clip=5.0, train_size=1000, val_size=300, eval_batch_size=64),
-    "bench": Preset(name="bench", backbone_size="compact", epochs=16, batch_size=32, lr=2e-3, weight_decay=0.01,
+    "bench": Preset(name="bench", backbone_size="compact", epochs=16, batch_size=32, lr=4e-3, weight_decay=0.01,
                     warmup_epochs=1, min_lr=1e-5, grad_clip=5.0, train_size=None, val_size=None, eval_batch_size=64),
     "paper": Preset(name="paper", backbone_size="paper", epochs=60, batch_size=16, lr=6e-4, weight_decay=0.01,
                     warmup_epochs=10, min_lr=1e-5, grad_clip=5.0, train_size=None, val_size=None,

@@ -36,19 +36,22 @@ class ModeHead(nn.Module):
 
 
 class DenseModeHead(nn.Module):
-    """One token per (mode, step) → that step. ``[B, K, T, D] -> traj [B,K,T,2], logits [B,K], scale [B,K,T,2]``.
+    """One token per (mode, query) → that query's ``steps`` future steps (DeMo: one step per token).
 
-    The mode score comes from a max-pool of the mode's tokens over time.
+    ``[B, K, Q, D] -> traj [B,K,Q·steps,2], logits [B,K], scale [B,K,Q·steps,2]``. The mode score
+    comes from a max-pool of the mode's tokens over time.
     """
 
-    def __init__(self, dim: int, hidden: int = 64) -> None:
+    def __init__(self, dim: int, hidden: int = 64, steps: int = 1) -> None:
         super().__init__()
-        self.gaussian = mlp(dim, hidden, 2)
+        self.steps = steps
+        self.gaussian = mlp(dim, hidden, 2 * steps)
         self.score = mlp(dim, hidden, 1)
-        self.scale = mlp(dim, hidden, 2)
+        self.scale = mlp(dim, hidden, 2 * steps)
 
     def forward(self, tokens: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        traj = self.gaussian(tokens)
-        scale = laplace_scale(self.scale(tokens))
+        batch, modes, queries, _ = tokens.shape
+        traj = self.gaussian(tokens).view(batch, modes, queries * self.steps, 2)
+        scale = laplace_scale(self.scale(tokens)).view(batch, modes, queries * self.steps, 2)
         logits = self.score(tokens.max(dim=2).values).squeeze(-1)
         return traj, logits, scale

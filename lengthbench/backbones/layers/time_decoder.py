@@ -1,12 +1,16 @@
 """DeMo's decoder with decoupled queries (``TimeDecoder``; same parameter names).
 
-1. *State queries* ``[B, T, D]`` (one per future step) → cross-attention to the scene →
+1. *State queries* ``[B, Q, D]`` (DeMo: one per future step, Q = T) → cross-attention to the scene →
    bidirectional Mamba over time → RMSNorm → ``dense_predict``: one trajectory ``[B, T, 2]``.
 2. *Mode queries* ``[B, K, D]`` (learned embeddings + the focal scene token) → cross-attention →
    self-attention → ``predictor``: trajectories, logits and Laplace scales per mode.
-3. *Hybrid* tokens ``[B, K·T, D]`` (mode + state for every pair) → cross-attention → self-attention
-   over all K·T → self-attention across the K modes at each step → bidirectional Mamba over time per
+3. *Hybrid* tokens ``[B, K·Q, D]`` (mode + state for every pair) → cross-attention → self-attention
+   over all K·Q → self-attention across the K modes at each query → bidirectional Mamba over time per
    mode → RMSNorm → ``predictor_dense``: the final trajectories, logits and scales.
+
+``steps_per_query`` (s, DeMo: 1) lets each state query stand for s consecutive future steps (Q = T/s):
+``dense_predict`` and ``predictor_dense`` then output s steps per token. This is not in DeMo; it
+exists for the ``compact`` size, whose step the K·T hybrid tokens would otherwise dominate.
 
 All norms here are shared across observation lengths.
 """
@@ -34,8 +38,12 @@ class TimeDecoder(nn.Module):
                  mlp_ratio: float = 4.0, qkv_bias: bool = False, dropout: float = 0.2, attn_dropout: float = 0.2,
                  drop_path: float = 0.2,
                  head_hidden: int = 256, dense_hidden: int = 64, d_state: int = 16, d_conv: int = 4,
-                 expand: int = 2, dt_rank: int | None = None) -> None:
+                 expand: int = 2, dt_rank: int | None = None, steps_per_query: int = 1) -> None:
         super().__init__()
+        if steps_per_query < 1 or t_fut % steps_per_query:
+            raise ValueError(f"TimeDecoder: steps_per_query={steps_per_query} must divide t_fut={t_fut}; "
+                             "choose a divisor of it")
+        self.steps_per_query = steps_per_query
         attn = dict(dim=dim, num_heads=num_heads, mlp_ratio=mlp_ratio, qkv_bias=qkv_bias, dropout=dropout,
                     attn_dropout=attn_dropout, drop_path=drop_path)
         ssm = dict(d_state=d_state, d_conv=d_conv, expand=expand, dt_rank=dt_rank, drop_path=drop_path)
@@ -47,7 +55,7 @@ class TimeDecoder(nn.Module):
         self.timequery_drop_path = DropPath(drop_path)
         self.dense_predict = nn.Sequential(
             nn.Linear(dim, head_hidden), nn.GELU(), nn.LayerNorm(head_hidden), nn.Linear(head_hidden, dim),
-            nn.GELU(), nn.Linear(dim, dense_hidden), nn.GELU(), nn.Linear(dense_hidden, 2),
+            nn.GELU(), nn.Linear(dim, dense_hidden), nn.GELU(), nn.Linear(dense_hidden, 2 * steps_per_query),
         )
         # mode queries
         self.self_block_mode = nn.ModuleList(SelfAttentionBlock(**attn) for _ in range(mode_self))
@@ -62,7 +70,7 @@ class TimeDecoder(nn.Module):
         self.dense_embed_mamba = nn.ModuleList(MambaBlock(dim, bimamba=True, **ssm) for _ in range(hybrid_mamba))
         self.dense_norm_f = RMSNorm(dim)
         self.dense_drop_path = DropPath(drop_path)
-        self.predictor_dense = DenseModeHead(dim, hidden=dense_hidden)
+        self.predictor_dense = DenseModeHead(dim, hidden=dense_hidden, steps=steps_per_query)
 
     @staticmethod
     def _cross(blocks: nn.ModuleList, queries: Tensor, scene: Tensor, pad: Tensor,
@@ -77,13 +85,13 @@ class TimeDecoder(nn.Module):
 
     def forward(self, state_queries: Tensor, scene: Tensor, key_padding_mask: Tensor,
                 return_attention: bool = False) -> dict[str, Tensor | list[Tensor] | None]:
-        """state_queries ``[B, T, D]``; scene ``[B, S, D]`` with the focal agent at index 0;
+        """state_queries ``[B, Q, D]`` (Q = T / steps_per_query); scene ``[B, S, D]`` with the focal agent at index 0;
         key_padding_mask ``[B, S]`` (True = padding). Returns a dict of the decoder's outputs."""
         attention: list[Tensor] | None = [] if return_attention else None
 
         state = self._cross(self.cross_block_time, state_queries, scene, key_padding_mask, attention)
         state = run_mamba_stack(self.timequery_embed_mamba, state, self.timequery_norm_f, self.timequery_drop_path)
-        dense_traj = self.dense_predict(state)  # [B, T, 2]
+        dense_traj = self.dense_predict(state).view(state.shape[0], -1, 2)  # [B, T, 2]
 
         mode = scene[:, :1] + self.multi_modal_query_embedding(self.modal)  # [B, K, D]
         mode = self._cross(self.cross_block_mode, mode, scene, key_padding_mask, attention)
