@@ -1,6 +1,7 @@
 """Host reads (device → host synchronisations) per encoder pass and per evaluation, counted on
 the CPU by ``lengthbench.engine.host_reads.count_host_reads`` (what a GPU run would wait for;
-``.cpu()`` copies are invisible on the CPU, see that module)."""
+``.cpu()`` copies are invisible on the CPU, see that module). The models take their GPU path
+(``_as_on_a_gpu``): on CPU only, the lane encoder packs the blank lanes at the cost of one read."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from fake_samples import random_sample
 from helpers_batch import random_batch
 
 from lengthbench.backbones import build_demo, build_hivt
+from lengthbench.backbones.layers.lane_encoder import LaneEncoder
 from lengthbench.backbones.modules.demo_encoder import _rows_by_group
 from lengthbench.core.config import RunConfig
 from lengthbench.core.protocol import AV2, truncate_batch
@@ -23,13 +25,22 @@ from tests.tiny_models import TINY_DEMO
 MIXED = torch.tensor([10, 50, 30, 10])  # one length per sample: several groups in one pass
 
 
+def _as_on_a_gpu(*roots: torch.nn.Module):
+    """The lane encoders' device path of a GPU (no blank-lane packing, which is CPU-only)."""
+    for root in roots:
+        for module in root.modules():
+            if isinstance(module, LaneEncoder):
+                module.pack_blank = False
+    return roots[0]
+
+
 def _batch() -> dict:
     return random_batch(batch_size=4, agents=6, lanes=5, points=20, t_hist=50, t_fut=60, seed=3)
 
 
 @pytest.mark.parametrize("obs_len", [50, 10, MIXED], ids=["int50", "int10", "per-sample"])
 def test_a_demo_encoder_pass_reads_the_device_at_most_twice(obs_len, one_thread) -> None:
-    model = build_demo(TINY_DEMO, t_fut=60).eval()
+    model = _as_on_a_gpu(build_demo(TINY_DEMO, t_fut=60).eval())
     batch = truncate_batch(_batch(), 10, AV2) if isinstance(obs_len, int) and obs_len == 10 else _batch()
     with torch.no_grad(), count_host_reads() as reads:
         model.encode(batch, obs_len)
@@ -37,9 +48,16 @@ def test_a_demo_encoder_pass_reads_the_device_at_most_twice(obs_len, one_thread)
     assert reads.total == (2 if isinstance(obs_len, torch.Tensor) else 1), dict(reads.counts)
 
 
+def test_on_cpu_packing_the_blank_lanes_costs_one_read(one_thread) -> None:
+    model = build_demo(TINY_DEMO, t_fut=60).eval()
+    with torch.no_grad(), count_host_reads() as reads:
+        model.encode(_batch(), 50)
+    assert reads.total == 2, dict(reads.counts)
+
+
 def test_the_tbm_pass_reads_the_device_at_most_twice(one_thread) -> None:
     config = TBMConfig.for_backbone(build_demo(TINY_DEMO, t_fut=60), "tiny", t_hist=50, norm_lengths=(10, 30))
-    tbm = TBM(config).eval()
+    tbm = _as_on_a_gpu(TBM(config).eval())
     with torch.no_grad(), count_host_reads() as reads:
         tbm(_batch(), MIXED)
     assert reads.total <= 2, dict(reads.counts)
@@ -86,6 +104,7 @@ def test_evaluation_adds_no_host_read_per_batch(one_thread) -> None:
     until the end (then one transfer per length)."""
     method = build_method(RunConfig.parse(method="ori", dataset="sim-av2", preset="smoke"))[0]
     method.train_mode(False)
+    _as_on_a_gpu(*method.modules().values())
     generator = torch.Generator().manual_seed(0)
     samples = [random_sample(generator) for _ in range(12)]
     lengths = (10, 50)
