@@ -407,6 +407,17 @@ def test_mamba_ssm_init_restores_mambas_delta_init():
         dataclasses_replace(CONFIGS["small"], ssm_init="xavier")
 
 
+def test_steps_per_query_at_its_default_leaves_the_config_hash_alone() -> None:
+    """A field added later is left out of the hashed model config at the value that reproduces the
+    earlier records (DeMo's sizes), and kept where it differs (``compact``)."""
+    from lengthbench.core.config import RunConfig
+    from lengthbench.engine.runner import build_method, model_configs
+
+    for preset, present in (("quick", False), ("paper", False), ("bench", True)):
+        method = build_method(RunConfig.parse(method="ori", dataset="sim-av2", preset=preset))[0]
+        assert ("steps_per_query" in model_configs(method)["backbone"]) is present, preset
+
+
 def test_the_compact_sizes_of_the_bench_preset_build_and_predict(one_thread) -> None:
     """``compact`` (the bench preset's size): DeMo 49,112 parameters, HiVT too; both predict 6 modes."""
     from helpers_batch import random_batch
@@ -444,5 +455,21 @@ def test_steps_per_query_gives_one_state_query_per_s_future_steps(one_thread) ->
         # the 5 steps of one query come from one token: they differ (one output per step, not a copy)
         assert not torch.allclose(out.traj[:, :, 0], out.traj[:, :, 1])
     assert seen == {1: 6 * 60, 5: 6 * 12}
+    # hybrid token q of a mode gives exactly that mode's steps q·s … q·s+s−1, in order
+    model = build_demo(CONFIGS["compact"], t_fut=60).eval()
+    query, stride = 3, CONFIGS["compact"].steps_per_query
+
+    def nudge(module, args):
+        tokens = args[0].clone()
+        tokens[:, :, query] += 1.0
+        return (tokens,)
+
+    with torch.no_grad():
+        base = model(batch, 20)
+        handle = model.time_decoder.predictor_dense.register_forward_pre_hook(nudge)
+        nudged = model(batch, 20)
+        handle.remove()
+    changed = (nudged.traj != base.traj).any(dim=-1).any(dim=(0, 1))  # [T]
+    assert changed.nonzero().squeeze(-1).tolist() == list(range(query * stride, query * stride + stride))
     with pytest.raises(ValueError, match="steps_per_query=7 must divide t_fut=60"):
         build_demo(dataclasses_replace(CONFIGS["compact"], steps_per_query=7), t_fut=60)

@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from helpers_batch import random_batch
 from torch import nn
 
+from lengthbench.backbones.layers.lane_encoder import LaneEncoder
 from lengthbench.cli import main
 from lengthbench.core.errors import UserError
 from lengthbench.core.method import MethodContext
@@ -176,6 +177,10 @@ def test_record_schema_and_table(methods, tmp_path) -> None:
     rows = probe_methods([(methods["it"], False), (methods["tapd"], False)], scenes, (2, 8), repeats=2,
                          device=torch.device("cpu"), warmup=1)
     assert [(r.method, r.obs_len) for r in rows] == [("it", 2), ("it", 8), ("tapd", 2), ("tapd", 8)]
+    # counted and timed on the dense lane pass, what a GPU runs (not the CPU-only blank-lane packing)
+    encoders = [m for method in ("it", "tapd") for root in methods[method].modules().values()
+                for m in root.modules() if isinstance(m, LaneEncoder)]
+    assert encoders and all(m.pack_blank is False for m in encoders)
     path = tmp_path / "runs" / "fake" / "efficiency" / "demo-small-cpu-b1.json"
     write_record(path, rows, scenes, {"batch_size": 1}, torch.device("cpu"))
     record = json.loads(path.read_text())

@@ -11,7 +11,7 @@ from fake_samples import random_sample
 from helpers_batch import random_batch
 
 from lengthbench.backbones import build_demo, build_hivt
-from lengthbench.backbones.layers.lane_encoder import LaneEncoder
+from lengthbench.backbones.layers.lane_encoder import set_blank_packing
 from lengthbench.backbones.modules.demo_encoder import _rows_by_group
 from lengthbench.core.config import RunConfig
 from lengthbench.core.protocol import AV2, truncate_batch
@@ -28,9 +28,7 @@ MIXED = torch.tensor([10, 50, 30, 10])  # one length per sample: several groups 
 def _as_on_a_gpu(*roots: torch.nn.Module):
     """The lane encoders' device path of a GPU (no blank-lane packing, which is CPU-only)."""
     for root in roots:
-        for module in root.modules():
-            if isinstance(module, LaneEncoder):
-                module.pack_blank = False
+        set_blank_packing(root, False)
     return roots[0]
 
 

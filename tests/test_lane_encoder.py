@@ -42,7 +42,11 @@ def test_blank_lanes_packed_give_the_dense_tokens_gradients_and_running_stats(fi
             module.num_batches_tracked.fill_(3)
     packed = copy.deepcopy(dense)
     points = _lanes(filled, blank)
+    rows: list[int] = []
+    encode = packed._encode
+    packed._encode = lambda p, *args, **kw: rows.append(p.shape[0]) or encode(p, *args, **kw)
     expected, got = _pass(dense, points, pack=False), _pass(packed, points, pack=True)
+    assert rows == [filled + 1 if blank >= 2 else filled + blank]  # the packed pass ran where it can
     assert any(g.abs().max() > 0 for g in expected[1].values())  # the dense pass has gradients to compare
     close = functools.partial(torch.testing.assert_close, rtol=1e-9, atol=1e-9)
     close(got[0], expected[0])  # tokens
@@ -69,6 +73,15 @@ def test_a_batch_of_blank_lanes_only_gives_the_dense_tokens() -> None:
     torch.testing.assert_close(packed(points, pack_blank=True), dense(points, pack_blank=False))
     for name, buffer in dense.named_buffers():
         torch.testing.assert_close(dict(packed.named_buffers())[name], buffer, msg=name)
+
+
+def test_set_blank_packing_reaches_every_lane_encoder() -> None:
+    model = build_demo("compact", t_fut=60)
+    encoders = [m for m in model.modules() if isinstance(m, LaneEncoder)]
+    assert encoders and all(m.pack_blank is None for m in encoders)
+    from lengthbench.backbones.layers.lane_encoder import set_blank_packing
+
+    assert set_blank_packing(model, False) is model and all(m.pack_blank is False for m in encoders)
 
 
 def test_demo_training_step_is_the_same_with_and_without_packing_the_padding_lanes() -> None:

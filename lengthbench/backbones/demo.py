@@ -36,7 +36,7 @@ Deliberate choices, documented:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Any, ClassVar, Mapping, Sequence
 
 import torch
 from torch import Tensor
@@ -109,6 +109,10 @@ class DeMoConfig(DeMoEncoderConfig):
     hz: int = 10
     steps_per_query: int = 1
     ssm_init: SSMInit = SSMInit.DEMO
+
+    # added on 2026-12-24: at 1 (DeMo) the field is left out of the config hash, so records of
+    # DeMo's own sizes made before it keep their hash (``engine.runner.model_configs``)
+    HASH_NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"steps_per_query": 1}
 
     def __post_init__(self) -> None:
         super().__post_init__()

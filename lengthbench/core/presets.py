@@ -8,15 +8,15 @@
   under-predicted the speed of fast agents); batch 16 (the paper's batch, 310 steps, same compute)
   gives 8.36 m. Measured once each, seed 0, before any method comparison was run.
 - ``bench``: the built-in benchmark (``leaderboards/sim-av2``, ``sim-av1``): the ``compact`` backbones
-  (DeMo: width 16, one block per stage, no dropout, 48,704 parameters), batch 32, 16 epochs of the
-  train split = U 4,000 updates on sim-av2's 8,000 scenes (2,992 on sim-av1's 6,000), the val
-  curve on. Sized on Ori's val minFDE_6 at 50 steps (sim-av2, seed 0, before any other method was
-  run at this preset; the doubling check at lr 4e-3 is in ``leaderboards/sizing``):
-  U 1,000 → 7.13 m, 2,000 → 4.51 m (−37 %), 4,000 → 4.11 m (−8.9 %), 8,000 → 3.59 m (−12.7 %):
-  **not converged** (a converged budget gains < 3 % per doubling; ``docs/benchmark.md`` has the
-  doubling check, what a longer budget costs and what a higher learning rate does). An Ori
-  step costs 0.41 s on one core (``small``: 1.9 s at batch 32), so one seed of the 10 methods is
-  about 25 Ori-runs of U updates.
+  (DeMo: width 16, one block per stage, no dropout, one state query per 5 future steps; 49,112
+  parameters), batch 32, AdamW lr 4e-3, the default train split (sim-av2 8,000 scenes, sim-av1
+  6,000), the val curve on. Sized on Ori's val minFDE_6 at 50 steps (sim-av2, seed 0, before any
+  other method was run at this preset) by the doubling check in ``leaderboards/sizing`` and
+  ``docs/benchmark.md``: each budget U its own full schedule, U and 2U compared; a converged budget
+  gains < 3 % when doubled. ``epochs`` (16: U = 4,000 on sim-av2) is **not yet a converged
+  budget** — ``docs/benchmark.md`` has the check and what each budget costs. An Ori step costs
+  0.25 s on one core at batch 32 (``small``: 1.9 s), so one seed of the 10 methods is about 25
+  Ori-runs of U updates.
 - ``paper``: the TaPD paper's settings (60 epochs, AdamW lr 6e-4, weight decay 0.01, batch 16,
   150 m radius, ``paper``-size DeMo). Warm-up (10 epochs), cosine floor (1e-5) and gradient
   clipping (5.0) are not given by the TaPD paper and follow DeMo's code.

@@ -78,13 +78,20 @@ def resolve_device(name: Optional[str]) -> torch.device:
 
 def model_configs(method: Method) -> dict[str, Any]:
     """The full configuration of every model a method builds (``{module path: dataclass fields}``):
-    a change inside a backbone (its width, its initialisation, a flag) changes the config hash."""
+    a change inside a backbone (its width, its initialisation, a flag) changes the config hash.
+    A config class's ``HASH_NEUTRAL_DEFAULTS`` (``{field: value}``) names fields added later whose
+    value there is the earlier behaviour: left out at that value, so earlier records keep their hash."""
     configs: dict[str, Any] = {}
     for name, root in method.modules().items():
         for path, module in root.named_modules(prefix=name):
             config = getattr(module, "config", None)
             if dataclasses.is_dataclass(config) and not isinstance(config, type):
-                configs[path] = json.loads(json.dumps(dataclasses.asdict(config), default=str))
+                fields = dataclasses.asdict(config)
+                # fields added after records existed, left out at the value that reproduces those records
+                for name, neutral in getattr(type(config), "HASH_NEUTRAL_DEFAULTS", {}).items():
+                    if fields.get(name) == neutral:
+                        del fields[name]
+                configs[path] = json.loads(json.dumps(fields, default=str))
     return configs
 
 

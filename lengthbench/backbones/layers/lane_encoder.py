@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["LaneEncoder"]
+__all__ = ["LaneEncoder", "set_blank_packing"]
 
 
 class LaneEncoder(nn.Module):
@@ -62,7 +62,8 @@ class LaneEncoder(nn.Module):
         blank_weight = blank.to(points.dtype).view(-1, *([1] * (points.dim() - 1))) / num_blank
         representative = (points * blank_weight).sum(dim=0, keepdim=True)
         rows = torch.cat([points.index_select(0, filled), representative])
-        weight = torch.ones(rows.shape[0], device=points.device, dtype=points.dtype)
+        stats_dtype = torch.promote_types(points.dtype, torch.float32)
+        weight = torch.ones(rows.shape[0], device=points.device, dtype=stats_dtype)
         weight[-1] = num_blank
         tokens = self._encode(rows, weight, total_lanes=points.shape[0])  # [F + 1, D]
         out = tokens[-1:].expand(points.shape[0], -1)  # every blank lane: the representative's token
@@ -102,19 +103,31 @@ class LaneEncoder(nn.Module):
         return x
 
 
+def set_blank_packing(root: nn.Module, enabled: bool | None) -> nn.Module:
+    """Set ``pack_blank`` on every ``LaneEncoder`` under ``root`` (False: the dense pass on every
+    device, e.g. to count the model's FLOPs; None: the default, CPU only). Returns ``root``."""
+    for module in root.modules():
+        if isinstance(module, LaneEncoder):
+            module.pack_blank = enabled
+    return root
+
+
 def _weighted_batch_norm(norm: nn.BatchNorm1d, x: Tensor, weight: Tensor, total: int) -> Tensor:
     """``norm(x)`` as if row i of ``x`` ``[N, C]`` appeared ``weight[i]`` times in the batch
     (``total`` = their sum, a host int).
 
-    Training (or no running statistics): batch statistics over the weighted rows; the running
-    estimate is updated as ``nn.BatchNorm1d`` would over the expanded batch (unbiased variance,
-    its momentum or cumulative average). Otherwise: the running statistics, as ``norm`` does."""
+    Training (or no running statistics): batch statistics over the weighted rows, accumulated in
+    float32 at least (as BatchNorm does for half inputs); the running estimate is updated as
+    ``nn.BatchNorm1d`` would over the expanded batch (unbiased variance, its momentum or cumulative
+    average). Otherwise: the running statistics, as ``norm`` does."""
     batch_stats = norm.training or norm.running_mean is None
     if not batch_stats:
         return norm(x)
     if total <= 1:  # as nn.BatchNorm1d: one value per channel cannot be normalised
         raise ValueError(f"Expected more than 1 value per channel when training, got input size {list(x.shape)}")
-    w = weight.unsqueeze(-1).to(x.dtype)
+    dtype = torch.promote_types(x.dtype, torch.float32)
+    x_in, x = x, x.to(dtype)
+    w = weight.unsqueeze(-1).to(dtype)
     mean = (w * x).sum(0) / total
     var = (w * (x - mean).square()).sum(0) / total
     if norm.training and norm.track_running_stats and norm.running_mean is not None:
@@ -126,5 +139,5 @@ def _weighted_batch_norm(norm: nn.BatchNorm1d, x: Tensor, weight: Tensor, total:
             norm.running_var.mul_(1 - momentum).add_(unbiased, alpha=momentum)
     out = (x - mean) * torch.rsqrt(var + norm.eps)
     if norm.affine:
-        out = out * norm.weight + norm.bias
-    return out
+        out = out * norm.weight.to(dtype) + norm.bias.to(dtype)
+    return out.to(x_in.dtype)

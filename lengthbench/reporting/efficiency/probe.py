@@ -20,6 +20,7 @@ from typing import Any, Callable, Final, Optional, Sequence
 import torch
 from torch import nn
 
+from lengthbench.backbones.layers.lane_encoder import set_blank_packing
 from lengthbench.core.progress import Progress
 from lengthbench.core.protocol import truncate_batch
 from lengthbench.reporting.efficiency.flops import FlopCount, count_flops
@@ -78,7 +79,9 @@ def probe_methods(methods: Sequence[tuple[Any, bool]], scenes: SceneSet, lengths
     """One row per (method, length). ``methods``: (method, trained) pairs, on the CPU.
 
     Parameters and FLOPs are counted on the CPU; then every method moves to ``device`` and all
-    cases are timed interleaved (``time_interleaved``).
+    cases are timed interleaved (``time_interleaved``). The lane encoders run their dense pass
+    throughout (``set_blank_packing(…, False)``): the CPU-only packing of blank lanes would make
+    the FLOPs depend on the scenes' padding and differ from what a GPU runs.
     """
     say = log or (lambda message: None)
     static: list[tuple[Any, bool, int, ParamCount, list[FlopCount], nn.Module]] = []
@@ -88,6 +91,8 @@ def probe_methods(methods: Sequence[tuple[Any, bool]], scenes: SceneSet, lengths
         for method, trained in methods:
             method.to("cpu")
             method.train_mode(False)
+            for root in method.modules().values():
+                set_blank_packing(root, False)
             for length in lengths:
                 module = method.inference_module(int(length)).eval()
                 truncated = [truncate_batch(b, int(length), method.protocol) for b in scenes.batches]
