@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import statistics
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -44,6 +44,7 @@ class Medians:
 
     wall: dict[str, float]
     cpu: dict[str, float]
+    rounds_wall: dict[str, list[float]] = field(default_factory=dict)
 
     def __getitem__(self, name: str) -> float:
         return self.wall[name]
@@ -51,6 +52,12 @@ class Medians:
     def ratio(self, a: str, b: str) -> tuple[float, float]:
         """(wall, cpu) ratios ``a / b``."""
         return self.wall[a] / self.wall[b], self.cpu[a] / self.cpu[b]
+
+    def ratio_spread(self, a: str, b: str) -> tuple[float, float]:
+        """(min, max) over rounds of the wall-clock ratio ``a / b`` within each round (the calls of one
+        round ran back to back, so a slow spell of the machine hits both)."""
+        per_round = [x / y for x, y in zip(self.rounds_wall[a], self.rounds_wall[b])]
+        return min(per_round), max(per_round)
 
 
 def interleaved(calls: Mapping[str, Callable[[], Any]], rounds: int, warmup: int = 1) -> Medians:
@@ -67,18 +74,20 @@ def interleaved(calls: Mapping[str, Callable[[], Any]], rounds: int, warmup: int
             wall[name].append(time.perf_counter() - start)
             cpu[name].append(time.process_time() - start_cpu)
     return Medians(wall={k: statistics.median(v) for k, v in wall.items()},
-                   cpu={k: statistics.median(v) for k, v in cpu.items()})
+                   cpu={k: statistics.median(v) for k, v in cpu.items()}, rounds_wall=wall)
 
 
 def report(benchmark, line: str, ratio: float, target: str, met: bool, cpu_ratio: float | None = None,
-           **extra: Any) -> None:
-    """Print ``line`` with the (wall-clock) ratio, the CPU-time ratio if given, and the target;
-    store them in the benchmark's extra_info."""
+           spread: tuple[float, float] | None = None, **extra: Any) -> None:
+    """Print ``line`` with the (wall-clock) ratio, its per-round (min, max) if given, the CPU-time
+    ratio if given, and the target; store them in the benchmark's extra_info."""
     benchmark.extra_info.update({"ratio": round(ratio, 3), "target": target, "target_met": met, **extra})
-    cpu = ""
+    if spread is not None:
+        benchmark.extra_info["ratio_min_max"] = [round(x, 3) for x in spread]
+    cpu = f" (rounds {spread[0]:.2f}–{spread[1]:.2f})" if spread is not None else ""
     if cpu_ratio is not None:
         benchmark.extra_info["cpu_time_ratio"] = round(cpu_ratio, 3)
-        cpu = f", CPU-time ratio {cpu_ratio:.2f}"
+        cpu += f", CPU-time ratio {cpu_ratio:.2f}"
     print(f"\n{line}: ratio {ratio:.2f}{cpu} (target {target}: {'met' if met else 'NOT met'})")
 
 

@@ -116,12 +116,12 @@ def test_train_step_tapd_vs_ori(benchmark, tmp_path) -> None:
     batch = _batch(tmp_path, BATCH)
     steps = _steps(ori, tapd, batch, preset.grad_clip)
     benchmark.pedantic(steps["tapd"], rounds=2, iterations=1, warmup_rounds=1)
-    seconds = interleaved(steps, rounds=3, warmup=1)
+    seconds = interleaved(steps, rounds=5, warmup=1)
     ratio, cpu_ratio = seconds.ratio("tapd", "ori")
     report(benchmark, f"train step, {PRESET} preset ({preset.backbone_size} DeMo), batch {BATCH}: "
                       f"ori {seconds['ori']:.2f} s, tapd stage 1 ({len(tapd.lengths)} lengths stacked) "
                       f"{seconds['tapd']:.2f} s, naive {len(tapd.lengths)} passes {seconds['naive']:.2f} s "
                       f"({seconds['naive'] / seconds['ori']:.2f}x ori); tapd/ori",
-           ratio, f"<= {TARGET}", ratio <= TARGET, cpu_ratio, **{f"{k}_s": round(v, 3) for k,
-                                                                 v in seconds.wall.items()},
+           ratio, f"<= {TARGET}", ratio <= TARGET, cpu_ratio, seconds.ratio_spread("tapd", "ori"),
+           **{f"{k}_s": round(v, 3) for k, v in seconds.wall.items()},
            naive_over_ori=round(seconds["naive"] / seconds["ori"], 3))
