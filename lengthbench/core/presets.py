@@ -13,10 +13,12 @@
   6,000), the val curve on. Sized on Ori's val minFDE_6 at 50 steps (sim-av2, seed 0, before any
   other method was run at this preset) by the doubling check in ``leaderboards/sizing`` and
   ``docs/benchmark.md``: each budget U its own full schedule, U and 2U compared; a converged budget
-  gains < 3 % when doubled. ``epochs`` (16: U = 4,000 on sim-av2) is **not yet a converged
-  budget** — ``docs/benchmark.md`` has the check and what each budget costs. An Ori step costs
-  0.25 s on one core at batch 32 (``small``: 1.9 s), so one seed of the 10 methods is about 25
-  Ori-runs of U updates.
+  gains < 3 % when doubled. ``epochs`` = 128 (U = 32,000 updates on sim-av2's 250 steps per
+  epoch; sim-av1 128 × 188): 16,000 → 32,000 still gained about 9 %, so 32,000 is the smallest
+  budget not shown to be unconverged; its own doubling (64,000) is the open check. An Ori step
+  costs 0.10–0.11 s on one core at batch 32 (``quick``'s small DeMo: 0.42–0.46 s at batch 16,
+  same machine), so one seed of the 10 methods is about 23 Ori-runs of U updates (about an hour
+  each at U = 32,000).
 - ``paper``: the TaPD paper's settings (60 epochs, AdamW lr 6e-4, weight decay 0.01, batch 16,
   150 m radius, ``paper``-size DeMo). Warm-up (10 epochs), cosine floor (1e-5) and gradient
   clipping (5.0) are not given by the TaPD paper and follow DeMo's code.
@@ -133,7 +135,7 @@ PRESETS: dict[str, Preset] = {
                     warmup_epochs=0, min_lr=1e-5, grad_clip=5.0, train_size=24, val_size=16, eval_batch_size=16),
     "quick": Preset(name="quick", backbone_size="small", epochs=5, batch_size=16, lr=2e-3, weight_decay=0.01,
                     warmup_epochs=1, min_lr=1e-5, grad_clip=5.0, train_size=1000, val_size=300, eval_batch_size=64),
-    "bench": Preset(name="bench", backbone_size="compact", epochs=16, batch_size=32, lr=4e-3, weight_decay=0.01,
+    "bench": Preset(name="bench", backbone_size="compact", epochs=128, batch_size=32, lr=4e-3, weight_decay=0.01,
                     warmup_epochs=1, min_lr=1e-5, grad_clip=5.0, train_size=None, val_size=None, eval_batch_size=64),
     "paper": Preset(name="paper", backbone_size="paper", epochs=60, batch_size=16, lr=6e-4, weight_decay=0.01,
                     warmup_epochs=10, min_lr=1e-5, grad_clip=5.0, train_size=None, val_size=None,
