@@ -11,7 +11,8 @@ measures and prints one table:
 - ``peak_mib``: peak allocated device memory of a step;
 - ``loss``: the first step's loss, and ``vs_fp32``: its difference from the fp32 run without kernel;
 - ``host_reads``: device-to-host synchronisations of one more (untimed) forward + backward
-  (``lengthbench.engine.host_reads``; the training loop adds one per step for its logged losses);
+  (``lengthbench.engine.host_reads``; the training loop adds one per step for its logged losses;
+  the lane encoder runs its dense pass, as on a GPU, also with ``--device cpu``);
 - ``mask=trunc``: the largest difference between predictions of a batch whose hidden steps were
   filled with noise and of the original, both truncated to 10 steps (0 means masking equals
   truncation on this device).
@@ -32,6 +33,7 @@ from contextlib import nullcontext
 import torch
 from tabulate import tabulate
 
+from lengthbench.backbones.layers.lane_encoder import set_blank_packing
 from lengthbench.backbones.layers.mamba import Mamba, has_cuda_kernel
 from lengthbench.core.config import RunConfig
 from lengthbench.core.method import truncated_loss
@@ -62,6 +64,7 @@ def _step_case(preset: str, batch: dict, device: torch.device, amp: bool, kernel
     torch.manual_seed(0)
     ori = build_method(RunConfig.parse("ori", "sim-av2", preset=preset))[0]
     backbone = ori.backbone.to(device).train()
+    set_blank_packing(backbone, False)  # the GPU's dense lane pass on every device (CPU packing reads the host)
     _use_kernel(backbone, kernel)
     protocol = ori.protocol
     params = [p for p in backbone.parameters() if p.requires_grad]
