@@ -37,3 +37,20 @@ def test_a_run_of_another_config_is_shown_beside_the_published_setup_flagged(tmp
     assert "config abc123, ANOTHER SETUP than this run's zzz999" in text and "+0.400 m" in text
     monkeypatch.setenv("LENGTHBENCH_LEADERBOARDS", str(tmp_path / "none"))
     assert "no ori row" in format_beside_published(_record("abc123"))
+
+
+def test_a_subfolder_leaderboard_is_found_by_config_hash(tmp_path, monkeypatch) -> None:
+    """The README demo's preset is published in ``<dataset>/quick/compare.csv`` beside the main board."""
+    _board(tmp_path, monkeypatch)
+    demo = tmp_path / "boards" / "sim-av2" / "quick"
+    demo.mkdir()
+    rows = [f"compare,,DeMo_Ori,ori,,sim-av2,quick1,{n},{n}Ts,{metric},{mean},0.1,3\n"
+            for n in (10, 50) for metric, mean in (("minADE_6", 3.0), ("minFDE_6", 8.0))]
+    (demo / "compare.csv").write_text(HEADER + "".join(rows))
+    text = format_beside_published(_record("quick1"))
+    assert "same config quick1" in text and str(demo / "compare.csv") in text
+    line = next(line for line in text.splitlines() if line.split()[:2] == ["50", "minFDE_6"])
+    assert line.split()[2:5] == ["4.800", "8.000", "±"]
+    assert "same config abc123" in format_beside_published(_record("abc123"))  # the main board still answers
+    several = format_beside_published(_record("zzz999"))  # two published setups, neither this run's
+    assert "for configs abc123, quick1" in several and "beside" not in several

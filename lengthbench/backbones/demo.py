@@ -134,12 +134,12 @@ CONFIGS: dict[str, DeMoConfig] = {
         embed_hidden=32, lane_hidden=(64, 128), head_hidden=128, dense_hidden=32,
     ),
     # The ``bench`` preset's size: ``small``'s structure at a quarter of DeMo's width, one agent and
-    # one scene block, no dropout (a small model that converges within the update budget a 10-method
-    # x 3-seed sweep can afford on 2 CPU cores), and **one state query per 5 future steps**
+    # one scene block, no dropout (a small model, so that a 10-method x 3-seed sweep trained towards
+    # convergence is a matter of days on 2 CPU cores, docs/benchmark.md), and **one state query per 5 future steps**
     # (``steps_per_query=5``: 12 state queries and 6 x 12 hybrid tokens for AV2's 60 steps, 6 and
     # 36 for AV1's 30; not in DeMo). At this width the 6 x 60 hybrid tokens were most of the step
     # (decoder 0.09 of a 0.15 s forward at batch 32); with 5 steps per query an Ori step at batch 32
-    # on 1 thread is 0.25 s instead of 0.46 s (measured side by side, Dec 24; ``small``: 1.9 s).
+    # on 1 thread is 0.10-0.11 s instead of 0.22 s (benchmarks/bench_compact_step.py, Dec 24).
     "compact": DeMoConfig(
         hidden=16, num_heads=2, dropout=0.0, attn_dropout=0.0, drop_path=0.0, agent_blocks=1, scene_blocks=1,
         state_cross=1, state_mamba=1, mode_cross=1, mode_self=1, hybrid_cross=1, hybrid_self=1,

@@ -1,7 +1,9 @@
 """A run's numbers beside the published leaderboard rows of the same setup.
 
 The repository's ``leaderboards/<dataset>/compare.csv`` (written by ``lengthbench tables``) holds,
-per method, config hash and observation length, the mean and std over seeds of every metric.
+per method, config hash and observation length, the mean and std over seeds of every metric; a
+subfolder's ``compare.csv`` (``leaderboards/sim-av2/quick/``: the README demo's own preset, three
+seeds of Ori) is read too, so a run finds the rows of its own config wherever they were published.
 ``lengthbench run`` ends by printing its own per-length minADE_6 / minFDE_6 beside the row of
 the same method and **config hash** (same preset, budget, model, data — any seed) and how far it
 is from that mean, in metres and in the leaderboard's seed standard deviations. A run of another
@@ -20,7 +22,7 @@ import os
 from pathlib import Path
 from typing import Optional
 
-__all__ = ["leaderboards_dir", "published_rows", "format_beside_published"]
+__all__ = ["leaderboards_dir", "leaderboard_files", "published_rows", "format_beside_published"]
 
 _METRICS = ("minADE_6", "minFDE_6")
 
@@ -30,14 +32,23 @@ def leaderboards_dir() -> Path:
     return Path(override) if override else Path(__file__).resolve().parents[2] / "leaderboards"
 
 
+def leaderboard_files(dataset: str) -> list[Path]:
+    """``compare.csv`` of ``dataset``'s leaderboard folder, then of its subfolders (sorted)."""
+    folder = leaderboards_dir() / dataset
+    return [path for path in [folder / "compare.csv", *sorted(folder.glob("*/compare.csv"))] if path.is_file()]
+
+
 def published_rows(dataset: str, method: str) -> list[dict[str, str]]:
-    """The compare rows of ``method`` on ``dataset`` (empty when there is no such file or row)."""
-    path = leaderboards_dir() / dataset / "compare.csv"
-    try:
-        with path.open(newline="") as handle:
-            return [row for row in csv.DictReader(handle) if row.get("method") == method]
-    except (OSError, csv.Error):
-        return []
+    """The compare rows of ``method`` on ``dataset`` in every leaderboard file of the dataset (empty
+    when there is none); each row's ``_file`` is the file it came from."""
+    rows = []
+    for path in leaderboard_files(dataset):
+        try:
+            with path.open(newline="") as handle:
+                rows += [{**row, "_file": str(path)} for row in csv.DictReader(handle) if row.get("method") == method]
+        except (OSError, csv.Error):
+            continue
+    return rows
 
 
 def _number(text: Optional[str]) -> float:
@@ -50,19 +61,21 @@ def _number(text: Optional[str]) -> float:
 def format_beside_published(record) -> str:
     """Lines comparing ``record``'s per-length minADE_6 / minFDE_6 with the published row of its
     method and config hash, or one line saying why there is none."""
-    where = leaderboards_dir() / record.dataset / "compare.csv"
     rows = published_rows(record.dataset, record.method)
     if not rows:
-        return f"published leaderboard: no {record.method} row in {where}"
+        return (f"published leaderboard: no {record.method} row in the compare.csv files of "
+                f"{leaderboards_dir() / record.dataset}")
     same = [row for row in rows if row.get("config_hash") == record.config_hash]
+    where = same[0]["_file"] if same else leaderboards_dir() / record.dataset / "compare.csv"
     if same:
         setup = f"same config {record.config_hash}"
     else:  # another setup (preset, budget, model): shown, but the difference is not the seed's alone
         hashes = sorted({row.get("config_hash", "?") for row in rows})
         if len(hashes) > 1:
-            return (f"published leaderboard: {where} has {record.method} for configs {', '.join(hashes)}, "
+            return (f"published leaderboard: {leaderboards_dir() / record.dataset} has {record.method} for configs "
+                    f"{', '.join(hashes)}, "
                     f"not this run's {record.config_hash}: run with one of their presets to compare")
-        same = rows
+        same, where = rows, rows[0]["_file"]
         setup = (f"config {hashes[0]}, ANOTHER SETUP than this run's {record.config_hash} (preset, budget or "
                  "model differ; the difference is mostly the setup's)")
     table = {(int(row["obs_len"]), row.get("metric", "")): row for row in same if row.get("obs_len", "").isdigit()}
