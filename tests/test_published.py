@@ -54,3 +54,30 @@ def test_a_subfolder_leaderboard_is_found_by_config_hash(tmp_path, monkeypatch) 
     assert "same config abc123" in format_beside_published(_record("abc123"))  # the main board still answers
     several = format_beside_published(_record("zzz999"))  # two published setups, neither this run's
     assert "for configs abc123, quick1" in several and "beside" not in several
+
+
+def test_rows_of_one_config_in_two_files_are_read_from_one_file(tmp_path, monkeypatch) -> None:
+    """The same hash on the main board (2 seeds) and in a subfolder (3 seeds): the main board's rows only,
+    its means and its seed count, and the file named is the one the numbers come from."""
+    _board(tmp_path, monkeypatch)
+    main = tmp_path / "boards" / "sim-av2" / "compare.csv"
+    main.write_text(main.read_text().replace(",0.2,3\n", ",0.2,2\n"))
+    other = tmp_path / "boards" / "sim-av2" / "more"
+    other.mkdir()
+    rows = [f"compare,,DeMo_Ori,ori,,sim-av2,abc123,{n},{n}Ts,{metric},{mean},0.1,3\n"
+            for n in (10, 50) for metric, mean in (("minADE_6", 3.0), ("minFDE_6", 8.0))]
+    (other / "compare.csv").write_text(HEADER + "".join(rows))
+    text = format_beside_published(_record("abc123"))
+    assert f"({main}, same config abc123; mean ± std over 2 seed(s))" in text
+    line = next(line for line in text.splitlines() if line.split()[:2] == ["50", "minFDE_6"])
+    assert line.split()[2:4] == ["4.800", "5.000"]
+
+
+def test_another_setup_published_only_in_a_subfolder_names_that_file(tmp_path, monkeypatch) -> None:
+    folder = tmp_path / "boards" / "sim-av2" / "quick"
+    folder.mkdir(parents=True)
+    rows = [f"compare,,DeMo_Ori,ori,,sim-av2,quick1,{n},{n}Ts,minFDE_6,8.0,0.5,3\n" for n in (10, 50)]
+    (folder / "compare.csv").write_text(HEADER + "".join(rows))
+    monkeypatch.setenv("LENGTHBENCH_LEADERBOARDS", str(tmp_path / "boards"))
+    text = format_beside_published(_record("zzz999"))
+    assert f"({folder / 'compare.csv'}, config quick1, ANOTHER SETUP" in text and "-3.200 m" in text

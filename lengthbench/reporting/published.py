@@ -4,11 +4,12 @@ The repository's ``leaderboards/<dataset>/compare.csv`` (written by ``lengthbenc
 per method, config hash and observation length, the mean and std over seeds of every metric; a
 subfolder's ``compare.csv`` (``leaderboards/sim-av2/quick/``: the README demo's own preset, three
 seeds of Ori) is read too, so a run finds the rows of its own config wherever they were published.
-``lengthbench run`` ends by printing its own per-length minADE_6 / minFDE_6 beside the row of
+``lengthbench run`` ends by printing its own per-length minADE_6 / minFDE_6 beside the rows of
 the same method and **config hash** (same preset, budget, model, data — any seed) and how far it
-is from that mean, in metres and in the leaderboard's seed standard deviations. A run of another
-setup (the README's quick demo beside the ``bench`` leaderboard) is shown beside the method's one
-published setup, flagged as such; with several published setups, beside none.
+is from their mean, in metres and in the leaderboard's seed standard deviations; the rows of one
+file only (the first that has the hash: the dataset's own board, then its subfolders, sorted). A
+run of another setup is shown beside the method's one published setup, flagged as such; with
+several published setups, beside none.
 
 ``LENGTHBENCH_LEADERBOARDS`` points at another leaderboards folder (default: the one beside the
 package, present in a clone).
@@ -66,18 +67,19 @@ def format_beside_published(record) -> str:
         return (f"published leaderboard: no {record.method} row in the compare.csv files of "
                 f"{leaderboards_dir() / record.dataset}")
     same = [row for row in rows if row.get("config_hash") == record.config_hash]
-    where = same[0]["_file"] if same else leaderboards_dir() / record.dataset / "compare.csv"
     if same:
         setup = f"same config {record.config_hash}"
     else:  # another setup (preset, budget, model): shown, but the difference is not the seed's alone
         hashes = sorted({row.get("config_hash", "?") for row in rows})
         if len(hashes) > 1:
             return (f"published leaderboard: {leaderboards_dir() / record.dataset} has {record.method} for configs "
-                    f"{', '.join(hashes)}, "
-                    f"not this run's {record.config_hash}: run with one of their presets to compare")
-        same, where = rows, rows[0]["_file"]
+                    f"{', '.join(hashes)}, not this run's {record.config_hash}: no row of the same setup to "
+                    "compare with")
+        same = rows
         setup = (f"config {hashes[0]}, ANOTHER SETUP than this run's {record.config_hash} (preset, budget or "
                  "model differ; the difference is mostly the setup's)")
+    where = same[0]["_file"]
+    same = [row for row in same if row["_file"] == where]  # one file's rows: its means and its seeds
     table = {(int(row["obs_len"]), row.get("metric", "")): row for row in same if row.get("obs_len", "").isdigit()}
     seeds = sorted({row.get("n_seeds", "?") for row in same})
     lines = [f"beside the published leaderboard ({where}, {setup}; mean ± std over {'/'.join(seeds)} seed(s)):",
