@@ -14,8 +14,8 @@
   other method was run at this preset) by the doubling check in ``leaderboards/sizing`` and
   ``docs/benchmark.md``: each budget U its own full schedule, U and 2U compared; a converged budget
   gains < 3 % when doubled. ``epochs`` = 128 (U = 32,000 updates on sim-av2's 250 steps per
-  epoch; sim-av1 128 × 187): 16,000 → 32,000 still gained about 9 %, so 32,000 is the smallest
-  budget not shown to be unconverged; its own doubling (64,000) is the open check. An Ori step
+  epoch; sim-av1 128 × 187): 16,000 → 32,000 still gained about 9 %; halfway through its own doubling (64,000) the
+  val error is already 5.4 % lower, so 32,000 is not converged either (the check is open). An Ori step
   costs 0.10–0.11 s on one core at batch 32 (``quick``'s small DeMo: 0.42–0.46 s at batch 16,
   same machine), so one seed of the 10 methods is about 22 Ori-runs of U updates (about 72 min
   each at U = 32,000).
