@@ -9,12 +9,16 @@ from lengthbench.reporting.published import format_beside_published
 HEADER = "kind,section,row,method,setting,dataset,config_hash,obs_len,column,metric,mean,std,n_seeds\n"
 
 
-def _board(tmp_path, monkeypatch) -> None:
-    folder = tmp_path / "boards" / "sim-av2"
-    folder.mkdir(parents=True)
-    rows = [f"compare,,DeMo_Ori,ori,,sim-av2,abc123,{n},{n}Ts,{metric},{mean},0.2,3\n"
-            for n in (10, 50) for metric, mean in (("minADE_6", 2.0), ("minFDE_6", 5.0))]
+def _write_board(folder, config_hash: str, means: dict[str, float], std: float, seeds: int) -> None:
+    """``folder/compare.csv`` with Ori rows of ``config_hash`` at 10 and 50 steps (``means`` per metric)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = [f"compare,,DeMo_Ori,ori,,sim-av2,{config_hash},{n},{n}Ts,{metric},{mean},{std},{seeds}\n"
+            for n in (10, 50) for metric, mean in means.items()]
     (folder / "compare.csv").write_text(HEADER + "".join(rows))
+
+
+def _board(tmp_path, monkeypatch, seeds: int = 3) -> None:
+    _write_board(tmp_path / "boards" / "sim-av2", "abc123", {"minADE_6": 2.0, "minFDE_6": 5.0}, 0.2, seeds)
     monkeypatch.setenv("LENGTHBENCH_LEADERBOARDS", str(tmp_path / "boards"))
 
 
@@ -43,10 +47,7 @@ def test_a_subfolder_leaderboard_is_found_by_config_hash(tmp_path, monkeypatch) 
     """The README demo's preset is published in ``<dataset>/quick/compare.csv`` beside the main board."""
     _board(tmp_path, monkeypatch)
     demo = tmp_path / "boards" / "sim-av2" / "quick"
-    demo.mkdir()
-    rows = [f"compare,,DeMo_Ori,ori,,sim-av2,quick1,{n},{n}Ts,{metric},{mean},0.1,3\n"
-            for n in (10, 50) for metric, mean in (("minADE_6", 3.0), ("minFDE_6", 8.0))]
-    (demo / "compare.csv").write_text(HEADER + "".join(rows))
+    _write_board(demo, "quick1", {"minADE_6": 3.0, "minFDE_6": 8.0}, 0.1, 3)
     text = format_beside_published(_record("quick1"))
     assert "same config quick1" in text and str(demo / "compare.csv") in text
     line = next(line for line in text.splitlines() if line.split()[:2] == ["50", "minFDE_6"])
@@ -59,14 +60,9 @@ def test_a_subfolder_leaderboard_is_found_by_config_hash(tmp_path, monkeypatch) 
 def test_rows_of_one_config_in_two_files_are_read_from_one_file(tmp_path, monkeypatch) -> None:
     """The same hash on the main board (2 seeds) and in a subfolder (3 seeds): the main board's rows only,
     its means and its seed count, and the file named is the one the numbers come from."""
-    _board(tmp_path, monkeypatch)
+    _board(tmp_path, monkeypatch, seeds=2)
     main = tmp_path / "boards" / "sim-av2" / "compare.csv"
-    main.write_text(main.read_text().replace(",0.2,3\n", ",0.2,2\n"))
-    other = tmp_path / "boards" / "sim-av2" / "more"
-    other.mkdir()
-    rows = [f"compare,,DeMo_Ori,ori,,sim-av2,abc123,{n},{n}Ts,{metric},{mean},0.1,3\n"
-            for n in (10, 50) for metric, mean in (("minADE_6", 3.0), ("minFDE_6", 8.0))]
-    (other / "compare.csv").write_text(HEADER + "".join(rows))
+    _write_board(tmp_path / "boards" / "sim-av2" / "more", "abc123", {"minADE_6": 3.0, "minFDE_6": 8.0}, 0.1, 3)
     text = format_beside_published(_record("abc123"))
     assert f"({main}, same config abc123; mean ± std over 2 seed(s))" in text
     line = next(line for line in text.splitlines() if line.split()[:2] == ["50", "minFDE_6"])
@@ -75,9 +71,7 @@ def test_rows_of_one_config_in_two_files_are_read_from_one_file(tmp_path, monkey
 
 def test_another_setup_published_only_in_a_subfolder_names_that_file(tmp_path, monkeypatch) -> None:
     folder = tmp_path / "boards" / "sim-av2" / "quick"
-    folder.mkdir(parents=True)
-    rows = [f"compare,,DeMo_Ori,ori,,sim-av2,quick1,{n},{n}Ts,minFDE_6,8.0,0.5,3\n" for n in (10, 50)]
-    (folder / "compare.csv").write_text(HEADER + "".join(rows))
+    _write_board(folder, "quick1", {"minFDE_6": 8.0}, 0.5, 3)
     monkeypatch.setenv("LENGTHBENCH_LEADERBOARDS", str(tmp_path / "boards"))
     text = format_beside_published(_record("zzz999"))
     assert f"({folder / 'compare.csv'}, config quick1, ANOTHER SETUP" in text and "-3.200 m" in text

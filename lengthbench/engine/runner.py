@@ -88,9 +88,9 @@ def model_configs(method: Method) -> dict[str, Any]:
             if dataclasses.is_dataclass(config) and not isinstance(config, type):
                 fields = dataclasses.asdict(config)
                 # fields added after records existed, left out at the value that reproduces those records
-                for name, neutral in getattr(type(config), "HASH_NEUTRAL_DEFAULTS", {}).items():
-                    if fields.get(name) == neutral:
-                        del fields[name]
+                for field_name, neutral in getattr(type(config), "HASH_NEUTRAL_DEFAULTS", {}).items():
+                    if fields.get(field_name) == neutral:
+                        del fields[field_name]
                 configs[path] = json.loads(json.dumps(fields, default=str))
     return configs
 
