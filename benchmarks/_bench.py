@@ -19,7 +19,7 @@ from typing import Any, Callable, Mapping
 import pytest
 
 __all__ = ["timed_only", "skip_unless_timing", "Medians", "interleaved", "report", "av2_sample_dir",
-           "train_step_flops", "matmul_call"]
+           "train_step_flops", "matmul_call", "sim_av2_val_batch", "optimiser_step"]
 
 _SKIP_REASON = "timed benchmark: run with --benchmark-enable (see benchmarks/README.md)"
 
@@ -119,3 +119,31 @@ def matmul_call(size: int = 512) -> tuple[Callable[[], Any], int]:
     a, b = torch.randn(size, size), torch.randn(size, size)
     out = torch.empty(size, size)
     return (lambda: torch.mm(a, b, out=out)), 2 * size ** 3
+
+
+def sim_av2_val_batch(cache, size: int) -> dict:
+    """The first ``size`` built-in ``sim-av2`` val samples as one collated batch (cache in ``cache``)."""
+    from lengthbench.data.cache import load_split
+    from lengthbench.data.sample import collate
+
+    split = load_split("sim-av2", "val", cache_dir=cache, size=size, log=None)
+    return collate([split[i] for i in range(size)])
+
+
+def optimiser_step(module, loss: Callable[[], Any], clip: float = 5.0) -> Callable[[], float]:
+    """A training step of ``module``'s trainable parameters: zero_grad, ``loss()["total"]``, backward,
+    gradient clipping at ``clip``, AdamW (lr 1e-4); returns the loss as a float."""
+    import torch
+
+    params = [p for p in module.parameters() if p.requires_grad]
+    optimiser = torch.optim.AdamW(params, lr=1e-4)
+
+    def step() -> float:
+        optimiser.zero_grad(set_to_none=True)
+        total = loss()["total"]
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(params, clip)
+        optimiser.step()
+        return float(total.detach())
+
+    return step

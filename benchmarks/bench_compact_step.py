@@ -21,47 +21,29 @@ import dataclasses
 import os
 
 import torch
-from _bench import interleaved, report, timed_only
+from _bench import interleaved, optimiser_step, report, sim_av2_val_batch, timed_only
 
 from lengthbench.backbones import CONFIGS, build_demo
 from lengthbench.backbones.layers.lane_encoder import set_blank_packing
 from lengthbench.core.method import truncated_loss
 from lengthbench.core.protocol import AV2
-from lengthbench.data.cache import load_split
-from lengthbench.data.sample import collate
 
 TARGET = 1.5
 BATCH = int(os.environ.get("LENGTHBENCH_BENCH_BATCH", "32"))
 CASES = {"per_step": (1, False), "per_5_dense": (5, False), "per_5_packed": (5, None)}
 
 
-def _batch(cache, size: int) -> dict:
-    split = load_split("sim-av2", "val", cache_dir=cache, size=size, log=None)
-    return collate([split[i] for i in range(size)])
-
-
 def _stepper(steps_per_query: int, pack: bool | None, batch: dict):
     torch.manual_seed(0)
     model = build_demo(dataclasses.replace(CONFIGS["compact"], steps_per_query=steps_per_query), t_fut=60)
     set_blank_packing(model.train(), pack)
-    params = list(model.parameters())
-    optimiser = torch.optim.AdamW(params, lr=1e-4)
-
-    def step() -> float:
-        optimiser.zero_grad(set_to_none=True)
-        total = truncated_loss(model, batch, AV2.t_obs, AV2)["total"]
-        total.backward()
-        torch.nn.utils.clip_grad_norm_(params, 5.0)
-        optimiser.step()
-        return float(total.detach())
-
-    return step
+    return optimiser_step(model, lambda: truncated_loss(model, batch, AV2.t_obs, AV2))
 
 
 def test_the_three_steps_run_and_packing_leaves_the_first_loss_alone(tmp_path) -> None:
     """Correctness (default suite): each step gives a finite loss; with the same weights the packed
     and the dense step of the ``bench`` model give the same first loss (float tolerance)."""
-    batch = _batch(tmp_path, 4)
+    batch = sim_av2_val_batch(tmp_path, 4)
     losses = {name: _stepper(*case, batch)() for name, case in CASES.items()}
     assert all(torch.isfinite(torch.tensor(v)) for v in losses.values())
     assert abs(losses["per_5_packed"] - losses["per_5_dense"]) <= 1e-4 * abs(losses["per_5_dense"])
@@ -71,7 +53,7 @@ def test_compact_step_side_by_side(benchmark, tmp_path) -> None:
     """Timed: the three steps interleaved, 7 rounds."""
     timed_only(benchmark)
     torch.set_num_threads(1)
-    batch = _batch(tmp_path, BATCH)
+    batch = sim_av2_val_batch(tmp_path, BATCH)
     steps = {name: _stepper(*case, batch) for name, case in CASES.items()}
     benchmark.pedantic(steps["per_5_packed"], rounds=2, iterations=1, warmup_rounds=1)
     seconds = interleaved(steps, rounds=7, warmup=1)

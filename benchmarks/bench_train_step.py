@@ -21,13 +21,11 @@ from __future__ import annotations
 import os
 
 import torch
-from _bench import interleaved, report, timed_only
+from _bench import interleaved, optimiser_step, report, sim_av2_val_batch, timed_only
 
 from lengthbench.core.config import RunConfig
 from lengthbench.core.method import truncated_loss
 from lengthbench.core.presets import get_preset
-from lengthbench.data.cache import load_split
-from lengthbench.data.sample import collate
 from lengthbench.engine.runner import build_method
 from tapd.schedule import alpha_schedule
 
@@ -45,26 +43,6 @@ def _methods(preset: str):
     return ori, tapd
 
 
-def _batch(cache, size: int) -> dict:
-    split = load_split("sim-av2", "val", cache_dir=cache, size=size, log=None)
-    return collate([split[i] for i in range(size)])
-
-
-def _stepper(module: torch.nn.Module, loss, clip: float):
-    params = [p for p in module.parameters() if p.requires_grad]
-    optimiser = torch.optim.AdamW(params, lr=1e-4)
-
-    def step() -> float:
-        optimiser.zero_grad(set_to_none=True)
-        total = loss()["total"]
-        total.backward()
-        torch.nn.utils.clip_grad_norm_(params, clip)
-        optimiser.step()
-        return float(total.detach())
-
-    return step
-
-
 def _steps(ori, tapd, batch: dict, clip: float) -> dict:
     protocol = ori.protocol
     naive_lengths = tapd.lengths
@@ -73,9 +51,12 @@ def _steps(ori, tapd, batch: dict, clip: float) -> dict:
         losses = [truncated_loss(tapd.oaf.backbone, batch, n, protocol)["total"] for n in naive_lengths]
         return {"total": torch.stack(losses).sum()}
 
-    return {"ori": _stepper(ori.backbone, lambda: truncated_loss(ori.backbone, batch, protocol.t_obs, protocol), clip),
-            "tapd": _stepper(tapd.oaf, lambda: tapd.stage1_loss(batch, epoch=1, step=0), clip),
-            "naive": _stepper(tapd.oaf, naive, clip)}
+    def ori_loss() -> dict:
+        return truncated_loss(ori.backbone, batch, protocol.t_obs, protocol)
+
+    return {"ori": optimiser_step(ori.backbone, ori_loss, clip),
+            "tapd": optimiser_step(tapd.oaf, lambda: tapd.stage1_loss(batch, epoch=1, step=0), clip),
+            "naive": optimiser_step(tapd.oaf, naive, clip)}
 
 
 def test_train_steps_run_and_share_the_lane_encoding(tmp_path) -> None:
@@ -83,7 +64,7 @@ def test_train_steps_run_and_share_the_lane_encoding(tmp_path) -> None:
     stage-1 step encodes the lanes once, for the B windows (not the 5·B stacked rows)."""
     torch.manual_seed(0)
     ori, tapd = _methods("smoke")
-    batch = _batch(tmp_path, 2)
+    batch = sim_av2_val_batch(tmp_path, 2)
     calls = []
     original = tapd.oaf.backbone.encode_lanes
 
@@ -113,7 +94,7 @@ def test_train_step_tapd_vs_ori(benchmark, tmp_path) -> None:
     torch.manual_seed(0)
     preset = get_preset(PRESET)
     ori, tapd = _methods(PRESET)
-    batch = _batch(tmp_path, BATCH)
+    batch = sim_av2_val_batch(tmp_path, BATCH)
     steps = _steps(ori, tapd, batch, preset.grad_clip)
     benchmark.pedantic(steps["tapd"], rounds=2, iterations=1, warmup_rounds=1)
     seconds = interleaved(steps, rounds=5, warmup=1)
