@@ -277,3 +277,16 @@ def test_drop_training_state_keeps_done_runs_usable_and_partial_runs_resumable(t
     # the done run is still evaluated from its model.pt
     assert main(["eval", "--record", str(done / "record.json"), "--lengths", "5", "--cache-dir", cache,
                  "--device", "cpu"]) == 0
+
+
+def test_the_revisions_that_trained_a_run_reach_the_tables_index() -> None:
+    from lengthbench.reporting.tables.output import provenance_lines
+
+    segments = [{"from_update": 0, "git_revision": "aaaa1111", "to_update": 6},
+                {"from_update": 6, "git_revision": "bbbb2222", "to_update": 9}]
+    training = {"models": {"backbone": {"stages": [{"stage": "main", "segments": segments}]}}}
+    resumed = _record(git_revision="bbbb2222", training=training)
+    assert resumed.training_revisions() == ["aaaa1111", "bbbb2222"]
+    assert _record().training_revisions() == [], "a record written before segments has none"
+    (line,) = provenance_lines([resumed])
+    assert line.endswith("git bbbb2222 (training also from aaaa1111)")

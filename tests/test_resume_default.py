@@ -82,6 +82,10 @@ def _loaded(record) -> dict[str, bool]:
     return {s["stage"]: s["loaded"] for model in record.training["models"].values() for s in model["stages"]}
 
 
+def _segments(record) -> dict[str, list[dict]]:
+    return {s["stage"]: s["segments"] for model in record.training["models"].values() for s in model["stages"]}
+
+
 def _logged_steps(folder: Path, stage: str) -> list[int]:
     with (folder / "logs" / f"{stage}.csv").open(newline="") as handle:
         return [int(row["step"]) for row in csv.DictReader(handle)]
@@ -99,6 +103,12 @@ def test_a_rerun_without_flags_continues_a_stopped_run(uninterrupted, cache, tmp
     assert any(line.startswith("[len10] already trained") for line in said)
     assert any(line.startswith("[len50] resuming from") and "--restart starts over" in line for line in said)
     assert _logged_steps(folder, "len10") == [1, 2, 3, 4] and _logged_steps(folder, "len50") == [1, 2, 3, 4]
+    segments = _segments(record)
+    assert [len(segments["len10"]), len(segments["len50"])] == [1, 2], "one segment per process that trained"
+    first, second = segments["len50"]
+    assert first["from_update"] == 0 and 0 < first["to_update"] == second["from_update"] < second["to_update"] == 4
+    assert all(isinstance(s["git_revision"], str) and s["git_revision"] for s in (first, second))
+    assert {name: len(v) for name, v in _segments(uninterrupted).items()} == {"len10": 1, "len50": 1}
 
 
 def test_restart_deletes_the_old_state_and_trains_anew(uninterrupted, cache, tmp_path, monkeypatch,

@@ -31,6 +31,9 @@ class StageProgress:
             "minADE_6", "minFDE_6"}``, ``updates``/``samples`` counted within the stage (empty when
             the stage has no val curve).
         loaded: the stage was found trained (``--resume``), its counts read from its checkpoint.
+        segments: one per process that trained the stage (the first start and each resume):
+            ``{"from_update", "git_revision"}``, so a run continued across sessions says which code
+            took which updates (the record adds each one's ``to_update``).
     """
 
     stage: str
@@ -45,6 +48,7 @@ class StageProgress:
     val_seconds: float = 0.0
     val_curve: list[dict[str, Any]] = field(default_factory=list)
     loaded: bool = False
+    segments: list[dict[str, Any]] = field(default_factory=list)
 
     @classmethod
     def start(cls, budget: StageBudget, saved: Optional[Mapping[str, Any]] = None) -> "StageProgress":
@@ -54,18 +58,29 @@ class StageProgress:
             if saved and key in saved:
                 setattr(progress, key, type(getattr(progress, key))(saved[key]))
         progress.val_curve = [dict(point) for point in (saved or {}).get("val_curve", [])]
+        progress.segments = [dict(segment) for segment in (saved or {}).get("segments", [])]
         return progress
+
+    def begin_segment(self, revision: str) -> None:
+        """Training (re)starts here, at ``self.updates``, from code ``revision``; a segment that took
+        no update yet is replaced."""
+        if self.segments and self.segments[-1]["from_update"] == self.updates:
+            self.segments.pop()
+        self.segments.append({"from_update": self.updates, "git_revision": revision})
 
     def state(self) -> dict[str, Any]:
         """What a checkpoint keeps (plain numbers, lists and dicts: loadable with ``weights_only``)."""
         return {"updates": self.updates, "batches": self.batches, "samples": self.samples,
                 "seconds": self.seconds, "val_seconds": self.val_seconds,
-                "val_curve": [dict(point) for point in self.val_curve]}
+                "val_curve": [dict(point) for point in self.val_curve],
+                "segments": [dict(segment) for segment in self.segments]}
 
     def stage_entry(self, steps_per_epoch: int) -> dict[str, Any]:
         """The stage's line in the record."""
-        entry = {k: v for k, v in asdict(self).items() if k not in ("model", "deployed", "val_curve")}
+        entry = {k: v for k, v in asdict(self).items() if k not in ("model", "deployed", "val_curve", "segments")}
         entry["epochs"] = round(self.batches / steps_per_epoch, 6)
+        ends = [segment["from_update"] for segment in self.segments[1:]] + [self.updates]
+        entry["segments"] = [{**segment, "to_update": end} for segment, end in zip(self.segments, ends)]
         entry["seconds"], entry["val_seconds"] = round(self.seconds, 3), round(self.val_seconds, 3)
         return entry
 

@@ -117,9 +117,11 @@ class RunRecord:
     ``world_size``, ``warmup_fraction`` and ``models``: per trained model (``"oaf"``, ``"tbm"``,
     ``"backbone"``, ``"len10"`` …) ``deployed`` (a forecaster at evaluation, or auxiliary),
     ``updates``, ``samples``, ``seconds``, ``val_seconds``, its ``stages`` (each with its planned and
-    taken updates, batches, samples, epochs and seconds) and its ``val_curve`` (one point per epoch:
-    stage, epoch, updates, samples, obs_len, minADE_6, minFDE_6). ``{}`` for a run that trains
-    nothing and in records written before schema 3.
+    taken updates, batches, samples, epochs and seconds, and its ``segments``: which code revision
+    trained which updates, one per process that trained it) and its ``val_curve`` (one point per
+    epoch: stage, epoch, updates, samples, obs_len, minADE_6, minFDE_6). ``{}`` for a run that trains
+    nothing and in records written before schema 3. ``git_revision`` is the code that wrote the
+    record (and evaluated the model).
     """
 
     method: str
@@ -148,6 +150,17 @@ class RunRecord:
             self.config_hash = config_hash(self.config)
         self.metrics = {int(k): dict(v) for k, v in self.metrics.items()}
         self.backfill_metrics = {int(k): dict(v) for k, v in self.backfill_metrics.items()}
+
+    def training_revisions(self) -> list[str]:
+        """The code revisions that trained the run, in the order they trained (from the stages'
+        ``segments``; empty for a record written before segments were recorded)."""
+        revisions: list[str] = []
+        for model in self.training.get("models", {}).values():
+            for stage in model.get("stages", []):
+                for segment in stage.get("segments", []):
+                    if segment.get("git_revision") not in revisions:
+                        revisions.append(segment.get("git_revision"))
+        return revisions
 
     @property
     def run_id(self) -> str:

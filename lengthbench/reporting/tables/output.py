@@ -44,6 +44,9 @@ def provenance_lines(records: Sequence[RunRecord]) -> list[str]:
         seeds = ",".join(str(r.seed) for r in group.records)
         dates = sorted({r.created_at[:10] for r in group.records})
         revisions = sorted({str(r.git_revision)[:12] for r in group.records})
+        trained_by = sorted({str(rev)[:12] for r in group.records for rev in r.training_revisions()} - set(revisions))
+        if trained_by:
+            revisions.append(f"(training also from {' '.join(trained_by)})")
         setup = group.setup
         budget = f", budget {setup.budget or 'not recorded'}" if setup is not None else ""
         lines.append(f"- {group.dataset} / {group.method}: config {group.config_hash}, preset "
