@@ -245,8 +245,7 @@ class _TaPDBase(Method):
         """TBM on every short length of every window at once: the stacked views (``views.full``
         holds the targets) and the TBM's output on their truncated rows."""
         views = stack_views(batch, lengths, self.protocol)
-        lanes = repeat_lanes(self.tbm.encode_lanes(batch), views.num_views)
-        return views, self.tbm(views.batch, views.obs_len, lanes=lanes)
+        return views, self.tbm(views.batch, views.obs_len, lanes=views.shared_lanes(self.tbm))
 
     def stage2_loss(self, batch: dict, epoch: int, step: int) -> dict[str, Tensor]:
         """``Σ_{τ<H} (L_reg^τ + L_cls^τ)`` of the TBM on the short trained lengths."""

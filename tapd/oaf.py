@@ -33,7 +33,7 @@ from typing import Sequence
 from torch import Tensor, nn
 
 from lengthbench.backbones.base import DecoderOutput, LaneEncoding, ObsLen, SceneEncoding
-from lengthbench.backbones.multilength import StackedViews, repeat_lanes, stack_views
+from lengthbench.backbones.multilength import StackedViews, stack_views
 from lengthbench.core.method import MethodContext, build_backbone
 from lengthbench.core.protocol import TruncationProtocol
 
@@ -88,9 +88,8 @@ class OAF(nn.Module):
         ``batch`` holds B full-history windows; the result has ``L·B`` rows, length-major.
         """
         lengths = tuple(sorted(set(lengths))) if lengths is not None else self.lengths
-        lanes = repeat_lanes(self.backbone.encode_lanes(batch), len(lengths))
         views = stack_views(batch, lengths, self.protocol)
-        encoding = self.backbone.encode(views.batch, views.obs_len, lanes=lanes)
+        encoding = self.backbone.encode(views.batch, views.obs_len, lanes=views.shared_lanes(self.backbone))
         return StackedForward(views=views, encoding=encoding, output=self.backbone.decode(encoding), lengths=lengths)
 
     def loss(self, batch: dict, output: DecoderOutput) -> dict[str, Tensor]:

@@ -11,6 +11,8 @@ equals truncation in every backbone, one pass over the stacked batch equals one 
 tensor back into ``[V, B, …]``, ``view_batch``/``view_output`` slice one view's rows out of the
 batch or a decoder output, and ``per_view_losses`` runs a loss on each view. ``concat_batches``
 stacks batches that were built separately (TaPD's completed histories next to native ones).
+``shared_lanes`` encodes the lanes once for all views (they do not depend on the length): every
+stacked pass uses it.
 """
 
 from __future__ import annotations
@@ -144,6 +146,13 @@ class StackedViews:
     def per_view_losses(self, loss: Callable[[dict, DecoderOutput], T], output: DecoderOutput) -> list[T]:
         """``[loss(view v's batch, view v's output) for v]``."""
         return per_view_losses(loss, self.batch, output, self.num_views)
+
+    def shared_lanes(self, encoder: Any) -> LaneEncoding:
+        """The views' lane encoding (``[R, M, D]`` tokens, ``[R, M]`` mask): ``encoder.encode_lanes``
+        of the B windows once, repeated for every view. Lanes do not depend on the observation
+        length, so this equals encoding them per row (same values; a lane-encoder dropout draws
+        one mask per window instead of one per view) at 1/V of the cost; pass it as ``lanes=``."""
+        return repeat_lanes(encoder.encode_lanes(slice_batch(self.full, self.rows(0))), self.num_views)
 
 
 def per_view_losses(loss: Callable[[dict, DecoderOutput], T], batch: dict, output: DecoderOutput,
