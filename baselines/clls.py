@@ -9,7 +9,8 @@ Everything else is a choice ([P] in specs/baselines.md §4):
 * Views: per scenario the full window (``t_obs`` steps) plus ``truncated_views`` (default 2)
   truncated windows (stacked by ``lengthbench.backbones.multilength.stack_views``) with the same
   end, their lengths drawn per sample, distinct, from the run's
-  training lengths shorter than ``t_obs``; all views in one forward (per-sample ``obs_len``).
+  training lengths shorter than ``t_obs``; all views in one forward (per-sample ``obs_len``; the lanes,
+  which do not depend on the length, encoded once per window and shared by its views).
 * Embedding: ``z = normalize(g(h_focal))`` with h_focal the focal token after the scene encoder and
   g a 2-layer projection head D → 2D → D with GELU (128 → 256 → 128 at DeMo's paper size), used in
   training only (not part of ``inference_module``).

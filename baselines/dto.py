@@ -19,7 +19,8 @@ Choices where the paper is silent ([P] in the spec):
 * The student is **initialised from the teacher** (option ``init_from_teacher``), so its modes
   correspond to the teacher's by index and outputs can be matched mode by mode.
 * Student lengths: every training length, the full one included; each batch is stacked once per
-  length (one forward, per-sample ``obs_len``). The teacher sees the same sample at full length:
+  length (one forward, per-sample ``obs_len``; the lanes encoded once per window and shared by its
+  copies, as they do not depend on the length). The teacher sees the same sample at full length:
   same end time, same agents and lanes, so tokens and attention maps align one to one.
 * Loss: ``L_backbone(student, mean over copies) + λ_enc·MSE(H_s, sg H_t) +
   λ_dec·[SmoothL1(Ŷ_s, sg Ŷ_t) + KL(sg π_t ‖ π_s) + Σ_layers KL(sg A_t ‖ A_s)]`` with

@@ -10,7 +10,8 @@ Choices where the paper is silent or does not apply ([P] in the spec):
 
 * Lengths: the run's training lengths (the protocol's by default: 10…50 on AV2, 5…20 on AV1),
   not the paper's three (S/M/L). Every copy of a sample ends at the same time (same agents, same
-  frame), batched in one forward pass with a per-sample ``obs_len`` (masking equals truncation).
+  frame), batched in one forward pass with a per-sample ``obs_len`` (masking equals truncation); the
+  lanes, which do not depend on the length, are encoded once per window and shared by its copies.
 * Length-specific norms: ``build_backbone(context, norm_lengths=train_lengths)`` (DeMo's encoder
   norms become ``LengthNorm``: ``norm_f``, the scene blocks' ``norm1``/``norm2`` and the final
   ``norm``; the decoder stays shared).
