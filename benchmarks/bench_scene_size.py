@@ -9,9 +9,10 @@ feature builder sorts agents (focal first) and lanes by distance, so keeping the
 and ``L`` lanes of a batch is what ``max_agents = A`` / ``max_lanes = L`` would have kept; every
 other lane point stands in for resampling to half the points (same tensor sizes, so the same cost).
 
-Target: the cut that a 3-hour sweep would need. A sweep of the 10 methods × 3 seeds is about 66
-Ori-runs (``docs/benchmark.md``); 3 hours of both cores leave about 330 core-seconds per run, i.e.
-about 10 ms per update at U = 32,000 against today's 0.10–0.14 s: a step at least 10× cheaper.
+Target: the cut that a 3-hour sweep would need. A sweep of the 10 methods × 3 seeds is about 80
+Ori-runs (``docs/benchmark.md``); 3 hours of both cores leave about 270 core-seconds per run, i.e.
+about 8 ms per update at U = 32,000 against today's 0.10–0.14 s: a step more than 10× cheaper
+(10× is the target line).
 The benchmark reports the smallest cut's ratio against the full scenes; it shows how far scene
 size alone goes (the decoder and the agent encoder's 50-step scan do not shrink with it).
 """

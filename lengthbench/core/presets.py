@@ -14,11 +14,12 @@
   other method was run at this preset) by the doubling check in ``leaderboards/sizing`` and
   ``docs/benchmark.md``: each budget U its own full schedule, U and 2U compared; a converged budget
   gains < 3 % when doubled. ``epochs`` = 128 (U = 32,000 updates on sim-av2's 250 steps per
-  epoch; sim-av1 128 × 187): 16,000 → 32,000 still gained about 9 %; halfway through its own doubling (64,000) the
-  val error is already 5.4 % lower, so 32,000 is not converged either (the check is open). An Ori step
-  costs 0.10–0.11 s on one core at batch 32 (``quick``'s small DeMo: 0.42–0.46 s at batch 16,
-  same machine), so one seed of the 10 methods is about 22 Ori-runs of U updates (about 72 min
-  each at U = 32,000).
+  epoch; sim-av1 128 × 187): 16,000 → 32,000 still gained about 9 %, and its own doubling (64,000) ends
+  4.5 % lower with a 22.6 % length gap that 32,000 does not yet show, so **32,000 fails the
+  criterion**; it stays here only until an lr 8e-3 sizing run decides between lr 8e-3 at 32,000 and
+  4e-3 at 64,000 (``docs/benchmark.md``). An Ori step costs 0.10–0.11 s on one core at batch 32
+  (``quick``'s small DeMo: 0.42–0.46 s at batch 16, same machine), so one seed of the 10 methods is
+  about 27 Ori-runs of U updates (about 72 min each at U = 32,000).
 - ``paper``: the TaPD paper's settings (60 epochs, AdamW lr 6e-4, weight decay 0.01, batch 16,
   150 m radius, ``paper``-size DeMo). Warm-up (10 epochs), cosine floor (1e-5) and gradient
   clipping (5.0) are not given by the TaPD paper and follow DeMo's code.
