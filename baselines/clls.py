@@ -153,7 +153,7 @@ class CLLS(Method):
         size = int(batch["agent_hist_pos"].shape[0])
         grid = draw_view_lengths(self.protocol.t_obs, self.pool, self.views, size, batch["agent_hist_pos"].device)
         views = stack_views(batch, grid, self.protocol)
-        encoding = self.backbone.encode(views.batch, views.obs_len, lanes=views.shared_lanes(self.backbone))
+        encoding = self.backbone.encode(views.batch, views.obs_len, lanes=views.encode_lanes_once(self.backbone))
         terms = dict(self.backbone.loss(views.batch, self.backbone.decode(encoding)))
         z = views.split(self.head(encoding.focal))  # [1 + views, B, D]
         contrast = multi_view_nt_xent(z, float(self.options["tau"]))

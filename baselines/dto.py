@@ -192,7 +192,7 @@ class DTO(Method):
             t_out = self.teacher.decode(t_enc, return_attention=True)
 
         views = stack_views(batch, self.lengths, self.protocol)
-        s_enc = self.student.encode(views.batch, views.obs_len, lanes=views.shared_lanes(self.student))
+        s_enc = self.student.encode(views.batch, views.obs_len, lanes=views.encode_lanes_once(self.student))
         with attention_dropout_off(self.student):
             s_out = self.student.decode(s_enc, return_attention=True)
         terms = dict(self.student.loss(views.batch, s_out))

@@ -161,7 +161,7 @@ class FLN(Method):
         """
         stacked = stack_views(batch, self.lengths, self.protocol)
         views = stacked.num_views
-        raw = self.net.encode_raw(stacked.batch, stacked.obs_len, stacked.shared_lanes(self.net.backbone))
+        raw = self.net.encode_raw(stacked.batch, stacked.obs_len, stacked.encode_lanes_once(self.net.backbone))
         output = self.net.decode(self.net.embed(raw))
         terms = sum_terms(stacked.per_view_losses(self.net.loss, output))  # Σ_v of each backbone term
         if views > 1:  # view views-1 is the longest length (lengths ascend)

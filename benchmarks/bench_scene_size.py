@@ -27,6 +27,7 @@ from _bench import interleaved, optimiser_step, report, sim_av2_val_batch, timed
 from lengthbench.backbones import CONFIGS, build_demo
 from lengthbench.core.method import truncated_loss
 from lengthbench.core.protocol import AV2
+from lengthbench.data.sample import cut_slots
 
 TARGET = 10.0
 BATCH = int(os.environ.get("LENGTHBENCH_BENCH_BATCH", "32"))
@@ -36,15 +37,9 @@ CUTS = {"full": (None, None, 1), "16a_64l": (16, 64, 1), "16a_32l": (16, 32, 1),
 
 
 def cut_scenes(batch: dict, agents: int | None, lanes: int | None, point_stride: int) -> dict:
-    """``batch`` with its first ``agents`` agent slots, first ``lanes`` lane slots and every
-    ``point_stride``-th lane point (``agent_*``: ``[B, N, ...]`` → ``[B, agents, ...]``; ``lane_*``:
-    ``[B, M, ...]`` → ``[B, lanes, ...]``; ``lane_points`` ``[B, M, P, 2]`` → ``[B, lanes, P / stride, 2]``)."""
-    out = dict(batch)
-    for key, value in batch.items():
-        if key.startswith("agent_"):
-            out[key] = value[:, :agents]
-        elif key.startswith("lane_"):
-            out[key] = value[:, :lanes]
+    """``batch`` cut to its first ``agents`` agent and ``lanes`` lane slots (``cut_slots``) and every
+    ``point_stride``-th lane point (``lane_points`` ``[B, M, P, 2]`` → ``[B, lanes, P / stride, 2]``)."""
+    out = cut_slots(batch, agents, lanes)
     for key in ("lane_points", "lane_valid"):
         out[key] = out[key][:, :, ::point_stride]
     return out

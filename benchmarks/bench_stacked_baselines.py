@@ -1,12 +1,12 @@
 """The stacked baselines' training steps (FLN, CLLS, DTO's student) with the lanes encoded once per
-window (``StackedViews.shared_lanes``) against once per stacked row, beside Ori's step.
+window (``StackedViews.encode_lanes_once``) against once per stacked row, beside Ori's step.
 
     OMP_NUM_THREADS=1 python -m pytest benchmarks/bench_stacked_baselines.py --benchmark-enable -s -p no:cacheprovider
 
 One optimiser step (zero_grad, loss, backward, clip at the preset's 5.0, AdamW) of each method's
 trained module on the same batch of built-in ``sim-av2`` val scenes, interleaved: ``ori``; and for
 each of ``fln`` (5 lengths), ``clls`` (its views) and ``dto`` (the student on 5 lengths; the frozen
-teacher's pass included) the ``shared`` step and the ``per_row`` one (``shared_lanes`` returning
+teacher's pass included) the ``shared`` step and the ``per_row`` one (``encode_lanes_once`` returning
 None, so each of the V·B rows encodes its own lanes — the code before the change). Same values
 either way (``tests/test_shared_lanes.py``). ``LENGTHBENCH_BENCH_PRESET`` picks the preset
 (default ``bench``: compact DeMo, batch 32).
@@ -52,14 +52,14 @@ def _loss_and_module(method):
 
 def _per_row(step):
     """``step`` with every stacked row encoding its own lanes."""
-    shared = StackedViews.shared_lanes
+    shared = StackedViews.encode_lanes_once
 
     def call():
-        StackedViews.shared_lanes = lambda self, encoder: None
+        StackedViews.encode_lanes_once = lambda self, encoder: None
         try:
             return step()
         finally:
-            StackedViews.shared_lanes = shared
+            StackedViews.encode_lanes_once = shared
 
     return call
 

@@ -245,7 +245,7 @@ class _TaPDBase(Method):
         """TBM on every short length of every window at once: the stacked views (``views.full``
         holds the targets) and the TBM's output on their truncated rows."""
         views = stack_views(batch, lengths, self.protocol)
-        return views, self.tbm(views.batch, views.obs_len, lanes=views.shared_lanes(self.tbm))
+        return views, self.tbm(views.batch, views.obs_len, lanes=views.encode_lanes_once(self.tbm))
 
     def stage2_loss(self, batch: dict, epoch: int, step: int) -> dict[str, Tensor]:
         """``Σ_{τ<H} (L_reg^τ + L_cls^τ)`` of the TBM on the short trained lengths."""

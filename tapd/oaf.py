@@ -89,7 +89,7 @@ class OAF(nn.Module):
         """
         lengths = tuple(sorted(set(lengths))) if lengths is not None else self.lengths
         views = stack_views(batch, lengths, self.protocol)
-        encoding = self.backbone.encode(views.batch, views.obs_len, lanes=views.shared_lanes(self.backbone))
+        encoding = self.backbone.encode(views.batch, views.obs_len, lanes=views.encode_lanes_once(self.backbone))
         return StackedForward(views=views, encoding=encoding, output=self.backbone.decode(encoding), lengths=lengths)
 
     def loss(self, batch: dict, output: DecoderOutput) -> dict[str, Tensor]:

@@ -290,3 +290,23 @@ def test_the_revisions_that_trained_a_run_reach_the_tables_index() -> None:
     assert _record().training_revisions() == [], "a record written before segments has none"
     (line,) = provenance_lines([resumed])
     assert line.endswith("git bbbb2222 (training also from aaaa1111)")
+
+
+def test_segments_of_old_checkpoints_and_of_processes_that_took_no_update() -> None:
+    from types import SimpleNamespace
+
+    from lengthbench.engine.progress import StageProgress
+
+    budget = SimpleNamespace(stage="main", model="backbone", deployed=True, updates=10, updates_per_batch=1)
+    old = StageProgress.start(budget, {"updates": 6, "batches": 6})  # a checkpoint from before segments
+    old.begin_segment("rev2")
+    old.updates = 10
+    assert old.stage_entry(5)["segments"] == [{"from_update": 0, "git_revision": "unknown", "to_update": 6},
+                                              {"from_update": 6, "git_revision": "rev2", "to_update": 10}]
+    finished = StageProgress.start(budget, old.state())  # killed after its last update, rerun
+    finished.begin_segment("rev3")
+    assert [s["git_revision"] for s in finished.stage_entry(5)["segments"]] == ["unknown", "rev2"]
+    fresh = StageProgress.start(budget)
+    fresh.begin_segment("rev1")
+    fresh.begin_segment("rev1b")  # restarted before its first update: the empty segment is replaced
+    assert fresh.segments == [{"from_update": 0, "git_revision": "rev1b"}]

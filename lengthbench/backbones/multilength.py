@@ -11,7 +11,7 @@ equals truncation in every backbone, one pass over the stacked batch equals one 
 tensor back into ``[V, B, …]``, ``view_batch``/``view_output`` slice one view's rows out of the
 batch or a decoder output, and ``per_view_losses`` runs a loss on each view. ``concat_batches``
 stacks batches that were built separately (TaPD's completed histories next to native ones).
-``shared_lanes`` encodes the lanes once for all views (they do not depend on the length): every
+``encode_lanes_once`` encodes the lanes once for all views (they do not depend on the length): every
 stacked pass uses it.
 """
 
@@ -118,12 +118,14 @@ class StackedViews:
         full: the same rows before truncation (targets of what truncation hid, e.g. the TBM's).
         obs_len: ``[R]`` long, each row's observation length.
         num_views: V.
+        windows: the B windows as given (full history, not repeated).
     """
 
     batch: dict
     full: dict
     obs_len: Tensor
     num_views: int
+    windows: dict
 
     @property
     def size(self) -> int:
@@ -147,12 +149,15 @@ class StackedViews:
         """``[loss(view v's batch, view v's output) for v]``."""
         return per_view_losses(loss, self.batch, output, self.num_views)
 
-    def shared_lanes(self, encoder: Any) -> LaneEncoding:
+    def encode_lanes_once(self, encoder: Any) -> LaneEncoding:
         """The views' lane encoding (``[R, M, D]`` tokens, ``[R, M]`` mask): ``encoder.encode_lanes``
-        of the B windows once, repeated for every view. Lanes do not depend on the observation
-        length, so this equals encoding them per row (same values; a lane-encoder dropout draws
-        one mask per window instead of one per view) at 1/V of the cost; pass it as ``lanes=``."""
-        return repeat_lanes(encoder.encode_lanes(slice_batch(self.full, self.rows(0))), self.num_views)
+        of the B windows once, repeated for every view; pass it as ``lanes=``. Lanes do not depend
+        on the observation length, so this equals encoding them per row — same outputs and
+        gradients, also through the lane encoder's BatchNorm in training mode (V identical copies
+        leave the batch mean and variance unchanged; only its running variance's n/(n−1) factor
+        differs, by about 1/n); a lane-encoder dropout draws one mask per window instead of one per
+        view — at 1/V of the cost."""
+        return repeat_lanes(encoder.encode_lanes(self.windows), self.num_views)
 
 
 def per_view_losses(loss: Callable[[dict, DecoderOutput], T], batch: dict, output: DecoderOutput,
@@ -178,4 +183,5 @@ def stack_views(batch: dict, lengths: Sequence[int] | Tensor, protocol: Truncati
     views = int(lengths.shape[0])
     obs_len = lengths.reshape(-1)
     full = repeat_batch(batch, views)
-    return StackedViews(batch=truncate_batch(full, obs_len, protocol), full=full, obs_len=obs_len, num_views=views)
+    return StackedViews(batch=truncate_batch(full, obs_len, protocol), full=full, obs_len=obs_len, num_views=views,
+                        windows=batch)

@@ -41,8 +41,8 @@ from typing import Any, Final, Sequence
 
 import torch
 
-__all__ = ["TENSOR_KEYS", "META_KEYS", "AGENT_TYPE_IDS", "LANE_TYPE_IDS", "collate", "batch_size", "to_device",
-           "loader_options"]
+__all__ = ["TENSOR_KEYS", "META_KEYS", "AGENT_TYPE_IDS", "LANE_TYPE_IDS", "collate", "cut_slots", "batch_size",
+           "to_device", "loader_options"]
 
 TENSOR_KEYS: Final = (
     "agent_hist_pos", "agent_hist_heading", "agent_hist_vel", "agent_hist_valid",
@@ -78,14 +78,24 @@ def collate(samples: Sequence[dict], crop: bool = True) -> dict:
     if crop:
         agents = max(int(batch["agent_mask"].sum(dim=1).max()), 1)
         lanes = max(int(batch["lane_mask"].sum(dim=1).max()), 1)
-        for key in TENSOR_KEYS:
-            if key.startswith("agent_"):
-                batch[key] = batch[key][:, :agents]
-            elif key.startswith("lane_"):
-                batch[key] = batch[key][:, :lanes]
+        batch = cut_slots(batch, agents, lanes)
     for key in META_KEYS:
         batch[key] = [s.get(key, "") for s in samples]
     return batch
+
+
+def cut_slots(batch: dict, agents: int | None, lanes: int | None) -> dict:
+    """``batch`` with its first ``agents`` agent slots and first ``lanes`` lane slots (None keeps
+    all): every ``agent_*`` tensor ``[B, N, …]`` → ``[B, agents, …]``, every ``lane_*`` one
+    ``[B, M, …]`` → ``[B, lanes, …]``; other entries as they are. Slots are sorted (focal first,
+    then by distance), so the first ones are the nearest."""
+    out = dict(batch)
+    for key, value in batch.items():
+        if key.startswith("agent_") and isinstance(value, torch.Tensor):
+            out[key] = value[:, :agents]
+        elif key.startswith("lane_") and isinstance(value, torch.Tensor):
+            out[key] = value[:, :lanes]
+    return out
 
 
 def batch_size(batch: dict) -> int:

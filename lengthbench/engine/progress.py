@@ -33,7 +33,8 @@ class StageProgress:
         loaded: the stage was found trained (``--resume``), its counts read from its checkpoint.
         segments: one per process that trained the stage (the first start and each resume):
             ``{"from_update", "git_revision"}``, so a run continued across sessions says which code
-            took which updates (the record adds each one's ``to_update``).
+            took which updates (the record adds each one's ``to_update`` and leaves out a process
+            that took none; updates from a checkpoint older than segments count as ``"unknown"``).
     """
 
     stage: str
@@ -59,6 +60,8 @@ class StageProgress:
                 setattr(progress, key, type(getattr(progress, key))(saved[key]))
         progress.val_curve = [dict(point) for point in (saved or {}).get("val_curve", [])]
         progress.segments = [dict(segment) for segment in (saved or {}).get("segments", [])]
+        if progress.updates and not progress.segments:  # a checkpoint from before segments were kept
+            progress.segments = [{"from_update": 0, "git_revision": "unknown"}]
         return progress
 
     def begin_segment(self, revision: str) -> None:
@@ -80,7 +83,8 @@ class StageProgress:
         entry = {k: v for k, v in asdict(self).items() if k not in ("model", "deployed", "val_curve", "segments")}
         entry["epochs"] = round(self.batches / steps_per_epoch, 6)
         ends = [segment["from_update"] for segment in self.segments[1:]] + [self.updates]
-        entry["segments"] = [{**segment, "to_update": end} for segment, end in zip(self.segments, ends)]
+        entry["segments"] = [{**segment, "to_update": end} for segment, end in zip(self.segments, ends)
+                             if end > segment["from_update"]]  # a process that took no update trained nothing
         entry["seconds"], entry["val_seconds"] = round(self.seconds, 3), round(self.val_seconds, 3)
         return entry
 

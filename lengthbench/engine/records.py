@@ -14,6 +14,7 @@ a checkpoint that is not the one the run wrote is refused (``RunRecord.verified_
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import hashlib
 import json
 import math
@@ -86,6 +87,14 @@ def git_revision(cwd: str | os.PathLike | None = None) -> str:
     return rev + ("-dirty" if dirty else "")
 
 
+@functools.cache
+def loaded_revision() -> str:
+    """The revision of the code this process runs: ``git_revision()`` of the package, read once —
+    ``run_method`` reads it when a run starts — so that a commit landing while a long run trains is
+    not credited with the run (records and training segments use this, not the tree's HEAD)."""
+    return git_revision()
+
+
 def package_versions() -> dict[str, str]:
     """Versions of the packages that can change a number."""
     import platform
@@ -120,8 +129,8 @@ class RunRecord:
     taken updates, batches, samples, epochs and seconds, and its ``segments``: which code revision
     trained which updates, one per process that trained it) and its ``val_curve`` (one point per
     epoch: stage, epoch, updates, samples, obs_len, minADE_6, minFDE_6). ``{}`` for a run that trains
-    nothing and in records written before schema 3. ``git_revision`` is the code that wrote the
-    record (and evaluated the model).
+    nothing and in records written before schema 3. ``git_revision`` is the code of the process that
+    wrote the record (and evaluated the model).
     """
 
     method: str
@@ -132,7 +141,7 @@ class RunRecord:
     metrics: dict[int, dict[str, float]] = field(default_factory=dict)
     backfill_metrics: dict[int, dict[str, float]] = field(default_factory=dict)
     config_hash: str = ""
-    git_revision: str = field(default_factory=git_revision)
+    git_revision: str = field(default_factory=loaded_revision)
     versions: dict[str, str] = field(default_factory=package_versions)
     timings: dict[str, float] = field(default_factory=dict)
     training: dict[str, Any] = field(default_factory=dict)
@@ -152,8 +161,9 @@ class RunRecord:
         self.backfill_metrics = {int(k): dict(v) for k, v in self.backfill_metrics.items()}
 
     def training_revisions(self) -> list[str]:
-        """The code revisions that trained the run, in the order they trained (from the stages'
-        ``segments``; empty for a record written before segments were recorded)."""
+        """The code revisions that trained the run (from the stages' ``segments``), each once, in the
+        order first seen going model by model and stage by stage; empty for a record written
+        before segments were recorded."""
         revisions: list[str] = []
         for model in self.training.get("models", {}).values():
             for stage in model.get("stages", []):

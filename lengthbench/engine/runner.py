@@ -35,7 +35,7 @@ from lengthbench.core.registry import BACKBONES, DATASETS, METHODS
 from lengthbench.engine.distributed import barrier, broadcast_from_rank0
 from lengthbench.engine.evaluate import evaluate
 from lengthbench.engine.locks import run_lock
-from lengthbench.engine.records import ResultStore, RunRecord, config_hash, file_sha256
+from lengthbench.engine.records import ResultStore, RunRecord, config_hash, file_sha256, loaded_revision
 from lengthbench.engine.trainer import (
     CHECKPOINT_VERSION,
     Trainer,
@@ -198,6 +198,7 @@ def run_method(spec: RunConfig, log=say) -> RunRecord:
     continues from the run folder's checkpoints (``spec.resume``, the default), or, with
     ``spec.resume=False`` (``--restart``), starts over after ``remove_training_state``.
     """
+    loaded_revision()  # the code this process runs, read before anything can land in the tree
     method, dataset, preset, config = build_method(spec)
     protocol = dataset.protocol
     lengths = spec.lengths or protocol.lengths

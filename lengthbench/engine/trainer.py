@@ -56,7 +56,7 @@ from lengthbench.engine.distributed import ReplicaSync, dist_info, gather_to_ran
 from lengthbench.engine.evaluate import evaluate
 from lengthbench.engine.optim import LRSchedule, param_groups, warmup_cosine_lr
 from lengthbench.engine.progress import StageProgress, training_record
-from lengthbench.engine.records import git_revision
+from lengthbench.engine.records import loaded_revision
 from lengthbench.engine.step_log import StepLog, natural_key
 from lengthbench.engine.trainer_protocol import TrainTask
 
@@ -293,7 +293,7 @@ class EpochTrainer:
             if self.world > 1:  # equal weights, independent dropout: every rank its own RNG stream
                 seed_everything(self.seed + RANK_SEED_STRIDE * self.rank)
 
-        progress.begin_segment(git_revision())
+        progress.begin_segment(loaded_revision())
         run.step = start_epoch * steps_per_epoch + start_step
         self.step_log.truncate(stage, run.step)
         started = time.perf_counter()
