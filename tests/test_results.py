@@ -310,3 +310,17 @@ def test_segments_of_old_checkpoints_and_of_processes_that_took_no_update() -> N
     fresh.begin_segment("rev1")
     fresh.begin_segment("rev1b")  # restarted before its first update: the empty segment is replaced
     assert fresh.segments == [{"from_update": 0, "git_revision": "rev1b"}]
+
+
+def test_a_record_names_the_revision_the_process_loaded_not_a_later_head(monkeypatch) -> None:
+    """A commit landing while a run trains must not be credited with it: the revision is read once."""
+    from lengthbench.engine import records
+
+    records.loaded_revision.cache_clear()
+    monkeypatch.setattr(records, "git_revision", lambda cwd=None: "rev-loaded")
+    try:
+        assert records.loaded_revision() == "rev-loaded"
+        monkeypatch.setattr(records, "git_revision", lambda cwd=None: "rev-landed-later")
+        assert _record().git_revision == "rev-loaded"
+    finally:
+        records.loaded_revision.cache_clear()
