@@ -70,7 +70,10 @@ class RunStatus:
         state: ``done`` | ``partial`` | ``running`` | ``invalid`` (or a record's own non-complete status).
         preset: the record's preset name (None without a record, or for methods that train nothing).
         stages: the stages found in ``checkpoints/`` and ``logs/``, by name.
-        wall_s: the record's ``timings["total_s"]`` (None without a record).
+        wall_s: the record's ``timings["total_s"]``: the wall time of the process that wrote it (None
+            without a record); a run resumed by later processes took longer, see ``train_s``.
+        train_s: training seconds of every model the record lists, summed over all the processes
+            that trained them (the record's ``training["models"][name]["seconds"]``; None if it lists none).
         updated: UTC time of the newest file in the folder (ISO 8601).
         lengths: the lengths the record holds; eval_sets: how many eval sets are stored beside it.
         problem: why a record is ``invalid``.
@@ -85,6 +88,7 @@ class RunStatus:
     preset: Optional[str] = None
     stages: tuple[StageState, ...] = ()
     wall_s: Optional[float] = None
+    train_s: Optional[float] = None
     updated: Optional[str] = None
     lengths: tuple[int, ...] = ()
     eval_sets: int = 0
@@ -170,6 +174,12 @@ def _lock_is_held(run_dir: Path) -> bool:
     return True
 
 
+def _training_seconds(record: RunRecord) -> Optional[float]:
+    models = (record.training or {}).get("models") or {}
+    seconds = [float(m["seconds"]) for m in models.values() if m.get("seconds") is not None]
+    return sum(seconds) if seconds else None
+
+
 def _status(store: ResultStore, dataset: str, method: str, config_hash: str, seed: int, run_dir: Path) -> RunStatus:
     common = dict(dataset=dataset, method=method, config_hash=config_hash, seed=seed, path=run_dir,
                   updated=_newest_write(run_dir), eval_sets=len(list((run_dir / EVAL_FOLDER).glob("*.json"))))
@@ -185,6 +195,7 @@ def _status(store: ResultStore, dataset: str, method: str, config_hash: str, see
     state = "done" if record.status == "complete" else record.status
     wall = record.timings.get("total_s")
     return RunStatus(state=state, preset=preset_name(record), wall_s=float(wall) if wall is not None else None,
+                     train_s=_training_seconds(record),
                      lengths=tuple(sorted(record.metrics)), record=record,
                      stages=_stages(run_dir, record if state == "done" else None), **common)
 

@@ -228,6 +228,8 @@ def test_runs_lists_done_partial_running_and_invalid(tiny_runs, tmp_path, capsys
     statuses = {(s.method, s.run_id): s for s in list_runs(runs)}
     ori = statuses[("ori", done.name)]
     assert ori.state == "done" and ori.preset == "smoke" and ori.seed == 0 and ori.wall_s > 0
+    # training time sums the models' seconds over every process that trained them, not the last one's wall
+    assert ori.train_s == sum(m["seconds"] for m in ori.record.training["models"].values()) > 0
     assert [stage.describe() for stage in ori.stages] == ["main done"] and ori.lengths == (10, 50)
     steps = len((partial / "logs" / "main.csv").read_text().splitlines()) - 1
     assert statuses[("ori", partial.name)].state == "partial"

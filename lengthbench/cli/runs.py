@@ -1,5 +1,6 @@
 """``lengthbench runs``: every run folder with its state (done, partial, running, invalid), stages,
-seed, preset, config hash and wall time (``lengthbench.run_folders.list_runs``); ``--drop-training-state``
+seed, preset, config hash, training time (all processes) and the last process's wall time
+(``lengthbench.run_folders.list_runs``); ``--drop-training-state``
 removes what done runs no longer need (``lengthbench.run_folders.drop_training_state``)."""
 
 from __future__ import annotations
@@ -48,9 +49,11 @@ def format_runs(statuses) -> str:
         if status.problem:
             stages = f"{stages}; {status.problem}"
         rows.append([status.state, status.dataset, status.method, status.config_hash, status.seed,
-                     status.preset or "-", stages, _duration(status.wall_s), len(status.lengths) or "-",
+                     status.preset or "-", stages, _duration(status.train_s), _duration(status.wall_s),
+                     len(status.lengths) or "-",
                      status.eval_sets or "-", status.updated or "-"])
-    headers = ["state", "dataset", "method", "hash", "seed", "preset", "stages", "wall", "lengths", "evals", "updated"]
+    headers = ["state", "dataset", "method", "hash", "seed", "preset", "stages", "training", "last process",
+               "lengths", "evals", "updated"]
     return tabulate(rows, headers=headers)
 
 
