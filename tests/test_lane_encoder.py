@@ -111,3 +111,34 @@ def test_demo_training_step_is_the_same_with_and_without_packing_the_padding_lan
     assert dense_grads.keys() == packed_grads.keys()
     for name in dense_grads:
         torch.testing.assert_close(packed_grads[name], dense_grads[name], rtol=1e-8, atol=1e-10, msg=name)
+
+
+@pytest.mark.parametrize("affine", [True, False])
+def test_the_weighted_batch_norm_matches_its_reference_and_gradcheck(affine) -> None:
+    """``_WeightedBatchNorm`` (hand-written backward) against the plain-autograd reference, values
+    and gradients in float64, and ``torch.autograd.gradcheck`` on its backward."""
+    from lengthbench.backbones.layers.lane_encoder import _WeightedBatchNorm, weighted_batch_norm_reference
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(12, 5, generator=g, dtype=torch.float64, requires_grad=True)
+    w = torch.tensor([1.0] * 9 + [4.0, 1.0, 2.0], dtype=torch.float64)
+    gamma = (torch.rand(5, generator=g, dtype=torch.float64) + 0.5).requires_grad_(affine)
+    beta = torch.randn(5, generator=g, dtype=torch.float64).requires_grad_(affine)
+    params = (gamma, beta) if affine else (None, None)
+    total = int(w.sum())
+    upstream = torch.randn(12, 5, generator=g, dtype=torch.float64)
+    results = []
+    for fn in (_WeightedBatchNorm.apply, weighted_batch_norm_reference):
+        out, mean, var = fn(x, w, *params, total, 1e-5)
+        inputs = [x, *(p for p in params if p is not None)]
+        grads = torch.autograd.grad((out * upstream).sum(), inputs)
+        results.append((out.detach(), mean.detach(), var.detach(), grads))
+    (out, mean, var, grads), (ref_out, ref_mean, ref_var, ref_grads) = results
+    close = functools.partial(torch.testing.assert_close, rtol=1e-10, atol=1e-12)
+    close(out, ref_out), close(mean, ref_mean), close(var, ref_var)
+    for got, expected in zip(grads, ref_grads, strict=True):
+        close(got, expected)
+    def normed(x_, *affine_params):
+        return _WeightedBatchNorm.apply(x_, w, *(affine_params or (None, None)), total, 1e-5)[0]
+
+    assert torch.autograd.gradcheck(normed, (x, *(p for p in params if p is not None)))

@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["LaneEncoder", "set_blank_packing"]
+__all__ = ["LaneEncoder", "set_blank_packing", "use_reference_norm", "weighted_batch_norm_reference"]
 
 
 class LaneEncoder(nn.Module):
@@ -117,19 +117,22 @@ def _weighted_batch_norm(norm: nn.BatchNorm1d, x: Tensor, weight: Tensor, total:
     (``total`` = their sum, a host int).
 
     Training (or no running statistics): batch statistics over the weighted rows, accumulated in
-    float32 at least (as BatchNorm does for half inputs); the running estimate is updated as
-    ``nn.BatchNorm1d`` would over the expanded batch (unbiased variance, its momentum or cumulative
-    average). Otherwise: the running statistics, as ``norm`` does."""
+    float32 at least (as BatchNorm does for half inputs), by ``_WeightedBatchNorm``; the running
+    estimate is updated as ``nn.BatchNorm1d`` would over the expanded batch (unbiased variance, its
+    momentum or cumulative average). Otherwise: the running statistics, as ``norm`` does."""
     batch_stats = norm.training or norm.running_mean is None
     if not batch_stats:
         return norm(x)
     if total <= 1:  # as nn.BatchNorm1d: one value per channel cannot be normalised
         raise ValueError(f"Expected more than 1 value per channel when training, got input size {list(x.shape)}")
     dtype = torch.promote_types(x.dtype, torch.float32)
-    x_in, x = x, x.to(dtype)
-    w = weight.unsqueeze(-1).to(dtype)
-    mean = (w * x).sum(0) / total
-    var = (w * (x - mean).square()).sum(0) / total
+    x_in = x
+    gamma = norm.weight.to(dtype) if norm.affine else None
+    beta = norm.bias.to(dtype) if norm.affine else None
+    if _REFERENCE_NORM:
+        out, mean, var = weighted_batch_norm_reference(x.to(dtype), weight.to(dtype), gamma, beta, total, norm.eps)
+    else:
+        out, mean, var = _WeightedBatchNorm.apply(x.to(dtype), weight.to(dtype), gamma, beta, total, norm.eps)
     if norm.training and norm.track_running_stats and norm.running_mean is not None:
         with torch.no_grad():
             norm.num_batches_tracked.add_(1)
@@ -137,7 +140,67 @@ def _weighted_batch_norm(norm: nn.BatchNorm1d, x: Tensor, weight: Tensor, total:
             norm.running_mean.mul_(1 - momentum).add_(mean.detach(), alpha=momentum)
             unbiased = var.detach() * (total / (total - 1))
             norm.running_var.mul_(1 - momentum).add_(unbiased, alpha=momentum)
-    out = (x - mean) * torch.rsqrt(var + norm.eps)
-    if norm.affine:
-        out = out * norm.weight.to(dtype) + norm.bias.to(dtype)
     return out.to(x_in.dtype)
+
+
+_REFERENCE_NORM = False  # True: weighted_batch_norm_reference (tests and benchmarks/bench_compact_step.py)
+
+
+def use_reference_norm(enabled: bool) -> None:
+    """Compute the packed pass's weighted BatchNorm with ``weighted_batch_norm_reference`` (True) or
+    ``_WeightedBatchNorm`` (False, the default); for the benchmark that compares the two."""
+    global _REFERENCE_NORM
+    _REFERENCE_NORM = bool(enabled)
+
+
+def weighted_batch_norm_reference(x: Tensor, w: Tensor, gamma: Tensor | None, beta: Tensor | None, total: int,
+                                  eps: float) -> tuple[Tensor, Tensor, Tensor]:
+    """``_WeightedBatchNorm`` written as plain tensor operations, autograd doing the backward (the
+    implementation before December 24): (y, μ, σ²)."""
+    weights = w.unsqueeze(-1)
+    mean = (weights * x).sum(0) / total
+    var = (weights * (x - mean).square()).sum(0) / total
+    out = (x - mean) * torch.rsqrt(var + eps)
+    if gamma is not None:
+        out = out * gamma + beta
+    return out, mean, var
+
+
+class _WeightedBatchNorm(torch.autograd.Function):
+    """Batch normalisation of ``x`` ``[N, C]`` whose row i counts ``w[i]`` times (``total`` = Σ w),
+    forward and backward in a few whole-tensor passes.
+
+    Forward: μ = Σ wᵢxᵢ / T, σ² = Σ wᵢ(xᵢ − μ)² / T (the weighted sums as matrix-vector products),
+    x̂ = (x − μ) / √(σ² + ε), y = γ x̂ + β. Backward, for the output gradient g (a packed row's g is
+    already the sum over the rows it stands for): dxᵢ = γ/√(σ² + ε) · (gᵢ − wᵢ Σg / T − wᵢ x̂ᵢ Σ(g x̂) / T),
+    dγ = Σ g x̂, dβ = Σ g — the dense BatchNorm gradient summed over each row's copies. The autograd
+    graph of the same formula took ~25 passes over ``[N, C]`` (a compact model's lane encoder sees
+    N ≈ 40,000 points per batch); this takes ~11. Returns (y, μ, σ²); μ and σ² (biased) are for the
+    running statistics and carry no gradient."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, w: Tensor, gamma: Tensor | None, beta: Tensor | None, total: int, eps: float):
+        mean = (w @ x) / total  # [C]
+        xhat = x - mean
+        var = (w @ xhat.square()) / total
+        inv_std = torch.rsqrt(var + eps)
+        xhat.mul_(inv_std)
+        out = xhat if gamma is None else torch.addcmul(beta, xhat, gamma)
+        ctx.save_for_backward(xhat, w, inv_std, gamma)
+        ctx.total = total
+        ctx.mark_non_differentiable(mean, var)
+        return out, mean, var
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor, _grad_mean: Tensor, _grad_var: Tensor):
+        xhat, w, inv_std, gamma = ctx.saved_tensors
+        sum_g = grad_out.sum(0)  # [C]: dβ
+        sum_gx = (grad_out * xhat).sum(0)  # [C]: dγ
+        scale = inv_std if gamma is None else gamma * inv_std
+        # correction = w ⊗ (Σg / T) + (w x̂) ⊙ (Σg x̂ / T), times the scale
+        correction = torch.addcmul(sum_g * (scale / ctx.total), xhat, sum_gx * (scale / ctx.total))
+        correction.mul_(w.unsqueeze(1))
+        grad_x = torch.mul(grad_out, scale).sub_(correction)
+        grad_gamma = sum_gx if gamma is not None and ctx.needs_input_grad[2] else None
+        grad_beta = sum_g if gamma is not None and ctx.needs_input_grad[3] else None
+        return grad_x, None, grad_gamma, grad_beta, None, None
