@@ -16,8 +16,10 @@
   gains < 3 % when doubled. ``epochs`` = 128 (U = 32,000 updates on sim-av2's 250 steps per
   epoch; sim-av1 128 × 187): 16,000 → 32,000 still gained about 9 %, and its own doubling (64,000) ends
   4.5 % lower with a 22.6 % length gap that 32,000 does not yet show, so **32,000 fails the
-  criterion**; it stays here only until an lr 8e-3 sizing run decides between lr 8e-3 at 32,000 and
-  4e-3 at 64,000 (``docs/benchmark.md``). An Ori step costs 0.10–0.11 s on one core at batch 32
+  criterion**. lr 8e-3 at 32,000 reaches 64,000's error (1.235 against 1.244 m, one seed); it
+  replaces 4e-3 here once its own doubling (64,000 at lr 8e-3, in ``leaderboards/sizing``) shows
+  < 3 %, and batch 16 (0.58× the cost; 1.290 m) was not taken (``docs/benchmark.md``).
+  An Ori step costs 0.10–0.13 s on one core at batch 32
   (``quick``'s small DeMo: 0.42–0.46 s at batch 16, same machine), so one seed of the 10 methods is
   about 27 Ori-runs of U updates (about 72 min each at U = 32,000).
 - ``paper``: the TaPD paper's settings (60 epochs, AdamW lr 6e-4, weight decay 0.01, batch 16,
