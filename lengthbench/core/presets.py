@@ -15,7 +15,7 @@
   ``docs/benchmark.md``: each budget U its own full schedule, U and 2U compared; a converged budget
   gains < 3 % when doubled. ``epochs`` = 128 (U = 32,000 updates on sim-av2's 250 steps per
   epoch; sim-av1 128 × 187): 16,000 → 32,000 still gained about 9 %, and its own doubling (64,000) ends
-  4.5 % lower with a 22.6 % length gap that 32,000 does not yet show, so **32,000 fails the
+  4.6 % lower with a 22.6 % length gap that 32,000 does not yet show, so **32,000 fails the
   criterion**. lr 8e-3 at 32,000 reaches 64,000's error (1.235 against 1.244 m, one seed); it
   replaces 4e-3 here once its own doubling (64,000 at lr 8e-3, in ``leaderboards/sizing``) shows
   < 3 %, and batch 16 (0.58× the cost; 1.290 m) was not taken (``docs/benchmark.md``).
