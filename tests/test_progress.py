@@ -60,6 +60,29 @@ def test_lines_come_at_most_every_30_s_and_say_what_runs() -> None:
     assert any(line.startswith("[train main] epoch 2/3, step ") for line in lines)
 
 
+def test_the_rate_and_time_left_forget_a_pause_after_five_minutes() -> None:
+    """A process stopped for an hour (SIGSTOP, a suspended laptop: not even the watchdog runs) shows
+    the pause in samples/s and the time left only until the window has moved past it."""
+    clock, stream = FakeClock(), io.StringIO()
+    shown = Progress("train main", 2000, stream=stream, clock=clock, mode="lines", watchdog=False)
+
+    def run(steps: int) -> str:
+        for _ in range(steps):  # one step of 16 samples a second
+            clock.now += 1.0
+            shown.update(1, samples=16)
+        return _lines(stream)[-1]
+
+    assert run(600).endswith("16.0 samples/s, 23m20s left")
+    clock.now += 3600.0  # stopped
+    just_after = run(30)
+    rate = float(re.search(r"([\d.]+) samples/s", just_after).group(1))
+    assert rate < 8.0, just_after  # the pause is in the window
+    later = re.fullmatch(r"\[train main\] step (\d+)/2000 \(\d+%\), 16\.0 samples/s, (.+) left", run(360))
+    assert later, "five minutes later the pause is out of the window"
+    assert later.group(2) == duration(2000 - int(later.group(1)))  # one step a second again
+    shown.close()
+
+
 def test_a_silent_phase_still_says_it_is_alive_at_least_every_minute() -> None:
     clock, stream = FakeClock(), io.StringIO()
     shown = Progress("eval val", 10, unit="batch", stream=stream, clock=clock, mode="lines", watchdog=False,

@@ -11,9 +11,11 @@ leaves its start line only)::
     [train main] epoch 2/5, step 130/310 (42%), loss 1.2345, 37.2 samples/s, 1m23s left
 
 The numbers after the counts are the means of the values passed to ``update`` since the last line;
-samples/s and the time left are over this phase's own steps (a resumed phase counts from where it
-started). Nothing goes to stdout, where tables and records print; ``say`` writes a message line
-to stderr without breaking a bar.
+samples/s and the time left are over this phase's recent steps: since the newest line at least
+``RATE_WINDOW_S`` (5 min) old, or since the phase started (a resumed phase counts from where it
+started), so a pause or a change of load stops showing in them after about five minutes. Nothing
+goes to stdout, where tables and records print; ``say`` writes a message line to stderr without
+breaking a bar.
 
 ``LENGTHBENCH_PROGRESS`` (``auto``, ``bar``, ``lines``, ``off``) overrides the choice;
 ``configure(mode=..., prefix=...)`` does the same for this process (a sweep's worker: lines, tagged).
@@ -21,6 +23,7 @@ to stderr without breaking a bar.
 
 from __future__ import annotations
 
+import collections
 import math
 import os
 import sys
@@ -28,10 +31,11 @@ import threading
 import time
 from typing import Any, Callable, Final, Iterable, Iterator, Optional, TextIO
 
-__all__ = ["Progress", "say", "configure", "duration", "INTERVAL_S", "MAX_SILENCE_S", "MODES"]
+__all__ = ["Progress", "say", "configure", "duration", "INTERVAL_S", "MAX_SILENCE_S", "RATE_WINDOW_S", "MODES"]
 
 INTERVAL_S: Final = 30.0  # lines at most this often after updates
 MAX_SILENCE_S: Final = 60.0  # and at least this often while a phase runs (the watchdog)
+RATE_WINDOW_S: Final = 300.0  # samples/s and the time left: over at least the last five minutes
 MODES: Final = ("auto", "bar", "lines", "off")
 _settings: dict[str, Any] = {"mode": None, "prefix": ""}
 
@@ -115,6 +119,8 @@ class Progress:
         self.max_silence = MAX_SILENCE_S if max_silence is None else float(max_silence)
         self.mode = _mode(self.stream, mode, enabled, bar)
         self.started = self.last_line = clock()
+        # (time, steps done, samples) at the phase's start and at each line: the rate's base
+        self._marks: collections.deque = collections.deque([(self.started, self.done, 0)])
         self.lines = 0
         self._announced = False
         self._sums: dict[str, float] = {}
@@ -227,9 +233,10 @@ class Progress:
 
     def _values_text(self, reset: bool) -> str:
         parts = [f"{key} {self._sums[key] / self._counts[key]:.4f}" for key in self._sums]
-        elapsed = self.clock() - self.started
-        if self.samples and elapsed > 0:
-            parts.append(f"{self.samples / elapsed:.1f} samples/s")
+        since, _, samples_then = self._rate_base()
+        elapsed = self.clock() - since
+        if self.samples > samples_then and elapsed > 0:
+            parts.append(f"{(self.samples - samples_then) / elapsed:.1f} samples/s")
         if reset:
             self._sums, self._counts = {}, {}
         return ", ".join(parts)
@@ -243,12 +250,22 @@ class Progress:
         values = self._values_text(reset=True)
         if values:
             parts.append(values)
-        elapsed, steps = self.clock() - self.started, self.done - self.initial
+        since, done_then, _ = self._rate_base()
+        elapsed, steps = self.clock() - since, self.done - done_then
         if self.total > 0 and steps > 0 and elapsed > 0:
             parts.append(f"{duration((self.total - self.done) * elapsed / steps)} left")
-        elif steps <= 0:
-            parts.append(f"{duration(elapsed)} in, no {self.unit} finished yet")
+        elif self.done - self.initial <= 0:
+            parts.append(f"{duration(self.clock() - self.started)} in, no {self.unit} finished yet")
+        self._marks.append((self.clock(), self.done, self.samples))
         return ", ".join(parts)
+
+    def _rate_base(self) -> tuple[float, int, int]:
+        """(time, steps, samples) the rate is measured from: the newest mark at least
+        ``RATE_WINDOW_S`` old, else the phase's start."""
+        now = self.clock()
+        while len(self._marks) > 1 and now - self._marks[1][0] >= RATE_WINDOW_S:
+            self._marks.popleft()
+        return self._marks[0]
 
     def _write(self, line: str) -> None:
         self.stream.write(f"{_settings['prefix']}{line}\n")
