@@ -19,7 +19,7 @@ from typing import Any, Callable, Mapping
 import pytest
 
 __all__ = ["timed_only", "skip_unless_timing", "Medians", "interleaved", "report", "av2_sample_dir",
-           "train_step_flops", "matmul_call", "sim_av2_val_batch", "optimiser_step"]
+           "train_step_flops", "matmul_call", "sim_av2_val_samples", "sim_av2_val_batch", "optimiser_step"]
 
 _SKIP_REASON = "timed benchmark: run with --benchmark-enable (see benchmarks/README.md)"
 
@@ -121,13 +121,19 @@ def matmul_call(size: int = 512) -> tuple[Callable[[], Any], int]:
     return (lambda: torch.mm(a, b, out=out)), 2 * size ** 3
 
 
-def sim_av2_val_batch(cache, size: int) -> dict:
-    """The first ``size`` built-in ``sim-av2`` val samples as one collated batch (cache in ``cache``)."""
+def sim_av2_val_samples(cache, size: int) -> list:
+    """The first ``size`` built-in ``sim-av2`` val samples (cache in ``cache``)."""
     from lengthbench.data.cache import load_split
-    from lengthbench.data.sample import collate
 
     split = load_split("sim-av2", "val", cache_dir=cache, size=size, log=None)
-    return collate([split[i] for i in range(size)])
+    return [split[i] for i in range(size)]
+
+
+def sim_av2_val_batch(cache, size: int) -> dict:
+    """The first ``size`` built-in ``sim-av2`` val samples as one collated batch (cache in ``cache``)."""
+    from lengthbench.data.sample import collate
+
+    return collate(sim_av2_val_samples(cache, size))
 
 
 def optimiser_step(module, loss: Callable[[], Any], clip: float = 5.0) -> Callable[[], float]:

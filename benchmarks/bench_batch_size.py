@@ -19,7 +19,7 @@ from __future__ import annotations
 import os
 
 import torch
-from _bench import interleaved, optimiser_step, report, timed_only
+from _bench import interleaved, optimiser_step, report, sim_av2_val_samples, timed_only
 
 from lengthbench.backbones import CONFIGS, build_demo
 from lengthbench.core.method import truncated_loss
@@ -27,13 +27,6 @@ from lengthbench.core.protocol import AV2
 
 SAMPLES = int(os.environ.get("LENGTHBENCH_BENCH_SAMPLES", "64"))
 BATCHES = (8, 16, 32, 64)
-
-
-def _samples(cache, size: int) -> list:
-    from lengthbench.data.cache import load_split
-
-    split = load_split("sim-av2", "val", cache_dir=cache, size=size, log=None)
-    return [split[i] for i in range(size)]
 
 
 def _epoch(samples: list, batch_size: int):
@@ -59,7 +52,7 @@ def _epoch(samples: list, batch_size: int):
 def test_each_batch_size_covers_the_samples_once(tmp_path) -> None:
     """Correctness (default suite): every batch size takes len / B steps over the same samples and
     every step's loss is finite."""
-    samples = _samples(tmp_path, 8)
+    samples = sim_av2_val_samples(tmp_path, 8)
     for batch_size in (2, 4, 8):
         losses = _epoch(samples, batch_size)()
         assert len(losses) == len(samples) // batch_size
@@ -70,7 +63,7 @@ def test_cost_per_sample_by_batch_size(benchmark, tmp_path) -> None:
     """Timed: one pass over the samples per batch size, interleaved, 5 rounds."""
     timed_only(benchmark)
     torch.set_num_threads(1)
-    samples = _samples(tmp_path, SAMPLES)
+    samples = sim_av2_val_samples(tmp_path, SAMPLES)
     passes = {f"batch_{b}": _epoch(samples, b) for b in BATCHES if SAMPLES % b == 0}
     benchmark.pedantic(passes["batch_32"], rounds=1, iterations=1, warmup_rounds=0)
     seconds = interleaved(passes, rounds=5, warmup=1)

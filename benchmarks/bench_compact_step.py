@@ -37,7 +37,7 @@ CASES = {"per_step": (1, False), "per_5_dense": (5, False), "per_5_packed": (5, 
          "per_5_packed_ref_norm": (5, None, True)}
 
 
-def _stepper(steps_per_query: int, pack: bool | None, batch: dict, reference_norm: bool = False):
+def _stepper(batch: dict, steps_per_query: int, pack: bool | None, reference_norm: bool = False):
     torch.manual_seed(0)
     model = build_demo(dataclasses.replace(CONFIGS["compact"], steps_per_query=steps_per_query), t_fut=60)
     set_blank_packing(model.train(), pack)
@@ -57,7 +57,7 @@ def test_the_three_steps_run_and_packing_leaves_the_first_loss_alone(tmp_path) -
     """Correctness (default suite): each step gives a finite loss; with the same weights the packed
     and the dense step of the ``bench`` model give the same first loss (float tolerance)."""
     batch = sim_av2_val_batch(tmp_path, 4)
-    losses = {name: _stepper(*case[:2], batch, *case[2:])() for name, case in CASES.items()}
+    losses = {name: _stepper(batch, *case)() for name, case in CASES.items()}
     assert all(torch.isfinite(torch.tensor(v)) for v in losses.values())
     assert abs(losses["per_5_packed"] - losses["per_5_dense"]) <= 1e-4 * abs(losses["per_5_dense"])
     assert abs(losses["per_5_packed_ref_norm"] - losses["per_5_packed"]) <= 1e-5 * abs(losses["per_5_packed"])
@@ -68,7 +68,7 @@ def test_compact_step_side_by_side(benchmark, tmp_path) -> None:
     timed_only(benchmark)
     torch.set_num_threads(1)
     batch = sim_av2_val_batch(tmp_path, BATCH)
-    steps = {name: _stepper(*case[:2], batch, *case[2:]) for name, case in CASES.items()}
+    steps = {name: _stepper(batch, *case) for name, case in CASES.items()}
     benchmark.pedantic(steps["per_5_packed"], rounds=2, iterations=1, warmup_rounds=1)
     seconds = interleaved(steps, rounds=7, warmup=1)
     ratio, cpu_ratio = seconds.ratio("per_step", "per_5_packed")

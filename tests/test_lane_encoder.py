@@ -138,6 +138,7 @@ def test_the_weighted_batch_norm_matches_its_reference_and_gradcheck(affine) -> 
     close(out, ref_out), close(mean, ref_mean), close(var, ref_var)
     for got, expected in zip(grads, ref_grads, strict=True):
         close(got, expected)
+
     def normed(x_, *affine_params):
         return _WeightedBatchNorm.apply(x_, w, *(affine_params or (None, None)), total, 1e-5)[0]
 

@@ -326,3 +326,16 @@ def test_a_record_names_the_revision_the_process_loaded_not_a_later_head(monkeyp
         assert _record().git_revision == "rev-loaded"
     finally:
         records.loaded_revision.cache_clear()
+
+
+def test_training_time_adds_every_model_and_skips_those_without_seconds() -> None:
+    """``lengthbench runs``' training column: the models' seconds summed (e.g. DTO's teacher and
+    student), a model that recorded none left out, no models at all → None."""
+    from types import SimpleNamespace
+
+    from lengthbench.run_folders import _training_seconds
+
+    two = SimpleNamespace(training={"models": {"teacher": {"seconds": 60.5}, "student": {"seconds": 120.0},
+                                               "tbm": {"updates": 3}}})
+    assert _training_seconds(two) == 180.5
+    assert _training_seconds(SimpleNamespace(training={})) is None

@@ -173,10 +173,11 @@ class _WeightedBatchNorm(torch.autograd.Function):
     Forward: μ = Σ wᵢxᵢ / T, σ² = Σ wᵢ(xᵢ − μ)² / T (the weighted sums as matrix-vector products),
     x̂ = (x − μ) / √(σ² + ε), y = γ x̂ + β. Backward, for the output gradient g (a packed row's g is
     already the sum over the rows it stands for): dxᵢ = γ/√(σ² + ε) · (gᵢ − wᵢ Σg / T − wᵢ x̂ᵢ Σ(g x̂) / T),
-    dγ = Σ g x̂, dβ = Σ g — the dense BatchNorm gradient summed over each row's copies. The autograd
-    graph of the same formula took ~25 passes over ``[N, C]`` (a compact model's lane encoder sees
-    N ≈ 40,000 points per batch); this takes ~11. Returns (y, μ, σ²); μ and σ² (biased) are for the
-    running statistics and carry no gradient."""
+    dγ = Σ g x̂, dβ = Σ g — the dense BatchNorm gradient summed over each row's copies. By count of
+    their operations, the autograd graph of the same formula (``weighted_batch_norm_reference``)
+    makes about 25 passes over ``[N, C]`` forward and backward (a compact model's lane encoder sees
+    N ≈ 40,000 points per batch) and this about 11; measured, 1.04× per bench Ori step. Returns
+    (y, μ, σ²); μ and σ² (biased) are for the running statistics and carry no gradient."""
 
     @staticmethod
     def forward(ctx, x: Tensor, w: Tensor, gamma: Tensor | None, beta: Tensor | None, total: int, eps: float):
