@@ -10,6 +10,7 @@ import csv
 import io
 import subprocess
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -344,6 +345,26 @@ def test_the_bench_preset_gives_every_deployed_forecaster_64000_updates(tiny_bac
     split = {b.stage: b.updates for b in plan_budget(tapd.training_stages(), "updates", epochs=bench.epochs,
                                                       steps_per_epoch=steps).stages}
     assert split == {"oaf_pretrain": 32000, "tbm": 64000, "oaf_finetune": 32000}
+
+
+def test_a_rows_cost_sums_every_model_of_a_run_and_averages_the_seeds(runs) -> None:
+    """``cost_text``: training samples and time per seed, summed over a run's models (DTO: teacher +
+    student; TaPD: OAF + TBM), mean over seeds; the footnote joins it after the updates."""
+    from lengthbench.reporting.tables.budget import TrainingSetup, budget_note, cost_text
+
+    _, records = runs
+    for method in ("ori", "dto", "tapd"):
+        models = records[method, "updates"].training["models"].values()
+        assert cost_text([records[method, "updates"]]).startswith(f"{sum(m['samples'] for m in models):,} samples, ")
+    dto, ori = records["dto", "updates"], records["ori", "updates"]
+    assert sum(m["samples"] for m in dto.training["models"].values()) == \
+        2 * ori.training["models"]["backbone"]["samples"], "DTO's teacher is counted"
+    assert cost_text([ori, ori]).endswith("(mean of 2 seeds)") and "mean of" not in cost_text([ori])
+    assert cost_text([SimpleNamespace(training={})]) == ""
+    note = budget_note(TrainingSetup(budget="updates", preset="smoke"), [("DeMo_Ori", ["4"], "16 samples, 3 s"),
+                                                                       ("CV", [], "")], [ori])
+    assert note.endswith("Updates counted per row: DeMo_Ori 4. Training samples and time per seed, all models of a "
+                         "row (wall clock of the machines that trained it): DeMo_Ori 16 samples, 3 s")
 
 
 def test_a_dto_row_says_its_student_starts_from_the_teacher() -> None:

@@ -30,7 +30,8 @@ AV1 = {"name": "av1", "hz": 10, "step": 5, "t_obs": 20, "t_fut": 30, "lengths": 
 
 
 def save(store: ResultStore, method: str, base: float, dataset: str = "sim-av2", seed: int = 0,
-         backbone: str | None = "demo", train_lengths=None, backfill: bool = False, **config) -> RunRecord:
+         backbone: str | None = "demo", train_lengths=None, backfill: bool = False, training=None,
+         **config) -> RunRecord:
     """A record whose minADE_6 at length n is ``base + 1/n`` and minFDE_6 twice that."""
     protocol = AV2 if dataset.endswith("av2") else AV1
     metrics = {n: {"minADE_6": base + 1.0 / n, "minFDE_6": 2 * (base + 1.0 / n), "MR_6": base / 10, "count": 100.0}
@@ -40,7 +41,7 @@ def save(store: ResultStore, method: str, base: float, dataset: str = "sim-av2",
         cfg["backbone"] = backbone
     fill = {n: {"minADE_6": base / 2, "minFDE_6": base} for n in protocol["lengths"][:-1]} if backfill else {}
     record = RunRecord(method=method, dataset=dataset, protocol=protocol, config=cfg, seed=seed, metrics=metrics,
-                       backfill_metrics=fill)
+                       backfill_metrics=fill, training=training or {})
     store.save(record)
     return record
 
@@ -636,6 +637,20 @@ def test_cli_filters_by_preset_and_budget_and_prints_no_html(setup_store, tmp_pa
     assert main(["tables", "--runs-dir", str(setup_store.root), "--preset", "paper"]) == 2
     err = capsys.readouterr().err
     assert "no run records of preset paper" in err and "preset quick, budget updates; preset quick, budget paper" in err
+
+
+def test_the_budget_note_and_the_csv_give_each_rows_samples_and_training_time(tmp_path) -> None:
+    store = ResultStore(tmp_path / "runs")
+    for seed, seconds in ((0, 100.0), (1, 260.0)):
+        models = {"backbone": {"deployed": True, "updates": 10, "samples": 160, "seconds": seconds, "stages": []}}
+        save(store, "ori", 0.9, seed=seed, preset={"name": "quick", "budget": "updates"},
+             training={"models": models, "protocol": "updates", "target_updates": 10})
+    save(store, "cv", 1.5, backbone=None)
+    (table,) = build_tables(store, ["compare"])
+    note = next(n for n in table.notes if n.startswith("training: "))
+    assert note.endswith("DeMo_Ori (ori) 160 samples, 3 min (mean of 2 seeds)"), note
+    cells = {(r["method"], r["training_cost"]) for r in csv.DictReader(io.StringIO(render_csv([table])))}
+    assert cells == {("ori", "160 samples, 3 min (mean of 2 seeds)"), ("cv", "")}
 
 
 def test_latex_says_how_ranks_are_marked(setup_store) -> None:

@@ -18,7 +18,7 @@ from typing import Any, Final, Iterable, Mapping, Optional, Sequence
 from lengthbench.core.presets import PRESETS
 from lengthbench.engine.records import RunRecord
 
-__all__ = ["TrainingSetup", "record_setup", "updates_text", "budget_note", "setup_section"]
+__all__ = ["TrainingSetup", "record_setup", "updates_text", "cost_text", "budget_note", "setup_section"]
 
 # Preset settings that change no trained weight (how often to checkpoint, evaluation batch, the val curve).
 NOT_SHAPING: Final = frozenset({"name", "eval_batch_size", "checkpoint_every_steps", "val_curve"})
@@ -107,6 +107,42 @@ def updates_text(record: RunRecord) -> str:
     return text
 
 
+def _count_text(count: float) -> str:
+    """``2.05 M`` / ``4,960``."""
+    return f"{count / 1e6:.2f} M" if count >= 1e5 else f"{count:,.0f}"
+
+
+def _duration_text(seconds: float) -> str:
+    """``45 s`` / ``12 min`` / ``2.7 h``."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    return f"{seconds / 60:.0f} min" if seconds < 90 * 60 else f"{seconds / 3600:.1f} h"
+
+
+def cost_text(records: Sequence[RunRecord]) -> str:
+    """Training samples and training time of one row's runs (one dataset), per seed: each run's sum
+    over its models (deployed and auxiliary: what the row cost to train), mean over the runs:
+    ``2.05 M samples, 2.7 h (mean of 3 seeds)``. The time is wall-clock seconds on whatever machines
+    trained each run (``record.training["models"][m]["seconds"]``, summed over resumed processes),
+    so it compares rows only where they ran on like machines. Empty when no run recorded it."""
+    samples, seconds = [], []
+    for record in records:
+        models = ((record.training or {}).get("models") or {}).values()
+        if models and all("samples" in m for m in models):
+            samples.append(sum(float(m["samples"]) for m in models))
+        if models and all("seconds" in m for m in models):
+            seconds.append(sum(float(m["seconds"]) for m in models))
+    parts = []
+    if samples:
+        parts.append(f"{_count_text(sum(samples) / len(samples))} samples")
+    if seconds:
+        parts.append(_duration_text(sum(seconds) / len(seconds)))
+    if not parts:
+        return ""
+    n = max(len(samples), len(seconds))
+    return ", ".join(parts) + (f" (mean of {n} seeds)" if n > 1 else "")
+
+
 def _targets(records: Iterable[RunRecord]) -> str:
     """``sim-av2 U=310`` per dataset (``U=310/312`` where seeds differ)."""
     by_dataset: dict[str, list[int]] = {}
@@ -117,16 +153,21 @@ def _targets(records: Iterable[RunRecord]) -> str:
     return "; ".join(f"{d} U={'/'.join(map(str, sorted(u)))}" for d, u in by_dataset.items() if u)
 
 
-def budget_note(setup: TrainingSetup, rows: Sequence[tuple[str, Sequence[str]]], records: Sequence[RunRecord]) -> str:
+def budget_note(setup: TrainingSetup, rows: Sequence[tuple[str, Sequence[str], str]],
+                records: Sequence[RunRecord]) -> str:
     """One footnote for a setup: its protocol and U (from ``records``, the setup's runs), then each
-    row's counted updates per model (``rows``: row name and its runs' ``updates_text``, every dataset
-    and seed; differing counts joined by `` / ``)."""
+    row's counted updates per model (``rows``: row name, its runs' ``updates_text`` — every dataset
+    and seed; differing counts joined by `` / `` — and its ``cost_text``), then each row's samples
+    and training time per seed."""
     targets = _targets(records)
     head = f"training: {setup.preset_label}; {_PROTOCOL_TEXT.get(setup.budget, 'budget ' + setup.budget)}"
     if targets and setup.budget == "updates":
         head += f"; {targets}"
-    texts = [f"{name} {' / '.join(dict.fromkeys(counted))}" for name, counted in rows if counted]
-    return head + (". Updates counted per row: " + "; ".join(texts) if texts else "")
+    texts = [f"{name} {' / '.join(dict.fromkeys(counted))}" for name, counted, _ in rows if counted]
+    costs = [f"{name} {cost}" for name, _, cost in rows if cost]
+    return (head + (". Updates counted per row: " + "; ".join(texts) if texts else "")
+            + (". Training samples and time per seed, all models of a row (wall clock of the machines that "
+               "trained it): " + "; ".join(costs) if costs else ""))
 
 
 def setup_section(base: str, setup: Optional[TrainingSetup], several: bool) -> str:

@@ -157,6 +157,8 @@ class Row:
             one at most for a row built by ``build_rows``.
         updates: each run's counted updates per model (``tables.budget.updates_text``), for the
             budget footnote.
+        cost: the runs' training samples and time per seed (``tables.budget.cost_text``; per
+            dataset, prefixed by its name, when the row spans several), for the same footnote.
     """
 
     stub: list[str]
@@ -172,6 +174,7 @@ class Row:
     marks: list[str] = field(default_factory=list)
     setups: tuple = ()
     updates: list[str] = field(default_factory=list)
+    cost: str = ""
 
 
 @dataclass

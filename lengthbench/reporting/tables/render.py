@@ -47,7 +47,7 @@ SECOND_MARK: Final = "*"  # the second best in printed (terminal) Markdown, wher
 CSV_COLUMNS: Final = ("kind", "section", "row", "method", "setting", "dataset", "config_hash", "obs_len",
                       "column", "metric", "mean", "std", "n_seeds", "rank", "lead", "p_value", "p_adjusted",
                       "estimate", "ci_low", "ci_high", "test", "unit", "n_scenarios", "source", "notes", "training",
-                      "updates")
+                      "updates", "training_cost")
 
 
 def format_stat(entry: Entry, digits: int) -> str:
@@ -255,8 +255,9 @@ def _caveat_notes(row: Row, dataset: str) -> list[str]:
 
 
 def _training(row: Row) -> dict[str, str]:
-    """The row's ``training`` and ``updates`` cells."""
-    return {"training": "; ".join(s.label for s in row.setups), "updates": " / ".join(dict.fromkeys(row.updates))}
+    """The row's ``training``, ``updates`` and ``training_cost`` (samples, time per seed) cells."""
+    return {"training": "; ".join(s.label for s in row.setups), "updates": " / ".join(dict.fromkeys(row.updates)),
+            "training_cost": row.cost}
 
 
 def csv_rows(table: Table) -> list[dict[str, str]]:

@@ -22,7 +22,7 @@ from lengthbench.core.errors import UserError
 from lengthbench.core.metrics import metric_keys
 from lengthbench.reporting.methods import method_label, method_sort_key
 from lengthbench.reporting.statistics import DEFAULT_ALPHA
-from lengthbench.reporting.tables.budget import TrainingSetup, budget_note, setup_section, updates_text
+from lengthbench.reporting.tables.budget import TrainingSetup, budget_note, cost_text, setup_section, updates_text
 from lengthbench.reporting.tables.footnotes import add_footnotes, row_name
 from lengthbench.reporting.tables.groups import RunGroup, ordered_datasets
 from lengthbench.reporting.tables.model import Column, Entry, Row, Table, rank_table
@@ -101,8 +101,19 @@ def build_rows(specs: Sequence[RowSpec], columns: Sequence[Column], backfill: bo
                         caveats=[c for g in spec.groups.values() for c in g.caveats()],
                         setups=tuple(dict.fromkeys(g.setup for g in spec.groups.values() if g.setup is not None)),
                         updates=[updates_text(r) for g in spec.groups.values() if g.setup is not None
-                                 for r in g.records]))
+                                 for r in g.records],
+                        cost=_row_cost(spec.groups)))
     return rows
+
+
+def _row_cost(groups: Mapping[str, RunGroup]) -> str:
+    """``cost_text`` of a row's trained runs; per dataset (``sim-av2: …``) when it spans several."""
+    trained = {dataset: group for dataset, group in groups.items() if group is not None and group.setup is not None}
+    texts = {dataset: cost_text(group.records) for dataset, group in trained.items()}
+    texts = {dataset: text for dataset, text in texts.items() if text}
+    if len(texts) == 1:
+        return next(iter(texts.values()))
+    return ", ".join(f"{dataset}: {text}" for dataset, text in texts.items())
 
 
 RowKey = tuple[Optional[TrainingSetup], tuple]
@@ -167,7 +178,7 @@ def budget_notes(table: Table, groups: Sequence[RunGroup]) -> list[str]:
     setups = sorted({s for row in table.rows for s in row.setups}, key=lambda s: s.sort_key)
     notes = []
     for setup in setups:
-        rows = [(row_name(row), row.updates) for row in table.rows if setup in row.setups]
+        rows = [(row_name(row), row.updates, row.cost) for row in table.rows if setup in row.setups]
         records = [r for g in groups if g.setup == setup for r in g.records]
         notes.append(budget_note(setup, rows, records))
     if len(setups) > 1:
