@@ -111,6 +111,41 @@ def test_jobs_run_in_parallel_processes_and_give_the_sequential_records(tmp_path
     assert sorted(parallel) == [0, 1] and parallel == serial
 
 
+def test_a_failing_job_is_reported_at_once_and_no_queued_one_starts() -> None:
+    """``run_in_pool`` (``compare --jobs N``): the first failure is logged when it happens, no queued
+    run starts after it, the running one finishes, and the error is raised after it."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from lengthbench.engine.sweep import run_in_pool
+
+    started, lines, release = [], [], threading.Event()
+
+    def slow(name: str) -> str:
+        started.append(name)
+        assert release.wait(10)
+        return name
+
+    def fails() -> str:
+        started.append("bad")
+        raise RuntimeError("diverged")
+
+    def log(line: str) -> None:
+        lines.append(line)
+        release.set()  # the slow run ends only after the failure was logged
+
+    calls = [("[1/4 ori s0]", slow, ("first",)), ("[2/4 it s0]", fails, ()), ("[3/4 tapd s0]", slow, ("q3",)),
+             ("[4/4 tapd s1]", slow, ("q4",))]
+    with ThreadPoolExecutor(max_workers=2) as pool, pytest.raises(RuntimeError, match="diverged"):
+        run_in_pool(pool, calls, 2, log)
+    assert lines == ["[2/4 it s0] failed: diverged; 2 queued run(s) will not start, waiting for the 1 running"]
+    assert sorted(started) == ["bad", "first"], "the queued runs never started"
+    release.set()
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        ok = [(f"[{i}]", slow, (f"r{i}",)) for i in range(5)]
+        assert run_in_pool(pool, ok, 2, log) == [f"r{i}" for i in range(5)], "results in the calls' order"
+
+
 def test_threads_are_split_between_jobs() -> None:
     from lengthbench.engine.sweep import threads_per_job
 
