@@ -16,8 +16,13 @@ Choices where the paper is silent ([P] in the spec):
   the protocol's (asked of the context's ``find_record``, which the runner supplies);
   ``teacher_record=<path to record.json>`` names one explicitly. Without a match (or without a
   finder), ``auto`` trains the teacher and says so.
-* The student is **initialised from the teacher** (option ``init_from_teacher``), so its modes
-  correspond to the teacher's by index and outputs can be matched mode by mode.
+* The student's initialisation (option ``init_from_teacher``): ``true`` starts it **from the
+  teacher's weights**, so its modes correspond to the teacher's by index from the first step
+  (the spec's proposal); ``false`` starts it fresh, and the index-matched output losses teach its
+  mode k to follow the teacher's mode k. ``auto`` (the default) is ``true`` under ``budget=paper``
+  and ``false`` under ``budget=updates``: there every deployed forecaster's weights get exactly U
+  updates, and a student started from the teacher would deploy the teacher's U as well (2U, the
+  teacher's Ori-loss training included) against every other row's U.
 * Student lengths: every training length, the full one included; each batch is stacked once per
   length (one forward, per-sample ``obs_len``; the lanes encoded once per window and shared by its
   copies, as they do not depend on the length). The teacher sees the same sample at full length:
@@ -37,15 +42,17 @@ Budget (``lengthbench.core.budget``): the student is the deployed forecaster (st
 the teacher an auxiliary model (stage ``teacher``). Under ``budget=updates`` each gets its own U
 (quick: teacher 310, student 310); under ``budget=paper`` each its full epochs (the same 310 + 310
 at quick). A teacher loaded from an Ori record is not trained here (no ``teacher`` entry in the
-record's ``training``; the notes name the record). With ``init_from_teacher`` (default) the student
-*starts* from the teacher's weights, so the weights it deploys carry the teacher's updates too (the
-record says so: ``notes["student_init"]``); ``init_from_teacher=false`` gives a student whose
-weights got exactly U. Val curves at ``t_obs`` for both.
+record's ``training``; the notes name the record). A student started from the teacher's weights
+(``init_from_teacher=true``, the ``auto`` choice under ``budget=paper``) deploys the teacher's
+updates too (the record says so: ``notes["student_init"]``, and the tables' budget footnote); a
+fresh one (``auto`` under ``budget=updates``) deploys exactly its own U. Val curves at ``t_obs``
+for both.
 """
 
 from __future__ import annotations
 
 import contextlib
+from enum import unique
 from pathlib import Path
 from typing import Any, Iterator, Optional
 
@@ -57,7 +64,7 @@ from baselines.fln import masked_token_mse, prob_kl
 from lengthbench.backbones.multilength import stack_views
 from lengthbench.core.budget import StagePlan
 from lengthbench.core.errors import DataError, UserError
-from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
+from lengthbench.core.method import Choice, Method, Prediction, backbone_prediction, build_backbone, truncated_loss
 from lengthbench.core.protocol import truncate_batch
 from lengthbench.core.registry import register_method
 from lengthbench.engine.checkpoint import load_checkpoint
@@ -96,6 +103,28 @@ def attention_dropout_off(module: nn.Module) -> Iterator[None]:
             m.dropout = p
 
 
+@unique
+class StudentInit(Choice):
+    """The option ``init_from_teacher``: ``true`` / ``false``, or ``auto`` (``true`` under
+    ``budget=paper``, ``false`` under ``budget=updates``; see the module docstring)."""
+
+    AUTO = "auto"
+    TRUE = "true"
+    FALSE = "false"
+
+
+def starts_from_teacher(choice: Any, budget: str) -> bool:
+    """Whether the student starts from the teacher's weights, for option value ``choice`` (a
+    ``StudentInit``, its string, or a bool given from Python) under budget protocol ``budget``."""
+    if isinstance(choice, bool):
+        return choice
+    choice = StudentInit.parse(str(choice).lower(), "init_from_teacher")
+    return budget == "paper" if choice is StudentInit.AUTO else choice is StudentInit.TRUE
+
+
+_STUDENT_INIT_NOTE = {True: "from the teacher", False: "fresh", None: "not trained here"}
+
+
 @register_method("dto")
 class DTO(Method):
     """DTO on the shared backbone; see the module docstring."""
@@ -103,7 +132,8 @@ class DTO(Method):
     name = "dto"
     label = "DTO"
     order = 30
-    default_options = {"lambda_enc": 1.0, "lambda_dec": 1.0, "teacher_record": "", "init_from_teacher": True}
+    default_options = {"lambda_enc": 1.0, "lambda_dec": 1.0, "teacher_record": "",
+                       "init_from_teacher": StudentInit.AUTO}
 
     def __init__(self, context) -> None:
         super().__init__(context)
@@ -111,6 +141,7 @@ class DTO(Method):
         self.student = build_backbone(context)
         self.lengths = tuple(sorted(context.train_lengths))
         self.teacher_source = "not trained yet"
+        self.student_from_teacher: Optional[bool] = None  # decided in ``fit`` (``starts_from_teacher``)
 
     def modules(self) -> dict[str, nn.Module]:
         """The student only: it alone is saved as the model and serves every length."""
@@ -224,7 +255,8 @@ class DTO(Method):
         path = self.teacher_record_path()
         trainer.plan(self.training_stages(train_teacher=path is None), data.train)
         self._fit_teacher(data, trainer, path)
-        if self.options["init_from_teacher"]:
+        self.student_from_teacher = starts_from_teacher(self.options["init_from_teacher"], trainer.preset.budget)
+        if self.student_from_teacher:
             self.student.load_state_dict(self.teacher.state_dict())
         trainer.fit(self.student_task(), data.train, stage="student")
 
@@ -234,7 +266,7 @@ class DTO(Method):
     def record_notes(self) -> dict[str, Any]:
         return {
             "teacher": self.teacher_source,
-            "student_init": "from the teacher" if self.options["init_from_teacher"] else "fresh",
+            "student_init": _STUDENT_INIT_NOTE[self.student_from_teacher],
             "student_lengths": list(self.lengths),
             "teacher_length": self.protocol.t_obs,
             "distilled": "agent tokens after the scene encoder (MSE); final trajectories (SmoothL1) and mode "

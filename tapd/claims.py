@@ -26,6 +26,24 @@ from lengthbench.reporting.claims import (
 CLOSED_SHARE = 0.7  # "TaPD closes at least 70 % of Ori's gap"
 
 
+def forecaster_schedule(group) -> str:
+    """``oaf_pretrain 32000 + oaf_finetune 32000 updates``: the stages that trained a TaPD variant's
+    deployed OAF, from its first seed's record ("not recorded" where the record has none)."""
+    training = (getattr(group.records[0], "training", None) or {}) if group is not None and group.records else {}
+    stages = ((training.get("models") or {}).get("oaf") or {}).get("stages") or []
+    return " + ".join(f"{s.get('stage')} {s.get('updates')}" for s in stages) + " updates" if stages else "not recorded"
+
+
+def schedules_compared(groups, with_tbm: str, without: str) -> str:
+    """The caveat of the TBM claim: the two forecasters' training schedules differ besides the TBM
+    (TaPD adds a fine-tuning stage on completed inputs: under ``budget=updates`` in place of half
+    the pre-training, under ``budget=paper`` on top of it)."""
+    if with_tbm not in groups or without not in groups:
+        return "schedules not recorded"
+    return (f"not the TBM alone: TaPD's forecaster trained {forecaster_schedule(groups[with_tbm])}, "
+            f"TaPD-OAF's {forecaster_schedule(groups[without])}, so the difference includes the fine-tuning stage")
+
+
 @register_claims("tapd")
 def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
     values = SeedValues(inputs)
@@ -71,7 +89,8 @@ def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
                 lambda: values.at("tapd-oaf", short) - values.at("tapd-oaf", full),
                 detail="Welch over seeds of each model's own short − full difference")
     welch_claim("TBM helps at short lengths", f"TaPD-OAF {m}({short}) − TaPD({short}), m", ["tapd-oaf", "tapd"],
-                lambda: values.at("tapd-oaf", short), lambda: values.at("tapd", short))
+                lambda: values.at("tapd-oaf", short), lambda: values.at("tapd", short),
+                detail="Welch over seeds; " + schedules_compared(inputs.groups, "tapd", "tapd-oaf"))
 
     # Closing at least 70 % of a positive gap, (Ori(s) − TaPD(s)) ≥ 0.7·(Ori(s) − Ori(f)), is
     # 0.3·Ori(s) + 0.7·Ori(f) − TaPD(s) ≥ 0: one value per Ori seed (its own two lengths stay

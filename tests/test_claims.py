@@ -45,6 +45,25 @@ def test_the_claims_on_records_where_they_hold() -> None:
     assert "| **confirmed** |" in render_claims(list(results.values()), "md", "caption")
 
 
+def test_the_tbm_claim_names_the_two_forecasters_schedules() -> None:
+    """TaPD vs TaPD-OAF is the TBM *and* a fine-tuning stage: the detail says which schedules."""
+    def oaf(*stages):
+        return {"models": {"oaf": {"stages": [{"stage": s, "updates": u} for s, u in stages]}}}
+
+    tapd, tapd_oaf = _group(_flat(4.5)), _group(_flat(4.6))
+    tapd.records[0].training = oaf(("oaf_pretrain", 32000), ("oaf_finetune", 32000))
+    tapd_oaf.records[0].training = oaf(("oaf_pretrain", 64000))
+    results = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", {"tapd": tapd, "tapd-oaf": tapd_oaf},
+                                                           "minFDE_6"))}
+    detail = results["TBM helps at short lengths"].detail
+    assert ("TaPD's forecaster trained oaf_pretrain 32000 + oaf_finetune 32000 updates, TaPD-OAF's oaf_pretrain "
+            "64000 updates, so the difference includes the fine-tuning stage") in detail, detail
+    tapd_oaf.records[0].training = {}
+    detail = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", {"tapd": tapd, "tapd-oaf": tapd_oaf},
+                                                          "minFDE_6"))}["TBM helps at short lengths"].detail
+    assert "TaPD-OAF's not recorded" in detail
+
+
 def test_a_claim_without_two_seeds_is_not_run_and_a_flat_ori_has_no_gap_to_close() -> None:
     groups = {"ori": _group(_flat(5.0)), "tapd": _group(_flat(4.0))}
     results = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", groups, "minFDE_6"))}

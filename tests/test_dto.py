@@ -91,16 +91,38 @@ def test_attention_kl_renormalises_the_teacher_over_the_students_keys() -> None:
     assert float(attention_kl(teacher, torch.tensor([[[[0.5, 0.5, 0.0]]]]), keys)) > 0
 
 
-def test_fit_trains_teacher_then_student_initialised_from_it(context, tmp_path) -> None:
+def test_fit_trains_teacher_then_student(context, tmp_path) -> None:
     method = DTO(context)
     data = TrainData(train=FakeSamples(4, t_obs=8, t_fut=6, lanes=5, points=10), val=None)
     run = trainer(tmp_path)
     method.fit(data, run)
     assert run.final_checkpoint("teacher").exists() and run.final_checkpoint("student").exists()
     assert "stage 'teacher'" in method.record_notes()["teacher"]
+    assert PRESET.budget == "updates" and method.record_notes()["student_init"] == "fresh", \
+        "update-matched: the deployed student gets exactly its own U"
     assert set(method.state_dict()) == {"student"}
     prediction = method.predict(tiny_batch(), 2)
     assert prediction.traj.shape == (4, 6, 6, 2)
+
+
+def test_the_student_starts_from_the_teacher_under_the_paper_budget_only_by_default(context, tmp_path,
+                                                                                      monkeypatch) -> None:
+    from baselines.dto import StudentInit, starts_from_teacher
+
+    assert DTO.default_options["init_from_teacher"] is StudentInit.AUTO
+    assert [starts_from_teacher(StudentInit.AUTO, b) for b in ("paper", "updates")] == [True, False]
+    given = ("true", "True", True, "false", False)
+    assert [starts_from_teacher(v, "updates") for v in given] == [True, True, True, False, False]
+    with pytest.raises(ValueError, match="init_from_teacher=maybe: choose one of auto, true, false"):
+        starts_from_teacher("maybe", "paper")
+    method = DTO(context)
+    copied = []
+    monkeypatch.setattr(method.student, "load_state_dict", lambda state: copied.append(set(state)))
+    run = EpochTrainer(dataclasses.replace(PRESET, budget="paper"), tmp_path, torch.device("cpu"), seed=0,
+                       protocol_name="av2", log=lambda s: None)
+    method.fit(TrainData(train=FakeSamples(4, t_obs=8, t_fut=6, lanes=5, points=10), val=None), run)
+    assert copied == [set(method.teacher.state_dict())], "the student was loaded with the teacher's weights"
+    assert method.record_notes()["student_init"] == "from the teacher"
 
 
 def _ori_record(store: ResultStore, context: MethodContext) -> tuple[object, object]:
