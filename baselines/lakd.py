@@ -173,6 +173,7 @@ class LaKD(Method):
     name = "lakd"
     label = "LaKD"
     order = 50
+    resumes_from_step_log = True  # its per-epoch xi / L_reg history (``per_epoch_means``)
     default_options = {"copies": 3, "length_pool": LengthPool.PROTOCOL, "alpha": 1.0, "beta": 1.0, "gamma": "auto",
                        "reg_key": "auto", "soft_mask": True}
 

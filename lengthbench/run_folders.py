@@ -30,7 +30,7 @@ from lengthbench.core.errors import DataError
 from lengthbench.engine.records import ResultStore, RunRecord, runs_root
 from lengthbench.results import EVAL_FOLDER, preset_name
 
-__all__ = ["StageState", "RunStatus", "list_runs", "drop_training_state", "TRAINING_STATE_FOLDERS"]
+__all__ = ["StageState", "RunStatus", "list_runs", "drop_training_state", "drop_partial_logs", "TRAINING_STATE_FOLDERS"]
 
 _RUN_ID: Final = re.compile(r"^(?P<hash>[0-9a-f]{12})-s(?P<seed>\d+)$")
 # What a finished run no longer needs (``drop_training_state``); its record, model.pt,
@@ -231,6 +231,31 @@ def drop_training_state(statuses: Iterable[RunStatus]) -> tuple[list[tuple[Path,
                 shutil.rmtree(folder)
                 removed.append((folder, size))
     return removed, skipped
+
+
+def drop_partial_logs(statuses: Iterable[RunStatus]) -> list[tuple[Path, int]]:
+    """Delete the step ``logs/`` and ``tensorboard/`` of every ``partial`` run (not ``running``) whose
+    method does not read its step log to resume (``Method.resumes_from_step_log``; LaKD does, an
+    unregistered method is kept): a rerun continues from ``checkpoints/`` alone, which holds the
+    stage's progress and val curve, and the step log restarts at the checkpoint's step. Before a
+    commit of a multi-session sweep this keeps each session from adding a longer copy of every
+    unfinished run's log (about 220 bytes a step) to the repository's history. Returns (folder,
+    bytes freed) per removed folder."""
+    from lengthbench.core.registry import METHODS
+
+    removed = []
+    for status in statuses:
+        if status.state != "partial" or status.method not in METHODS.names():
+            continue
+        if METHODS.get(status.method).resumes_from_step_log:
+            continue
+        for name in ("logs", "tensorboard"):
+            folder = status.path / name
+            if folder.is_dir():
+                size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+                shutil.rmtree(folder)
+                removed.append((folder, size))
+    return removed
 
 
 def list_runs(runs_dir: str | os.PathLike | None = None, dataset: Optional[str] = None,

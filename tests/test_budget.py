@@ -275,6 +275,34 @@ def test_a_killed_process_resumes_with_its_counts(tmp_path) -> None:
     assert [(p["epoch"], p["updates"]) for p in model["val_curve"]] == [(1, 4), (2, 8), (3, 12)]
 
 
+def test_a_partial_run_without_its_step_log_resumes_with_the_same_counts(tmp_path, capsys) -> None:
+    """``runs --drop-partial-logs`` deletes a partial Ori run's step log (Ori resumes from its
+    checkpoint alone); the rerun still counts U exactly and keeps one val point per epoch."""
+    from lengthbench.cli import main
+
+    argv, env = killed_ori_run(tmp_path)
+    (run_dir,) = (tmp_path / "runs").glob("sim-av2/ori/*-s0")
+    assert main(["runs", "--runs-dir", str(tmp_path / "runs"), "--drop-partial-logs"]) == 0
+    assert "dropped the step logs of 1 partial run(s)" in capsys.readouterr().err
+    assert not (run_dir / "logs").exists() and (run_dir / "checkpoints").is_dir()
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    model = ResultStore(tmp_path / "runs").find(method="ori")[0].training["models"]["backbone"]
+    assert (model["updates"], model["samples"], model["stages"][0]["batches"]) == (12, 48, 12)
+    assert [(p["epoch"], p["updates"]) for p in model["val_curve"]] == [(1, 4), (2, 8), (3, 12)]
+    assert METHODS.get("lakd").resumes_from_step_log and not METHODS.get("ori").resumes_from_step_log
+    from lengthbench.run_folders import drop_partial_logs
+
+    kept = [SimpleNamespace(state=state, method=method, path=tmp_path / method)
+            for method, state in (("lakd", "partial"), ("ori", "running"), ("nosuch", "partial"))]
+    folders = {status.method: status.path for status in kept}
+    for folder in folders.values():
+        (folder / "logs").mkdir(parents=True)
+        (folder / "logs" / "main.csv").write_text("epoch,step\n")
+    assert drop_partial_logs(kept) == [], "LaKD reads its log to resume; a running run and an unknown method stay"
+    assert all((folder / "logs" / "main.csv").is_file() for folder in folders.values())
+
+
 # ------------------------------------------------------------------------------ tables
 def test_tables_keep_protocols_apart_and_say_the_updates(runs) -> None:
     from lengthbench.reporting.tables.compare import build_compare

@@ -1,7 +1,8 @@
 """``lengthbench runs``: every run folder with its state (done, partial, running, invalid), stages,
 seed, preset, config hash, training time (all processes) and the last process's wall time
 (``lengthbench.run_folders.list_runs``); ``--drop-training-state``
-removes what done runs no longer need (``lengthbench.run_folders.drop_training_state``)."""
+removes what done runs no longer need (``lengthbench.run_folders.drop_training_state``),
+``--drop-partial-logs`` the step logs partial runs do not resume from (``drop_partial_logs``)."""
 
 from __future__ import annotations
 
@@ -26,6 +27,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         help="delete checkpoints/, logs/ and tensorboard/ of every done run listed whose model.pt "
                              "verifies (record, model.pt, per-sample file and eval sets stay); partial runs keep "
                              "theirs to resume from")
+    parser.add_argument("--drop-partial-logs", action="store_true",
+                        help="delete the step logs/ and tensorboard/ of every partial run listed whose method resumes "
+                             "from its checkpoints alone (all but LaKD): before committing an unfinished sweep")
     parser.set_defaults(func=command)
 
 
@@ -77,4 +81,11 @@ def command(args: argparse.Namespace) -> int:
         print(f"dropped the training state of {runs} done run(s): {total / 2**20:.1f} MiB freed", file=sys.stderr)
         for folder, why in skipped:
             print(f"kept the training state of {folder}: its model does not verify ({why})", file=sys.stderr)
+    if args.drop_partial_logs:
+        from lengthbench.run_folders import drop_partial_logs
+
+        removed = drop_partial_logs(statuses)
+        runs = len({folder.parent for folder, _ in removed})
+        total = sum(size for _, size in removed)
+        print(f"dropped the step logs of {runs} partial run(s): {total / 2**20:.1f} MiB freed", file=sys.stderr)
     return 0

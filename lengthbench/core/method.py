@@ -150,6 +150,9 @@ class Method(abc.ABC):
     label: ClassVar[str] = ""
     order: ClassVar[int] = 100
     needs_training: ClassVar[bool] = True
+    # True where ``fit`` reads the run's step log back on resume (``Trainer.log_rows``; LaKD rebuilds
+    # its per-epoch history from it): a partial run's step log must then be kept to continue it.
+    resumes_from_step_log: ClassVar[bool] = False
     default_options: ClassVar[Mapping[str, Any]] = {}
 
     @classmethod
