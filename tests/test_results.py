@@ -110,6 +110,39 @@ def _copy_runs(tiny_runs, tmp_path):
     return tmp_path / "runs", str(tiny_runs / "cache")
 
 
+def test_a_runs_root_scored_on_test_is_a_runs_root_the_tables_read(tiny_runs, tmp_path, capsys) -> None:
+    """``eval --runs-dir SRC --split test --into DST``: every record scored on the held-out split,
+    written as a record of DST (same hash, seed and training; metrics and per-sample values of test;
+    no checkpoint; its source named); a rerun skips what is current; ``tables`` reads DST."""
+    from lengthbench.cli import main
+    from lengthbench.engine.records import ResultStore
+    from lengthbench.reporting.statistics import load_per_sample
+
+    runs, cache = _copy_runs(tiny_runs, tmp_path)
+    into = tmp_path / "test-scored"
+    common = ["eval", "--runs-dir", str(runs), "--split", "test", "--cache-dir", cache, "--device", "cpu"]
+    assert main([*common, "--into", str(into)]) == 0
+    assert "2 record(s) scored on test" in capsys.readouterr().err
+    for source in ResultStore(runs).find():
+        derived = ResultStore(into).get(source.method, source.dataset, source.config_hash, source.seed)
+        assert derived.notes["eval_split"] == "test" and derived.checkpoint is None
+        assert derived.notes["evaluated_from"]["checkpoint_sha256"] == source.checkpoint_sha256
+        assert derived.training == source.training and sorted(derived.metrics) == sorted(source.metrics)
+        assert derived.metrics != source.metrics, "other scenes, other errors"
+        per_sample = load_per_sample(into / source.dataset / source.method / f"{source.config_hash}-s{source.seed}")
+        assert per_sample is not None and len(per_sample.scenario_ids) == int(derived.metrics[50]["count"])
+    stamps = {p: p.stat().st_mtime_ns for p in into.rglob("record.json")}
+    assert main([*common, "--into", str(into)]) == 0
+    assert capsys.readouterr().err.count("already scored on test") == 2
+    assert stamps == {p: p.stat().st_mtime_ns for p in into.rglob("record.json")}, "nothing re-scored"
+    assert main(["tables", "--runs-dir", str(into), "--kind", "compare"]) == 0
+    assert "DeMo_Ori" in capsys.readouterr().out
+    assert main([*common, "--into", str(runs)]) == 2
+    assert "give another runs root" in capsys.readouterr().err
+    assert main([*common[:4], "val", "--into", str(into)]) == 2
+    assert "give --split test" in capsys.readouterr().err
+
+
 def test_eval_out_writes_json_and_csv_and_stores_the_eval_set(tiny_runs, tmp_path, capsys) -> None:
     import csv
 

@@ -2,7 +2,9 @@
 
 Every evaluation is also stored beside the record, ``<run folder>/eval/<split>-<lengths digest>.json``
 (``lengthbench.results.save_eval_set``; ``plot --kind length`` draws its lengths); ``--out PATH``
-writes the printed metrics as ``PATH.json`` and ``PATH.csv``.
+writes the printed metrics as ``PATH.json`` and ``PATH.csv``. ``--runs-dir SRC --split test --into
+DST`` scores every complete record of a runs root on a split and writes each as a record of
+another root, which ``tables`` and ``claims`` read as they read any (``engine.split_records``).
 """
 
 from __future__ import annotations
@@ -21,6 +23,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                             description="Evaluate a trained method from its run record (or checkpoint) "
                                         "without training.")
     parser.add_argument("--record", default=None, help="path to a record.json")
+    parser.add_argument("--runs-dir", default=None,
+                        help="evaluate every complete record of this runs root instead (with --into; "
+                             "--dataset/--method filter)")
+    parser.add_argument("--into", default=None,
+                        help="with --runs-dir: the runs root that receives each record scored on --split "
+                             "(already scored ones are skipped)")
+    parser.add_argument("--dataset", default=None, help="with --runs-dir: only this dataset")
+    parser.add_argument("--method", default=None, help="with --runs-dir: only this method")
     parser.add_argument("--checkpoint", default=None,
                         help="path to a checkpoint file (its folder must hold the run's record.json)")
     parser.add_argument("--lengths", default=None, help="e.g. 10,20,30 or 1-50 (default: the protocol's)")
@@ -39,8 +49,10 @@ def command(args: argparse.Namespace) -> int:
     from lengthbench.engine.records import ResultStore
     from lengthbench.engine.runner import evaluate_record, format_record
 
+    if args.runs_dir or args.into:
+        return _evaluate_root(args)
     if not args.record and not args.checkpoint:
-        raise UserError("eval: give --record PATH or --checkpoint PATH")
+        raise UserError("eval: give --record PATH, --checkpoint PATH, or --runs-dir SRC --into DST")
     record_path = Path(args.record) if args.record else Path(args.checkpoint).parent / "record.json"
     record = ResultStore().load(record_path)
     _warn_ignored_data_root(record.dataset, args.data_root)
@@ -51,6 +63,27 @@ def command(args: argparse.Namespace) -> int:
                             data_root=args.data_root, cache_dir=args.cache_dir, device=args.device)
     print(format_record(shown))
     _store(record, shown, args.split, args.out)
+    return 0
+
+
+def _evaluate_root(args: argparse.Namespace) -> int:
+    """``--runs-dir SRC --into DST``: every complete record of SRC scored on ``--split`` into DST."""
+    from lengthbench.core.config import RunConfig
+    from lengthbench.engine.split_records import evaluate_split_into
+
+    if not (args.runs_dir and args.into) or args.record or args.checkpoint:
+        raise UserError("eval: --runs-dir SRC and --into DST go together, without --record/--checkpoint")
+    if args.split == "val":
+        raise UserError("eval --into: give --split test (each record already holds its val metrics)")
+    lengths = None
+    if args.lengths is not None:
+        if not args.dataset:
+            raise UserError("eval --runs-dir --lengths: give --dataset too (lengths are checked against its protocol)")
+        lengths = RunConfig.parse("cv", args.dataset, lengths=args.lengths).lengths
+    paths = evaluate_split_into(args.runs_dir, args.into, args.split, lengths=lengths, dataset=args.dataset,
+                                method=args.method, data_root=args.data_root, cache_dir=args.cache_dir,
+                                device=args.device)
+    print(f"{len(paths)} record(s) scored on {args.split} under {args.into}", file=sys.stderr)
     return 0
 
 

@@ -400,9 +400,11 @@ def load_trained_method(record: RunRecord, record_path: str | os.PathLike = "<re
 
 def evaluate_record(record: RunRecord, lengths: Optional[Sequence[int]] = None, split: str = "val",
                     checkpoint: Optional[str] = None, data_root: Optional[str] = None,
-                    cache_dir: Optional[str] = None, device: Optional[str] = None) -> RunRecord:
+                    cache_dir: Optional[str] = None, device: Optional[str] = None,
+                    per_sample_path: Optional[Path] = None) -> RunRecord:
     """Evaluate a recorded run's model at ``lengths`` (default: the protocol's) on ``split``; the
-    result as a record (not saved), metrics from this evaluation only."""
+    result as a record (not saved), metrics from this evaluation only; its per-sample values written
+    to ``per_sample_path`` when given."""
     from lengthbench.data.cache import load_split
 
     method, dataset, preset = load_trained_method(record, record.location or "<record>", checkpoint,
@@ -411,9 +413,11 @@ def evaluate_record(record: RunRecord, lengths: Optional[Sequence[int]] = None, 
     target = resolve_device(device)
     method.to(target)
     data = load_split(record.dataset, split, data_root=data_root, cache_dir=cache_dir,
-                      windows=WindowMode.END.value, size=preset.val_size if split == "val" else None)
+                      windows=WindowMode.END.value, size=preset.val_size if split in ("val", "test") else None)
     result = evaluate(method, data, protocol, tuple(lengths or protocol.lengths), batch_size=preset.eval_batch_size,
                       device=target, progress=f"eval {split}")
+    if per_sample_path is not None:
+        save_per_sample(per_sample_path, result.per_sample)
     return RunRecord(method=record.method, dataset=record.dataset, protocol=record.protocol, config=record.config,
                      seed=record.seed, metrics=result.metrics, backfill_metrics=result.backfill,
                      config_hash=record.config_hash)
