@@ -141,6 +141,13 @@ def test_a_runs_root_scored_on_test_is_a_runs_root_the_tables_read(tiny_runs, tm
     assert "give another runs root" in capsys.readouterr().err
     assert main([*common[:4], "val", "--into", str(into)]) == 2
     assert "give --split test" in capsys.readouterr().err
+    assert main([*common, "--into", str(tmp_path / "three"), "--size", "3"]) == 0  # the first 3 test scenes
+    (three,) = ResultStore(tmp_path / "three").find(method="ori")
+    assert three.notes["eval_split"] == "test-3" and three.metrics[50]["count"] == 3.0
+    (source,) = runs.glob("sim-av2/ori/*/record.json")
+    assert main(["eval", "--record", str(source), "--split", "val", "--size", "3", "--cache-dir", cache,
+                 "--device", "cpu"]) == 0
+    assert len(list(source.parent.glob("eval/val-3-*.json"))) == 1, "an eval set of 3 val scenes, labelled so"
 
 
 def test_eval_out_writes_json_and_csv_and_stores_the_eval_set(tiny_runs, tmp_path, capsys) -> None:

@@ -38,6 +38,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--cache-dir", default=None, help="feature cache folder")
     parser.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
     parser.add_argument("--split", default="val", help="split to evaluate on (default val)")
+    parser.add_argument("--size", type=int, default=None,
+                        help="score the split's first N scenes (default: the preset's val_size for val and test, "
+                             "else all; built-in data generates any N). The eval set is then labelled SPLIT-N")
     parser.add_argument("--out", default=None,
                         help="also write the metrics per length to PATH.json and PATH.csv (a .json/.csv suffix "
                              "is dropped first)")
@@ -60,9 +63,10 @@ def command(args: argparse.Namespace) -> int:
     if args.lengths is not None:  # parsed against the record's dataset, once
         lengths = RunConfig.parse(record.method, record.dataset, lengths=args.lengths).lengths
     shown = evaluate_record(record, lengths=lengths, split=args.split, checkpoint=args.checkpoint,
-                            data_root=args.data_root, cache_dir=args.cache_dir, device=args.device)
+                            data_root=args.data_root, cache_dir=args.cache_dir, device=args.device,
+                            size=_size(args))
     print(format_record(shown))
-    _store(record, shown, args.split, args.out)
+    _store(record, shown, args.split if args.size is None else f"{args.split}-{args.size}", args.out)
     return 0
 
 
@@ -82,9 +86,15 @@ def _evaluate_root(args: argparse.Namespace) -> int:
         lengths = RunConfig.parse("cv", args.dataset, lengths=args.lengths).lengths
     paths = evaluate_split_into(args.runs_dir, args.into, args.split, lengths=lengths, dataset=args.dataset,
                                 method=args.method, data_root=args.data_root, cache_dir=args.cache_dir,
-                                device=args.device)
+                                device=args.device, size=_size(args))
     print(f"{len(paths)} record(s) scored on {args.split} under {args.into}", file=sys.stderr)
     return 0
+
+
+def _size(args: argparse.Namespace):
+    if args.size is not None and args.size < 1:
+        raise UserError(f"--size {args.size}: give a positive number of scenes")
+    return args.size
 
 
 def _warn_ignored_data_root(dataset: str, data_root) -> None:

@@ -280,8 +280,12 @@ _SIM_CONFIG: Final = FeatureConfig(max_agents=32, max_lanes=96)
 # +2.1 % at 2,000 train scenes, +4.4 % at 4,000, +6.6 % at 8,000 (10 seeds) -> 8,000. sim-av1,
 # 20 -> 5 steps (10 seeds): +16.0 % at 8,000, +13.6 % at 6,000 -> 6,000. The probes are not
 # benchmarked methods, and no method's result entered this choice.
-_SIM_AV2_SIZES: Final = (("train", 8000), ("val", 500), ("test", 500))
-_SIM_AV1_SIZES: Final = (("train", 6000), ("val", 500), ("test", 500))
+# Test: 5,000 scenes, the split the benchmark's numbers are reported on (``eval --split test
+# --into``), never used to choose anything. A minFDE_6 mean over 500 scenes has a standard error of
+# 6-9 % (per-scene SD 1.7-2.7 m: the missed turns' heavy tail), as large as the effects measured;
+# val stays 500 because it is part of every run's identity and scored after every epoch.
+_SIM_AV2_SIZES: Final = (("train", 8000), ("val", 500), ("test", 5000))
+_SIM_AV1_SIZES: Final = (("train", 6000), ("val", 500), ("test", 5000))
 
 AV2_SPEC: Final = DatasetSpec(
     name="av2", protocol=AV2, kind="real",

@@ -401,10 +401,11 @@ def load_trained_method(record: RunRecord, record_path: str | os.PathLike = "<re
 def evaluate_record(record: RunRecord, lengths: Optional[Sequence[int]] = None, split: str = "val",
                     checkpoint: Optional[str] = None, data_root: Optional[str] = None,
                     cache_dir: Optional[str] = None, device: Optional[str] = None,
-                    per_sample_path: Optional[Path] = None) -> RunRecord:
-    """Evaluate a recorded run's model at ``lengths`` (default: the protocol's) on ``split``; the
-    result as a record (not saved), metrics from this evaluation only; its per-sample values written
-    to ``per_sample_path`` when given."""
+                    per_sample_path: Optional[Path] = None, size: Optional[int] = None) -> RunRecord:
+    """Evaluate a recorded run's model at ``lengths`` (default: the protocol's) on ``split`` (its
+    first ``size`` scenes; default: the preset's ``val_size`` for val and test, else the whole
+    split); the result as a record (not saved), metrics from this evaluation only; its per-sample
+    values written to ``per_sample_path`` when given."""
     from lengthbench.data.cache import load_split
 
     method, dataset, preset = load_trained_method(record, record.location or "<record>", checkpoint,
@@ -413,7 +414,8 @@ def evaluate_record(record: RunRecord, lengths: Optional[Sequence[int]] = None, 
     target = resolve_device(device)
     method.to(target)
     data = load_split(record.dataset, split, data_root=data_root, cache_dir=cache_dir,
-                      windows=WindowMode.END.value, size=preset.val_size if split in ("val", "test") else None)
+                      windows=WindowMode.END.value,
+                      size=size if size is not None else preset.val_size if split in ("val", "test") else None)
     result = evaluate(method, data, protocol, tuple(lengths or protocol.lengths), batch_size=preset.eval_batch_size,
                       device=target, progress=f"eval {split}")
     if per_sample_path is not None:

@@ -10,7 +10,8 @@ looked at by nothing, so the numbers to report come from it. Nothing is retraine
 A derived record is its source with the metrics, backfill metrics and per-sample values of
 ``split``: same method, dataset, config hash, seed and training summary; ``checkpoint`` none (the
 weights stay with the source; ``notes["evaluated_from"]`` names the source record and its
-checkpoint's SHA-256) and ``notes["eval_split"] = split``; ``git_revision`` is the code that
+checkpoint's SHA-256) and ``notes["eval_split"]`` the split (``test-N`` for its first N scenes
+with ``size``); ``git_revision`` is the code that
 evaluated it. A source whose derived record already holds the same split, checkpoint and lengths
 is skipped, so rerunning over a growing sweep scores only its new runs.
 """
@@ -42,10 +43,11 @@ def is_current(derived: Optional[RunRecord], source: RunRecord, split: str, leng
 def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.PathLike, split: str,
                         lengths: Optional[Sequence[int]] = None, dataset: Optional[str] = None,
                         method: Optional[str] = None, data_root: Optional[str] = None,
-                        cache_dir: Optional[str] = None, device: Optional[str] = None,
+                        cache_dir: Optional[str] = None, device: Optional[str] = None, size: Optional[int] = None,
                         log: Callable[[str], None] = say) -> list[Path]:
     """Score every complete record under ``source_root`` (of ``dataset`` / ``method`` when given) on
-    ``split`` at ``lengths`` (default: the lengths each record holds) and write each as a record
+    ``split`` (its first ``size`` scenes when given, as ``evaluate_record``) at ``lengths``
+    (default: the lengths each record holds) and write each as a record
     under ``target_root``; returns the derived records' paths (skipped ones included)."""
     from lengthbench.core.registry import DATASETS
     from lengthbench.engine.runner import evaluate_record
@@ -57,26 +59,27 @@ def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.Pa
     if not records:
         raise UserError(f"{source.root}: no complete run records to evaluate"
                         + (f" for {dataset or '*'}/{method or '*'}" if dataset or method else ""))
+    label = split if size is None else f"{split}-{size}"  # as ``eval --size`` labels its eval sets
     paths = []
     for number, record in enumerate(records, 1):
         wanted = tuple(lengths or sorted(record.metrics) or DATASETS.get(record.dataset).protocol.lengths)
         tag = f"[{number}/{len(records)} {record.dataset} {record.method} {record.config_hash}-s{record.seed}]"
         existing = target.get(record.method, record.dataset, record.config_hash, record.seed)
-        if is_current(existing, record, split, wanted):
-            log(f"{tag} already scored on {split}: {existing.location}")
+        if is_current(existing, record, label, wanted):
+            log(f"{tag} already scored on {label}: {existing.location}")
             paths.append(existing.location)
             continue
         run_dir = target.run_dir(record.dataset, record.method, record.config_hash, record.seed)
         run_dir.mkdir(parents=True, exist_ok=True)
         scored = evaluate_record(record, lengths=wanted, split=split, data_root=data_root, cache_dir=cache_dir,
-                                 device=device, per_sample_path=run_dir / "per_sample.npz")
+                                 device=device, per_sample_path=run_dir / "per_sample.npz", size=size)
         origin = {"record": str(record.location), "checkpoint_sha256": record.checkpoint_sha256,
                   "git_revision": record.git_revision}
         derived = dataclasses.replace(record, metrics=scored.metrics, backfill_metrics=scored.backfill_metrics,
                                       checkpoint=None, checkpoint_sha256=None, git_revision=loaded_revision(),
                                       created_at=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-                                      notes={**record.notes, "eval_split": split, "evaluated_from": origin,
+                                      notes={**record.notes, "eval_split": label, "evaluated_from": origin,
                                              "lengths_evaluated": list(wanted)})
         paths.append(target.save(derived))
-        log(f"{tag} scored on {split}: {paths[-1]}")
+        log(f"{tag} scored on {label}: {paths[-1]}")
     return paths
