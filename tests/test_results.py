@@ -114,6 +114,8 @@ def test_a_runs_root_scored_on_test_is_a_runs_root_the_tables_read(tiny_runs, tm
     """``eval --runs-dir SRC --split test --into DST``: every record scored on the held-out split,
     written as a record of DST (same hash, seed and training; metrics and per-sample values of test;
     no checkpoint; its source named); a rerun skips what is current; ``tables`` reads DST."""
+    import shutil
+
     from lengthbench.cli import main
     from lengthbench.engine.records import ResultStore
     from lengthbench.reporting.statistics import load_per_sample
@@ -145,6 +147,13 @@ def test_a_runs_root_scored_on_test_is_a_runs_root_the_tables_read(tiny_runs, tm
     (three,) = ResultStore(tmp_path / "three").find(method="ori")
     assert three.notes["eval_split"] == "test-3" and three.metrics[50]["count"] == 3.0
     (source,) = runs.glob("sim-av2/ori/*/record.json")
+    (source.parent / "model.pt").write_bytes(b"not this run's weights")  # one bad run among good ones
+    assert main([*common, "--into", str(tmp_path / "partial")]) == 2
+    err = capsys.readouterr().err
+    assert "ori" in err and "skipped:" in err and "1 record(s) could not be scored" in err and "1 scored" in err
+    assert [r.method for r in ResultStore(tmp_path / "partial").find()] == ["cv"], "the good one was written"
+    assert not list((tmp_path / "partial").glob("sim-av2/ori/*/per_sample.npz")), "nothing half-written"
+    shutil.copy(tiny_runs / "runs" / source.relative_to(runs).parent / "model.pt", source.parent / "model.pt")
     assert main(["eval", "--record", str(source), "--split", "val", "--size", "3", "--cache-dir", cache,
                  "--device", "cpu"]) == 0
     assert len(list(source.parent.glob("eval/val-3-*.json"))) == 1, "an eval set of 3 val scenes, labelled so"

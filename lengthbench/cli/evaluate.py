@@ -77,8 +77,9 @@ def _evaluate_root(args: argparse.Namespace) -> int:
 
     if not (args.runs_dir and args.into) or args.record or args.checkpoint:
         raise UserError("eval: --runs-dir SRC and --into DST go together, without --record/--checkpoint")
-    if args.split == "val":
-        raise UserError("eval --into: give --split test (each record already holds its val metrics)")
+    if args.split == "val" and args.size is None:
+        raise UserError("eval --into: give --split test, or --size N for more val scenes (each record already "
+                        "holds its val metrics)")
     lengths = None
     if args.lengths is not None:
         if not args.dataset:

@@ -13,7 +13,9 @@ weights stay with the source; ``notes["evaluated_from"]`` names the source recor
 checkpoint's SHA-256) and ``notes["eval_split"]`` the split (``test-N`` for its first N scenes
 with ``size``); ``git_revision`` is the code that
 evaluated it. A source whose derived record already holds the same split, checkpoint and lengths
-is skipped, so rerunning over a growing sweep scores only its new runs.
+is skipped, so rerunning over a growing sweep scores only its new runs; a record that cannot be
+scored (an older model that no longer rebuilds, a missing checkpoint) is reported and skipped, and
+``PartialEvaluation`` is raised after the others are written.
 """
 
 from __future__ import annotations
@@ -21,14 +23,25 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import os
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
-from lengthbench.core.errors import UserError
+from lengthbench.core.errors import DataError, UserError
 from lengthbench.core.progress import say
 from lengthbench.engine.records import ResultStore, RunRecord, loaded_revision
 
-__all__ = ["evaluate_split_into", "is_current"]
+__all__ = ["evaluate_split_into", "is_current", "PartialEvaluation"]
+
+
+class PartialEvaluation(UserError):
+    """Some records could not be scored (each was logged and skipped; the others were written)."""
+
+    def __init__(self, written: list[Path], failed: list[Optional[Path]]) -> None:
+        self.written, self.failed = written, failed
+        super().__init__(f"{len(failed)} record(s) could not be scored (see the lines above) and were skipped; "
+                         f"{len(written)} scored")
 
 
 def is_current(derived: Optional[RunRecord], source: RunRecord, split: str, lengths: Sequence[int]) -> bool:
@@ -60,7 +73,7 @@ def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.Pa
         raise UserError(f"{source.root}: no complete run records to evaluate"
                         + (f" for {dataset or '*'}/{method or '*'}" if dataset or method else ""))
     label = split if size is None else f"{split}-{size}"  # as ``eval --size`` labels its eval sets
-    paths = []
+    paths, failed = [], []
     for number, record in enumerate(records, 1):
         wanted = tuple(lengths or sorted(record.metrics) or DATASETS.get(record.dataset).protocol.lengths)
         tag = f"[{number}/{len(records)} {record.dataset} {record.method} {record.config_hash}-s{record.seed}]"
@@ -70,9 +83,17 @@ def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.Pa
             paths.append(existing.location)
             continue
         run_dir = target.run_dir(record.dataset, record.method, record.config_hash, record.seed)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        scored = evaluate_record(record, lengths=wanted, split=split, data_root=data_root, cache_dir=cache_dir,
-                                 device=device, per_sample_path=run_dir / "per_sample.npz", size=size)
+        try:
+            with tempfile.TemporaryDirectory() as scratch:  # the per-sample file lands only with its record
+                scratch_file = Path(scratch) / "per_sample.npz"
+                scored = evaluate_record(record, lengths=wanted, split=split, data_root=data_root,
+                                         cache_dir=cache_dir, device=device, per_sample_path=scratch_file, size=size)
+                run_dir.mkdir(parents=True, exist_ok=True)
+                shutil.move(scratch_file, run_dir / "per_sample.npz")
+        except (UserError, DataError) as error:  # e.g. a record of an older model that no longer rebuilds
+            failed.append(record.location)
+            log(f"{tag} skipped: {error}")
+            continue
         origin = {"record": str(record.location), "checkpoint_sha256": record.checkpoint_sha256,
                   "git_revision": record.git_revision}
         derived = dataclasses.replace(record, metrics=scored.metrics, backfill_metrics=scored.backfill_metrics,
@@ -82,4 +103,6 @@ def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.Pa
                                              "lengths_evaluated": list(wanted)})
         paths.append(target.save(derived))
         log(f"{tag} scored on {label}: {paths[-1]}")
+    if failed:
+        raise PartialEvaluation(paths, failed)
     return paths
