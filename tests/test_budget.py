@@ -363,16 +363,16 @@ def test_compare_defaults_to_three_seeds() -> None:
     assert [c.seed for c in compare_configs(args)] == [0, 1, 2]
 
 
-def test_the_bench_preset_gives_every_deployed_forecaster_64000_updates(tiny_backbones) -> None:
-    """bench on the built-in 8,000-scene split: 250 steps per epoch x 256 epochs = U 64,000 (docs/benchmark.md)."""
+def test_the_bench_preset_gives_every_deployed_forecaster_32000_updates(tiny_backbones) -> None:
+    """bench on the built-in 8,000-scene split: 250 steps per epoch x 128 epochs = U 32,000 (docs/benchmark.md)."""
     bench = PRESETS["bench"]
     train_scenes = dict(DATASETS.get("sim-av2").sizes)["train"]
     steps = train_scenes // bench.batch_size
-    assert (bench.budget, bench.train_size, steps * bench.epochs) == ("updates", None, 64000)
+    assert (bench.budget, bench.train_size, steps * bench.epochs) == ("updates", None, 32000)
     tapd = METHODS.get("tapd")(MethodContext(protocol=SIM, dataset="sim-av2", backbone_size="tiny"))
     split = {b.stage: b.updates for b in plan_budget(tapd.training_stages(), "updates", epochs=bench.epochs,
                                                       steps_per_epoch=steps).stages}
-    assert split == {"oaf_pretrain": 32000, "tbm": 64000, "oaf_finetune": 32000}
+    assert split == {"oaf_pretrain": 16000, "tbm": 32000, "oaf_finetune": 16000}
 
 
 def test_a_rows_cost_sums_every_model_of_a_run_and_averages_the_seeds(runs) -> None:

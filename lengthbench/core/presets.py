@@ -9,19 +9,18 @@
   gives 8.36 m. Measured once each, seed 0, before any method comparison was run.
 - ``bench``: the built-in benchmark (``leaderboards/sim-av2``, ``sim-av1``): the ``compact`` backbones
   (DeMo: width 16, one block per stage, no dropout, one state query per 5 future steps; 49,112
-  parameters), batch 32, AdamW lr 8e-3, the default train split (sim-av2 8,000 scenes, sim-av1
-  6,000), the val curve on. Sized on Ori's val minFDE_6 at 50 steps (sim-av2, seed 0, before any
-  other method was run at this preset) by the doubling check in ``leaderboards/sizing`` and
-  ``docs/benchmark.md``: each budget U its own full schedule, U and 2U compared; a converged budget
-  gains < 3 % when doubled. ``epochs`` = 256 (U = 64,000 updates on sim-av2's 250 steps per epoch;
-  sim-av1 256 × 187): at lr 4e-3, 16,000 → 32,000 gained about 9 % and 32,000 → 64,000 4.6 %; lr
-  8e-3 at 32,000 reached 4e-3's 64,000 error (1.235 against 1.244 m) and its own doubling
-  (64,000 at 8e-3) gained 6.9 % more (1.150 m), so 32,000 fails the criterion at either rate.
-  **64,000 at 8e-3 is the candidate, not yet shown converged**: its doubling (128,000) runs in
-  ``leaderboards/sizing``. Batch 16 (0.58× the cost; 1.290 m at 32,000) was not taken.
+  parameters), batch 32, AdamW lr 4e-3, the default train split (sim-av2 8,000 scenes, sim-av1
+  6,000), the val curve on. Sized on Ori's val minFDE_6 at 50 steps (sim-av2, before any other
+  method was run at this preset) by the doubling check in ``leaderboards/sizing`` and
+  ``docs/benchmark.md``: each budget U its own full schedule, U and 2U compared on 5,000 val
+  scenes (the 500 of the val split and 4,500 more of its seed; a 500-scene mean has a 6-9 %
+  standard error, more than the 3 % criterion): ``epochs`` = 128 (U = 32,000 updates on sim-av2's
+  250 steps per epoch; sim-av1 128 × 187): 16,000 → 32,000 gains 13.8 %, 32,000 → 64,000 none
+  (+2.4 %, paired standard error 1.9 %), so 32,000 is converged by the < 3 % criterion; lr 8e-3 is
+  no better there (+1.1 %, s.e. 1.7 %; its own doubling −1.7 %), batch 16 is worse (+8.2 %).
   An Ori step costs 0.10–0.13 s on one core at batch 32
   (``quick``'s small DeMo: 0.42–0.46 s at batch 16, same machine), so one seed of the 10 methods is
-  about 26 Ori-runs of U updates (about 2.5 h each at U = 64,000 on one core).
+  about 26 Ori-runs of U updates (about 72 min each at U = 32,000 on one core).
 - ``paper``: the TaPD paper's settings (60 epochs, AdamW lr 6e-4, weight decay 0.01, batch 16,
   150 m radius, ``paper``-size DeMo). Warm-up (10 epochs), cosine floor (1e-5) and gradient
   clipping (5.0) are not given by the TaPD paper and follow DeMo's code.
@@ -138,7 +137,7 @@ PRESETS: dict[str, Preset] = {
                     warmup_epochs=0, min_lr=1e-5, grad_clip=5.0, train_size=24, val_size=16, eval_batch_size=16),
     "quick": Preset(name="quick", backbone_size="small", epochs=5, batch_size=16, lr=2e-3, weight_decay=0.01,
                     warmup_epochs=1, min_lr=1e-5, grad_clip=5.0, train_size=1000, val_size=300, eval_batch_size=64),
-    "bench": Preset(name="bench", backbone_size="compact", epochs=256, batch_size=32, lr=8e-3, weight_decay=0.01,
+    "bench": Preset(name="bench", backbone_size="compact", epochs=128, batch_size=32, lr=4e-3, weight_decay=0.01,
                     warmup_epochs=1, min_lr=1e-5, grad_clip=5.0, train_size=None, val_size=None, eval_batch_size=64),
     "paper": Preset(name="paper", backbone_size="paper", epochs=60, batch_size=16, lr=6e-4, weight_decay=0.01,
                     warmup_epochs=10, min_lr=1e-5, grad_clip=5.0, train_size=None, val_size=None,
