@@ -253,9 +253,10 @@ class DTO(Method):
 
     def fit(self, data: Any, trainer: Trainer) -> None:
         path = self.teacher_record_path()
-        trainer.plan(self.training_stages(train_teacher=path is None), data.train)
+        plan = trainer.plan(self.training_stages(train_teacher=path is None), data.train)
         self._fit_teacher(data, trainer, path)
-        self.student_from_teacher = starts_from_teacher(self.options["init_from_teacher"], trainer.preset.budget)
+        self.student_from_teacher = starts_from_teacher(self.options["init_from_teacher"],
+                                                        getattr(plan.protocol, "value", plan.protocol))
         if self.student_from_teacher:
             self.student.load_state_dict(self.teacher.state_dict())
         trainer.fit(self.student_task(), data.train, stage="student")
