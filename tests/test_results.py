@@ -122,12 +122,16 @@ def test_a_runs_root_scored_on_test_is_a_runs_root_the_tables_read(tiny_runs, tm
 
     runs, cache = _copy_runs(tiny_runs, tmp_path)
     into = tmp_path / "test-scored"
-    common = ["eval", "--runs-dir", str(runs), "--split", "test", "--cache-dir", cache, "--device", "cpu"]
+    # all 5,000 test scenes are the default (every record on the same scenes, whatever its preset's
+    # val_size); a test takes the first 6
+    common = ["eval", "--runs-dir", str(runs), "--split", "test", "--size", "6", "--cache-dir", cache,
+              "--device", "cpu"]
     assert main([*common, "--into", str(into)]) == 0
     assert "2 record(s) scored on test" in capsys.readouterr().err
     for source in ResultStore(runs).find():
         derived = ResultStore(into).get(source.method, source.dataset, source.config_hash, source.seed)
-        assert derived.notes["eval_split"] == "test" and derived.checkpoint is None
+        assert derived.notes["eval_split"] == "test-6" and derived.checkpoint is None
+        assert derived.notes["eval_scenes"] == 6
         assert derived.notes["evaluated_from"]["checkpoint_sha256"] == source.checkpoint_sha256
         assert derived.training == source.training and sorted(derived.metrics) == sorted(source.metrics)
         assert derived.metrics != source.metrics, "other scenes, other errors"
@@ -135,7 +139,7 @@ def test_a_runs_root_scored_on_test_is_a_runs_root_the_tables_read(tiny_runs, tm
         assert per_sample is not None and len(per_sample.scenario_ids) == int(derived.metrics[50]["count"])
     stamps = {p: p.stat().st_mtime_ns for p in into.rglob("record.json")}
     assert main([*common, "--into", str(into)]) == 0
-    assert capsys.readouterr().err.count("already scored on test") == 2
+    assert capsys.readouterr().err.count("already scored on test-6") == 2
     assert stamps == {p: p.stat().st_mtime_ns for p in into.rglob("record.json")}, "nothing re-scored"
     assert main(["tables", "--runs-dir", str(into), "--kind", "compare"]) == 0
     assert "DeMo_Ori" in capsys.readouterr().out
@@ -143,7 +147,7 @@ def test_a_runs_root_scored_on_test_is_a_runs_root_the_tables_read(tiny_runs, tm
     assert "give another runs root" in capsys.readouterr().err
     assert main([*common[:4], "val", "--into", str(into)]) == 2
     assert "give --split test" in capsys.readouterr().err
-    assert main([*common, "--into", str(tmp_path / "three"), "--size", "3"]) == 0  # the first 3 test scenes
+    assert main([*common[:6], "3", *common[7:], "--into", str(tmp_path / "three")]) == 0  # the first 3 test scenes
     (three,) = ResultStore(tmp_path / "three").find(method="ori")
     assert three.notes["eval_split"] == "test-3" and three.metrics[50]["count"] == 3.0
     (source,) = runs.glob("sim-av2/ori/*/record.json")

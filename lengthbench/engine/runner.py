@@ -403,9 +403,10 @@ def evaluate_record(record: RunRecord, lengths: Optional[Sequence[int]] = None, 
                     cache_dir: Optional[str] = None, device: Optional[str] = None,
                     per_sample_path: Optional[Path] = None, size: Optional[int] = None) -> RunRecord:
     """Evaluate a recorded run's model at ``lengths`` (default: the protocol's) on ``split`` (its
-    first ``size`` scenes; default: the preset's ``val_size`` for val and test, else the whole
-    split); the result as a record (not saved), metrics from this evaluation only; its per-sample
-    values written to ``per_sample_path`` when given."""
+    first ``size`` scenes; default: the preset's ``val_size`` for val, as the run was scored, else
+    the whole split, so that every record scored on test sees the same scenes); the result as a
+    record (not saved), metrics from this evaluation only; its per-sample values written to
+    ``per_sample_path`` when given."""
     from lengthbench.data.cache import load_split
 
     method, dataset, preset = load_trained_method(record, record.location or "<record>", checkpoint,
@@ -415,7 +416,7 @@ def evaluate_record(record: RunRecord, lengths: Optional[Sequence[int]] = None, 
     method.to(target)
     data = load_split(record.dataset, split, data_root=data_root, cache_dir=cache_dir,
                       windows=WindowMode.END.value,
-                      size=size if size is not None else preset.val_size if split in ("val", "test") else None)
+                      size=size if size is not None else preset.val_size if split == "val" else None)
     result = evaluate(method, data, protocol, tuple(lengths or protocol.lengths), batch_size=preset.eval_batch_size,
                       device=target, progress=f"eval {split}")
     if per_sample_path is not None:

@@ -10,8 +10,9 @@ looked at by nothing, so the numbers to report come from it. Nothing is retraine
 A derived record is its source with the metrics, backfill metrics and per-sample values of
 ``split``: same method, dataset, config hash, seed and training summary; ``checkpoint`` none (the
 weights stay with the source; ``notes["evaluated_from"]`` names the source record and its
-checkpoint's SHA-256) and ``notes["eval_split"]`` the split (``test-N`` for its first N scenes
-with ``size``); ``git_revision`` is the code that
+checkpoint's SHA-256) and ``notes["eval_split"]`` the split (``test``: all its scenes, whatever
+the run's preset, so every derived record of a root is scored on the same scenes; ``test-N`` for
+its first N with ``size``); ``git_revision`` is the code that
 evaluated it. A source whose derived record already holds the same split, checkpoint and lengths
 is skipped, so rerunning over a growing sweep scores only its new runs; a record that cannot be
 scored (an older model that no longer rebuilds, a missing checkpoint) is reported and skipped, and
@@ -45,12 +46,13 @@ class PartialEvaluation(UserError):
 
 
 def is_current(derived: Optional[RunRecord], source: RunRecord, split: str, lengths: Sequence[int]) -> bool:
-    """Whether ``derived`` already is ``source`` scored on ``split`` at every length of ``lengths``."""
+    """Whether ``derived`` already is ``source`` scored on ``split`` (a label: ``test``, the whole
+    split, or ``test-N``, its first N scenes) at every length of ``lengths``."""
     if derived is None:
         return False
     origin = derived.notes.get("evaluated_from") or {}
     return (derived.notes.get("eval_split") == split and origin.get("checkpoint_sha256") == source.checkpoint_sha256
-            and set(lengths) <= set(derived.metrics))
+            and derived.notes.get("eval_scenes") is not None and set(lengths) <= set(derived.metrics))
 
 
 def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.PathLike, split: str,
@@ -100,7 +102,7 @@ def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.Pa
                                       checkpoint=None, checkpoint_sha256=None, git_revision=loaded_revision(),
                                       created_at=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                                       notes={**record.notes, "eval_split": label, "evaluated_from": origin,
-                                             "lengths_evaluated": list(wanted)})
+                                             "eval_scenes": size or "all", "lengths_evaluated": list(wanted)})
         paths.append(target.save(derived))
         log(f"{tag} scored on {label}: {paths[-1]}")
     if failed:
