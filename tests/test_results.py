@@ -140,6 +140,9 @@ def test_a_runs_root_scored_on_test_is_a_runs_root_the_tables_read(tiny_runs, tm
     stamps = {p: p.stat().st_mtime_ns for p in into.rglob("record.json")}
     assert main([*common, "--into", str(into)]) == 0
     assert capsys.readouterr().err.count("already scored on test-6") == 2
+    (ori,) = ResultStore(runs).find(method="ori")
+    assert main([*common, "--into", str(tmp_path / "one"), "--config-hash", ori.config_hash]) == 0
+    assert [r.method for r in ResultStore(tmp_path / "one").find()] == ["ori"], "only that config's runs"
     assert stamps == {p: p.stat().st_mtime_ns for p in into.rglob("record.json")}, "nothing re-scored"
     assert main(["tables", "--runs-dir", str(into), "--kind", "compare"]) == 0
     assert "DeMo_Ori" in capsys.readouterr().out

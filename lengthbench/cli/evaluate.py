@@ -31,6 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                              "(already scored ones are skipped)")
     parser.add_argument("--dataset", default=None, help="with --runs-dir: only this dataset")
     parser.add_argument("--method", default=None, help="with --runs-dir: only this method")
+    parser.add_argument("--config-hash", default=None, help="with --runs-dir: only the runs of this config hash")
     parser.add_argument("--checkpoint", default=None,
                         help="path to a checkpoint file (its folder must hold the run's record.json)")
     parser.add_argument("--lengths", default=None, help="e.g. 10,20,30 or 1-50 (default: the protocol's)")
@@ -86,8 +87,8 @@ def _evaluate_root(args: argparse.Namespace) -> int:
             raise UserError("eval --runs-dir --lengths: give --dataset too (lengths are checked against its protocol)")
         lengths = RunConfig.parse("cv", args.dataset, lengths=args.lengths).lengths
     paths = evaluate_split_into(args.runs_dir, args.into, args.split, lengths=lengths, dataset=args.dataset,
-                                method=args.method, data_root=args.data_root, cache_dir=args.cache_dir,
-                                device=args.device, size=_size(args))
+                                method=args.method, config_hash=args.config_hash, data_root=args.data_root,
+                                cache_dir=args.cache_dir, device=args.device, size=_size(args))
     print(f"{len(paths)} record(s) scored on {args.split} under {args.into}", file=sys.stderr)
     return 0
 

@@ -57,10 +57,12 @@ def is_current(derived: Optional[RunRecord], source: RunRecord, split: str, leng
 
 def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.PathLike, split: str,
                         lengths: Optional[Sequence[int]] = None, dataset: Optional[str] = None,
-                        method: Optional[str] = None, data_root: Optional[str] = None,
+                        method: Optional[str] = None, config_hash: Optional[str] = None,
+                        data_root: Optional[str] = None,
                         cache_dir: Optional[str] = None, device: Optional[str] = None, size: Optional[int] = None,
                         log: Callable[[str], None] = say) -> list[Path]:
-    """Score every complete record under ``source_root`` (of ``dataset`` / ``method`` when given) on
+    """Score every complete record under ``source_root`` (of ``dataset`` / ``method`` / ``config_hash``
+    when given) on
     ``split`` (its first ``size`` scenes when given, as ``evaluate_record``) at ``lengths``
     (default: the lengths each record holds) and write each as a record
     under ``target_root``; returns the derived records' paths (skipped ones included)."""
@@ -70,7 +72,7 @@ def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.Pa
     source, target = ResultStore(source_root), ResultStore(target_root)
     if source.root.resolve() == target.root.resolve():
         raise UserError(f"--into {target_root}: give another runs root than the one evaluated ({source_root})")
-    records = source.find(method=method, dataset=dataset)
+    records = source.find(method=method, dataset=dataset, hash_=config_hash)
     if not records:
         raise UserError(f"{source.root}: no complete run records to evaluate"
                         + (f" for {dataset or '*'}/{method or '*'}" if dataset or method else ""))
