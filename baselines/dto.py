@@ -115,7 +115,8 @@ class StudentInit(Choice):
 
 def starts_from_teacher(choice: Any, budget: str) -> bool:
     """Whether the student starts from the teacher's weights, for option value ``choice`` (a
-    ``StudentInit``, its string, or a bool given from Python) under budget protocol ``budget``."""
+    ``StudentInit``, its string, or a bool given from Python) under budget protocol ``budget`` (a
+    ``BudgetProtocol``, a ``str`` enum, or its value)."""
     if isinstance(choice, bool):
         return choice
     choice = StudentInit.parse(str(choice).lower(), "init_from_teacher")
@@ -255,8 +256,7 @@ class DTO(Method):
         path = self.teacher_record_path()
         plan = trainer.plan(self.training_stages(train_teacher=path is None), data.train)
         self._fit_teacher(data, trainer, path)
-        self.student_from_teacher = starts_from_teacher(self.options["init_from_teacher"],
-                                                        getattr(plan.protocol, "value", plan.protocol))
+        self.student_from_teacher = starts_from_teacher(self.options["init_from_teacher"], plan.protocol)
         if self.student_from_teacher:
             self.student.load_state_dict(self.teacher.state_dict())
         trainer.fit(self.student_task(), data.train, stage="student")

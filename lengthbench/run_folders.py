@@ -224,13 +224,20 @@ def drop_training_state(statuses: Iterable[RunStatus]) -> tuple[list[tuple[Path,
             except DataError as error:
                 skipped.append((status.path, error.reason))
                 continue
-        for name in TRAINING_STATE_FOLDERS:
-            folder = status.path / name
-            if folder.is_dir():
-                size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
-                shutil.rmtree(folder)
-                removed.append((folder, size))
+        removed += _remove_folders(status.path, TRAINING_STATE_FOLDERS)
     return removed, skipped
+
+
+def _remove_folders(run_dir: Path, names: Iterable[str]) -> list[tuple[Path, int]]:
+    """Delete the folders ``names`` of ``run_dir`` that exist: (folder, bytes freed) each."""
+    removed = []
+    for name in names:
+        folder = run_dir / name
+        if folder.is_dir():
+            size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+            shutil.rmtree(folder)
+            removed.append((folder, size))
+    return removed
 
 
 def drop_partial_logs(statuses: Iterable[RunStatus]) -> list[tuple[Path, int]]:
@@ -247,14 +254,8 @@ def drop_partial_logs(statuses: Iterable[RunStatus]) -> list[tuple[Path, int]]:
     for status in statuses:
         if status.state != "partial" or status.method not in METHODS.names():
             continue
-        if METHODS.get(status.method).resumes_from_step_log:
-            continue
-        for name in ("logs", "tensorboard"):
-            folder = status.path / name
-            if folder.is_dir():
-                size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
-                shutil.rmtree(folder)
-                removed.append((folder, size))
+        if not METHODS.get(status.method).resumes_from_step_log:
+            removed += _remove_folders(status.path, ("logs", "tensorboard"))
     return removed
 
 

@@ -40,8 +40,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
     parser.add_argument("--split", default="val", help="split to evaluate on (default val)")
     parser.add_argument("--size", type=int, default=None,
-                        help="score the split's first N scenes (default: the preset's val_size for val and test, "
-                             "else all; built-in data generates any N). The eval set is then labelled SPLIT-N")
+                        help="score the split's first N scenes (default: the preset's val_size for val, the whole "
+                             "split otherwise; built-in data generates any N). The eval set is then labelled "
+                             "SPLIT-N")
     parser.add_argument("--out", default=None,
                         help="also write the metrics per length to PATH.json and PATH.csv (a .json/.csv suffix "
                              "is dropped first)")

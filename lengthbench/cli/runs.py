@@ -76,16 +76,18 @@ def command(args: argparse.Namespace) -> int:
         from lengthbench.run_folders import drop_training_state
 
         removed, skipped = drop_training_state(statuses)
-        runs = len({folder.parent for folder, _ in removed})
-        total = sum(size for _, size in removed)
-        print(f"dropped the training state of {runs} done run(s): {total / 2**20:.1f} MiB freed", file=sys.stderr)
+        _report_freed("the training state", "done", removed)
         for folder, why in skipped:
             print(f"kept the training state of {folder}: its model does not verify ({why})", file=sys.stderr)
     if args.drop_partial_logs:
         from lengthbench.run_folders import drop_partial_logs
 
-        removed = drop_partial_logs(statuses)
-        runs = len({folder.parent for folder, _ in removed})
-        total = sum(size for _, size in removed)
-        print(f"dropped the step logs of {runs} partial run(s): {total / 2**20:.1f} MiB freed", file=sys.stderr)
+        _report_freed("the step logs", "partial", drop_partial_logs(statuses))
     return 0
+
+
+def _report_freed(what: str, state: str, removed) -> None:
+    """``dropped <what> of N <state> run(s): x MiB freed`` for the (folder, bytes) ``removed``."""
+    runs = len({folder.parent for folder, _ in removed})
+    total = sum(size for _, size in removed)
+    print(f"dropped {what} of {runs} {state} run(s): {total / 2**20:.1f} MiB freed", file=sys.stderr)

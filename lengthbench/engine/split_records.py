@@ -12,11 +12,11 @@ A derived record is its source with the metrics, backfill metrics and per-sample
 weights stay with the source; ``notes["evaluated_from"]`` names the source record and its
 checkpoint's SHA-256) and ``notes["eval_split"]`` the split (``test``: all its scenes, whatever
 the run's preset, so every derived record of a root is scored on the same scenes; ``test-N`` for
-its first N with ``size``); ``git_revision`` is the code that
-evaluated it. A source whose derived record already holds the same split, checkpoint and lengths
-is skipped, so rerunning over a growing sweep scores only its new runs; a record that cannot be
-scored (an older model that no longer rebuilds, a missing checkpoint) is reported and skipped, and
-``PartialEvaluation`` is raised after the others are written.
+its first N with ``size``); ``git_revision`` is the code that evaluated it. A source whose
+derived record already holds the same split, checkpoint and lengths is skipped, so rerunning over
+a growing sweep scores only its new runs; a record that cannot be scored (an older model that no
+longer rebuilds, a missing checkpoint) is reported and skipped, and ``PartialEvaluation`` is raised
+after the others are written.
 """
 
 from __future__ import annotations
@@ -39,11 +39,6 @@ __all__ = ["evaluate_split_into", "is_current", "PartialEvaluation"]
 class PartialEvaluation(UserError):
     """Some records could not be scored (each was logged and skipped; the others were written)."""
 
-    def __init__(self, written: list[Path], failed: list[Optional[Path]]) -> None:
-        self.written, self.failed = written, failed
-        super().__init__(f"{len(failed)} record(s) could not be scored (see the lines above) and were skipped; "
-                         f"{len(written)} scored")
-
 
 def is_current(derived: Optional[RunRecord], source: RunRecord, split: str, lengths: Sequence[int]) -> bool:
     """Whether ``derived`` already is ``source`` scored on ``split`` (a label: ``test``, the whole
@@ -52,7 +47,7 @@ def is_current(derived: Optional[RunRecord], source: RunRecord, split: str, leng
         return False
     origin = derived.notes.get("evaluated_from") or {}
     return (derived.notes.get("eval_split") == split and origin.get("checkpoint_sha256") == source.checkpoint_sha256
-            and derived.notes.get("eval_scenes") is not None and set(lengths) <= set(derived.metrics))
+            and set(lengths) <= set(derived.metrics))
 
 
 def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.PathLike, split: str,
@@ -62,11 +57,9 @@ def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.Pa
                         cache_dir: Optional[str] = None, device: Optional[str] = None, size: Optional[int] = None,
                         log: Callable[[str], None] = say) -> list[Path]:
     """Score every complete record under ``source_root`` (of ``dataset`` / ``method`` / ``config_hash``
-    when given) on
-    ``split`` (its first ``size`` scenes when given, as ``evaluate_record``) at ``lengths``
-    (default: the lengths each record holds) and write each as a record
-    under ``target_root``; returns the derived records' paths (skipped ones included)."""
-    from lengthbench.core.registry import DATASETS
+    when given) on ``split`` (its first ``size`` scenes when given, as ``evaluate_record``) at
+    ``lengths`` (default: the lengths each record holds) and write each as a record under
+    ``target_root``; returns the derived records' paths (already current ones included)."""
     from lengthbench.engine.runner import evaluate_record
 
     source, target = ResultStore(source_root), ResultStore(target_root)
@@ -77,9 +70,10 @@ def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.Pa
         raise UserError(f"{source.root}: no complete run records to evaluate"
                         + (f" for {dataset or '*'}/{method or '*'}" if dataset or method else ""))
     label = split if size is None else f"{split}-{size}"  # as ``eval --size`` labels its eval sets
-    paths, failed = [], []
+    paths: list[Path] = []
+    failed: list[Optional[Path]] = []
     for number, record in enumerate(records, 1):
-        wanted = tuple(lengths or sorted(record.metrics) or DATASETS.get(record.dataset).protocol.lengths)
+        wanted = tuple(lengths or sorted(record.metrics))
         tag = f"[{number}/{len(records)} {record.dataset} {record.method} {record.config_hash}-s{record.seed}]"
         existing = target.get(record.method, record.dataset, record.config_hash, record.seed)
         if is_current(existing, record, label, wanted):
@@ -108,5 +102,6 @@ def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.Pa
         paths.append(target.save(derived))
         log(f"{tag} scored on {label}: {paths[-1]}")
     if failed:
-        raise PartialEvaluation(paths, failed)
+        raise PartialEvaluation(f"{len(failed)} record(s) could not be scored (see the lines above) and were "
+                                f"skipped; {len(paths)} scored")
     return paths
