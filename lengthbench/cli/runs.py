@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Optional
+
+from lengthbench.core.progress import duration_words
 
 __all__ = ["add_parser", "command", "format_runs"]
 
@@ -33,16 +34,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=command)
 
 
-def _duration(seconds: Optional[float]) -> str:
-    if seconds is None:
-        return "-"
-    if seconds < 120:
-        return f"{seconds:.1f} s"
-    if seconds < 7200:
-        return f"{seconds / 60:.1f} min"
-    return f"{seconds / 3600:.1f} h"
-
-
 def format_runs(statuses) -> str:
     """A table of ``RunStatus``es: one row per run folder."""
     from tabulate import tabulate
@@ -53,7 +44,7 @@ def format_runs(statuses) -> str:
         if status.problem:
             stages = f"{stages}; {status.problem}"
         rows.append([status.state, status.dataset, status.method, status.config_hash, status.seed,
-                     status.preset or "-", stages, _duration(status.train_s), _duration(status.wall_s),
+                     status.preset or "-", stages, duration_words(status.train_s), duration_words(status.wall_s),
                      len(status.lengths) or "-",
                      status.eval_sets or "-", status.updated or "-"])
     headers = ["state", "dataset", "method", "hash", "seed", "preset", "stages", "training", "last process",

@@ -68,6 +68,17 @@ def duration(seconds: float) -> str:
     return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
 
 
+def duration_words(seconds: Optional[float]) -> str:
+    """A duration for tables and listings, at the precision a reader compares rows by: ``45 s`` /
+    ``12 min`` / ``2.7 h`` (``-`` for an unknown one). ``duration`` is the clock-style form of
+    progress lines."""
+    if seconds is None:
+        return "-"
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    return f"{seconds / 60:.0f} min" if seconds < 90 * 60 else f"{seconds / 3600:.1f} h"
+
+
 def _plural(unit: str, count: int = 2) -> str:
     if count == 1:
         return unit

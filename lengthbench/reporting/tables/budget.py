@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any, Final, Iterable, Mapping, Optional, Sequence
 
 from lengthbench.core.presets import PRESETS
+from lengthbench.core.progress import duration_words
 from lengthbench.engine.records import RunRecord
 
 __all__ = ["TrainingSetup", "record_setup", "updates_text", "cost_text", "budget_note", "setup_section"]
@@ -112,13 +113,6 @@ def _count_text(count: float) -> str:
     return f"{count / 1e6:.2f} M" if count >= 1e5 else f"{count:,.0f}"
 
 
-def _duration_text(seconds: float) -> str:
-    """``45 s`` / ``12 min`` / ``2.7 h``."""
-    if seconds < 90:
-        return f"{seconds:.0f} s"
-    return f"{seconds / 60:.0f} min" if seconds < 90 * 60 else f"{seconds / 3600:.1f} h"
-
-
 def cost_text(records: Sequence[RunRecord]) -> str:
     """Training samples and training time of one row's runs (one dataset), per seed: each run's sum
     over its models (deployed and auxiliary: what the row cost to train), mean over the runs:
@@ -136,7 +130,7 @@ def cost_text(records: Sequence[RunRecord]) -> str:
     if samples:
         parts.append(f"{_count_text(sum(samples) / len(samples))} samples")
     if seconds:
-        parts.append(_duration_text(sum(seconds) / len(seconds)))
+        parts.append(duration_words(sum(seconds) / len(seconds)))
     if not parts:
         return ""
     n = max(len(samples), len(seconds))
