@@ -166,6 +166,32 @@ def test_a_runs_root_scored_on_test_is_a_runs_root_the_tables_read(tiny_runs, tm
     assert len(list(source.parent.glob("eval/val-3-*.json"))) == 1, "an eval set of 3 val scenes, labelled so"
 
 
+def test_a_record_is_scored_on_its_val_size_on_val_and_on_the_whole_test_split(tiny_runs, monkeypatch) -> None:
+    """``evaluate_record``'s default scene count: the preset's ``val_size`` on val (as the run was
+    scored while training), every scene on test whatever the preset (so every record scored on test
+    sees the same scenes); ``size`` overrides both."""
+    import lengthbench.data.cache as cache
+    from lengthbench.engine.runner import evaluate_record
+
+    class Loaded(Exception):
+        pass
+
+    asked = []
+
+    def load_split(dataset, split, **kwargs):
+        asked.append((split, kwargs["size"]))
+        raise Loaded
+
+    monkeypatch.setattr(cache, "load_split", load_split)
+    (record,) = ResultStore(tiny_runs / "runs").find(method="ori")
+    for split, size in (("val", None), ("test", None), ("test", 6)):
+        with pytest.raises(Loaded):
+            evaluate_record(record, split=split, size=size, cache_dir=str(tiny_runs / "cache"), device="cpu")
+    val_size = record.config["preset"]["val_size"]
+    assert val_size == 4  # TINY_RUN's preset.val_size, not the smoke preset's own
+    assert asked == [("val", 4), ("test", None), ("test", 6)]
+
+
 def test_eval_out_writes_json_and_csv_and_stores_the_eval_set(tiny_runs, tmp_path, capsys) -> None:
     import csv
 

@@ -68,7 +68,8 @@ def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.Pa
     records = source.find(method=method, dataset=dataset, hash_=config_hash)
     if not records:
         raise UserError(f"{source.root}: no complete run records to evaluate"
-                        + (f" for {dataset or '*'}/{method or '*'}" if dataset or method else ""))
+                        + (f" for {dataset or '*'}/{method or '*'}" if dataset or method else "")
+                        + (f" with config hash {config_hash}" if config_hash else ""))
     label = split if size is None else f"{split}-{size}"  # as ``eval --size`` labels its eval sets
     paths: list[Path] = []
     failed: list[Optional[Path]] = []
