@@ -136,13 +136,15 @@ def sim_av2_val_batch(cache, size: int) -> dict:
     return collate(sim_av2_val_samples(cache, size))
 
 
-def optimiser_step(module, loss: Callable[[], Any], clip: float = 5.0) -> Callable[[], float]:
+def optimiser_step(module, loss: Callable[[], Any], clip: float = 5.0,
+                   fused: bool | None = None) -> Callable[[], float]:
     """A training step of ``module``'s trainable parameters: zero_grad, ``loss()["total"]``, backward,
-    gradient clipping at ``clip``, AdamW (lr 1e-4); returns the loss as a float."""
+    gradient clipping at ``clip``, AdamW (lr 1e-4; ``fused``: torch's fused kernel, None: its
+    default, as the trainer); returns the loss as a float."""
     import torch
 
     params = [p for p in module.parameters() if p.requires_grad]
-    optimiser = torch.optim.AdamW(params, lr=1e-4)
+    optimiser = torch.optim.AdamW(params, lr=1e-4, fused=fused)
 
     def step() -> float:
         optimiser.zero_grad(set_to_none=True)
