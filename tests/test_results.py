@@ -113,7 +113,8 @@ def _copy_runs(tiny_runs, tmp_path):
 def test_a_runs_root_scored_on_test_is_a_runs_root_the_tables_read(tiny_runs, tmp_path, capsys) -> None:
     """``eval --runs-dir SRC --split test --into DST``: every record scored on the held-out split,
     written as a record of DST (same hash, seed and training; metrics and per-sample values of test;
-    no checkpoint; its source named); a rerun skips what is current; ``tables`` reads DST."""
+    no checkpoint; its source named); a rerun skips what is current; --config-hash and --preset
+    filter; ``tables`` reads DST."""
     import shutil
 
     from lengthbench.cli import main
@@ -143,6 +144,10 @@ def test_a_runs_root_scored_on_test_is_a_runs_root_the_tables_read(tiny_runs, tm
     (ori,) = ResultStore(runs).find(method="ori")
     assert main([*common, "--into", str(tmp_path / "one"), "--config-hash", ori.config_hash]) == 0
     assert [r.method for r in ResultStore(tmp_path / "one").find()] == ["ori"], "only that config's runs"
+    assert main([*common, "--into", str(tmp_path / "bench"), "--preset", "bench"]) == 0  # ori trained under smoke
+    assert [r.method for r in ResultStore(tmp_path / "bench").find()] == ["cv"], "cv trains nothing: any preset's"
+    assert main([*common, "--into", str(tmp_path / "none"), "--method", "ori", "--preset", "bench"]) == 2
+    assert "trained under preset bench" in capsys.readouterr().err
     assert stamps == {p: p.stat().st_mtime_ns for p in into.rglob("record.json")}, "nothing re-scored"
     assert main(["tables", "--runs-dir", str(into), "--kind", "compare"]) == 0
     assert "DeMo_Ori" in capsys.readouterr().out

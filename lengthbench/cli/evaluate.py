@@ -25,13 +25,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--record", default=None, help="path to a record.json")
     parser.add_argument("--runs-dir", default=None,
                         help="evaluate every complete record of this runs root instead (with --into; "
-                             "--dataset/--method filter)")
+                             "--dataset/--method/--config-hash/--preset filter)")
     parser.add_argument("--into", default=None,
                         help="with --runs-dir: the runs root that receives each record scored on --split "
                              "(already scored ones are skipped)")
     parser.add_argument("--dataset", default=None, help="with --runs-dir: only this dataset")
     parser.add_argument("--method", default=None, help="with --runs-dir: only this method")
     parser.add_argument("--config-hash", default=None, help="with --runs-dir: only the runs of this config hash")
+    parser.add_argument("--preset", default=None,
+                        help="with --runs-dir: only the runs trained under this preset (e.g. bench; runs that "
+                             "train nothing, like cv, are kept)")
     parser.add_argument("--checkpoint", default=None,
                         help="path to a checkpoint file (its folder must hold the run's record.json)")
     parser.add_argument("--lengths", default=None, help="e.g. 10,20,30 or 1-50 (default: the protocol's)")
@@ -88,7 +91,8 @@ def _evaluate_root(args: argparse.Namespace) -> int:
             raise UserError("eval --runs-dir --lengths: give --dataset too (lengths are checked against its protocol)")
         lengths = RunConfig.parse("cv", args.dataset, lengths=args.lengths).lengths
     paths = evaluate_split_into(args.runs_dir, args.into, args.split, lengths=lengths, dataset=args.dataset,
-                                method=args.method, config_hash=args.config_hash, data_root=args.data_root,
+                                method=args.method, config_hash=args.config_hash, preset=args.preset,
+                                data_root=args.data_root,
                                 cache_dir=args.cache_dir, device=args.device, size=_size(args))
     print(f"{len(paths)} record(s) scored on {args.split} under {args.into}", file=sys.stderr)
     return 0

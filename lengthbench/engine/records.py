@@ -176,6 +176,13 @@ class RunRecord:
     def run_id(self) -> str:
         return f"{self.config_hash}-s{self.seed}"
 
+    @property
+    def preset_name(self) -> Optional[str]:
+        """The name of the preset the run trained under; None for a method that trains nothing
+        (its config holds no preset, e.g. cv)."""
+        preset = self.config.get("preset")
+        return str(preset.get("name", "?")) if isinstance(preset, Mapping) else None
+
     def checkpoint_path(self) -> Optional[Path]:
         """The checkpoint file: ``checkpoint`` resolved against the record's folder (the working
         directory for a record never saved or loaded); None when the run has none. A name that

@@ -53,11 +53,12 @@ def is_current(derived: Optional[RunRecord], source: RunRecord, split: str, leng
 def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.PathLike, split: str,
                         lengths: Optional[Sequence[int]] = None, dataset: Optional[str] = None,
                         method: Optional[str] = None, config_hash: Optional[str] = None,
-                        data_root: Optional[str] = None,
+                        preset: Optional[str] = None, data_root: Optional[str] = None,
                         cache_dir: Optional[str] = None, device: Optional[str] = None, size: Optional[int] = None,
                         log: Callable[[str], None] = say) -> list[Path]:
     """Score every complete record under ``source_root`` (of ``dataset`` / ``method`` / ``config_hash``
-    when given) on ``split`` (its first ``size`` scenes when given, as ``evaluate_record``) at
+    / trained under ``preset`` when given; a run that trains nothing, e.g. cv, has no preset and is
+    kept by any) on ``split`` (its first ``size`` scenes when given, as ``evaluate_record``) at
     ``lengths`` (default: the lengths each record holds) and write each as a record under
     ``target_root``; returns the derived records' paths (already current ones included)."""
     from lengthbench.engine.runner import evaluate_record
@@ -65,11 +66,13 @@ def evaluate_split_into(source_root: str | os.PathLike, target_root: str | os.Pa
     source, target = ResultStore(source_root), ResultStore(target_root)
     if source.root.resolve() == target.root.resolve():
         raise UserError(f"--into {target_root}: give another runs root than the one evaluated ({source_root})")
-    records = source.find(method=method, dataset=dataset, hash_=config_hash)
+    records = [r for r in source.find(method=method, dataset=dataset, hash_=config_hash)
+               if preset is None or r.preset_name in (None, preset)]
     if not records:
         raise UserError(f"{source.root}: no complete run records to evaluate"
                         + (f" for {dataset or '*'}/{method or '*'}" if dataset or method else "")
-                        + (f" with config hash {config_hash}" if config_hash else ""))
+                        + (f" with config hash {config_hash}" if config_hash else "")
+                        + (f" trained under preset {preset}" if preset else ""))
     label = split if size is None else f"{split}-{size}"  # as ``eval --size`` labels its eval sets
     paths: list[Path] = []
     failed: list[Optional[Path]] = []

@@ -63,10 +63,10 @@ class TrainingSetup:
 
 def record_setup(record: RunRecord) -> Optional[TrainingSetup]:
     """The record's setup; None for a run that trains nothing (its config holds no preset)."""
-    preset = record.config.get("preset")
-    if not isinstance(preset, Mapping):
+    name = record.preset_name
+    if name is None:
         return None
-    name = str(preset.get("name", "?"))
+    preset = record.config["preset"]
     named = PRESETS[name].to_dict() if name in PRESETS else {}
     differing = [f"{key}={preset[key]}" for key in sorted(preset)
                  if key not in NOT_SHAPING and key != "budget" and key in named and preset[key] != named[key]]
