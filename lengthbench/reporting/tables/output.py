@@ -40,7 +40,6 @@ def provenance_lines(records: Sequence[RunRecord]) -> list[str]:
     groups = group_records(records, ResultStore(None))
     for group in sorted(groups, key=lambda g: (g.dataset, method_sort_key(g.method))):
         first = group.records[0]
-        preset = first.config.get("preset", {})
         seeds = ",".join(str(r.seed) for r in group.records)
         dates = sorted({r.created_at[:10] for r in group.records})
         revisions = sorted({str(r.git_revision)[:12] for r in group.records})
@@ -50,7 +49,7 @@ def provenance_lines(records: Sequence[RunRecord]) -> list[str]:
         setup = group.setup
         budget = f", budget {setup.budget or 'not recorded'}" if setup is not None else ""
         lines.append(f"- {group.dataset} / {group.method}: config {group.config_hash}, preset "
-                     f"{preset.get('name', '?') if isinstance(preset, dict) else preset}{budget}, backbone "
+                     f"{first.preset_name or '- (trains nothing)'}{budget}, backbone "
                      f"{first.config.get('backbone', '-')}, windows {first.config.get('windows', '-')}, "
                      f"seeds {seeds}, trained {' '.join(dates)}, git {' '.join(revisions)}")
     return lines
