@@ -151,6 +151,10 @@ def test_a_runs_root_scored_on_test_is_a_runs_root_the_tables_read(tiny_runs, tm
     assert stamps == {p: p.stat().st_mtime_ns for p in into.rglob("record.json")}, "nothing re-scored"
     assert main(["tables", "--runs-dir", str(into), "--kind", "compare"]) == 0
     assert "DeMo_Ori" in capsys.readouterr().out
+    assert main(["tables", "--runs-dir", str(into), "--kind", "compare", "--out", str(tmp_path / "tables")]) == 0
+    index = (tmp_path / "tables" / "README.md").read_text()  # the runs behind the tables, each with its preset
+    assert "sim-av2 / cv: config" in index and "preset - (trains nothing)," in index
+    assert "sim-av2 / ori: config" in index and "preset smoke, budget" in index
     assert main([*common, "--into", str(runs)]) == 2
     assert "give another runs root" in capsys.readouterr().err
     assert main([*common[:4], "val", "--into", str(into)]) == 2
