@@ -9,7 +9,7 @@ import pytest
 
 from lengthbench.cli import main
 
-SUBCOMMANDS = ["run", "eval", "compare", "efficiency", "tables", "plot", "data", "list"]
+SUBCOMMANDS = ["run", "eval", "compare", "efficiency", "tables", "doubling", "plot", "data", "list"]
 
 
 @pytest.mark.parametrize("command", SUBCOMMANDS)

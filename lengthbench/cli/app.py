@@ -1,8 +1,8 @@
 """The ``lengthbench`` command line: one module per subcommand, assembled here.
 
-Subcommands: ``run``, ``eval``, ``predict``, ``compare``, ``efficiency``, ``tables``, ``claims``, ``plot``,
-``runs``, ``data``, ``list``. Each module has ``add_parser(subparsers)`` and a command that turns
-the parsed strings into typed values once (``cli.options.run_config``) and calls the engine or
+Subcommands: ``run``, ``eval``, ``predict``, ``compare``, ``efficiency``, ``tables``, ``claims``,
+``doubling``, ``plot``, ``runs``, ``data``, ``list``. Each module has ``add_parser(subparsers)`` and a
+command that turns the parsed strings into typed values once (``cli.options.run_config``) and calls the engine or
 reporting. User errors (unknown names, impossible lengths, missing data) print one line
 ``error: ...`` and exit with status 2, never a traceback.
 """
@@ -14,13 +14,26 @@ import sys
 from typing import Optional, Sequence
 
 from lengthbench import __version__
-from lengthbench.cli import claims, compare, data, efficiency, evaluate, listing, plot, predict, run, runs, tables  # noqa: I001,E501
+from lengthbench.cli import (
+    claims,
+    compare,
+    data,
+    doubling,
+    efficiency,
+    evaluate,
+    listing,
+    plot,
+    predict,
+    run,
+    runs,
+    tables,
+)
 from lengthbench.core.errors import UserError
 from lengthbench.core.registry import UnknownNameError
 
 __all__ = ["main", "build_parser"]
 
-SUBCOMMANDS = (run, evaluate, predict, compare, efficiency, tables, claims, plot, runs, data, listing)
+SUBCOMMANDS = (run, evaluate, predict, compare, efficiency, tables, claims, doubling, plot, runs, data, listing)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,197 @@
+"""The doubling check: does twice the training budget still improve a method's models?
+
+A preset counts as converged (issue #17, docs/benchmark.md "The doubling check") when training
+the same method with twice the updates improves its error by less than a threshold (3 %) at the
+decision length (the full history by default), **on the mean over seeds** of each seed's own
+paired change. Each seed's pair is scored on the same scenes, so the change is paired scene by
+scene:
+
+    change_s = (mean(doubled_s) − mean(base_s)) / mean(base_s)      over the scenes both runs scored
+    s.e._s   = sd(doubled_s − base_s) / sqrt(n) / mean(base_s)
+
+(negative = the doubled run is better). The paired s.e. is about *those two trained models*
+(how well the scenes pin their difference down); how much a retrained seed would move is what the
+spread of ``change_s`` over seeds shows, so the verdict reads the mean over seeds, never one seed.
+
+Inputs are run records with their per-sample files (``reporting.statistics``), typically the
+copies ``lengthbench eval --split val --size N --into ROOT`` wrote for both budgets.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+
+from lengthbench.core.errors import UserError
+from lengthbench.engine.records import RunRecord
+from lengthbench.reporting.statistics import PerSample, align_runs, per_sample_key, record_mismatch
+from lengthbench.results import record_split
+
+__all__ = ["DEFAULT_THRESHOLD", "PairChange", "DoublingCheck", "doubling_check", "render_doubling"]
+
+DEFAULT_THRESHOLD = 0.03
+
+
+@dataclass(frozen=True)
+class PairChange:
+    """One seed's base and doubled run at one length, over the scenes both scored."""
+
+    seed: int
+    obs_len: int
+    base: float
+    doubled: float
+    n_scenarios: int
+    se: float  # paired standard error of ``change`` (a fraction of ``base``)
+
+    @property
+    def change(self) -> float:
+        """``(doubled − base) / base``: negative when doubling helped."""
+        return (self.doubled - self.base) / self.base
+
+
+@dataclass(frozen=True)
+class DoublingCheck:
+    """Every seed's pair at every length, and the verdict at ``decide_at``."""
+
+    dataset: str
+    method: str
+    metric: str
+    split: str
+    threshold: float
+    decide_at: int
+    base_updates: int
+    doubled_updates: int
+    pairs: tuple[PairChange, ...]
+
+    @property
+    def lengths(self) -> list[int]:
+        return sorted({p.obs_len for p in self.pairs})
+
+    @property
+    def seeds(self) -> list[int]:
+        return sorted({p.seed for p in self.pairs})
+
+    def changes(self, obs_len: int) -> np.ndarray:
+        """``[seeds]`` each seed's relative change at ``obs_len``."""
+        return np.array([p.change for p in self.pairs if p.obs_len == obs_len])
+
+    def mean_change(self, obs_len: int) -> float:
+        return float(self.changes(obs_len).mean())
+
+    def seed_sd(self, obs_len: int) -> Optional[float]:
+        """Standard deviation of the change over seeds (None with one seed)."""
+        changes = self.changes(obs_len)
+        return float(changes.std(ddof=1)) if changes.shape[0] > 1 else None
+
+    @property
+    def converged(self) -> bool:
+        """Doubling improved the mean over seeds by less than ``threshold`` at ``decide_at``."""
+        return self.mean_change(self.decide_at) > -self.threshold
+
+
+def _deployed_updates(record: RunRecord) -> int:
+    updates = record.training.get("target_updates")
+    if updates is None:
+        raise UserError(f"{record.location}: the record counts no training updates (written before schema 3, or a "
+                        "method that trains nothing); the doubling check compares trained budgets")
+    return int(updates)
+
+
+def _one_value(values: set, what: str, runs: Sequence[RunRecord]) -> object:
+    if len(values) != 1:
+        where = ", ".join(str(r.location) for r in runs)
+        raise UserError(f"the runs differ in {what} ({', '.join(sorted(map(str, values)))}): {where}; "
+                        f"compare one {what} at a time")
+    return next(iter(values))
+
+
+def doubling_check(base: Sequence[tuple[RunRecord, PerSample]], doubled: Sequence[tuple[RunRecord, PerSample]],
+                   lengths: Sequence[int], metric: str = "minFDE_6", threshold: float = DEFAULT_THRESHOLD,
+                   decide_at: Optional[int] = None) -> DoublingCheck:
+    """Pair each base run with the doubled run of the same seed and measure the change per length.
+
+    Args:
+        base, doubled: ``(record, its per-sample values)`` per seed, one budget each.
+        lengths: observation lengths to report; ``decide_at`` (default: the longest) must be one.
+
+    Raises:
+        UserError: naming the runs, when they are of different datasets, methods or scored splits,
+            when a seed has no partner, when the doubled budget is not larger, or when a per-sample
+            file does not hold (or does not match its record at) a length asked for.
+    """
+    if not base or not doubled:
+        raise UserError("the doubling check needs runs of both budgets; found "
+                        f"{len(base)} base and {len(doubled)} doubled run(s)")
+    records = [r for r, _ in (*base, *doubled)]
+    dataset = _one_value({r.dataset for r in records}, "dataset", records)
+    method = _one_value({r.method for r in records}, "method", records)
+    split = _one_value({record_split(r) for r in records}, "scored split", records)
+    base_updates = _one_value({_deployed_updates(r) for r, _ in base}, "base updates", [r for r, _ in base])
+    doubled_updates = _one_value({_deployed_updates(r) for r, _ in doubled}, "doubled updates",
+                                 [r for r, _ in doubled])
+    if doubled_updates <= base_updates:
+        raise UserError(f"the doubled runs trained {doubled_updates} updates, the base runs {base_updates}: "
+                        "pass the shorter budget as --base")
+    by_seed = {r.seed: (r, p) for r, p in base}
+    partner = {r.seed: (r, p) for r, p in doubled}
+    if set(by_seed) != set(partner):
+        raise UserError(f"seeds {sorted(by_seed)} at the base budget but {sorted(partner)} at the doubled one; "
+                        "each seed needs its pair")
+    lengths = sorted({int(n) for n in lengths})
+    decide_at = lengths[-1] if decide_at is None else int(decide_at)
+    if decide_at not in lengths:
+        raise UserError(f"--decide-at {decide_at} is not among the lengths {lengths}")
+    pairs = []
+    for seed in sorted(by_seed):
+        for obs_len in lengths:
+            key = per_sample_key(obs_len, metric)
+            runs = []
+            for record, values in (by_seed[seed], partner[seed]):
+                mean = record.metrics.get(obs_len, {})
+                if metric not in mean:
+                    raise UserError(f"{record.location}: no {metric} at {obs_len} steps; score the run at that "
+                                    "length (lengthbench eval --lengths ...)")
+                reason = record_mismatch(values, key, mean[metric], mean.get("count"))
+                if reason:
+                    raise UserError(f"{values.path or record.location}: {reason}")
+                runs.append(values)
+            _, aligned, _ = align_runs(runs, key)
+            if aligned.shape[1] < 2:
+                raise UserError(f"seed {seed}: its two runs have {aligned.shape[1]} scored scene(s) in common; "
+                                "score both on the same split")
+            diff = aligned[1] - aligned[0]
+            base_mean = float(aligned[0].mean())
+            se = float(diff.std(ddof=1)) / math.sqrt(diff.shape[0]) / base_mean
+            pairs.append(PairChange(seed=seed, obs_len=obs_len, base=base_mean, doubled=float(aligned[1].mean()),
+                                    n_scenarios=int(diff.shape[0]), se=se))
+    return DoublingCheck(dataset=str(dataset), method=str(method), metric=metric, split=str(split),
+                         threshold=float(threshold), decide_at=decide_at, base_updates=int(base_updates),
+                         doubled_updates=int(doubled_updates), pairs=tuple(pairs))
+
+
+def _percent(value: float) -> str:
+    return f"{100.0 * value:+.1f} %"
+
+
+def render_doubling(check: DoublingCheck) -> str:
+    """A markdown table (one row per seed × length, then the mean over seeds) and the verdict."""
+    lines = [f"Doubling check: {check.method} on {check.dataset}, {check.metric} on {check.split}, "
+             f"U = {check.base_updates:,} against 2U = {check.doubled_updates:,} updates", "",
+             "| seed | length | U | 2U | change (paired s.e.) | scenes |", "|--:|--:|--:|--:|--:|--:|"]
+    for p in sorted(check.pairs, key=lambda p: (p.obs_len, p.seed)):
+        lines.append(f"| {p.seed} | {p.obs_len} | {p.base:.4f} | {p.doubled:.4f} | {_percent(p.change)} "
+                     f"({100.0 * p.se:.1f} %) | {p.n_scenarios:,} |")
+    for obs_len in check.lengths:
+        sd = check.seed_sd(obs_len)
+        spread = f" ± {100.0 * sd:.1f} % (sd over seeds)" if sd is not None else " (one seed)"
+        lines.append(f"| mean | {obs_len} | | | **{_percent(check.mean_change(obs_len))}**{spread} | |")
+    change = check.mean_change(check.decide_at)
+    verdict = "converged" if check.converged else "not converged"
+    lines += ["", f"At {check.decide_at} steps doubling changed the mean over {len(check.seeds)} seed(s) by "
+                  f"{_percent(change)}: **{verdict}** (the rule: an improvement below {100.0 * check.threshold:g} %)."]
+    if len(check.seeds) < 2:
+        lines.append("One seed: the verdict cannot see how much a retrained seed would move; run a second seed.")
+    return "\n".join(lines) + "\n"
