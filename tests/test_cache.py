@@ -256,3 +256,23 @@ def test_atomic_write_with_keeps_the_suffix(tmp_path):
     target = tmp_path / "per_sample.npz"
     atomic_write_with(target, lambda tmp: np.savez_compressed(tmp, values=np.arange(3)))
     assert np.load(target)["values"].tolist() == [0, 1, 2] and len(list(tmp_path.iterdir())) == 1
+
+
+def test_sample_ids_are_unique_where_a_split_repeats_a_scenario_id() -> None:
+    from lengthbench.data.cache import sample_identities
+
+    names = np.array(["a", "b", "a", "c", "c"])
+    ids = sample_identities(names, np.array([0, 1, 2, 3, 3]), np.array([20, 20, 20, 10, 20]))
+    assert ids.tolist() == ["a#0", "b", "a#2", "c#3@10", "c#3@20"]  # a name seen once keeps its plain id
+    assert sample_identities(np.array(["x", "y"]), np.array([0, 1]), np.array([5, 5])).tolist() == ["x", "y"]
+
+
+def test_a_cache_whose_scenes_share_a_name_gives_each_sample_its_own_id(tmp_path, monkeypatch) -> None:
+    """Procedural AV1 names are random 31-bit integers and repeat by chance (sim-av1's 5,000 val
+    scenes hold one repeat); here every scene is given the same name."""
+    import lengthbench.data.sim.observe as observe
+
+    monkeypatch.setattr(observe, "AV1_SCENARIO_IDS", (7, 8))
+    split = load_split("sim-av1", "val", cache_dir=tmp_path, size=3, log=lambda message: None)
+    assert [split[i]["scenario_id"] for i in range(3)] == ["7", "7", "7"]
+    assert split.sample_ids.tolist() == ["7#0", "7#1", "7#2"]

@@ -90,3 +90,23 @@ def test_the_lengths_of_a_batch_share_each_models_lane_encoding(method_name, mon
     alone = evaluate(method, data, AV2, lengths, batch_size=4, progress=None)
     assert len(calls) > 2 * encoders
     assert shared.metrics == alone.metrics
+
+
+class _RepeatedNames(FakeSamples):
+    """Samples that share one scenario id, with the unique ``sample_ids`` a cache gives them."""
+
+    def __init__(self, size: int, seed: int = 0) -> None:
+        super().__init__(size, seed)
+        for sample in self.samples:
+            sample["scenario_id"] = "182738434"
+        self.sample_ids = np.array([f"182738434#{i}" for i in range(size)])
+
+
+def test_per_sample_ids_are_the_datasets_sample_ids_where_it_has_them(one_thread) -> None:
+    """A split that repeats a scenario id (procedural AV1 names, by chance) still gives per-sample
+    files with one id per sample, in the dataset's order: runs stay pairable."""
+    data = _RepeatedNames(6, seed=5)
+    result = evaluate(TwoModes(MethodContext(protocol=AV2)), data, AV2, (50,), batch_size=4)
+    assert result.per_sample["scenario_id"].tolist() == data.sample_ids.tolist()
+    plain = evaluate(TwoModes(MethodContext(protocol=AV2)), FakeSamples(3, seed=5), AV2, (50,), batch_size=2)
+    assert plain.per_sample["scenario_id"].tolist() == [s["scenario_id"] for s in FakeSamples(3, seed=5)]

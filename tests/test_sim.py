@@ -499,3 +499,17 @@ def test_av1_round_trip(tmp_path):
 def test_write_refuses_unknown_format(tmp_path):
     with pytest.raises(ValueError, match="fmt"):
         write_sim_dataset(tmp_path, "av3", 1, seed=0)
+
+
+def test_av1_write_renames_a_scene_whose_name_an_earlier_scene_has(tmp_path, monkeypatch):
+    """An AV1 file is named after its scene: a repeated name (random 31-bit ids) would overwrite
+    the earlier scene's file. The repeat is renamed, the same way on every write, with a warning."""
+    import lengthbench.data.sim.observe as observe
+
+    monkeypatch.setattr(observe, "AV1_SCENARIO_IDS", (7, 8))  # every generated scene is named "7"
+    with pytest.warns(UserWarning, match="repeats the AV1 name 7"):
+        paths = write_sim_dataset(tmp_path / "a", "av1", 3, seed=9)
+    assert paths[0].name == "7.csv" and len({p.name for p in paths}) == 3 and all(p.is_file() for p in paths)
+    with pytest.warns(UserWarning):
+        again = write_sim_dataset(tmp_path / "b", "av1", 3, seed=9)
+    assert [p.name for p in again] == [p.name for p in paths]

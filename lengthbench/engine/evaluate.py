@@ -40,7 +40,8 @@ class EvalResult:
     backfill: dict[int, dict[str, float]] = field(default_factory=dict)
     seconds: float = 0.0
     # Per-sample forecasting values of the scored samples: {"<obs_len>/<metric>": [n]} plus the
-    # scenario ids in the same order (every process's samples, gathered, under torch.distributed).
+    # sample ids (the dataset's ``sample_ids`` where it has them, else scenario ids) in the same
+    # order (every process's samples, gathered, under torch.distributed).
     per_sample: dict[str, np.ndarray] = field(default_factory=dict)
 
 
@@ -55,7 +56,8 @@ def gather_per_sample(local: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     merged = {k: np.concatenate([part.get(k, np.zeros(0)) for part in parts]) for k in keys}
     ids = merged.get("scenario_id", np.zeros(0))
     if len(set(ids.tolist())) != len(ids):
-        raise RuntimeError("evaluate: the processes' validation slices overlap (a scenario id appears twice)")
+        raise RuntimeError("evaluate: a sample id appears twice among the processes' validation samples (their "
+                           "slices overlap, or a dataset without CachedSplit.sample_ids repeats a scenario id)")
     return merged
 
 
@@ -196,13 +198,17 @@ def evaluate(method: Method, data: Dataset | Iterable[dict], protocol: Truncatio
     forecast_rows = {length: _DeviceRows() for length in lengths}
     backfill_rows = {length: _DeviceRows() for length in lengths}
     ids: list[str] = []
+    # The per-sample files' identities: a cache's (unique even where a split repeats a scenario id).
+    sample_ids = getattr(data, "sample_ids", None)
     started = time.perf_counter()
     shown = Progress(progress or "eval", len(batches), unit="batch", enabled=progress is not None and rank == 0,
                      detail=_lengths_text(lengths), announce=announce)
     with shown:
-        for batch in DataLoader(data, batch_sampler=batches, collate_fn=collate, **loader_options(device)):
+        for where, batch in zip(batches, DataLoader(data, batch_sampler=batches, collate_fn=collate,
+                                                    **loader_options(device)), strict=True):
             size = len(batch["agent_hist_pos"])
-            ids.extend(batch.get("scenario_id") or [""] * size)
+            ids.extend([str(sample_ids[i]) for i in where] if sample_ids is not None
+                       else batch.get("scenario_id") or [""] * size)
             _score_batch(method, to_device(batch, device), protocol, lengths, forecast_rows, backfill_rows)
             shown.update(1, samples=size * world)
     local: dict[str, np.ndarray] = {}

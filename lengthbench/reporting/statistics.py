@@ -14,6 +14,10 @@ key                         value          meaning
 ``backfill/<obs_len>/<m>``  float [N]      the same for backfill metrics (optional)
 ==========================  =============  ===============================================
 
+The ids are the cache's ``CachedSplit.sample_ids``: a scene's scenario id, or
+``"<id>#<source index>"`` where its split holds that id more than once (procedural AV1 names are
+random 31-bit integers and repeat by chance: sim-av1's 5,000 val scenes hold one such pair).
+
 ``.npz``: written with ``numpy.savez(path, **arrays)`` (keys may contain ``/``). ``.pt``: a
 ``torch.save`` of a dict with the same keys (tensors or arrays; ``scenario_id`` a list of str),
 read with ``weights_only=True``. The evaluator (``runner.save_per_sample``) writes the scored

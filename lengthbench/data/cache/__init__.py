@@ -38,7 +38,7 @@ process pool), ``manifest`` (part manifests, reuse checks, summaries), ``prepare
 (``prepare_split``), ``dataset`` (``CachedSplit``, ``load_split``, ``split_identity``).
 """
 
-from lengthbench.data.cache.dataset import CachedSplit, load_split, split_identity
+from lengthbench.data.cache.dataset import CachedSplit, load_split, sample_identities, split_identity
 from lengthbench.data.cache.keys import CACHE_ENV, SCHEMA_VERSION, cache_root, parse_shard, split_cache_dir
 from lengthbench.data.cache.manifest import PrepareSummary
 from lengthbench.data.cache.prepare import SAMPLES_PER_SHARD, prepare_split
@@ -55,4 +55,5 @@ __all__ = [
     "load_split",
     "split_cache_dir",
     "split_identity",
+    "sample_identities",
 ]

@@ -27,7 +27,29 @@ from lengthbench.data.cache.shards import ShardLayout, load_shard
 from lengthbench.data.features import FeatureConfig
 from lengthbench.data.sample import META_KEYS, TENSOR_KEYS
 
-__all__ = ["CachedSplit", "split_identity", "load_split"]
+__all__ = ["CachedSplit", "split_identity", "load_split", "sample_identities"]
+
+
+def sample_identities(names: np.ndarray, source_index: np.ndarray, window_end: np.ndarray) -> np.ndarray:
+    """``[S]`` str: each sample's scenario id where the split holds it once, else
+    ``"<id>#<source index>"`` (and ``"@<window end>"`` when one source gives several windows).
+
+    Runs are paired scene by scene through these ids (per-sample files, ``reporting.statistics``),
+    so they must be unique. A real dataset names each scene once (its folder or file name); the
+    procedural AV1 names are random 31-bit integers, which repeat by chance (about 0.6 % of
+    5,000-scene splits, near certainly at 100,000 scenes). The source index is the scene's place
+    in its split (its stream index for procedural data), so a repeat gets the same identity in
+    every run on that split, and a name seen once keeps its plain id.
+    """
+    ids = names.astype(object)
+    for suffix in (lambda i: f"#{source_index[i]}", lambda i: f"@{window_end[i]}"):
+        unique, inverse, counts = np.unique(ids.astype(str), return_inverse=True, return_counts=True)
+        repeated = np.flatnonzero(counts[inverse] > 1)
+        if repeated.size == 0:
+            break
+        for i in repeated:
+            ids[i] = f"{ids[i]}{suffix(i)}"
+    return ids.astype(str)
 
 
 class CachedSplit(Dataset):
@@ -40,6 +62,8 @@ class CachedSplit(Dataset):
     Attributes:
         source_index: ``[S]`` int64, the source each sample came from.
         window_end: ``[S]`` int64, each sample's window end step.
+        sample_ids: ``[S]`` str, each sample's identity for pairing runs scene by scene
+            (``sample_identities``): its scenario id, made unique where the split repeats one.
         manifests: the part manifests merged.
 
     ``shards``: payloads already loaded and checked (``{path: payload}``, from ``load_split``);
@@ -73,9 +97,10 @@ class CachedSplit(Dataset):
         self._preloaded = dict(shards or {})
         self._check_values = True
         self._shards: Optional[list[dict]] = None
-        index_parts, window_parts, shard_ids, rows = [], [], [], []
+        index_parts, window_parts, shard_ids, rows, names = [], [], [], [], []
         for shard_id, shard in enumerate(self._load()):
             count = int(shard["source_index"].shape[0])
+            names.extend(str(name) for name in shard["scenario_id"])
             index_parts.append(shard["source_index"].clone())
             window_parts.append(shard["window_end"].clone())
             shard_ids.append(np.full(count, shard_id, dtype=np.int32))
@@ -91,6 +116,8 @@ class CachedSplit(Dataset):
         self.window_end = window_end[order]
         self._shard_of = np.concatenate(shard_ids)[order]
         self._row_of = np.concatenate(rows)[order]
+        self.sample_ids = sample_identities(np.asarray(names, dtype=str)[order], self.source_index.numpy(),
+                                            self.window_end.numpy())
 
     def _load(self) -> list[dict]:
         if self._shards is None:

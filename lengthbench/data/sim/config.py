@@ -68,7 +68,11 @@ AV1_MAP_IDS: Final = {"PIT": 10314, "MIA": 10316}  # the official city vector ma
 AV1_EGO_ID: Final = "00000000-0000-0000-0000-000000000000"  # AV1's track id of the AV
 AV2_EGO_ID: Final = "AV"  # AV2's track id of the ego vehicle
 AV1_TILE_M: Final = 1000.0  # AV1 files share one city map: each written scene gets its own tile
-AV1_SCENARIO_IDS: Final = (1, 2**31 - 1)  # AV1 sequence ids are positive integers
+# AV1 sequence ids are positive integers. Drawn at random, they repeat by chance (≈ N² / 2³² of
+# N-scene splits: sim-av1's 5,000 val scenes hold one pair); runs are paired through the cache's
+# unique sample ids and write_sim_dataset renames a repeat. A wider range (or ids from the scene's
+# index) would end the repeats but changes every sim-av1 scene: queued for GENERATOR_VERSION 4.
+AV1_SCENARIO_IDS: Final = (1, 2**31 - 1)
 AV2_MAP_IDS: Final = (10_000, 100_000)  # AV2 log map ids are 5-digit integers
 START_TIME_S: Final = (315_000_000, 320_000_000)  # first timestamp, seconds: the datasets' ~3.16e8 s epoch
 TRACK_ID_RANGE: Final = (1_000, 200_000)  # AV2 track ids are integers in the thousands to 100,000s

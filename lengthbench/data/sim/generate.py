@@ -151,6 +151,7 @@ focal vehicle, ``observe`` adds noise, visibility, ids and the city frame. All s
 """
 from __future__ import annotations
 
+import warnings
 import zlib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -161,6 +162,7 @@ import numpy as np
 from lengthbench.data.scene import Scene, Track, TrackCategory
 from lengthbench.data.sim.config import (
     AV1_CITIES,
+    AV1_SCENARIO_IDS,
     AV1_TILE_M,
     AV2_CITIES,
     DEFAULT_STEP_S,
@@ -355,6 +357,24 @@ def _av1_tile(split: str, index: int) -> np.ndarray:
                      (band * _TILES_PER_ROW + index // _TILES_PER_ROW) * AV1_TILE_M])
 
 
+def _av1_unique_name(scene: Scene, names: set[str], seed: int, index: int) -> Scene:
+    """``scene``, renamed when an earlier scene of the split has its name (which ``names`` holds;
+    the new name is added). An AV1 file is named after its scene, so a repeat would overwrite the
+    earlier scene's file; AV1 names are random 31-bit integers and repeat by chance (about 0.6 %
+    of 5,000-scene splits). The new name is drawn from a stream of (seed, index), so it is the
+    same on every write of the split."""
+    name, attempt = scene.scenario_id, 0
+    while name in names:
+        attempt += 1
+        rng = np.random.default_rng(np.random.SeedSequence((_check_seed(seed), index, attempt)))
+        name = str(int(rng.integers(*AV1_SCENARIO_IDS)))
+    if name != scene.scenario_id:
+        warnings.warn(f"write_sim_dataset: scene {index} of stream {seed} repeats the AV1 name {scene.scenario_id} "
+                      f"of an earlier scene; written as {name}.csv", stacklevel=3)
+    names.add(name)
+    return scene if name == scene.scenario_id else replace(scene, scenario_id=name)
+
+
 def write_sim_dataset(out_dir, fmt: Literal["av2", "av1"], count: int, seed: int, split: str = "train",
                       config: Optional[SimConfig] = None) -> list[Path]:
     """Generate ``count`` scenes of the stream ``seed`` and write them in a dataset's on-disk format.
@@ -364,7 +384,9 @@ def write_sim_dataset(out_dir, fmt: Literal["av2", "av1"], count: int, seed: int
     - ``"av1"``: ``<out_dir>/<split>/data/<id>.csv`` and the shared city maps in
       ``<out_dir>/map_files`` (``lengthbench.data.av1.write_av1_scene``). Because AV1 scenes of a
       city share one map, scene i is first moved onto its own 1 km tile (``translate_scene``);
-      the written scene is generate_scene's translated by that tile's offset.
+      the written scene is generate_scene's translated by that tile's offset. A scene whose name
+      an earlier scene of the split has is written under a new one (``_av1_unique_name``), with a
+      warning, so that no file overwrites another.
 
     ``config`` defaults to the format's preset (``SIM_AV2`` / ``SIM_AV1``). Returns the scenario
     folders (AV2) or CSV files (AV1), in generation order.
@@ -381,6 +403,10 @@ def write_sim_dataset(out_dir, fmt: Literal["av2", "av1"], count: int, seed: int
 
         cfg = config or SIM_AV1
         csv_dir, map_dir = out_dir / split / "data", out_dir / "map_files"
-        return [Path(write_av1_scene(translate_scene(scene, _av1_tile(split, i)), csv_dir, map_dir))
-                for i, scene in enumerate(generate_scenes(count, seed, cfg))]
+        names: set[str] = set()
+        written = []
+        for i, scene in enumerate(generate_scenes(count, seed, cfg)):
+            scene = _av1_unique_name(scene, names, seed, i)
+            written.append(Path(write_av1_scene(translate_scene(scene, _av1_tile(split, i)), csv_dir, map_dir)))
+        return written
     raise ValueError(f"write_sim_dataset: fmt must be 'av2' or 'av1', got {fmt!r}")
