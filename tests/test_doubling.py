@@ -56,10 +56,13 @@ def test_change_is_paired_and_relative_and_the_verdict_reads_the_seed_mean() -> 
 
 
 def test_one_seed_says_it_cannot_see_the_seed_spread() -> None:
-    b0, d0 = _pair(np.random.default_rng(1), 0, 0.90)
-    check = doubling_check([b0], [d0], lengths=[20])
-    assert not check.converged and check.seed_sd(20) is None
-    assert "not converged" in render_doubling(check) and "One seed" in render_doubling(check)
+    rng = np.random.default_rng(1)
+    b0, d0 = _pair(rng, 0, 0.90)
+    b2, _ = _pair(rng, 2, 0.90)
+    check = doubling_check([b0, b2], [d0], lengths=[20])  # seed 2 has no 2U run: left out, and said so
+    assert not check.converged and check.seed_sd(20) is None and check.seeds == [0] and check.unpaired == (2,)
+    text = render_doubling(check)
+    assert "not converged" in text and "One seed" in text and "one budget only: seed(s) 2" in text
 
 
 def test_scenes_are_matched_by_id_not_by_position() -> None:
@@ -73,7 +76,7 @@ def test_scenes_are_matched_by_id_not_by_position() -> None:
 
 
 @pytest.mark.parametrize("problem, match", [
-    ("seeds", "each seed needs its pair"),
+    ("seeds", "no seed has runs at both budgets"),
     ("updates", "pass the shorter budget as --base"),
     ("split", "scored split"),
     ("method", "method"),

@@ -65,6 +65,7 @@ class DoublingCheck:
     base_updates: int
     doubled_updates: int
     pairs: tuple[PairChange, ...]
+    unpaired: tuple[int, ...] = ()  # seeds with a run at one budget only (left out)
 
     @property
     def lengths(self) -> list[int]:
@@ -119,8 +120,9 @@ def doubling_check(base: Sequence[tuple[RunRecord, PerSample]], doubled: Sequenc
 
     Raises:
         UserError: naming the runs, when they are of different datasets, methods or scored splits,
-            when a seed has no partner, when the doubled budget is not larger, or when a per-sample
-            file does not hold (or does not match its record at) a length asked for.
+            when no seed has runs at both budgets (a seed with one is left out and listed in
+            ``unpaired``), when the doubled budget is not larger, or when a per-sample file does not
+            hold (or does not match its record at) a length asked for.
     """
     if not base or not doubled:
         raise UserError("the doubling check needs runs of both budgets; found "
@@ -137,15 +139,17 @@ def doubling_check(base: Sequence[tuple[RunRecord, PerSample]], doubled: Sequenc
                         "pass the shorter budget as --base")
     by_seed = {r.seed: (r, p) for r, p in base}
     partner = {r.seed: (r, p) for r, p in doubled}
-    if set(by_seed) != set(partner):
+    paired = sorted(set(by_seed) & set(partner))
+    if not paired:
         raise UserError(f"seeds {sorted(by_seed)} at the base budget but {sorted(partner)} at the doubled one; "
-                        "each seed needs its pair")
+                        "no seed has runs at both budgets")
+    unpaired = tuple(sorted(set(by_seed) ^ set(partner)))
     lengths = sorted({int(n) for n in lengths})
     decide_at = lengths[-1] if decide_at is None else int(decide_at)
     if decide_at not in lengths:
         raise UserError(f"--decide-at {decide_at} is not among the lengths {lengths}")
     pairs = []
-    for seed in sorted(by_seed):
+    for seed in paired:
         for obs_len in lengths:
             key = per_sample_key(obs_len, metric)
             runs = []
@@ -169,7 +173,7 @@ def doubling_check(base: Sequence[tuple[RunRecord, PerSample]], doubled: Sequenc
                                     n_scenarios=int(diff.shape[0]), se=se))
     return DoublingCheck(dataset=str(dataset), method=str(method), metric=metric, split=str(split),
                          threshold=float(threshold), decide_at=decide_at, base_updates=int(base_updates),
-                         doubled_updates=int(doubled_updates), pairs=tuple(pairs))
+                         doubled_updates=int(doubled_updates), pairs=tuple(pairs), unpaired=unpaired)
 
 
 def _percent(value: float) -> str:
@@ -192,6 +196,8 @@ def render_doubling(check: DoublingCheck) -> str:
     verdict = "converged" if check.converged else "not converged"
     lines += ["", f"At {check.decide_at} steps doubling changed the mean over {len(check.seeds)} seed(s) by "
                   f"{_percent(change)}: **{verdict}** (the rule: an improvement below {100.0 * check.threshold:g} %)."]
+    if check.unpaired:
+        lines.append(f"Left out, a run at one budget only: seed(s) {', '.join(map(str, check.unpaired))}.")
     if len(check.seeds) < 2:
         lines.append("One seed: the verdict cannot see how much a retrained seed would move; run a second seed.")
     return "\n".join(lines) + "\n"
