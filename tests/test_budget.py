@@ -407,3 +407,20 @@ def test_a_dto_row_says_its_student_starts_from_the_teacher() -> None:
                                          "teacher's updates too)")
     assert "starts from" not in updates_text(SimpleNamespace(training={"models": models},
                                                              notes={"student_init": "fresh"}))
+
+
+def test_a_preset_takes_its_dataset_settings_and_they_are_the_same_config_as_the_set_option() -> None:
+    """bench trains sim-av1 for 256 epochs (its own doubling check failed at 128): the preset on
+    that dataset is the config that ``--set preset.epochs=256`` gave, so those runs are its records."""
+    from lengthbench.core.config import RunConfig
+    from lengthbench.core.presets import get_preset
+    from lengthbench.engine.records import config_hash
+    from lengthbench.engine.runner import build_method
+
+    assert get_preset("bench", "sim-av1").epochs == 256 and get_preset("bench", "sim-av2").epochs == 128
+    assert get_preset("bench").epochs == 128 and get_preset("quick", "sim-av1") == PRESETS["quick"]
+    default = build_method(RunConfig.parse("ori", "sim-av1", preset="bench"))[3]
+    explicit = build_method(RunConfig.parse("ori", "sim-av1", preset="bench", set_options=["preset.epochs=256"]))[3]
+    assert config_hash(default) == config_hash(explicit)
+    half = RunConfig.parse("ori", "sim-av1", preset="bench", set_options=["preset.epochs=128"])
+    assert half.resolved_preset().epochs == 128

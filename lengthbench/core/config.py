@@ -129,7 +129,7 @@ class RunConfig:
         spec = DATASETS.get(dataset)
         BACKBONES.get(rest.get("backbone", "demo"))
         preset_text, option_text = split_preset_options(parse_set_options(list(set_options)))
-        base = get_preset(rest.get("preset") or default_preset_name(spec.kind))
+        base = get_preset(rest.get("preset") or default_preset_name(spec.kind), dataset)
         overridden = base.with_overrides(preset_text)  # together: settings are checked against each other
         preset_values = {k: getattr(overridden, k) for k in preset_text}
         options = {}
@@ -165,7 +165,7 @@ class RunConfig:
         from lengthbench.core.registry import DATASETS
 
         name = self.preset or default_preset_name(DATASETS.get(self.dataset).kind)
-        return get_preset(name).with_overrides(self.preset_overrides)
+        return get_preset(name, self.dataset).with_overrides(self.preset_overrides)
 
     def replace(self, **changes: Any) -> "RunConfig":
         return dataclasses.replace(self, **changes)

@@ -10,7 +10,8 @@
 - ``bench``: the built-in benchmark (``leaderboards/sim-av2``, ``sim-av1``): the ``compact`` backbones
   (DeMo: width 16, one block per stage, no dropout, one state query per 5 future steps; 49,112
   parameters), batch 32, AdamW lr 4e-3, the default train split (sim-av2 8,000 scenes, sim-av1
-  6,000), the val curve on. Sized on Ori's val minFDE_6 at 50 steps (sim-av2, before any other
+  6,000), the val curve on; on sim-av1 256 epochs (``DATASET_SETTINGS``: its own doubling check
+  failed at 128). Sized on Ori's val minFDE_6 at 50 steps (sim-av2, before any other
   method was run at this preset) by the doubling check in ``leaderboards/sizing`` and
   ``docs/benchmark.md``: each budget U its own full schedule, U and 2U compared on 5,000 val
   scenes (the 500 of the val split and 4,500 more of its seed; a 500-scene mean has a 6-9 %
@@ -150,7 +151,18 @@ def default_preset_name(dataset_kind: str) -> str:
     return "quick" if dataset_kind == "sim" else "paper"
 
 
-def get_preset(name: str) -> Preset:
+# Settings of a preset that differ on one dataset, each from a measurement (docs/benchmark.md):
+# sim-av1's doubling check failed at 128 epochs (U = 23,936: U → 2U gained 6.0 % and 5.2 % at
+# 20 steps on 5,000 val scenes, seeds 0 and 1, where the criterion allows 3 %), so its bench
+# budget is 256 epochs (U = 47,872) — the runs `--set preset.epochs=256` trained, same config.
+DATASET_SETTINGS: dict[tuple[str, str], dict[str, Any]] = {
+    ("bench", "sim-av1"): {"epochs": 256},
+}
+
+
+def get_preset(name: str, dataset: Optional[str] = None) -> Preset:
+    """The preset ``name``, with the settings it has on ``dataset`` (``DATASET_SETTINGS``)."""
     if name not in PRESETS:
         raise UserError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
-    return PRESETS[name]
+    settings = DATASET_SETTINGS.get((name, dataset or ""))
+    return replace(PRESETS[name], **settings) if settings else PRESETS[name]

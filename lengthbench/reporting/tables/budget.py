@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Final, Iterable, Mapping, Optional, Sequence
 
-from lengthbench.core.presets import PRESETS
+from lengthbench.core.presets import PRESETS, get_preset
 from lengthbench.core.progress import duration_words
 from lengthbench.engine.records import RunRecord
 
@@ -67,7 +67,7 @@ def record_setup(record: RunRecord) -> Optional[TrainingSetup]:
     if name is None:
         return None
     preset = record.config["preset"]
-    named = PRESETS[name].to_dict() if name in PRESETS else {}
+    named = get_preset(name, record.dataset).to_dict() if name in PRESETS else {}
     differing = [f"{key}={preset[key]}" for key in sorted(preset)
                  if key not in NOT_SHAPING and key != "budget" and key in named and preset[key] != named[key]]
     budget = str(record.training.get("protocol") or preset.get("budget") or "")
