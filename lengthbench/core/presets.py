@@ -16,7 +16,7 @@
   ``docs/benchmark.md``: each budget U its own full schedule, U and 2U compared on 5,000 val
   scenes (the 500 of the val split and 4,500 more of its seed; a 500-scene mean has a 6-9 %
   standard error, more than the 3 % criterion): ``epochs`` = 128 (U = 32,000 updates on sim-av2's
-  250 steps per epoch; sim-av1 128 × 187): 16,000 → 32,000 gains 13.8 %, 32,000 → 64,000 none
+  250 steps per epoch; sim-av1 256 × 187 = 47,872, below): 16,000 → 32,000 gains 13.8 %, 32,000 → 64,000 none
   on the mean of two seeds (−0.7 %; seed 0 +2.4 %, seed 1 −3.8 %), so 32,000 is converged by the
   < 3 % criterion; lr 8e-3 is no better there (+1.1 %, s.e. 1.7 %; its own doubling −1.7 %), batch 16
   is worse (+8.2 %).
