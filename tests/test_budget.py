@@ -424,3 +424,20 @@ def test_a_preset_takes_its_dataset_settings_and_they_are_the_same_config_as_the
     assert config_hash(default) == config_hash(explicit)
     half = RunConfig.parse("ori", "sim-av1", preset="bench", set_options=["preset.epochs=128"])
     assert half.resolved_preset().epochs == 128
+
+
+def test_a_records_setup_is_read_against_its_datasets_preset() -> None:
+    """The tables' setup label: a sim-av1 bench run at 256 epochs is the preset itself; one at 128
+    (the budget that failed its doubling check) is the preset with an override."""
+    from lengthbench.core.presets import get_preset
+    from lengthbench.engine.records import RunRecord
+    from lengthbench.reporting.tables.budget import record_setup
+
+    def setup(epochs: int, dataset: str = "sim-av1") -> str:
+        preset = {**get_preset("bench", dataset).to_dict(), "epochs": epochs}
+        record = RunRecord(method="ori", dataset=dataset, protocol={}, config={"preset": preset}, seed=0)
+        return record_setup(record).label
+
+    assert setup(256) == "preset bench, budget updates"
+    assert setup(128) == "preset bench, epochs=128, budget updates"
+    assert setup(128, "sim-av2") == "preset bench, budget updates"
