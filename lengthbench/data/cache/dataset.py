@@ -41,15 +41,14 @@ def sample_identities(names: np.ndarray, source_index: np.ndarray, window_end: n
     in its split (its stream index for procedural data), so a repeat gets the same identity in
     every run on that split, and a name seen once keeps its plain id.
     """
-    ids = names.astype(object)
-    for suffix in (lambda i: f"#{source_index[i]}", lambda i: f"@{window_end[i]}"):
-        unique, inverse, counts = np.unique(ids.astype(str), return_inverse=True, return_counts=True)
-        repeated = np.flatnonzero(counts[inverse] > 1)
-        if repeated.size == 0:
+    ids = np.asarray(names, dtype=str)
+    for mark, values in (("#", source_index), ("@", window_end)):
+        _, inverse, counts = np.unique(ids, return_inverse=True, return_counts=True)
+        repeated = counts[inverse] > 1
+        if not repeated.any():
             break
-        for i in repeated:
-            ids[i] = f"{ids[i]}{suffix(i)}"
-    return ids.astype(str)
+        ids = np.where(repeated, np.char.add(np.char.add(ids, mark), np.asarray(values).astype(str)), ids)
+    return ids
 
 
 class CachedSplit(Dataset):
