@@ -30,6 +30,7 @@ from lengthbench.cli import (
 )
 from lengthbench.core.errors import UserError
 from lengthbench.core.registry import UnknownNameError
+from lengthbench.engine.allocator import retain_freed_memory
 
 __all__ = ["main", "build_parser"]
 
@@ -52,6 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    retain_freed_memory()  # every subcommand that trains or scores gains (engine/allocator.py)
     try:
         return int(args.func(args) or 0)
     except (UserError, UnknownNameError) as error:

@@ -32,6 +32,7 @@ from lengthbench.core.presets import Preset
 from lengthbench.core.progress import say
 from lengthbench.core.protocol import TruncationProtocol
 from lengthbench.core.registry import BACKBONES, DATASETS, METHODS
+from lengthbench.engine.allocator import retain_freed_memory
 from lengthbench.engine.distributed import barrier, broadcast_from_rank0
 from lengthbench.engine.evaluate import evaluate
 from lengthbench.engine.locks import run_lock
@@ -199,6 +200,7 @@ def run_method(spec: RunConfig, log=say) -> RunRecord:
     ``spec.resume=False`` (``--restart``), starts over after ``remove_training_state``.
     """
     loaded_revision()  # the code this process runs, read before anything can land in the tree
+    retain_freed_memory()  # faster CPU steps (1.2-1.5×), the same values (engine/allocator.py)
     method, dataset, preset, config = build_method(spec)
     protocol = dataset.protocol
     lengths = spec.lengths or protocol.lengths
