@@ -5,6 +5,12 @@ lower is better, so "A beats B" is B − A > 0); ``short`` is the protocol's sho
 on AV2-timed data, 5 on AV1-timed), ``full`` its t_obs. The methods: ``ori`` (trained at the
 full length), ``it`` (one model per length), ``tapd-ps`` (parameter sharing only), ``tapd-oaf``
 (PS + PKD), ``tapd`` (PS + PKD + TBM). Intervals and verdicts: ``lengthbench.reporting.claims``.
+
+"TaPD closes at least 70 % of Ori's gap" is the paper's reading (its results section: the minFDE_6
+gap between 10 and 50 steps on Argoverse 2 "is reduced from 0.255 (Ori) to 0.050", i.e. by 80 %;
+Argoverse 1, 0.264 to 0.060, by 77 %): TaPD's own short-vs-full gap against Ori's,
+1 − gap_TaPD / gap_Ori ≥ 0.7, not how far TaPD's short-history error comes down towards Ori's full
+one (which a TaPD better at every length by the same amount would pass with its gap unchanged).
 """
 
 from __future__ import annotations
@@ -12,13 +18,17 @@ from __future__ import annotations
 import numpy as np
 
 from lengthbench.reporting.claims import (
+    CONFIRMED,
     NOT_SHOWN,
+    REFUTED,
     ClaimInputs,
     ClaimResult,
     SeedValues,
-    not_run,
+    combined_verdict,
+    metric_unit,
     paired_interval,
     register_claims,
+    spread_note,
     verdict,
     welch_interval,
 )
@@ -52,68 +62,82 @@ def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
         return []
     lengths = some.standard_lengths
     short, full = min(lengths), some.t_obs
-    m = inputs.metric
+    m, unit = inputs.metric, metric_unit(inputs.metric)
     results: list[ClaimResult] = []
 
+    def untestable(claim: str, quantity: str, methods) -> bool:
+        row = values.not_run(claim, quantity, methods)
+        if row is not None:
+            results.append(row)
+        return row is not None
+
     def welch_claim(claim: str, quantity: str, methods, a, b, detail: str = "Welch over seeds") -> None:
-        missing = values.missing(methods)
-        if missing:
-            results.append(not_run(claim, quantity, missing))
+        if untestable(claim, quantity, methods):
             return
         estimate, low, high = welch_interval(a(), b())
         seeds = "/".join(str(values.seeds(x)) for x in methods)
         results.append(ClaimResult(claim, quantity, estimate, low, high, verdict(low, high),
-                                   f"{detail}, {seeds} seeds"))
+                                   f"{detail}, {seeds} seeds{spread_note(low, high)}"))
 
     def over_lengths(method: str) -> np.ndarray:
         return np.mean([values.at(method, n) for n in lengths], axis=0)
 
-    quantity = f"Ori {m}({short}) − Ori({full}), m"
-    missing = values.missing(["ori"])
-    if missing:
-        results.append(not_run("Ori degrades as history shortens", quantity, missing))
-    else:
-        est, low, high = paired_interval(values.at("ori", short) - values.at("ori", full))
-        results.append(ClaimResult("Ori degrades as history shortens", quantity, est, low, high, verdict(low, high),
-                                   f"paired over {values.seeds('ori')} seeds (one model, two lengths)"))
-    welch_claim("IT recovers the short lengths", f"Ori {m}({short}) − IT({short}), m", ["ori", "it"],
+    def gap(method: str) -> np.ndarray:
+        """``[seeds]`` each model's own short − full difference (its two lengths paired)."""
+        return values.at(method, short) - values.at(method, full)
+
+    claim, quantity = "Ori degrades as history shortens", f"Ori {m}({short}) − Ori({full}){unit}"
+    if not untestable(claim, quantity, ["ori"]):
+        est, low, high = paired_interval(gap("ori"))
+        results.append(ClaimResult(claim, quantity, est, low, high, verdict(low, high),
+                                   f"paired over {values.seeds('ori')} seeds (one model, two lengths)"
+                                   f"{spread_note(low, high)}"))
+    welch_claim("IT recovers the short lengths", f"Ori {m}({short}) − IT({short}){unit}", ["ori", "it"],
                 lambda: values.at("ori", short), lambda: values.at("it", short))
-    welch_claim("Parameter sharing beats IT", f"IT − TaPD-PS, {m} averaged over {len(lengths)} lengths, m",
+    welch_claim("Parameter sharing beats IT", f"IT − TaPD-PS, {m} averaged over {len(lengths)} lengths{unit}",
                 ["it", "tapd-ps"], lambda: over_lengths("it"), lambda: over_lengths("tapd-ps"))
-    welch_claim("PKD helps", f"TaPD-PS − TaPD-OAF, {m} averaged over {len(lengths)} lengths, m",
+    welch_claim("PKD helps", f"TaPD-PS − TaPD-OAF, {m} averaged over {len(lengths)} lengths{unit}",
                 ["tapd-ps", "tapd-oaf"], lambda: over_lengths("tapd-ps"), lambda: over_lengths("tapd-oaf"))
-    welch_claim("PKD helps most at short lengths",
-                f"PKD's gain at {short} minus at {full}: (PS − OAF)({short}) − (PS − OAF)({full}), m",
-                ["tapd-ps", "tapd-oaf"],
-                lambda: values.at("tapd-ps", short) - values.at("tapd-ps", full),
-                lambda: values.at("tapd-oaf", short) - values.at("tapd-oaf", full),
-                detail="Welch over seeds of each model's own short − full difference")
-    welch_claim("TBM helps at short lengths", f"TaPD-OAF {m}({short}) − TaPD({short}), m", ["tapd-oaf", "tapd"],
+
+    # Two parts: PKD's gain is larger at the shortest length than at the full one, and it is a gain
+    # there at all (a PKD that hurts at the full length and does nothing short would pass the first).
+    claim = "PKD helps most at short lengths"
+    quantity = f"PKD's gain at {short} minus at {full}: (PS − OAF)({short}) − (PS − OAF)({full}){unit}"
+    if not untestable(claim, quantity, ["tapd-ps", "tapd-oaf"]):
+        estimate, low, high = welch_interval(gap("tapd-ps"), gap("tapd-oaf"))
+        g_est, g_low, g_high = welch_interval(values.at("tapd-ps", short), values.at("tapd-oaf", short))
+        seeds = f"{values.seeds('tapd-ps')}/{values.seeds('tapd-oaf')} seeds"
+        results.append(ClaimResult(
+            claim, quantity, estimate, low, high, combined_verdict(verdict(low, high), verdict(g_low, g_high)),
+            f"Welch over seeds of each model's own {short} − {full} difference, {seeds}; and the gain at {short}, "
+            f"PS − OAF = {g_est:+.3f} [{g_low:+.3f}, {g_high:+.3f}] ({verdict(g_low, g_high)}): both must hold"
+            f"{spread_note(low, high)}"))
+    welch_claim("TBM helps at short lengths", f"TaPD-OAF {m}({short}) − TaPD({short}){unit}", ["tapd-oaf", "tapd"],
                 lambda: values.at("tapd-oaf", short), lambda: values.at("tapd", short),
                 detail="Welch over seeds; " + schedules_compared(inputs.groups, "tapd", "tapd-oaf"))
 
-    # Closing at least 70 % of a positive gap, (Ori(s) − TaPD(s)) ≥ 0.7·(Ori(s) − Ori(f)), is
-    # 0.3·Ori(s) + 0.7·Ori(f) − TaPD(s) ≥ 0: one value per Ori seed (its own two lengths stay
-    # paired) against TaPD's seeds, a Welch interval in metres like the other claims.
+    # Closing at least 70 % of Ori's gap, 1 − gap_TaPD / gap_Ori ≥ 0.7 with gap_Ori > 0, is
+    # 0.3·gap_Ori − gap_TaPD ≥ 0: one value per Ori seed against one per TaPD seed (each model's
+    # two lengths paired), a Welch interval in metres like the other claims. The linear form means
+    # the share only where Ori's gap is positive, so the verdict needs Ori's gap shown too.
     claim = f"TaPD closes at least {CLOSED_SHARE:.0%} of Ori's {short}-vs-{full} gap"
-    quantity = (f"{1 - CLOSED_SHARE:.1f}·Ori({short}) + {CLOSED_SHARE:.1f}·Ori({full}) − TaPD({short}), m "
-                f"(> 0 iff the share closed exceeds {CLOSED_SHARE:.0%})")
-    missing = values.missing(["ori", "tapd"])
-    if missing:
-        results.append(not_run(claim, quantity, missing))
-    else:
-        ori_short, ori_full, tapd_short = values.at("ori", short), values.at("ori", full), values.at("tapd", short)
-        bar = (1 - CLOSED_SHARE) * ori_short + CLOSED_SHARE * ori_full
-        estimate, low, high = welch_interval(bar, tapd_short)
-        gap = float(ori_short.mean() - ori_full.mean())
+    quantity = (f"{1 - CLOSED_SHARE:.1f}·[Ori({short}) − Ori({full})] − [TaPD({short}) − TaPD({full})]{unit} "
+                f"(> 0 iff TaPD's gap is under {1 - CLOSED_SHARE:.0%} of Ori's)")
+    if not untestable(claim, quantity, ["ori", "tapd"]):
+        ori_gap, tapd_gap = gap("ori"), gap("tapd")
+        estimate, low, high = welch_interval((1 - CLOSED_SHARE) * ori_gap, tapd_gap)
+        _, gap_low, gap_high = paired_interval(ori_gap)
+        gap_verdict, share_verdict = verdict(gap_low, gap_high), verdict(low, high)
         seeds = f"{values.seeds('ori')}/{values.seeds('tapd')} seeds"
-        if gap > 0:
-            share = (float(ori_short.mean()) - float(tapd_short.mean())) / gap
-            results.append(ClaimResult(claim, quantity, estimate, low, high, verdict(low, high),
-                                       f"Welch over seeds, {seeds}; share closed at the seed means {share:.0%} "
-                                       f"of a {gap:.3f} m gap"))
-        else:  # no gap to close: a share of it means nothing, whatever the interval says
-            results.append(ClaimResult(claim, quantity, estimate, low, high, NOT_SHOWN,
-                                       f"Ori shows no gap ({short} − {full} = {gap:+.3f} m at the seed means): "
-                                       f"nothing to close; {seeds}"))
+        ori_mean, tapd_mean = float(ori_gap.mean()), float(tapd_gap.mean())
+        at_means = (f"gap closed at the seed means {1 - tapd_mean / ori_mean:.0%} ({ori_mean:.3f} → {tapd_mean:.3f})"
+                    if ori_mean > 0 else f"Ori's gap at the seed means is {ori_mean:+.3f}: nothing to close")
+        if gap_verdict != CONFIRMED:
+            outcome = NOT_SHOWN
+            why = f"Ori's gap is not shown ([{gap_low:+.3f}, {gap_high:+.3f}]), so a share of it is not either"
+        else:
+            outcome = share_verdict if share_verdict in (CONFIRMED, REFUTED) else NOT_SHOWN
+            why = f"Ori's gap shown, [{gap_low:+.3f}, {gap_high:+.3f}]"
+        results.append(ClaimResult(claim, quantity, estimate, low, high, outcome,
+                                   f"Welch over seeds, {seeds}; {at_means}; {why}{spread_note(low, high)}"))
     return results

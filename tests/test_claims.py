@@ -31,18 +31,76 @@ def test_verdicts_follow_the_interval() -> None:
     assert mean == 2.0 and low == pytest.approx(2.0 - 4.302653 / np.sqrt(3)) and high > 3.0
 
 
+def _sloped(at_full: float, per_step: float, seed_slopes=(0.9, 1.0, 1.1), spread: float = 0.01):
+    """Seed s: ``at_full + per_step·slope_s·(50 − n) + d_s`` (the seeds' gaps differ, so they spread)."""
+    return {n: [at_full + per_step * k * (50 - n) + d for k, d in zip(seed_slopes, (-spread, 0.0, spread))]
+            for n in LENGTHS}
+
+
 def test_the_claims_on_records_where_they_hold() -> None:
-    ori = {n: [5.0 + 0.02 * (50 - n) + d for d in (-0.01, 0.0, 0.01)] for n in LENGTHS}  # 10 steps: +0.8 m
-    groups = {"ori": _group(ori), "it": _group(_flat(4.9)), "tapd-ps": _group(_flat(4.7)),
-              "tapd-oaf": _group({n: [4.6 - 0.001 * (50 - n) + d for d in (-0.01, 0.0, 0.01)] for n in LENGTHS}),
-              "tapd": _group({n: [4.5 + d for d in (-0.01, 0.0, 0.01)] for n in LENGTHS})}
+    groups = {"ori": _group(_sloped(5.0, 0.02)),  # 10 steps: +0.8 m (0.72, 0.80, 0.88)
+              "it": _group(_flat(4.9)), "tapd-ps": _group(_sloped(4.7, 0.004)),
+              "tapd-oaf": _group(_sloped(4.6, 0.001)), "tapd": _group(_sloped(4.5, 0.001))}
     results = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", groups, "minFDE_6"))}
     assert results["Ori degrades as history shortens"].estimate == pytest.approx(0.8)
     assert {r.verdict for r in results.values()} == {"confirmed"}, {k: r.verdict for k, r in results.items()}
     closed = results["TaPD closes at least 70% of Ori's 10-vs-50 gap"]
-    assert closed.estimate == pytest.approx(0.3 * 5.8 + 0.7 * 5.0 - 4.5)  # the linear form, in metres
-    assert "share closed at the seed means 163%" in closed.detail
+    assert closed.estimate == pytest.approx(0.3 * 0.8 - 0.04)  # 0.3·gap_Ori − gap_TaPD, in metres
+    assert "gap closed at the seed means 95% (0.800 → 0.040)" in closed.detail
     assert "| **confirmed** |" in render_claims(list(results.values()), "md", "caption")
+
+
+def test_the_paper_s_gap_reading_a_tapd_better_by_the_same_amount_everywhere_closes_nothing() -> None:
+    """The paper's 0.255 → 0.050 is TaPD's own gap against Ori's: a TaPD 0.4 m better at every
+    length, with Ori's gap unchanged, closes 0 % of it (the review's counter-example)."""
+    ori = _sloped(1.20, 0.255 / 40)
+    tapd = {n: [v - 0.4 for v in values] for n, values in ori.items()}
+    closed = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", {"ori": _group(ori), "tapd": _group(tapd)},
+                                                          "minFDE_6"))}["TaPD closes at least 70% of Ori's 10-vs-50 gap"]
+    assert closed.estimate == pytest.approx(-0.7 * 0.255)
+    assert closed.verdict == "refuted" and "gap closed at the seed means 0%" in closed.detail
+
+
+def test_closing_the_gap_is_not_confirmed_while_ori_s_gap_itself_is_not_shown() -> None:
+    """The sim-av2 bench Ori records (gap +0.115 m, [−0.020, +0.250]) with a TaPD 0.1 m better at
+    10 steps than at 50: the linear form's interval lies above 0, but Ori's gap is not shown."""
+    ori = {10: [1.3107, 1.3278, 1.3460], 50: [1.2452, 1.2214, 1.1726]}
+    ori.update({n: [1.25, 1.24, 1.23] for n in (20, 30, 40)})
+    tapd = {n: [1.10, 1.11, 1.12] for n in LENGTHS}
+    tapd[10] = [1.00, 1.01, 1.02]
+    closed = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", {"ori": _group(ori), "tapd": _group(tapd)},
+                                                          "minFDE_6"))}["TaPD closes at least 70% of Ori's 10-vs-50 gap"]
+    assert closed.low > 0  # the linear form alone would confirm it
+    assert closed.verdict == "not shown" and "Ori's gap is not shown" in closed.detail
+
+
+def test_pkd_most_at_short_lengths_needs_a_gain_at_the_short_length() -> None:
+    """PKD hurting at the full length and doing nothing at the shortest has a larger gain short
+    than full, but is no help at short lengths: not confirmed."""
+    ps = _sloped(4.70, 0.0)
+    oaf = {n: [v + (0.2 if n == 50 else 0.0) for v in values] for n, values in ps.items()}
+    row = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", {"tapd-ps": _group(ps), "tapd-oaf": _group(oaf)},
+                                                       "minFDE_6"))}["PKD helps most at short lengths"]
+    assert row.low > 0 and row.verdict == "not shown", row
+    assert "the gain at 10" in row.detail
+
+
+def test_identical_seeds_show_nothing() -> None:
+    """Seeds with identical values (a seed not applied, a copied record) are one seed's evidence."""
+    ori = {n: [5.0 + 0.02 * (50 - n)] * 3 for n in LENGTHS}
+    row = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", {"ori": _group(ori)}, "minFDE_6"))}[
+        "Ori degrades as history shortens"]
+    assert row.low == row.high == pytest.approx(0.8) and row.verdict == "not shown"
+    assert "no spread over the seeds" in row.detail
+    assert verdict(0.3, 0.3) == "not shown"
+
+
+def test_a_miss_rate_claim_is_not_labelled_in_metres() -> None:
+    groups = {"ori": _group({n: [0.2, 0.21, 0.22] for n in LENGTHS})}
+    groups["ori"].records = [SimpleNamespace(metrics={n: {"MR_6": r.metrics[n]["minFDE_6"]} for n in LENGTHS})
+                             for r in groups["ori"].records]
+    row = tapd_claims(ClaimInputs("sim-av2", groups, "MR_6"))[0]
+    assert row.quantity == "Ori MR_6(10) − Ori(50)"
 
 
 def test_the_tbm_claim_names_the_two_forecasters_schedules() -> None:
@@ -65,17 +123,16 @@ def test_the_tbm_claim_names_the_two_forecasters_schedules() -> None:
 
 
 def test_a_claim_without_two_seeds_is_not_run_and_a_flat_ori_has_no_gap_to_close() -> None:
-    groups = {"ori": _group(_flat(5.0)), "tapd": _group(_flat(4.0))}
+    one_seed = _group(_flat(4.6))
+    one_seed.records = one_seed.records[:1]
+    groups = {"ori": _group(_sloped(5.0, 0.0)), "tapd": _group(_flat(4.0)), "tapd-oaf": one_seed}
     results = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", groups, "minFDE_6"))}
     assert results["IT recovers the short lengths"].verdict == "not run"
     assert "it (0 seeds)" in results["IT recovers the short lengths"].detail
+    assert results["TBM helps at short lengths"].verdict == "too few seeds"
+    assert "tapd-oaf (1 seed)" in results["TBM helps at short lengths"].detail
+    assert results["PKD helps"].verdict == "not run"  # tapd-ps has none at all
     assert results["Ori degrades as history shortens"].verdict == "not shown"
-    assert "no gap" in results["TaPD closes at least 70% of Ori's 10-vs-50 gap"].detail
-    assert results["TaPD closes at least 70% of Ori's 10-vs-50 gap"].verdict == "not shown"
-
-
-def test_closing_the_gap_needs_a_gap_even_when_the_interval_is_clear() -> None:
-    groups = {"ori": _group(_flat(5.0)), "tapd": _group(_flat(3.0))}  # TaPD far better, Ori flat
-    closed = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", groups, "minFDE_6"))}[
-        "TaPD closes at least 70% of Ori's 10-vs-50 gap"]
-    assert closed.low > 0 and closed.verdict == "not shown" and "no gap" in closed.detail
+    closed = results["TaPD closes at least 70% of Ori's 10-vs-50 gap"]
+    assert "nothing to close" in closed.detail and "Ori's gap is not shown" in closed.detail
+    assert closed.verdict == "not shown"

@@ -24,6 +24,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=command)
 
 
+def scored_on(records) -> str:
+    """The splits the records' metrics come from, e.g. ``test (all scenes)`` or ``val (5000 scenes)``."""
+    from lengthbench.results import record_split
+
+    def one(record) -> str:
+        scenes = record.notes.get("eval_scenes")
+        return f"{record_split(record)} ({'all' if scenes in (None, 'all') else scenes} scenes)"
+
+    return " + ".join(sorted({one(r) for r in records})) or "no records"
+
+
 def command(args: argparse.Namespace) -> int:
     from lengthbench.core.errors import UserError
     from lengthbench.core.io import atomic_write_text
@@ -59,7 +70,8 @@ def command(args: argparse.Namespace) -> int:
     groups = [g for g in group_records(records, store) if on_demo_with_default_lengths(g)]
     chosen = {g.method: g for g in choose_configs(groups, lambda g: g.method, notes)}
     results = CLAIM_SETS[args.paper](ClaimInputs(dataset=args.dataset, groups=chosen, metric=args.metric))
-    caption = (f"{args.paper} claims on {args.dataset}, {args.metric}, setup {setups[0] if setups else '?'} "
+    caption = (f"{args.paper} claims on {args.dataset}, {args.metric}, setup {setups[0] if setups else '?'}, "
+               f"scored on {scored_on([r for g in chosen.values() for r in g.records])}, records in {args.runs_dir} "
                f"(seeds per method: {', '.join(f'{m} {len(g.records)}' for m, g in sorted(chosen.items()))})")
     text = render_claims(results, args.format, caption)
     if notes and args.format == "md":

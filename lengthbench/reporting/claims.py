@@ -6,14 +6,20 @@ and training setup into ``ClaimResult``s: the quantity the claim is about (e.g. 
 
 - ``confirmed``: the interval lies entirely on the claimed side of the claim's threshold;
 - ``refuted``: it lies entirely on the other side;
-- ``not shown``: it contains the threshold (the seeds cannot tell);
-- ``not run``: a method it needs has fewer than 2 seeds of this setup (named in the detail).
+- ``not shown``: it contains the threshold (the seeds cannot tell), or it has no width (the seeds
+  gave identical values: one seed's worth of evidence, whatever its estimate);
+- ``not run``: a method it needs has no record of this setup; ``too few seeds``: each has one at
+  least, one of them fewer than 2 (named in the detail).
+
+A claim with two parts (PKD helps *most at short lengths*: a larger gain at the shortest length
+than at the full one, and a gain there at all) is confirmed only when every part is, refuted when
+one part is (``combined_verdict``).
 
 Intervals: the same model at two lengths is a per-seed paired difference (t interval over the
 seeds); two methods are independent samples of seeds (Welch). A claim about a share ("closes
 70 % of the gap") is tested in its linear form (see ``tapd.claims``), which keeps each model's
-own lengths paired. With 3 seeds and 7 claims, no multiplicity correction is applied: each
-verdict is at its own 95 %.
+own lengths paired, and only where the gap itself is shown. With 3 seeds and 7 claims, no
+multiplicity correction is applied: each verdict is at its own 95 %.
 
 ``lengthbench claims --dataset D [--preset P] [--budget B]`` prints them (Markdown) or writes
 ``claims.md`` / ``claims.csv`` (``--out DIR``), e.g. into ``leaderboards/<dataset>/``.
@@ -33,10 +39,10 @@ from lengthbench.reporting.statistics import paired_t_test, welch_test
 from lengthbench.reporting.tables.groups import RunGroup
 
 __all__ = ["ClaimResult", "ClaimInputs", "CLAIM_SETS", "register_claims", "SeedValues", "paired_interval",
-           "welch_interval", "verdict", "render_claims", "LEVEL"]
+           "welch_interval", "verdict", "combined_verdict", "metric_unit", "render_claims", "LEVEL"]
 
 LEVEL = 0.95
-CONFIRMED, REFUTED, NOT_SHOWN, NOT_RUN = "confirmed", "refuted", "not shown", "not run"
+CONFIRMED, REFUTED, NOT_SHOWN, NOT_RUN, TOO_FEW = "confirmed", "refuted", "not shown", "not run", "too few seeds"
 
 
 @dataclass(frozen=True)
@@ -94,6 +100,13 @@ class SeedValues:
                  if self.seeds(m) < 2]
         return f"needs ≥ 2 seeds of {', '.join(short)}" if short else None
 
+    def not_run(self, claim: str, quantity: str, methods: Sequence[str]) -> Optional["ClaimResult"]:
+        """The row of a claim its records cannot test (``not run`` / ``too few seeds``), or None."""
+        why = self.missing(methods)
+        if why is None:
+            return None
+        return not_run(claim, quantity, why, NOT_RUN if any(self.seeds(m) == 0 for m in methods) else TOO_FEW)
+
 
 def paired_interval(diffs: np.ndarray, level: float = LEVEL) -> tuple[float, float, float]:
     """Mean of per-seed differences and its t interval (≥ 2 seeds; ``statistics.paired_t_test``)."""
@@ -109,8 +122,9 @@ def welch_interval(a: np.ndarray, b: np.ndarray, level: float = LEVEL) -> tuple[
 
 def verdict(low: float, high: float, threshold: float = 0.0) -> str:
     """``confirmed`` when the interval lies above ``threshold`` (every claim is phrased so that
-    larger confirms), ``refuted`` below, ``not shown`` across it."""
-    if not (math.isfinite(low) and math.isfinite(high)):
+    larger confirms), ``refuted`` below, ``not shown`` across it or when it has no width (no spread
+    over the seeds: identical seeds are one seed's evidence)."""
+    if not (math.isfinite(low) and math.isfinite(high)) or low == high:
         return NOT_SHOWN
     if low > threshold:
         return CONFIRMED
@@ -119,8 +133,25 @@ def verdict(low: float, high: float, threshold: float = 0.0) -> str:
     return NOT_SHOWN
 
 
-def not_run(claim: str, quantity: str, why: str) -> ClaimResult:
-    return ClaimResult(claim, quantity, math.nan, math.nan, math.nan, NOT_RUN, why)
+def combined_verdict(*verdicts: str) -> str:
+    """A claim of several parts: confirmed when all are, refuted when any is, else not shown."""
+    if verdicts and all(v == CONFIRMED for v in verdicts):
+        return CONFIRMED
+    return REFUTED if REFUTED in verdicts else NOT_SHOWN
+
+
+def spread_note(low: float, high: float) -> str:
+    """What the detail adds when an interval has no width."""
+    return "; no spread over the seeds (identical values), so nothing is shown" if low == high else ""
+
+
+def metric_unit(metric: str) -> str:
+    """``", m"`` for the displacement metrics (minADE, minFDE, brier-minFDE), ``""`` for a miss rate."""
+    return "" if metric.upper().startswith("MR") else ", m"
+
+
+def not_run(claim: str, quantity: str, why: str, verdict: str = NOT_RUN) -> ClaimResult:
+    return ClaimResult(claim, quantity, math.nan, math.nan, math.nan, verdict, why)
 
 
 def render_claims(results: Sequence[ClaimResult], fmt: str, caption: str) -> str:
