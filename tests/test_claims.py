@@ -50,13 +50,17 @@ def test_the_claims_on_records_where_they_hold() -> None:
     assert "| **confirmed** |" in render_claims(list(results.values()), "md", "caption")
 
 
+def _closing_row(groups) -> object:
+    rows = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", groups, "minFDE_6"))}
+    return rows["TaPD closes at least 70% of Ori's 10-vs-50 gap"]
+
+
 def test_the_paper_s_gap_reading_a_tapd_better_by_the_same_amount_everywhere_closes_nothing() -> None:
     """The paper's 0.255 → 0.050 is TaPD's own gap against Ori's: a TaPD 0.4 m better at every
     length, with Ori's gap unchanged, closes 0 % of it (the review's counter-example)."""
     ori = _sloped(1.20, 0.255 / 40)
     tapd = {n: [v - 0.4 for v in values] for n, values in ori.items()}
-    closed = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", {"ori": _group(ori), "tapd": _group(tapd)},
-                                                          "minFDE_6"))}["TaPD closes at least 70% of Ori's 10-vs-50 gap"]
+    closed = _closing_row({"ori": _group(ori), "tapd": _group(tapd)})
     assert closed.estimate == pytest.approx(-0.7 * 0.255)
     assert closed.verdict == "refuted" and "gap closed at the seed means 0%" in closed.detail
 
@@ -68,8 +72,7 @@ def test_closing_the_gap_is_not_confirmed_while_ori_s_gap_itself_is_not_shown() 
     ori.update({n: [1.25, 1.24, 1.23] for n in (20, 30, 40)})
     tapd = {n: [1.10, 1.11, 1.12] for n in LENGTHS}
     tapd[10] = [1.00, 1.01, 1.02]
-    closed = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", {"ori": _group(ori), "tapd": _group(tapd)},
-                                                          "minFDE_6"))}["TaPD closes at least 70% of Ori's 10-vs-50 gap"]
+    closed = _closing_row({"ori": _group(ori), "tapd": _group(tapd)})
     assert closed.low > 0  # the linear form alone would confirm it
     assert closed.verdict == "not shown" and "Ori's gap is not shown" in closed.detail
 
