@@ -8,7 +8,8 @@ each round starts one child process with glibc's defaults and one with ``retain_
 ``bench`` preset's Ori (compact DeMo, batch 32 of built-in ``sim-av2`` val scenes, 1 thread;
 zero_grad, forward, Ori's loss at the full length, backward, clip 5.0, AdamW) after 3 warm-up steps.
 Each child reports its median step (wall and CPU time), its page faults per step and its peak
-resident memory.
+resident memory. ``LENGTHBENCH_BENCH_METHOD=tapd`` times TaPD's stage-1 step instead (the OAF on
+the 5 lengths stacked, + PKD; ``TaPD.stage1_loss``), same preset and batch.
 
 Target: none to meet (informational); the line says the measured speed-up and its per-round spread.
 The correctness test (default suite) checks that the settings change nothing but where memory
@@ -28,6 +29,7 @@ import pytest
 from _bench import report, timed_only
 
 BATCH = int(os.environ.get("LENGTHBENCH_BENCH_BATCH", "32"))
+METHOD = os.environ.get("LENGTHBENCH_BENCH_METHOD", "ori")
 STEPS = 20
 ROUNDS = 6
 
@@ -64,8 +66,11 @@ def _run_child(tuned: bool, cache: str, batch: int, steps: int, warmup: int) -> 
     torch.set_num_threads(1)
     data = sim_av2_val_batch(Path(cache), batch)
     torch.manual_seed(0)
-    model = build_demo(CONFIGS["compact"], t_fut=60).train()
-    step = optimiser_step(model, lambda: truncated_loss(model, data, AV2.t_obs, AV2))
+    if METHOD == "tapd":
+        step = _tapd_stage1_step(data)
+    else:
+        model = build_demo(CONFIGS["compact"], t_fut=60).train()
+        step = optimiser_step(model, lambda: truncated_loss(model, data, AV2.t_obs, AV2))
     losses = [step() for _ in range(warmup)]
     wall, cpu = [], []
     faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -80,6 +85,21 @@ def _run_child(tuned: bool, cache: str, batch: int, steps: int, warmup: int) -> 
                       "cpu": statistics.median(cpu) if cpu else None,
                       "faults_per_step": (usage.ru_minflt - faults) / max(steps, 1),
                       "max_rss_mb": usage.ru_maxrss / 1024}))
+
+
+def _tapd_stage1_step(data: dict):
+    """TaPD's stage-1 optimiser step at the ``bench`` preset (as ``bench_train_step.py`` builds it)."""
+    from _bench import optimiser_step
+
+    from lengthbench.core.config import RunConfig
+    from lengthbench.core.presets import get_preset
+    from lengthbench.engine.runner import build_method
+    from tapd.schedule import alpha_schedule
+
+    tapd = build_method(RunConfig.parse(method="tapd", dataset="sim-av2", preset="bench"))[0]
+    tapd._alpha = alpha_schedule(tapd.options["alpha_schedule"], get_preset("bench").epochs)  # set by fit()
+    tapd.train_mode(True)
+    return optimiser_step(tapd.oaf, lambda: tapd.stage1_loss(data, epoch=1, step=0))
 
 
 def _prepare(cache: Path, batch: int) -> None:
@@ -126,7 +146,8 @@ def test_retained_memory_step_speed(benchmark, tmp_path) -> None:
         "max_rss_mb_retained": round(max(t["max_rss_mb"] for _, t in rounds)),
     }
     print("\n" + ", ".join(f"{k} {v}" for k, v in extra.items()))
-    report(benchmark, f"bench Ori step, batch {BATCH}: glibc defaults / retained freed memory", wall,
+    what = "TaPD stage-1" if METHOD == "tapd" else "Ori"
+    report(benchmark, f"bench {what} step, batch {BATCH}: glibc defaults / retained freed memory", wall,
            "informational", True, cpu_ratio=cpu, spread=(min(per_round), max(per_round)), **extra)
 
 

@@ -7,7 +7,8 @@ freed mmapped block) with a fresh ``mmap`` and returns it with ``munmap`` on fre
 top once more than twice that threshold is free. Each new block is then faulted in page by page and
 zeroed by the kernel: measured on the ``bench`` Ori step (compact DeMo, batch 32, 1 thread),
 ≈ 14,000 page faults per step with glibc's defaults against ≈ 50 with the settings below, and the
-step 1.23× faster on an idle 2-core machine (per round 1.18–1.64; ≈ 1.5× beside two training jobs),
+step 1.23× faster on an idle 2-core machine (per round 1.18–1.64; ≈ 1.5× beside two training jobs);
+TaPD's stage-1 step (5 lengths stacked) ≈ 14,400 → 150 faults, only 1.07× (rounds 0.97–1.23);
 peak resident memory unchanged (``benchmarks/bench_allocator.py``, which also checks that the
 losses are bit for bit the same: only where memory comes from changes, and torch aligns every
 tensor to 64 bytes either way).
