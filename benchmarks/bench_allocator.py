@@ -9,7 +9,8 @@ each round starts one child process with glibc's defaults and one with ``retain_
 zero_grad, forward, Ori's loss at the full length, backward, clip 5.0, AdamW) after 3 warm-up steps.
 Each child reports its median step (wall and CPU time), its page faults per step and its peak
 resident memory. ``LENGTHBENCH_BENCH_METHOD=tapd`` times TaPD's stage-1 step instead (the OAF on
-the 5 lengths stacked, + PKD; ``TaPD.stage1_loss``), same preset and batch.
+the 5 lengths stacked, + PKD; ``TaPD.stage1_loss``), same preset and batch;
+``LENGTHBENCH_BENCH_MODEL=small LENGTHBENCH_BENCH_BATCH=16`` Ori at the ``quick`` preset's size.
 
 Target: none to meet (informational); the line says the measured speed-up and its per-round spread.
 The correctness test (default suite) checks that the settings change nothing but where memory
@@ -30,6 +31,7 @@ from _bench import report, timed_only
 
 BATCH = int(os.environ.get("LENGTHBENCH_BENCH_BATCH", "32"))
 METHOD = os.environ.get("LENGTHBENCH_BENCH_METHOD", "ori")
+MODEL = os.environ.get("LENGTHBENCH_BENCH_MODEL", "compact")  # Ori's DeMo size (``small``: the quick preset's)
 STEPS = 20
 ROUNDS = 6
 
@@ -69,7 +71,7 @@ def _run_child(tuned: bool, cache: str, batch: int, steps: int, warmup: int) -> 
     if METHOD == "tapd":
         step = _tapd_stage1_step(data)
     else:
-        model = build_demo(CONFIGS["compact"], t_fut=60).train()
+        model = build_demo(CONFIGS[MODEL], t_fut=60).train()
         step = optimiser_step(model, lambda: truncated_loss(model, data, AV2.t_obs, AV2))
     losses = [step() for _ in range(warmup)]
     wall, cpu = [], []
@@ -146,7 +148,7 @@ def test_retained_memory_step_speed(benchmark, tmp_path) -> None:
         "max_rss_mb_retained": round(max(t["max_rss_mb"] for _, t in rounds)),
     }
     print("\n" + ", ".join(f"{k} {v}" for k, v in extra.items()))
-    what = "TaPD stage-1" if METHOD == "tapd" else "Ori"
+    what = "TaPD stage-1" if METHOD == "tapd" else f"Ori ({MODEL} DeMo)"
     report(benchmark, f"bench {what} step, batch {BATCH}: glibc defaults / retained freed memory", wall,
            "informational", True, cpu_ratio=cpu, spread=(min(per_round), max(per_round)), **extra)
 
