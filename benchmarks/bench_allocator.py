@@ -29,7 +29,10 @@ from pathlib import Path
 import pytest
 from _bench import report, timed_only
 
+from lengthbench.engine.allocator import OPT_OUT
+
 BATCH = int(os.environ.get("LENGTHBENCH_BENCH_BATCH", "32"))
+_RESULT = "bench_allocator result: "  # the child's one result line on stdout
 METHOD = os.environ.get("LENGTHBENCH_BENCH_METHOD", "ori")
 MODEL = os.environ.get("LENGTHBENCH_BENCH_MODEL", "compact")  # Ori's DeMo size (``small``: the quick preset's)
 STEPS = 20
@@ -39,14 +42,16 @@ ROUNDS = 6
 def _child(tuned: bool, cache: Path, batch: int, steps: int, warmup: int) -> dict:
     """Run one side in a fresh process; its JSON report."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    for name in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "LENGTHBENCH_MALLOC_TUNING"):
-        env.pop(name, None)
+    for name in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES"):
+        env.pop(name, None)  # glibc's defaults on the default side, nothing of the user's on either
+    env[OPT_OUT] = "1" if tuned else "0"
     args = [sys.executable, __file__, "--child", "tuned" if tuned else "default", str(cache), str(batch),
             str(steps), str(warmup)]
     done = subprocess.run(args, env=env, capture_output=True, text=True, check=False)
-    if done.returncode != 0:
-        raise RuntimeError(f"benchmark child failed ({' '.join(args)}):\n{done.stderr[-3000:]}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    results = [line[len(_RESULT):] for line in done.stdout.splitlines() if line.startswith(_RESULT)]
+    if done.returncode != 0 or len(results) != 1:
+        raise RuntimeError(f"benchmark child failed (exit {done.returncode}, {' '.join(args)}):\n{done.stderr[-3000:]}")
+    return json.loads(results[0])
 
 
 def _run_child(tuned: bool, cache: str, batch: int, steps: int, warmup: int) -> None:
@@ -55,9 +60,9 @@ def _run_child(tuned: bool, cache: str, batch: int, steps: int, warmup: int) -> 
     import time
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from lengthbench.engine.allocator import retain_freed_memory
+    from lengthbench.engine.allocator import retain_freed_memory, retained
 
-    applied = retain_freed_memory() if tuned else False  # before torch allocates anything
+    retain_freed_memory()  # before torch allocates anything; the default side has the opt-out set
     import torch
     from _bench import optimiser_step, sim_av2_val_batch
 
@@ -82,7 +87,7 @@ def _run_child(tuned: bool, cache: str, batch: int, steps: int, warmup: int) -> 
         wall.append(time.perf_counter() - start)
         cpu.append(time.process_time() - start_cpu)
     usage = resource.getrusage(resource.RUSAGE_SELF)
-    print(json.dumps({"applied": applied, "losses": [float(x).hex() for x in losses],
+    print(_RESULT + json.dumps({"applied": retained(), "tuned_side": tuned, "losses": [float(x).hex() for x in losses],
                       "wall": statistics.median(wall) if wall else None,
                       "cpu": statistics.median(cpu) if cpu else None,
                       "faults_per_step": (usage.ru_minflt - faults) / max(steps, 1),
@@ -136,6 +141,7 @@ def test_retained_memory_step_speed(benchmark, tmp_path) -> None:
         got = {tuned: _child(tuned, tmp_path, BATCH, STEPS, warmup=3) for tuned in order}
         rounds.append((got[False], got[True]))
     assert all(t["applied"] for _, t in rounds), "mallopt not applied in the tuned child"
+    assert not any(d["applied"] for d, _ in rounds), "the default child ran with the settings"
     per_round = [d["wall"] / t["wall"] for d, t in rounds]
     wall = statistics.median(d["wall"] for d, _ in rounds) / statistics.median(t["wall"] for _, t in rounds)
     cpu = statistics.median(d["cpu"] for d, _ in rounds) / statistics.median(t["cpu"] for _, t in rounds)
@@ -153,5 +159,8 @@ def test_retained_memory_step_speed(benchmark, tmp_path) -> None:
            "informational", True, cpu_ratio=cpu, spread=(min(per_round), max(per_round)), **extra)
 
 
-if __name__ == "__main__" and len(sys.argv) == 7 and sys.argv[1] == "--child":
+if __name__ == "__main__":
+    if len(sys.argv) != 7 or sys.argv[1] != "--child" or sys.argv[2] not in ("tuned", "default"):
+        sys.exit("usage: bench_allocator.py --child tuned|default CACHE BATCH STEPS WARMUP "
+                 "(run the benchmark with pytest: see the docstring)")
     _run_child(sys.argv[2] == "tuned", sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6]))

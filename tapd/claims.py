@@ -110,8 +110,8 @@ def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
         results.append(ClaimResult(
             claim, quantity, estimate, low, high, combined_verdict(verdict(low, high), verdict(g_low, g_high)),
             f"Welch over seeds of each model's own {short} − {full} difference, {seeds}; and the gain at {short}, "
-            f"PS − OAF = {g_est:+.3f} [{g_low:+.3f}, {g_high:+.3f}] ({verdict(g_low, g_high)}): both must hold"
-            f"{spread_note(low, high)}"))
+            f"PS − OAF = {g_est:+.3f} [{g_low:+.3f}, {g_high:+.3f}] ({verdict(g_low, g_high)}"
+            f"{spread_note(g_low, g_high)}): both must hold{spread_note(low, high)}"))
     welch_claim("TBM helps at short lengths", f"TaPD-OAF {m}({short}) − TaPD({short}){unit}", ["tapd-oaf", "tapd"],
                 lambda: values.at("tapd-oaf", short), lambda: values.at("tapd", short),
                 detail="Welch over seeds; " + schedules_compared(inputs.groups, "tapd", "tapd-oaf"))
@@ -132,12 +132,13 @@ def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
         ori_mean, tapd_mean = float(ori_gap.mean()), float(tapd_gap.mean())
         at_means = (f"gap closed at the seed means {1 - tapd_mean / ori_mean:.0%} ({ori_mean:.3f} → {tapd_mean:.3f})"
                     if ori_mean > 0 else f"Ori's gap at the seed means is {ori_mean:+.3f}: nothing to close")
-        if gap_verdict != CONFIRMED:
-            outcome = NOT_SHOWN
-            why = f"Ori's gap is not shown ([{gap_low:+.3f}, {gap_high:+.3f}]), so a share of it is not either"
+        gap_interval = f"[{gap_low:+.3f}, {gap_high:+.3f}]{spread_note(gap_low, gap_high)}"
+        if gap_verdict == CONFIRMED:
+            outcome, why = share_verdict, f"Ori's gap shown, {gap_interval}"
+        elif gap_verdict == REFUTED:
+            outcome, why = NOT_SHOWN, f"Ori is better with the short history, {gap_interval}: no gap to close"
         else:
-            outcome = share_verdict if share_verdict in (CONFIRMED, REFUTED) else NOT_SHOWN
-            why = f"Ori's gap shown, [{gap_low:+.3f}, {gap_high:+.3f}]"
+            outcome, why = NOT_SHOWN, f"Ori's gap is not shown ({gap_interval}), so a share of it is not either"
         results.append(ClaimResult(claim, quantity, estimate, low, high, outcome,
                                    f"Welch over seeds, {seeds}; {at_means}; {why}{spread_note(low, high)}"))
     return results

@@ -20,16 +20,35 @@ def fresh(monkeypatch):
 
     monkeypatch.setattr(allocator, "_applied", None)
     monkeypatch.setattr(allocator, "_glibc_mallopt", lambda: mallopt)
-    for name in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", allocator.OPT_OUT):
+    for name in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES", allocator.OPT_OUT):
         monkeypatch.delenv(name, raising=False)
     return calls
 
 
 def test_sets_both_thresholds_once(fresh) -> None:
+    assert allocator.retained() is False
     assert allocator.retain_freed_memory() is True
-    assert fresh == [(-1, allocator.TRIM_THRESHOLD), (-3, allocator.MMAP_THRESHOLD)]
-    assert allocator.retain_freed_memory() is True
+    assert fresh == [(-3, allocator.MMAP_THRESHOLD), (-1, allocator.TRIM_THRESHOLD)]
+    assert allocator.retain_freed_memory() is True and allocator.retained() is True
     assert len(fresh) == 2, "the second call must not call mallopt again"
+
+
+def test_a_refused_mmap_threshold_leaves_the_trim_threshold_alone(fresh, monkeypatch) -> None:
+    calls = []
+    monkeypatch.setattr(allocator, "_glibc_mallopt", lambda: lambda param, value: calls.append(param) or 0)
+    assert allocator.retain_freed_memory() is False and allocator.retained() is False
+    assert calls == [-3]
+
+
+def test_a_glibc_malloc_tunable_is_the_users_choice(fresh, monkeypatch) -> None:
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.trim_threshold=1048576")
+    assert allocator.retain_freed_memory() is False
+    assert fresh == []
+
+
+def test_other_glibc_tunables_do_not_count(fresh, monkeypatch) -> None:
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.pthread.rseq=0")
+    assert allocator.retain_freed_memory() is True
 
 
 @pytest.mark.parametrize("value", ["0", "off", "False"])

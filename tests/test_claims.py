@@ -7,7 +7,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from lengthbench.reporting.claims import ClaimInputs, paired_interval, render_claims, verdict
+from lengthbench.cli.claims import scored_on
+from lengthbench.reporting.claims import ClaimInputs, combined_verdict, paired_interval, render_claims, verdict
 from tapd.claims import tapd_claims
 
 LENGTHS = (10, 20, 30, 40, 50)
@@ -139,3 +140,36 @@ def test_a_claim_without_two_seeds_is_not_run_and_a_flat_ori_has_no_gap_to_close
     closed = results["TaPD closes at least 70% of Ori's 10-vs-50 gap"]
     assert "nothing to close" in closed.detail and "Ori's gap is not shown" in closed.detail
     assert closed.verdict == "not shown"
+
+
+def test_a_claim_of_two_parts_is_confirmed_only_by_both_and_refuted_by_either() -> None:
+    assert combined_verdict("confirmed", "confirmed") == "confirmed"
+    assert combined_verdict("confirmed", "not shown") == "not shown"
+    assert combined_verdict("not shown", "refuted") == "refuted"
+    assert combined_verdict("confirmed", "refuted") == "refuted"
+    assert combined_verdict() == "not shown"
+
+
+def test_pkd_hurting_at_the_short_length_refutes_most_at_short_lengths() -> None:
+    ps = _sloped(4.70, 0.0)
+    oaf = {n: [v + (0.3 if n == 10 else 0.0) for v in values] for n, values in ps.items()}  # PKD: worse at 10
+    row = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", {"tapd-ps": _group(ps), "tapd-oaf": _group(oaf)},
+                                                       "minFDE_6"))}["PKD helps most at short lengths"]
+    assert row.high < 0 and row.verdict == "refuted" and "(refuted)" in row.detail
+
+
+def test_an_ori_better_with_less_history_has_no_gap_to_close() -> None:
+    ori = _sloped(5.0, -0.01)  # Ori 0.4 m better at 10 steps than at 50
+    closed = _closing_row({"ori": _group(ori), "tapd": _group(_flat(4.0))})
+    assert closed.verdict == "not shown" and "Ori is better with the short history" in closed.detail
+
+
+def test_the_caption_names_the_split_and_the_samples_scored() -> None:
+    def record(split, count):
+        notes = {"eval_split": split} if split else {}
+        return SimpleNamespace(notes=notes, metrics={10: {"minFDE_6": 1.0, "count": count},
+                                                      50: {"minFDE_6": 1.0, "count": count}})
+
+    assert scored_on([record("test", 5000.0), record("test", 5000.0)]) == "test (5000 samples)"
+    assert scored_on([record(None, 500.0), record("test", 5000.0)]) == "test (5000 samples) + val (500 samples)"
+    assert scored_on([]) == "no records"

@@ -29,6 +29,10 @@ def test_local_jobs_give_the_records_of_a_serial_run_and_a_rerun_submits_nothing
     serial = {r.seed: r.metrics for r in ResultStore(tmp_path / "serial").find(method="cv")}
     cluster = {r.seed: r.metrics for r in ResultStore(tmp_path / "cluster").find(method="cv")}
     assert sorted(cluster) == [0, 1] and cluster == serial
+    from lengthbench.engine.allocator import _glibc_mallopt
+
+    glibc = _glibc_mallopt() is not None  # each job's own process keeps freed memory (engine/allocator.py)
+    assert [r.notes["malloc_retained"] for r in ResultStore(tmp_path / "cluster").find(method="cv")] == [glibc] * 2
     assert any(folder.glob("*_log.out")), "submitit keeps each job's log"
     assert main(_compare(tmp_path, "cluster", "--launcher", "local", "--slurm-folder", str(folder))) == 0
     assert "2 of 2 runs have records; submitting 0" in capsys.readouterr().err

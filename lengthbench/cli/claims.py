@@ -25,12 +25,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def scored_on(records) -> str:
-    """The splits the records' metrics come from, e.g. ``test (all scenes)`` or ``val (5000 scenes)``."""
+    """The splits the records' metrics come from and how many samples each scored, e.g.
+    ``test (5000 samples)``; several entries where the records differ."""
     from lengthbench.results import record_split
 
     def one(record) -> str:
-        scenes = record.notes.get("eval_scenes")
-        return f"{record_split(record)} ({'all' if scenes in (None, 'all') else scenes} scenes)"
+        counts = {int(m["count"]) for m in record.metrics.values() if "count" in m}
+        scored = (f"{min(counts)}" + (f"–{max(counts)}" if len(counts) > 1 else "") + " samples" if counts
+                  else "samples not recorded")
+        return f"{record_split(record)} ({scored})"
 
     return " + ".join(sorted({one(r) for r in records})) or "no records"
 

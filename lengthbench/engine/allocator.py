@@ -19,7 +19,8 @@ dynamic threshold would reach on 64-bit; larger blocks, as a paper-size model ha
 mmap: not measured whether a higher threshold helps there) come from the heap, and up to 1 GiB of
 free heap top is kept. The cost is that the process's resident memory stays near its peak instead
 of shrinking between steps. It does nothing off glibc (macOS, musl, Windows), where either variable
-is already set (the user's choice wins), or with ``LENGTHBENCH_MALLOC_TUNING=0``. Called by
+or a ``glibc.malloc.`` tunable in ``GLIBC_TUNABLES`` is already set (the user's choice wins), or
+with ``LENGTHBENCH_MALLOC_TUNING=0``. Run records note the outcome (``notes["malloc_retained"]``). Called by
 ``run_method`` (so every sweep worker, Slurm job and torchrun rank) and by the command line
 before any subcommand; the first call in a process decides.
 """
@@ -27,11 +28,10 @@ before any subcommand; the first call in a process decides.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 import sys
 
-__all__ = ["retain_freed_memory", "MMAP_THRESHOLD", "TRIM_THRESHOLD", "OPT_OUT"]
+__all__ = ["retain_freed_memory", "retained", "MMAP_THRESHOLD", "TRIM_THRESHOLD", "OPT_OUT"]
 
 # mallopt parameter numbers, from glibc's <malloc.h>.
 _M_TRIM_THRESHOLD = -1
@@ -50,11 +50,10 @@ def _glibc_mallopt():
     if not sys.platform.startswith("linux"):
         return None
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        if not hasattr(libc, "gnu_get_libc_version"):  # only glibc has it; musl's mallopt is a stub
+        if not os.confstr("CS_GNU_LIBC_VERSION"):  # glibc only (musl's mallopt is a stub)
             return None
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
+        mallopt = ctypes.CDLL(None).mallopt  # the C library this process already runs on
+    except (OSError, ValueError, AttributeError):
         return None
     mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
     mallopt.restype = ctypes.c_int
@@ -72,12 +71,18 @@ def retain_freed_memory() -> bool:
     _applied = False
     if os.environ.get(OPT_OUT, "1").strip().lower() in ("0", "false", "no", "off"):
         return False
-    if any(name in os.environ for name in _USER_SETTINGS):
+    if any(name in os.environ for name in _USER_SETTINGS) or "glibc.malloc." in os.environ.get("GLIBC_TUNABLES", ""):
         return False
     mallopt = _glibc_mallopt()
     if mallopt is None:
         return False
-    # mallopt returns 1 on success, 0 on error; the trim threshold first, since setting the mmap
-    # threshold is what switches glibc's dynamic adjustment off.
-    _applied = bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD)) and bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD))
+    # mallopt returns 1 on success, 0 on refusal, and setting either threshold switches glibc's
+    # dynamic adjustment off: the mmap threshold first, so that a refused one (a glibc with a lower
+    # limit) leaves the process with glibc's defaults rather than half tuned.
+    _applied = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
     return _applied
+
+
+def retained() -> bool:
+    """Whether this process runs with the settings (False before ``retain_freed_memory`` is called)."""
+    return bool(_applied)

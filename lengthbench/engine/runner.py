@@ -32,7 +32,7 @@ from lengthbench.core.presets import Preset
 from lengthbench.core.progress import say
 from lengthbench.core.protocol import TruncationProtocol
 from lengthbench.core.registry import BACKBONES, DATASETS, METHODS
-from lengthbench.engine.allocator import retain_freed_memory
+from lengthbench.engine.allocator import retain_freed_memory, retained
 from lengthbench.engine.distributed import barrier, broadcast_from_rank0
 from lengthbench.engine.evaluate import evaluate
 from lengthbench.engine.locks import run_lock
@@ -200,7 +200,7 @@ def run_method(spec: RunConfig, log=say) -> RunRecord:
     ``spec.resume=False`` (``--restart``), starts over after ``remove_training_state``.
     """
     loaded_revision()  # the code this process runs, read before anything can land in the tree
-    retain_freed_memory()  # faster CPU steps (1.2-1.5×), the same values (engine/allocator.py)
+    retain_freed_memory()  # faster CPU steps (1.07-1.5× measured), the same values (engine/allocator.py)
     method, dataset, preset, config = build_method(spec)
     protocol = dataset.protocol
     lengths = spec.lengths or protocol.lengths
@@ -334,6 +334,7 @@ def _train_and_evaluate(spec: RunConfig, method: Method, dataset, preset: Preset
                               "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
                               "cuda_scan_kernel": device.type == "cuda" and has_cuda_kernel(),
                               "amp": bool(preset.amp and device.type == "cuda"),
+                              "malloc_retained": retained(),  # engine/allocator.py: CPU timings depend on it
                               "eval_split": "val", "lengths_evaluated": list(lengths)})
     if rank == 0:
         save_per_sample(run_dir / "per_sample.npz", result.per_sample)
