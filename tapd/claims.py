@@ -106,11 +106,12 @@ def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
     if not untestable(claim, quantity, ["tapd-ps", "tapd-oaf"]):
         estimate, low, high = welch_interval(gap("tapd-ps"), gap("tapd-oaf"))
         g_est, g_low, g_high = welch_interval(values.at("tapd-ps", short), values.at("tapd-oaf", short))
+        gain_verdict = verdict(g_low, g_high)
         seeds = f"{values.seeds('tapd-ps')}/{values.seeds('tapd-oaf')} seeds"
         results.append(ClaimResult(
-            claim, quantity, estimate, low, high, combined_verdict(verdict(low, high), verdict(g_low, g_high)),
+            claim, quantity, estimate, low, high, combined_verdict(verdict(low, high), gain_verdict),
             f"Welch over seeds of each model's own {short} − {full} difference, {seeds}; and the gain at {short}, "
-            f"PS − OAF = {g_est:+.3f} [{g_low:+.3f}, {g_high:+.3f}] ({verdict(g_low, g_high)}"
+            f"PS − OAF = {g_est:+.3f} [{g_low:+.3f}, {g_high:+.3f}] ({gain_verdict}"
             f"{spread_note(g_low, g_high)}): both must hold{spread_note(low, high)}"))
     welch_claim("TBM helps at short lengths", f"TaPD-OAF {m}({short}) − TaPD({short}){unit}", ["tapd-oaf", "tapd"],
                 lambda: values.at("tapd-oaf", short), lambda: values.at("tapd", short),

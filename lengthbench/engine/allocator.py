@@ -31,6 +31,8 @@ import ctypes
 import os
 import sys
 
+from lengthbench.core.options import FALSE_WORDS
+
 __all__ = ["retain_freed_memory", "retained", "MMAP_THRESHOLD", "TRIM_THRESHOLD", "OPT_OUT"]
 
 # mallopt parameter numbers, from glibc's <malloc.h>.
@@ -69,7 +71,7 @@ def retain_freed_memory() -> bool:
     if _applied is not None:
         return _applied
     _applied = False
-    if os.environ.get(OPT_OUT, "1").strip().lower() in ("0", "false", "no", "off"):
+    if os.environ.get(OPT_OUT, "1").strip().lower() in FALSE_WORDS:
         return False
     if any(name in os.environ for name in _USER_SETTINGS) or "glibc.malloc." in os.environ.get("GLIBC_TUNABLES", ""):
         return False
