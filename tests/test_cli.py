@@ -2,20 +2,43 @@
 
 from __future__ import annotations
 
+import argparse
 import subprocess
 import sys
 
 import pytest
 
 from lengthbench.cli import main
+from lengthbench.cli.app import build_parser
 
-SUBCOMMANDS = ["run", "eval", "compare", "efficiency", "tables", "doubling", "plot", "data", "list"]
+
+def _command_paths(parser: argparse.ArgumentParser, prefix: tuple = ()) -> list:
+    """Every (sub)command path the parser knows, nested ones (``data prepare``) included."""
+    paths = []
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, child in action.choices.items():
+                paths.append(prefix + (name,))
+                paths.extend(_command_paths(child, prefix + (name,)))
+    return paths
 
 
-@pytest.mark.parametrize("command", SUBCOMMANDS)
-def test_every_subcommand_has_help(command: str, capsys) -> None:
+COMMAND_PATHS = _command_paths(build_parser())
+
+
+def test_top_level_help_lists_every_subcommand(capsys) -> None:
+    # argparse %-formats each subcommand's help line here only: a bare "95 %" crashed `lengthbench --help`
     with pytest.raises(SystemExit) as info:
-        main([command, "--help"])
+        main(["--help"])
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    assert all(path[0] in out for path in COMMAND_PATHS)
+
+
+@pytest.mark.parametrize("command", COMMAND_PATHS, ids=" ".join)
+def test_every_subcommand_has_help(command: tuple, capsys) -> None:
+    with pytest.raises(SystemExit) as info:
+        main([*command, "--help"])
     assert info.value.code == 0
     assert "usage: lengthbench" in capsys.readouterr().out
 

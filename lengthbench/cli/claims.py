@@ -11,7 +11,7 @@ __all__ = ["add_parser", "command"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    parser = sub.add_parser("claims", help="check a paper's claims on run records (95 % intervals over seeds)",
+    parser = sub.add_parser("claims", help="check a paper's claims on run records (95 %% intervals over seeds)",
                             description="Check each claim of a paper (default: TaPD's) on the run records of one "
                                         "dataset and training setup: estimate, 95 % interval with seeds as the "
                                         "unit, and whether the records confirm, refute or cannot tell it.")
