@@ -59,8 +59,8 @@ def build_ablation(groups: Sequence[RunGroup], metrics: tuple[str, ...] = DEFAUL
     groups = [g for g in groups if g.method in ABLATION_SWITCHES and on_demo_with_default_lengths(g)]
     groups = choose_configs(groups, lambda g: (g.method,), notes)
     order = list(ABLATION_SWITCHES)
-    require_groups(groups, f"ablation: no records of {', '.join(order[:-1])} or {order[-1]}; "
-                           f"`lengthbench compare --methods {','.join(order)} --dataset sim-av2` writes them")
+    require_groups(groups, f"ablation: no records of {', '.join(order[:-1])} or {order[-1]}",
+                   f"lengthbench compare --methods {','.join(order)}")
     rows = rows_by(groups, lambda g: (order.index(g.method),))
     several = several_setups(rows)
     specs = [RowSpec([CHECK if on else "" for on in ABLATION_SWITCHES[order[i]]], order[i], by,
@@ -91,8 +91,8 @@ def build_combination(groups: Sequence[RunGroup], metrics: tuple[str, ...] = DEF
     """``it`` and ``tapd`` with each distinct ``train_lengths`` × lengths (TaPD-k: trained on k lengths)."""
     notes: list[str] = []
     tapd = [g for g in groups if g.method == TaPD.name and g.backbone in (None, "demo")]
-    require_groups(tapd, "combination: no tapd records; `lengthbench run --method tapd --train-lengths 30,40,50` "
-                         "(and 20,30,40,50 and the default) writes them")
+    require_groups(tapd, "combination: no tapd records", "lengthbench run --method tapd --train-lengths 30,40,50",
+                   note="(and 20,30,40,50 and the default)")
     it = [g for g in groups if g.method == BASELINE and on_demo_with_default_lengths(g)]
     chosen = (choose_configs(it, lambda g: (BASELINE,), notes)
               + choose_configs(tapd, lambda g: (g.train_lengths,), notes))
@@ -116,7 +116,7 @@ def build_backfill(groups: Sequence[RunGroup], metrics: tuple[str, ...] = DEFAUL
     notes: list[str] = []
     groups = [g for g in groups if any(r.backfill_metrics for r in g.records) and g.default_lengths]
     groups = choose_configs(groups, lambda g: (g.method, g.backbone), notes)
-    require_groups(groups, "backfill: no records with backfill metrics; `lengthbench run --method tapd` writes them")
+    require_groups(groups, "backfill: no records with backfill metrics", "lengthbench run --method tapd")
     columns = length_columns(groups, metrics, backfill=True, all_lengths=False)
     table = Table("backfill", f"Backfilled (hidden) past, {caption_metrics(metrics)} against the true past; "
                   "FDE at the oldest hidden step", ["Method"], columns,

@@ -658,3 +658,23 @@ def test_latex_says_how_ranks_are_marked(setup_store) -> None:
     tex = render(table, "tex")
     check_latex_structure(tex)
     assert "best in bold, second best underlined" in tex
+
+
+def test_skipped_kinds_suggest_a_command_for_the_dataset_preset_and_runs_root_asked(tmp_path) -> None:
+    # The hints used to name sim-av2 whatever the table was asked for: following one wrote records
+    # that the same `tables --dataset sim-av1 --preset bench --runs-dir R` never reads.
+    from lengthbench.reporting.tables.groups import NoRecords
+
+    store = ResultStore(tmp_path / "elsewhere")
+    save(store, "ori", 0.9, dataset="sim-av1")
+    lines: list[str] = []
+    build_tables(store, table_kinds(), datasets=["sim-av1"], strict=False, log=lines.append)
+    ablation = next(line for line in lines if line.startswith("skipped ablation"))
+    assert ablation.endswith(f"`lengthbench compare --methods it,tapd-ps,tapd-oaf,tapd --dataset sim-av1 "
+                             f"--runs-dir {store.root}` writes them")
+    assert not any("sim-av2" in line for line in lines)
+    with_preset = NoRecords("backfill: none", "lengthbench run --method tapd", "sim-av2").hint(preset="bench")
+    assert with_preset == "backfill: none; `lengthbench run --method tapd --dataset sim-av2 --preset bench` writes them"
+    probe = NoRecords("efficiency: none", "lengthbench efficiency --methods it,tapd", "sim-av2", presets=False)
+    assert "--preset" not in probe.hint("sim-av1", "bench") and "--dataset sim-av1" in probe.hint("sim-av1", "bench")
+    assert str(probe) == "efficiency: none; `lengthbench efficiency --methods it,tapd --dataset sim-av2` writes them"

@@ -42,8 +42,8 @@ def build_compare(groups: Sequence[RunGroup], metrics: tuple[str, ...] = DEFAULT
     notes: list[str] = []
     if select_default:
         groups = compare_groups(groups, notes=notes)
-    require_groups(groups, "compare: no records of methods on the demo backbone with the default training lengths; "
-                           "`lengthbench compare --methods ori,it,tapd --dataset sim-av2` writes them")
+    require_groups(groups, "compare: no records of methods on the demo backbone with the default training lengths",
+                   "lengthbench compare --methods ori,it,tapd")
     columns = length_columns(groups, metrics, backfill=False, all_lengths=all_lengths, only=lengths)
     table = Table("compare", f"{caption_metrics(metrics)} by observation length (Ts = observed steps)", ["Method"],
                   columns, build_rows(method_rows(groups), columns, backfill=False))

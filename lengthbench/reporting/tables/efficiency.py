@@ -123,8 +123,8 @@ def build_efficiency(store: ResultStore, datasets: Sequence[str]) -> Table:
     rows_by_dataset = {d: rows for d, rows in rows_by_dataset.items() if rows}
     if not rows_by_dataset:
         where = ", ".join(str(efficiency_dir(store.root, d)) for d in datasets) or f"{store.root}/<dataset>/efficiency"
-        raise NoRecords(f"efficiency: no efficiency records (JSON) in {where}; "
-                        "`lengthbench efficiency --methods it,tapd --dataset sim-av2` writes them")
+        raise NoRecords(f"efficiency: no efficiency records (JSON) in {where}",
+                        "lengthbench efficiency --methods it,tapd", dataset="sim-av2", presets=False)
     columns: list[Column] = []
     sources: list[tuple[dict[int, EfficiencyRow], Callable[[EfficiencyRow], Optional[float]]]] = []
     for dataset, rows in rows_by_dataset.items():

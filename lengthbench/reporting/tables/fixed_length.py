@@ -71,8 +71,8 @@ def build_fixed_length(groups: Sequence[RunGroup], metrics: Sequence[str] = FIXE
     groups = [g for g in groups if not is_ablation_variant(g.method) and on_demo_with_default_lengths(g)]
     groups = choose_configs(groups, lambda g: (g.method,), notes)
     groups = [g for g in groups if g.t_obs in g.lengths()]
-    require_groups(groups, "fixed-length: no records evaluated at the full history; "
-                           "`lengthbench compare --methods ori,tapd --dataset sim-av2` writes them")
+    require_groups(groups, "fixed-length: no records evaluated at the full history",
+                   "lengthbench compare --methods ori,tapd")
     datasets = ordered_datasets(groups)
     t_obs = {d: next(g.t_obs for g in groups if g.dataset == d) for d in datasets}
     ours = [paper_key(m) for m in metrics]

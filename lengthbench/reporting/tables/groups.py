@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional, Sequence
 
 from lengthbench.core.errors import DataError, UserError
-from lengthbench.engine.records import ResultStore, RunRecord
+from lengthbench.engine.records import ResultStore, RunRecord, runs_root
 from lengthbench.reporting.tables.budget import TrainingSetup, record_setup
 from lengthbench.reporting.tables.model import Caveat, SeedRun, Stat
 
@@ -26,7 +26,31 @@ __all__ = ["NoRecords", "RunGroup", "record_caveats", "group_records", "load_rec
 
 
 class NoRecords(UserError):
-    """A table kind has nothing to show; the message says which command writes what it needs."""
+    """A table kind has nothing to show; the message says which command writes what it needs.
+
+    ``command`` is that command without ``--dataset`` / ``--preset`` / ``--runs-dir``: ``hint`` adds
+    the ones the table was asked for (``build_tables``), so the command it suggests writes records that
+    the same table would read. ``dataset`` is the example dataset when none was asked for; ``note``
+    stands between the command and "writes them"; ``presets``: whether the command takes ``--preset``.
+    """
+
+    def __init__(self, reason: str, command: Optional[str] = None, dataset: Optional[str] = None,
+                 note: str = "", presets: bool = True) -> None:
+        self.reason, self.command, self.dataset, self.note, self.presets = reason, command, dataset, note, presets
+        super().__init__(self.hint())
+
+    def hint(self, dataset: Optional[str] = None, preset: Optional[str] = None,
+             runs_dir: Optional[Path] = None) -> str:
+        """The message, its command completed with the dataset, preset and runs root given."""
+        if self.command is None:
+            return self.reason
+        options = [f"--dataset {dataset or self.dataset}"] if dataset or self.dataset else []
+        if preset and self.presets:
+            options.append(f"--preset {preset}")
+        if runs_dir is not None and Path(runs_dir) != runs_root():
+            options.append(f"--runs-dir {runs_dir}")
+        command = " ".join([self.command, *options])
+        return f"{self.reason}; `{command}` {self.note + ' ' if self.note else ''}writes them"
 
 
 @dataclass
@@ -173,10 +197,11 @@ def setups_in(records: Iterable[RunRecord]) -> list[str]:
     return [s.label for s in sorted(setups, key=lambda s: s.sort_key)]
 
 
-def require_groups(groups: Sequence[RunGroup], message: str) -> None:
-    """``NoRecords(message)`` when ``groups`` is empty."""
+def require_groups(groups: Sequence[RunGroup], reason: str, command: Optional[str] = None,
+                   dataset: str = "sim-av2", note: str = "") -> None:
+    """``NoRecords(reason, command, …)`` when ``groups`` is empty."""
     if not groups:
-        raise NoRecords(message)
+        raise NoRecords(reason, command, dataset, note)
 
 
 def on_demo_with_default_lengths(group: RunGroup) -> bool:

@@ -151,10 +151,12 @@ def build_tables(store: ResultStore, kinds: Sequence[str], datasets: Optional[Se
         try:
             tables.append(kind.build(inputs))
         except NoRecords as error:
+            # the suggested command writes what this very table reads: its dataset, preset and runs root
+            message = error.hint(datasets[0] if datasets and len(datasets) == 1 else None, preset, store.root)
             if strict:
-                raise UserError(_empty_store_message(store, datasets) if not records else str(error)) from None
-            reasons.append(str(error))
-            log(f"skipped {error}")
+                raise UserError(_empty_store_message(store, datasets) if not records else message) from None
+            reasons.append(message)
+            log(f"skipped {message}")
     if not tables:
         raise UserError(_empty_store_message(store, datasets) if not records else "; ".join(reasons))
     return tables

@@ -27,8 +27,8 @@ def build_plugplay(groups: Sequence[RunGroup], metrics: tuple[str, ...] = DEFAUL
     """Methods on the ``hivt`` backbone (upper section) beside the same methods on ``demo`` (lower)."""
     notes: list[str] = []
     hivt = [g for g in groups if g.backbone == "hivt" and g.default_lengths]
-    require_groups(hivt, "plugplay: no records with backbone hivt; `lengthbench compare --backbone hivt "
-                         "--methods ori,it,fln,tapd --dataset sim-av1` writes them")
+    require_groups(hivt, "plugplay: no records with backbone hivt",
+                   "lengthbench compare --backbone hivt --methods ori,it,fln,tapd", dataset="sim-av1")
     methods = {g.method for g in hivt}
     demo = [g for g in groups if g.backbone == "demo" and g.method in methods and g.default_lengths]
     chosen = choose_configs(hivt + demo, lambda g: (g.method, g.backbone), notes)
