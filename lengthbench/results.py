@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     import pandas as pd
 
 __all__ = ["RESULT_COLUMNS", "EVAL_FOLDER", "load_results", "preset_name", "eval_set_name", "eval_document",
-           "record_split", "save_eval_set", "load_eval_set", "stored_eval_sets", "merged_metrics",
+           "record_split", "scored_on", "save_eval_set", "load_eval_set", "stored_eval_sets", "merged_metrics",
            "write_eval_outputs", "eval_output_paths"]
 
 RESULT_COLUMNS: Final = ("method", "dataset", "backbone", "preset", "seed", "config_hash", "split", "length", "metric",
@@ -148,6 +148,19 @@ def stored_eval_sets(record: RunRecord, run_dir: Optional[str | os.PathLike] = N
 def record_split(record: RunRecord) -> str:
     """The split a record's metrics were computed on (``notes["eval_split"]``, ``val`` by default)."""
     return str(record.notes.get("eval_split") or "val")
+
+
+def scored_on(records) -> str:
+    """The splits the records' metrics come from and how many samples each scored, e.g.
+    ``test (5000 samples)``; several entries, ``+``-joined, where the records differ."""
+
+    def one(record) -> str:
+        counts = {int(m["count"]) for m in record.metrics.values() if "count" in m}
+        scored = (f"{min(counts)}" + (f"–{max(counts)}" if len(counts) > 1 else "") + " samples" if counts
+                  else "samples not recorded")
+        return f"{record_split(record)} ({scored})"
+
+    return " + ".join(sorted({one(r) for r in records})) or "no records"
 
 
 def merged_metrics(record: RunRecord, run_dir: Optional[str | os.PathLike] = None) -> dict[int, dict[str, float]]:

@@ -7,8 +7,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from lengthbench.cli.claims import scored_on
 from lengthbench.reporting.claims import ClaimInputs, combined_verdict, paired_interval, render_claims, verdict
+from lengthbench.results import scored_on
 from tapd.claims import tapd_claims
 
 LENGTHS = (10, 20, 30, 40, 50)

@@ -73,3 +73,44 @@ def test_console_script_exit_status_and_no_traceback() -> None:
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and proc.stderr.startswith("error: unknown method 'nosuch'")
     assert "known methods: " in proc.stderr and "cv" in proc.stderr
+
+
+def _cv_store(root) -> str:
+    from lengthbench.engine.records import ResultStore, RunRecord
+
+    protocol = {"name": "av2", "hz": 10, "step": 10, "t_obs": 50, "t_fut": 60, "lengths": [10, 20, 30, 40, 50]}
+    ResultStore(root).save(RunRecord(method="cv", dataset="sim-av2", protocol=protocol,
+                                     config={"method": "cv", "dataset": "sim-av2"}, seed=0,
+                                     metrics={n: {"minFDE_6": 5.0, "count": 10.0} for n in protocol["lengths"]}))
+    return str(root)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--runs-dir", "{empty}"], "no run records under"),
+    (["--runs-dir", "{missing}"], "(no such folder)"),
+    (["--runs-dir", "{store}", "--dataset", "nosuch"], "unknown dataset 'nosuch'"),
+    (["--runs-dir", "{store}", "--metric", "nosuch"], "--metric nosuch: unknown metric"),
+    (["--runs-dir", "{store}", "--metric", "minFDE_6,minADE_6"], "about one metric"),
+    (["--runs-dir", "{store}", "--preset", "nosuch"], "no run records of preset nosuch"),
+], ids=["empty-root", "missing-root", "unknown-dataset", "unknown-metric", "two-metrics", "unmatched-preset"])
+def test_claims_refuses_what_it_cannot_check(tmp_path, capsys, extra, message) -> None:
+    # claims used to print an empty table and exit 0 for all of these
+    (tmp_path / "empty").mkdir()
+    paths = {"empty": tmp_path / "empty", "missing": tmp_path / "missing", "store": _cv_store(tmp_path / "store")}
+    assert main(["claims", *[a.format(**paths) for a in extra]]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err and err.count("\n") == 1
+
+
+def test_claims_caption_names_the_runs_root_it_read(tmp_path, capsys, monkeypatch) -> None:
+    monkeypatch.setenv("LENGTHBENCH_RUNS", _cv_store(tmp_path / "store"))
+    assert main(["claims"]) == 0
+    assert f"records in {tmp_path / 'store'}" in capsys.readouterr().out  # was "records in None"
+
+
+def test_a_path_that_cannot_be_written_is_a_one_line_error(tmp_path, capsys) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    assert main(["claims", "--runs-dir", _cv_store(tmp_path / "store"), "--out", str(blocker)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {blocker}") and err.count("\n") == 1 and "Traceback" not in err

@@ -3,8 +3,9 @@
 Subcommands: ``run``, ``eval``, ``predict``, ``compare``, ``efficiency``, ``tables``, ``claims``,
 ``doubling``, ``plot``, ``runs``, ``data``, ``list``. Each module has ``add_parser(subparsers)`` and a
 command that turns the parsed strings into typed values once (``cli.options.run_config``) and calls the engine or
-reporting. User errors (unknown names, impossible lengths, missing data) print one line
-``error: ...`` and exit with status 2, never a traceback.
+reporting. User errors (unknown names, impossible lengths, missing data, a path that cannot be
+written or read: an ``OSError`` naming a file) print one line ``error: ...`` and exit with status 2,
+never a traceback.
 """
 
 from __future__ import annotations
@@ -64,6 +65,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except OSError as error:
+        if error.filename is None:  # not about a path the user named: a real failure, keep its traceback
+            raise
+        # a path that cannot be written or read as asked (a file where a folder is needed, no permission, …)
+        print(f"error: {error.filename}: {error.strerror or error}; check the path (a folder where a file is "
+              "expected or the reverse, permissions, free space) and rerun", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("error: interrupted; rerun the same command to continue from the last checkpoint "
               "(--restart starts over)", file=sys.stderr)

@@ -24,40 +24,38 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=command)
 
 
-def scored_on(records) -> str:
-    """The splits the records' metrics come from and how many samples each scored, e.g.
-    ``test (5000 samples)``; several entries where the records differ."""
-    from lengthbench.results import record_split
-
-    def one(record) -> str:
-        counts = {int(m["count"]) for m in record.metrics.values() if "count" in m}
-        scored = (f"{min(counts)}" + (f"–{max(counts)}" if len(counts) > 1 else "") + " samples" if counts
-                  else "samples not recorded")
-        return f"{record_split(record)} ({scored})"
-
-    return " + ".join(sorted({one(r) for r in records})) or "no records"
-
-
 def command(args: argparse.Namespace) -> int:
     from lengthbench.core.errors import UserError
     from lengthbench.core.io import atomic_write_text
-    from lengthbench.core.registry import load_plugins
+    from lengthbench.core.registry import DATASETS, load_plugins
     from lengthbench.engine.records import ResultStore
     from lengthbench.reporting.claims import CLAIM_SETS, ClaimInputs, render_claims
     from lengthbench.reporting.tables.budget import record_setup
     from lengthbench.reporting.tables.groups import (
+        check_setup_filter,
         choose_configs,
+        empty_store_message,
         group_records,
         load_records,
         on_demo_with_default_lengths,
         setups_in,
     )
+    from lengthbench.reporting.tables.rows import parse_metrics
+    from lengthbench.results import scored_on
 
     load_plugins()
     if args.paper not in CLAIM_SETS:
         raise UserError(f"--paper {args.paper}: no such claim set; known: {', '.join(sorted(CLAIM_SETS)) or 'none'}")
+    DATASETS.get(args.dataset)  # an unknown name is the registry's error, naming the known ones
+    metrics = parse_metrics(args.metric)  # an unknown name is a UserError listing the known ones
+    if len(metrics) != 1:
+        raise UserError(f"--metric {args.metric}: the claims are about one metric; name one, e.g. minFDE_6")
+    metric = metrics[0]
     store = ResultStore(args.runs_dir)
     records = load_records(store, [args.dataset], args.preset, args.budget)
+    check_setup_filter(store, records, [args.dataset], args.preset, args.budget)
+    if not records:
+        raise UserError(empty_store_message(store, [args.dataset]))
     notes: list[str] = []
     by_setup: dict[str, list] = {}
     for record in records:
@@ -72,9 +70,9 @@ def command(args: argparse.Namespace) -> int:
     setups = setups_in(records)
     groups = [g for g in group_records(records, store) if on_demo_with_default_lengths(g)]
     chosen = {g.method: g for g in choose_configs(groups, lambda g: g.method, notes)}
-    results = CLAIM_SETS[args.paper](ClaimInputs(dataset=args.dataset, groups=chosen, metric=args.metric))
-    caption = (f"{args.paper} claims on {args.dataset}, {args.metric}, setup {setups[0] if setups else '?'}, "
-               f"scored on {scored_on([r for g in chosen.values() for r in g.records])}, records in {args.runs_dir} "
+    results = CLAIM_SETS[args.paper](ClaimInputs(dataset=args.dataset, groups=chosen, metric=metric))
+    caption = (f"{args.paper} claims on {args.dataset}, {metric}, setup {setups[0] if setups else '?'}, "
+               f"scored on {scored_on([r for g in chosen.values() for r in g.records])}, records in {store.root} "
                f"(seeds per method: {', '.join(f'{m} {len(g.records)}' for m, g in sorted(chosen.items()))})")
     text = render_claims(results, args.format, caption)
     if notes and args.format == "md":

@@ -21,7 +21,7 @@ from lengthbench.reporting.tables.budget import TrainingSetup, record_setup
 from lengthbench.reporting.tables.model import Caveat, SeedRun, Stat
 
 __all__ = ["NoRecords", "RunGroup", "record_caveats", "group_records", "load_records", "select_setup", "setups_in",
-           "require_groups",
+           "require_groups", "check_setup_filter", "empty_store_message",
            "choose_configs", "ordered_datasets", "on_demo_with_default_lengths"]
 
 
@@ -189,6 +189,27 @@ def select_setup(records: Iterable[RunRecord], preset: Optional[str] = None,
                              and (budget is None or setup.budget == budget)):
             kept.append(record)
     return kept
+
+
+def check_setup_filter(store: ResultStore, records: Sequence[RunRecord], datasets: Optional[Sequence[str]],
+                       preset: Optional[str], budget: Optional[str]) -> None:
+    """A ``UserError`` naming the setups the store holds when a ``--preset`` / ``--budget`` filter
+    matched no trained run (``records``: what ``load_records(store, datasets, preset, budget)`` returned)."""
+    if (preset or budget) and not any(record_setup(r) for r in records):
+        everything = load_records(store, datasets)
+        if everything:
+            wanted = ", ".join(p for p in (preset and f"preset {preset}", budget and f"budget {budget}") if p)
+            there = "; ".join(setups_in(everything)) or "none (only methods that train nothing)"
+            raise UserError(f"no run records of {wanted} under {store.root}; the training setups there: {there}")
+
+
+def empty_store_message(store: ResultStore, datasets: Optional[Sequence[str]]) -> str:
+    where = f" for dataset {','.join(datasets)}" if datasets else ""
+    example = (datasets or ["sim-av2"])[0]
+    missing = "" if store.root.is_dir() else " (no such folder)"
+    return (f"no run records under {store.root}{missing}{where}; "
+            f"`lengthbench compare --methods ori,it,tapd --dataset {example}` (or `lengthbench run`) writes them, "
+            "or point --runs-dir at an existing runs folder")
 
 
 def setups_in(records: Iterable[RunRecord]) -> list[str]:

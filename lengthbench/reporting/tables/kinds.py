@@ -38,13 +38,19 @@ from typing import Callable, Optional, Sequence
 from lengthbench.core.errors import UserError
 from lengthbench.core.registry import Registry, load_plugins
 from lengthbench.engine.records import ResultStore
-from lengthbench.reporting.tables.budget import record_setup
 from lengthbench.reporting.tables.compare import build_compare
 from lengthbench.reporting.tables.efficiency import build_efficiency
 from lengthbench.reporting.tables.fixed_length import build_fixed_length
-from lengthbench.reporting.tables.groups import NoRecords, RunGroup, group_records, load_records, setups_in
+from lengthbench.reporting.tables.groups import (
+    NoRecords,
+    RunGroup,
+    check_setup_filter,
+    empty_store_message,
+    group_records,
+    load_records,
+)
 from lengthbench.reporting.tables.model import Table
-from lengthbench.reporting.tables.output import write_index, write_tables
+from lengthbench.reporting.tables.output import check_formats, write_index, write_tables
 from lengthbench.reporting.tables.plugplay import build_plugplay
 from lengthbench.reporting.tables.rows import DEFAULT_METRICS
 
@@ -112,14 +118,6 @@ register_table_kind("fixed-length", lambda inputs: build_fixed_length(inputs.gro
 register_table_kind("plugplay", lambda inputs: build_plugplay(inputs.groups, inputs.metrics), order=70)
 
 
-def _empty_store_message(store: ResultStore, datasets: Optional[Sequence[str]]) -> str:
-    where = f" for dataset {','.join(datasets)}" if datasets else ""
-    example = (datasets or ["sim-av2"])[0]
-    return (f"no run records under {store.root}{where}; "
-            f"`lengthbench compare --methods ori,it,tapd --dataset {example}` (or `lengthbench run`) writes them, "
-            "or point --runs-dir at an existing runs folder")
-
-
 def _stderr(text: str) -> None:
     print(text, file=sys.stderr)
 
@@ -134,18 +132,13 @@ def build_tables(store: ResultStore, kinds: Sequence[str], datasets: Optional[Se
     registry's error, naming the known ones."""
     chosen = [table_kind(kind) for kind in kinds]
     records = load_records(store, datasets, preset, budget)
-    if (preset or budget) and not any(record_setup(r) for r in records):
-        everything = load_records(store, datasets)
-        if everything:
-            wanted = ", ".join(p for p in (preset and f"preset {preset}", budget and f"budget {budget}") if p)
-            there = "; ".join(setups_in(everything)) or "none (only methods that train nothing)"
-            raise UserError(f"no run records of {wanted} under {store.root}; the training setups there: {there}")
+    check_setup_filter(store, records, datasets, preset, budget)
+    if not records and all(kind.needs_records for kind in chosen):
+        raise UserError(empty_store_message(store, datasets))
     groups = group_records(records, store)
     with_efficiency = {p.parent.name for p in store.root.glob("*/efficiency")}
     all_datasets = list(datasets or sorted(with_efficiency | {g.dataset for g in groups}))
     inputs = TableInputs(store, groups, all_datasets, metrics)
-    if not records and all(kind.needs_records for kind in chosen):
-        raise UserError(_empty_store_message(store, datasets))
     tables, reasons = [], []
     for kind in chosen:
         try:
@@ -154,26 +147,30 @@ def build_tables(store: ResultStore, kinds: Sequence[str], datasets: Optional[Se
             # the suggested command writes what this very table reads: its dataset, preset and runs root
             message = error.hint(datasets[0] if datasets and len(datasets) == 1 else None, preset, store.root)
             if strict:
-                raise UserError(_empty_store_message(store, datasets) if not records else message) from None
+                raise UserError(empty_store_message(store, datasets) if not records else message) from None
             reasons.append(message)
             log(f"skipped {message}")
     if not tables:
-        raise UserError(_empty_store_message(store, datasets) if not records else "; ".join(reasons))
+        raise UserError(empty_store_message(store, datasets) if not records else "; ".join(reasons))
     return tables
 
 
 def make_tables(store: ResultStore, kinds: Optional[Sequence[str]], datasets: Optional[Sequence[str]],
-                metrics: tuple[str, ...], fmt: str, out: Optional[Path], invocation: Sequence[str],
+                metrics: tuple[str, ...], fmt: str | Sequence[str], out: Optional[Path], invocation: Sequence[str],
                 log: Callable[[str], None] = _stderr, preset: Optional[str] = None,
                 budget: Optional[str] = None) -> list[Path]:
     """``lengthbench tables``: build ``kinds`` (None: every kind, skipping those without data) of the
-    runs of ``preset``/``budget`` (None: all), print them or write them into ``out`` with a README
-    naming ``invocation``; the written paths."""
+    runs of ``preset``/``budget`` (None: all), print them or write them into ``out`` in each format of
+    ``fmt`` (one or several of ``md``, ``tex``, ``csv``) with a README naming ``invocation``; the
+    written paths."""
+    formats = (fmt,) if isinstance(fmt, str) else tuple(fmt)
+    check_formats(formats)
     tables = build_tables(store, kinds or table_kinds(), datasets, metrics, strict=kinds is not None, log=log,
                           preset=preset, budget=budget)
-    written = write_tables(tables, fmt, out)
+    written = [path for one in formats for path in write_tables(tables, one, out)]
     if out is not None:
-        written.append(write_index(Path(out), load_records(store, datasets, preset, budget), invocation))
+        written.append(write_index(Path(out), load_records(store, datasets, preset, budget), invocation,
+                                   [p.name for p in written]))
     for path in written:
         log(f"wrote {path}")
     return written
