@@ -6,13 +6,16 @@ from types import SimpleNamespace
 
 from lengthbench.reporting.published import format_beside_published
 
-HEADER = "kind,section,row,method,setting,dataset,config_hash,obs_len,column,metric,mean,std,n_seeds\n"
+HEADER = "kind,section,row,method,setting,dataset,config_hash,obs_len,column,metric,mean,std,n_seeds,scored_on\n"
+VAL_500 = "val (500 samples)"
 
 
-def _write_board(folder, config_hash: str, means: dict[str, float], std: float, seeds: int) -> None:
-    """``folder/compare.csv`` with Ori rows of ``config_hash`` at 10 and 50 steps (``means`` per metric)."""
+def _write_board(folder, config_hash: str, means: dict[str, float], std: float, seeds: int,
+                 scored: str = VAL_500) -> None:
+    """``folder/compare.csv`` with Ori rows of ``config_hash`` at 10 and 50 steps (``means`` per metric),
+    scored on ``scored`` (``results.scored_on``'s text)."""
     folder.mkdir(parents=True, exist_ok=True)
-    rows = [f"compare,,DeMo_Ori,ori,,sim-av2,{config_hash},{n},{n}Ts,{metric},{mean},{std},{seeds}\n"
+    rows = [f"compare,,DeMo_Ori,ori,,sim-av2,{config_hash},{n},{n}Ts,{metric},{mean},{std},{seeds},{scored}\n"
             for n in (10, 50) for metric, mean in means.items()]
     (folder / "compare.csv").write_text(HEADER + "".join(rows))
 
@@ -23,8 +26,9 @@ def _board(tmp_path, monkeypatch, seeds: int = 3) -> None:
 
 
 def _record(config_hash: str) -> SimpleNamespace:
-    return SimpleNamespace(dataset="sim-av2", method="ori", config_hash=config_hash,
-                           metrics={10: {"minADE_6": 2.1, "minFDE_6": 5.4}, 50: {"minADE_6": 2.0, "minFDE_6": 4.8}})
+    return SimpleNamespace(dataset="sim-av2", method="ori", config_hash=config_hash, notes={},
+                           metrics={10: {"minADE_6": 2.1, "minFDE_6": 5.4, "count": 500.0},
+                                    50: {"minADE_6": 2.0, "minFDE_6": 4.8, "count": 500.0}})
 
 
 def test_a_run_of_the_published_config_is_shown_beside_its_row(tmp_path, monkeypatch) -> None:
@@ -75,3 +79,18 @@ def test_another_setup_published_only_in_a_subfolder_names_that_file(tmp_path, m
     monkeypatch.setenv("LENGTHBENCH_LEADERBOARDS", str(tmp_path / "boards"))
     text = format_beside_published(_record("zzz999"))
     assert f"({folder / 'compare.csv'}, config quick1, ANOTHER SETUP" in text and "-3.200 m" in text
+
+
+def test_the_board_scored_on_the_run_s_own_split_is_preferred_and_another_is_flagged(tmp_path, monkeypatch) -> None:
+    """The benchmark's test-split board sorts before the val-scored one of the same config: a run scored
+    on val is shown beside the val board, and beside a test board only with a note."""
+    boards = tmp_path / "boards" / "sim-av2"
+    _write_board(boards / "bench", "abc123", {"minFDE_6": 4.0}, 0.1, 3, scored="test (5000 samples)")
+    monkeypatch.setenv("LENGTHBENCH_LEADERBOARDS", str(tmp_path / "boards"))
+    text = format_beside_published(_record("abc123"))
+    assert "NOTE: the published rows are scored on test (5000 samples), this run on val (500 samples)" in text
+    _write_board(boards / "bench-u32k", "abc123", {"minFDE_6": 5.0}, 0.2, 3)
+    text = format_beside_published(_record("abc123"))
+    assert str(boards / "bench-u32k" / "compare.csv") in text and "NOTE" not in text
+    line = next(line for line in text.splitlines() if line.split()[:2] == ["50", "minFDE_6"])
+    assert line.split()[2:4] == ["4.800", "5.000"]

@@ -481,6 +481,20 @@ def test_cli_writes_every_kind(full_store, tmp_path, capsys) -> None:
     assert "MR_6 by observation length" in capsys.readouterr().out
 
 
+def test_one_command_writes_several_formats_and_the_index_names_other_files(full_store, tmp_path, capsys) -> None:
+    out = tmp_path / "board"
+    out.mkdir()
+    (out / "claims.md").write_text("written by `lengthbench claims`")
+    assert main(["tables", "--runs-dir", str(full_store.root), "--kind", "compare", "--format", "md,csv",
+                 "--out", str(out)]) == 0
+    assert {"compare.md", "compare.csv"} <= {p.name for p in out.iterdir()}
+    index = (out / "README.md").read_text()
+    assert "--format md,csv" in index and "- [compare.md](compare.md)\n" in index
+    assert "- [claims.md](claims.md) (not written by this command)" in index
+    assert main(["tables", "--runs-dir", str(full_store.root), "--format", "md,xls"]) == 2
+    assert "--format xls: choose one of md, tex, csv" in capsys.readouterr().err
+
+
 # --- minADE conventions beside the paper's numbers ---------------------------------------------
 
 

@@ -17,7 +17,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                         "combination, backfill), or all.")
     parser.add_argument("--dataset", default=None, help="only these datasets, comma-separated (default: all)")
     parser.add_argument("--kind", default="compare", help="a table kind or 'all' (default compare)")
-    parser.add_argument("--format", choices=("md", "tex", "csv"), default="md")
+    parser.add_argument("--format", default="md",
+                        help="md, tex or csv, or several comma-separated (md,tex,csv: one command writes a whole "
+                             "leaderboard folder; default md)")
     parser.add_argument("--metric", default="minADE_6,minFDE_6", help="cell metric(s), comma-separated")
     parser.add_argument("--out", default=None, help="folder to write tables into (default: print)")
     add_setup_filters(parser)
@@ -36,7 +38,8 @@ def command(args: argparse.Namespace) -> int:
         value = getattr(args, key, None)
         if value not in (None, ""):
             invocation += [f"--{key.replace('_', '-')}", str(value)]
-    make_tables(ResultStore(args.runs_dir), kinds, datasets, parse_metrics(args.metric), args.format,
+    formats = tuple(dict.fromkeys(x.strip() for x in args.format.split(",") if x.strip()))
+    make_tables(ResultStore(args.runs_dir), kinds, datasets, parse_metrics(args.metric), formats,
                 None if args.out is None else Path(args.out), invocation, preset=args.preset,
                 budget=args.budget)
     return 0

@@ -7,7 +7,9 @@ seeds of Ori) is read too, so a run finds the rows of its own config wherever th
 ``lengthbench run`` ends by printing its own per-length minADE_6 / minFDE_6 beside the rows of
 the same method and **config hash** (same preset, budget, model, data — any seed) and how far it
 is from their mean, in metres and in the leaderboard's seed standard deviations; the rows of one
-file only (the first that has the hash: the dataset's own board, then its subfolders, sorted). A
+file only: the first that has the hash and was scored on the run's own split and sample count (its
+``scored_on`` column), else the first that has the hash, with a note that its scenes differ (the
+dataset's own board, then its subfolders, sorted). A
 run of another setup is shown beside the method's one published setup, flagged as such; with
 several published setups, beside none.
 
@@ -22,6 +24,8 @@ import math
 import os
 from pathlib import Path
 from typing import Optional
+
+from lengthbench.results import scored_on
 
 __all__ = ["leaderboards_dir", "leaderboard_files", "published_rows", "format_beside_published"]
 
@@ -78,12 +82,21 @@ def format_beside_published(record) -> str:
         same = rows
         setup = (f"config {hashes[0]}, ANOTHER SETUP than this run's {record.config_hash} (preset, budget or "
                  "model differ; the difference is mostly the setup's)")
-    where = same[0]["_file"]
+    mine = scored_on([record])
+    files = list(dict.fromkeys(row["_file"] for row in same))
+    # a board scored on the run's own split and sample count first: the same config scored on other scenes
+    # (the benchmark's test-split board beside a run scored on val) differs by more than its seeds
+    where = next((f for f in files if any(r.get("scored_on") == mine for r in same if r["_file"] == f)), files[0])
     same = [row for row in same if row["_file"] == where]  # one file's rows: its means and its seeds
     table = {(int(row["obs_len"]), row.get("metric", "")): row for row in same if row.get("obs_len", "").isdigit()}
     seeds = sorted({row.get("n_seeds", "?") for row in same})
-    lines = [f"beside the published leaderboard ({where}, {setup}; mean ± std over {'/'.join(seeds)} seed(s)):",
-             "  obs_len  metric     this run   published          difference"]
+    theirs = sorted({row.get("scored_on") or "" for row in same})
+    lines = [f"beside the published leaderboard ({where}, {setup}; mean ± std over {'/'.join(seeds)} seed(s)):"]
+    if theirs != [mine]:
+        scored = " + ".join(t for t in theirs if t) or "a split the file does not record"
+        lines.append(f"  NOTE: the published rows are scored on {scored}, this run on {mine}: other scenes, so the "
+                     "difference is not the seed's alone")
+    lines.append("  obs_len  metric     this run   published          difference")
     for length in sorted(record.metrics):
         for metric in _METRICS:
             row = table.get((int(length), metric))

@@ -148,6 +148,7 @@ class Row:
         section: rows with the same section are ranked among themselves and printed together.
         method: registry name of the method (CSV), ``setting``: e.g. the training lengths.
         config_hashes: ``{dataset: config hash}`` of the runs behind the row (CSV).
+        scored_on: ``{dataset: split and samples}`` its values were scored on (``results.scored_on``; CSV).
         run_dirs: ``{dataset: [run folder per seed]}`` for per-sample files.
         rankable: whether the row takes part in best/second marking.
         source: ``"ours"`` or the paper table label of a published row.
@@ -167,6 +168,7 @@ class Row:
     method: str = ""
     setting: str = ""
     config_hashes: dict[str, str] = field(default_factory=dict)
+    scored_on: dict[str, str] = field(default_factory=dict)
     run_dirs: dict[str, list[Path]] = field(default_factory=dict)
     rankable: bool = True
     source: str = "ours"

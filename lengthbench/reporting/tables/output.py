@@ -14,14 +14,22 @@ from lengthbench.reporting.tables.groups import group_records
 from lengthbench.reporting.tables.model import Table
 from lengthbench.reporting.tables.render import FORMATS, render, render_csv
 
-__all__ = ["write_tables", "provenance_lines", "write_index"]
+__all__ = ["check_formats", "write_tables", "provenance_lines", "write_index"]
+
+
+def check_formats(formats: Sequence[str]) -> None:
+    """A ``UserError`` unless ``formats`` names one or more of ``FORMATS``."""
+    if not formats:
+        raise UserError(f"--format: name one or more of {', '.join(FORMATS)}")
+    for fmt in formats:
+        if fmt not in FORMATS:
+            raise UserError(f"--format {fmt}: choose one of {', '.join(FORMATS)} (or several, comma-separated)")
 
 
 def write_tables(tables: Sequence[Table], fmt: str, out: Optional[str | Path]) -> list[Path]:
     """Write ``<kind>.<fmt>`` files into ``out`` (returns their paths), or print when ``out`` is None
     (Markdown then without HTML tags: ``render(..., terminal=True)``)."""
-    if fmt not in FORMATS:
-        raise UserError(f"--format {fmt}: choose one of {', '.join(FORMATS)}")
+    check_formats([fmt])
     if out is None:
         if fmt == "csv":
             print(render_csv(tables), end="")
@@ -55,15 +63,19 @@ def provenance_lines(records: Sequence[RunRecord]) -> list[str]:
     return lines
 
 
-def write_index(folder: Path, records: Sequence[RunRecord], argv: Sequence[str]) -> Path:
+def write_index(folder: Path, records: Sequence[RunRecord], argv: Sequence[str],
+                written: Optional[Sequence[str]] = None) -> Path:
     """``README.md`` in ``folder``: the tables there and how they were produced (the command and
-    each run's preset, seeds, date and git revision)."""
+    each run's preset, seeds, date and git revision). ``written``: the file names this command wrote;
+    the folder's other files are marked as another command's (``claims.md``, or an older format)."""
     files = sorted(p.name for p in folder.iterdir() if p.is_file() and p.name != "README.md")
+    ours = set(files if written is None else written)
     text = "\n".join([
         f"# Tables in `{folder.name}`", "",
         "Generated from run records by `lengthbench " + " ".join(argv) + "` (records only; nothing was trained "
         "by this command).", "",
-        "## Files", "", *[f"- [{name}]({name})" for name in files], "",
+        "## Files", "",
+        *[f"- [{name}]({name})" + ("" if name in ours else " (not written by this command)") for name in files], "",
         "## Runs behind them", "", *provenance_lines(records), "",
     ])
     return atomic_write_text(folder / "README.md", text)

@@ -20,7 +20,9 @@
   ``ci_low``/``ci_high``, the ``test`` (welch / paired-t), its ``unit`` (seeds / scenarios) and
   ``n_scenarios``; an untested one has the reason in ``notes``, as has a value over fewer seeds.
   ``training`` is the row's training setup (preset and budget protocol, ``tables.budget``) and
-  ``updates`` its runs' counted updates per model (`` / ``-joined where seeds differ).
+  ``updates`` its runs' counted updates per model (`` / ``-joined where seeds differ);
+  ``scored_on`` the split and samples its values come from (``test (5000 samples)``), so a reader
+  of the file (``reporting.published``) can tell a test-scored board from a val-scored one.
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ SECOND_MARK: Final = "*"  # the second best in printed (terminal) Markdown, wher
 CSV_COLUMNS: Final = ("kind", "section", "row", "method", "setting", "dataset", "config_hash", "obs_len",
                       "column", "metric", "mean", "std", "n_seeds", "rank", "lead", "p_value", "p_adjusted",
                       "estimate", "ci_low", "ci_high", "test", "unit", "n_scenarios", "source", "notes", "training",
-                      "updates", "training_cost")
+                      "updates", "training_cost", "scored_on")
 
 
 def format_stat(entry: Entry, digits: int) -> str:
@@ -274,6 +276,7 @@ def csv_rows(table: Table) -> list[dict[str, str]]:
                                     "row": " ".join(s for s in row.stub if s), "method": row.method,
                                     "setting": row.setting, "dataset": column.dataset,
                                     "config_hash": row.config_hashes.get(column.dataset, ""),
+                                    "scored_on": row.scored_on.get(column.dataset, ""),
                                     "obs_len": "" if column.obs_len is None else str(column.obs_len),
                                     "column": column.label, "metric": entry.metric, "source": row.source,
                                     "notes": "; ".join([f"unavailable: {entry.unavailable}"] + caveats),
@@ -290,6 +293,7 @@ def csv_rows(table: Table) -> list[dict[str, str]]:
                     "kind": table.kind, "section": row.section, "row": " ".join(s for s in row.stub if s),
                     "method": row.method, "setting": row.setting, "dataset": column.dataset,
                     "config_hash": row.config_hashes.get(column.dataset, ""),
+                    "scored_on": row.scored_on.get(column.dataset, ""),
                     "obs_len": "" if column.obs_len is None else str(column.obs_len), "column": column.label,
                     "metric": entry.metric, "mean": _number(entry.stat.mean), "std": _number(entry.stat.std),
                     "n_seeds": "" if entry.published else str(entry.stat.n), "rank": str(entry.rank or ""),

@@ -27,6 +27,7 @@ from lengthbench.reporting.tables.footnotes import add_footnotes, row_name
 from lengthbench.reporting.tables.groups import RunGroup, ordered_datasets
 from lengthbench.reporting.tables.model import Column, Entry, Row, Table, rank_table
 from lengthbench.reporting.tables.significance import attach_tests
+from lengthbench.results import scored_on
 
 __all__ = ["DEFAULT_METRICS", "parse_metrics", "RowSpec", "length_columns", "build_rows", "rows_by",
            "several_setups", "method_rows", "seed_note", "check_setups", "budget_notes", "caption_metrics",
@@ -97,6 +98,7 @@ def build_rows(specs: Sequence[RowSpec], columns: Sequence[Column], backfill: bo
         cells = [[_entry(spec.groups.get(c.dataset), c.obs_len, m, backfill) for m in c.metrics] for c in columns]
         rows.append(Row(stub=spec.stub, cells=cells, section=spec.section, method=spec.method, setting=spec.setting,
                         config_hashes={d: g.config_hash for d, g in spec.groups.items()},
+                        scored_on={d: scored_on(g.records) for d, g in spec.groups.items()},
                         run_dirs={d: list(g.run_dirs) for d, g in spec.groups.items()},
                         caveats=[c for g in spec.groups.values() for c in g.caveats()],
                         setups=tuple(dict.fromkeys(g.setup for g in spec.groups.values() if g.setup is not None)),
