@@ -15,7 +15,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                         "at twice the updates (--doubled), scene by scene on the split both were "
                                         "scored on, and say whether doubling improved the mean over seeds by less "
                                         "than --threshold at --decide-at steps. Score both budgets on the same "
-                                        "scenes first, e.g. lengthbench eval --split val --size 5000 --into ROOT.")
+                                        "scenes first, e.g. lengthbench eval --runs-dir SRC --split val --size "
+                                        "5000 --into ROOT.")
     parser.add_argument("--dataset", required=True, help="dataset of the runs, e.g. sim-av2")
     parser.add_argument("--method", default="ori", help="method of the runs (default ori)")
     parser.add_argument("--base", required=True, metavar="HASH", help="config hash of the budget U")
