@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import torch
 
+from lengthbench.core.errors import UserError
 from lengthbench.core.method import Method, Prediction
 from lengthbench.core.registry import register_method
 
@@ -29,6 +30,12 @@ class ConstantVelocity(Method):
     order = 0
     needs_training = False
     default_options = {"window_steps": 10}
+
+    def __init__(self, context) -> None:
+        super().__init__(context)
+        if int(self.options["window_steps"]) < 1:  # 0 would extrapolate from the oldest step, not the newest
+            raise UserError(f"cv: window_steps must be at least 1 (1: no velocity, the agent stays), got "
+                            f"{self.options['window_steps']}")
 
     def fit(self, data, trainer) -> None:  # nothing to learn
         return None

@@ -114,3 +114,23 @@ def test_a_path_that_cannot_be_written_is_a_one_line_error(tmp_path, capsys) -> 
     assert main(["claims", "--runs-dir", _cv_store(tmp_path / "store"), "--out", str(blocker)]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"error: {blocker}") and err.count("\n") == 1 and "Traceback" not in err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["run", "--method", "ori", "--dataset", "sim-av2", "--preset", "smoke", "--set", "preset.lr=-1"],
+     "lr must be positive"),
+    (["run", "--method", "ori", "--dataset", "sim-av2", "--preset", "smoke", "--set", "preset.val_size=0"],
+     "val_size must be at least 1 scene"),
+    (["run", "--method", "cv", "--dataset", "sim-av2", "--set", "window_steps=0"], "window_steps must be at least 1"),
+    (["tables", "--dataset", "nosuch", "--runs-dir", "{tmp}"], "unknown dataset 'nosuch'"),
+    (["plot", "--dataset", "nosuch", "--runs-dir", "{tmp}", "--out", "{tmp}/plots"], "unknown dataset 'nosuch'"),
+    (["data", "sim", "--out", "{tmp}/sim", "--count", "1", "--split", "a/../../x"], "not a path"),
+], ids=["negative-lr", "zero-val-size", "cv-window-0", "tables-unknown-dataset",
+        "plot-unknown-dataset", "sim-split-path"])
+def test_values_that_would_run_wrongly_are_refused(tmp_path, capsys, argv, message) -> None:
+    # each of these used to run (nonsense numbers, a training with a negative learning rate, files written
+    # outside --out) or to exit 0
+    assert main([a.format(tmp=tmp_path) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err and err.count("\n") == 1
+    assert not (tmp_path.parent / "x").exists()

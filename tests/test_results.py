@@ -337,7 +337,7 @@ def test_runs_lists_done_partial_running_and_invalid(tiny_runs, tmp_path, capsys
     assert body["0123456789ab"].startswith("partial") and " 3 " in body["0123456789ab"]
     assert body[done.name[:12]].startswith("done") and "smoke" in body[done.name[:12]]
     assert main(["runs", "--runs-dir", str(tmp_path / "none")]) == 0
-    assert "no run folders" in capsys.readouterr().err
+    assert f"no run folders under {tmp_path / 'none'} (no such folder)" in capsys.readouterr().err
 
 
 def test_drop_training_state_keeps_done_runs_usable_and_partial_runs_resumable(tiny_runs, tmp_path, capsys) -> None:

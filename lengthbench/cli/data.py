@@ -104,8 +104,12 @@ def add_data_commands(subparsers: argparse._SubParsersAction) -> None:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    from lengthbench.core.errors import UserError
     from lengthbench.data.sim import write_sim_dataset
 
+    if not args.split or Path(args.split).name != args.split or args.split in (".", ".."):
+        raise UserError(f"--split {args.split!r}: a split is one folder name under --out (e.g. train, val), "
+                        "not a path")
     write_sim_dataset(args.out, args.format, args.count, args.seed, args.split)
     print(f"wrote {args.count} {args.format} scenes (split {args.split}, seed {args.seed}) under {args.out}")
     return 0

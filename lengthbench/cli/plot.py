@@ -33,9 +33,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def command(args: argparse.Namespace) -> int:
+    from lengthbench.core.registry import DATASETS, load_plugins
     from lengthbench.engine.records import ResultStore
     from lengthbench.reporting.plots import write_plots
 
+    load_plugins()
+    DATASETS.get(args.dataset)  # an unknown name is the registry's error, naming the known ones
     methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
     write_plots(ResultStore(args.runs_dir), args.dataset, methods, Path(args.out),
                 None if args.kind == "all" else (args.kind,), args.obs_len, args.scenes, args.data_root, args.cache_dir,

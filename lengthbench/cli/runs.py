@@ -57,8 +57,9 @@ def command(args: argparse.Namespace) -> int:
     from lengthbench.run_folders import list_runs
 
     statuses = list_runs(args.runs_dir, dataset=args.dataset, method=args.method)
-    if not statuses:
-        print(f"no run folders under {runs_root(args.runs_dir)}"
+    if not statuses:  # not an error: a new user has no runs yet
+        root = runs_root(args.runs_dir)
+        print(f"no run folders under {root}" + ("" if root.is_dir() else " (no such folder)")
               + (f" for {args.dataset or '*'}/{args.method or '*'}" if args.dataset or args.method else ""),
               file=sys.stderr)
         return 0

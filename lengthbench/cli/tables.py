@@ -27,11 +27,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def command(args: argparse.Namespace) -> int:
+    from lengthbench.core.registry import DATASETS, load_plugins
     from lengthbench.engine.records import ResultStore
     from lengthbench.reporting.tables.kinds import make_tables, table_kind
     from lengthbench.reporting.tables.rows import parse_metrics
 
     datasets = [x.strip() for x in args.dataset.split(",") if x.strip()] if args.dataset else None
+    load_plugins()
+    for name in datasets or ():
+        DATASETS.get(name)  # an unknown name is the registry's error, naming the known ones
     kinds = None if args.kind == "all" else (table_kind(args.kind) and (args.kind,))
     invocation = ["tables"]  # as options, from the parsed arguments, so it is true however it was called
     for key in ("dataset", "kind", "format", "metric", "preset", "budget", "runs_dir", "out"):

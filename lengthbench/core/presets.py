@@ -105,6 +105,20 @@ class Preset:
             raise UserError(f"preset {self.name}: epochs and batch_size must be at least 1")
         if not 0 <= self.warmup_epochs <= self.epochs:
             raise UserError(f"preset {self.name}: warmup_epochs must be in 0..epochs")
+        if not self.lr > 0 or not 0 <= self.min_lr <= self.lr:
+            raise UserError(f"preset {self.name}: lr must be positive and min_lr in 0..lr, got lr={self.lr}, "
+                            f"min_lr={self.min_lr}")
+        if self.weight_decay < 0 or not self.grad_clip >= 0:
+            raise UserError(f"preset {self.name}: weight_decay and grad_clip must be 0 or more (grad_clip 0: no "
+                            f"clipping), got {self.weight_decay} and {self.grad_clip}")
+        for key in ("train_size", "val_size"):
+            value = getattr(self, key)
+            if value is not None and value < 1:
+                raise UserError(f"preset {self.name}: {key} must be at least 1 scene (or none: the whole split), "
+                                f"got {value}")
+        if self.eval_batch_size < 1 or self.checkpoint_every_steps < 0:
+            raise UserError(f"preset {self.name}: eval_batch_size must be at least 1 and checkpoint_every_steps "
+                            "0 (per epoch) or more")
         budget = BudgetProtocol.parse(self.budget, f"preset {self.name}: budget")
         object.__setattr__(self, "budget", budget.value)  # a plain string in records and hashes
         if self.updates < 0:
