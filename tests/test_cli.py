@@ -134,3 +134,4 @@ def test_values_that_would_run_wrongly_are_refused(tmp_path, capsys, argv, messa
     err = capsys.readouterr().err
     assert err.startswith("error: ") and message in err and err.count("\n") == 1
     assert not (tmp_path.parent / "x").exists()
+

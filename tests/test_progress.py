@@ -267,3 +267,15 @@ def test_a_phase_ended_by_an_error_says_stopped_not_done() -> None:
             shown.update(3)
             raise KeyboardInterrupt
     assert _lines(stream)[-1] == "[train main]: stopped at 3/10 steps after 1m30s"
+
+
+def test_an_unknown_progress_mode_is_named_once_and_falls_back_to_auto(monkeypatch, capsys) -> None:
+    import io
+
+    from lengthbench.core import progress
+
+    monkeypatch.setenv("LENGTHBENCH_PROGRESS", "nosuch")
+    monkeypatch.setitem(progress._settings, "warned", False)
+    monkeypatch.setitem(progress._settings, "mode", None)
+    assert progress._mode(io.StringIO(), None, True, True) == "lines" == progress._mode(io.StringIO(), None, True, True)
+    assert capsys.readouterr().err.count("warning: LENGTHBENCH_PROGRESS=nosuch") == 1

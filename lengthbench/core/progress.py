@@ -90,6 +90,9 @@ def _mode(stream: TextIO, requested: Optional[str], enabled: bool, bar: bool) ->
         return "off"
     mode = requested or _settings["mode"] or os.environ.get("LENGTHBENCH_PROGRESS", "auto").strip().lower() or "auto"
     if mode not in MODES:
+        if not _settings.get("warned"):  # once per process: a typo in the variable should not pass unseen
+            _settings["warned"] = True
+            print(f"warning: LENGTHBENCH_PROGRESS={mode}: not one of {', '.join(MODES)}; using auto", file=sys.stderr)
         mode = "auto"
     if mode == "auto":
         isatty = getattr(stream, "isatty", None)

@@ -226,9 +226,11 @@ class RunRecord:
             data = json.loads(text)
         except json.JSONDecodeError as error:
             raise DataError(source,
-                            f"not valid JSON ({error.msg} at line {error.lineno}); delete it and rerun") from None
+                            f"not valid JSON ({error.msg} at line {error.lineno}); restore it from a copy, or "
+                            "delete it and rerun the run that wrote it") from None
         except RecursionError:
-            raise DataError(source, "nested too deeply to be a run record; delete it and rerun") from None
+            raise DataError(source, "nested too deeply to be a run record; restore it from a copy, or delete it and "
+                                    "rerun the run that wrote it") from None
         return cls.from_dict(data, source)
 
     @classmethod
@@ -262,7 +264,8 @@ def check_path_name(value: str, what: str) -> str:
 
 def _validate(data: Any, source: str) -> None:
     def fail(reason: str) -> None:
-        raise DataError(source, f"{reason}; the record is invalid, delete it and rerun")
+        raise DataError(source, f"{reason}; the record is invalid: restore it from a copy, or delete it and rerun the "
+                                "run that wrote it")
 
     if not isinstance(data, dict):
         fail("top level is not an object")
