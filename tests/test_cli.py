@@ -125,8 +125,10 @@ def test_a_path_that_cannot_be_written_is_a_one_line_error(tmp_path, capsys) -> 
     (["tables", "--dataset", "nosuch", "--runs-dir", "{tmp}"], "unknown dataset 'nosuch'"),
     (["plot", "--dataset", "nosuch", "--runs-dir", "{tmp}", "--out", "{tmp}/plots"], "unknown dataset 'nosuch'"),
     (["data", "sim", "--out", "{tmp}/sim", "--count", "1", "--split", "a/../../x"], "not a path"),
+    (["doubling", "--dataset", "sim-av2", "--base", "a", "--doubled", "b", "--metric", "nosuch", "--runs-dir", "{tmp}"],
+     "--metric nosuch: unknown metric"),
 ], ids=["negative-lr", "zero-val-size", "cv-window-0", "tables-unknown-dataset",
-        "plot-unknown-dataset", "sim-split-path"])
+        "plot-unknown-dataset", "sim-split-path", "doubling-unknown-metric"])
 def test_values_that_would_run_wrongly_are_refused(tmp_path, capsys, argv, message) -> None:
     # each of these used to run (nonsense numbers, a training with a negative learning rate, files written
     # outside --out) or to exit 0
