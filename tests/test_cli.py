@@ -109,11 +109,24 @@ def test_claims_caption_names_the_runs_root_it_read(tmp_path, capsys, monkeypatc
 
 
 def test_a_path_that_cannot_be_written_is_a_one_line_error(tmp_path, capsys) -> None:
+    store = _cv_store(tmp_path / "store")
     blocker = tmp_path / "a-file"
     blocker.write_text("x")
-    assert main(["claims", "--runs-dir", _cv_store(tmp_path / "store"), "--out", str(blocker)]) == 2
+    assert main(["claims", "--runs-dir", store, "--out", str(blocker)]) == 2  # a file where the folder should be
     err = capsys.readouterr().err
-    assert err.startswith(f"error: {blocker}") and err.count("\n") == 1 and "Traceback" not in err
+    assert err.startswith(f"error: {blocker}: ") and err.count("\n") == 1 and "Traceback" not in err
+    (tmp_path / "out" / "claims.md").mkdir(parents=True)  # a folder where the file should be: named, not the temp file
+    assert main(["claims", "--runs-dir", store, "--out", str(tmp_path / "out")]) == 2
+    assert capsys.readouterr().err.startswith(f"error: {tmp_path / 'out' / 'claims.md'}: Is a directory")
+
+
+def test_no_records_names_a_command_that_writes_where_it_reads(tmp_path, capsys) -> None:
+    assert main(["claims", "--runs-dir", str(tmp_path / "none"), "--preset", "bench", "--dataset", "sim-av1"]) == 2
+    err = capsys.readouterr().err
+    assert ("`lengthbench compare --methods ori,it,tapd --dataset sim-av1 --preset bench "
+            f"--runs-dir {tmp_path / 'none'}` (or `lengthbench run`) writes them") in err
+    assert main(["tables", "--runs-dir", str(tmp_path), "--format", "md,csv"]) == 2
+    assert "several formats need --out" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -121,13 +134,17 @@ def test_a_path_that_cannot_be_written_is_a_one_line_error(tmp_path, capsys) -> 
      "lr must be positive"),
     (["run", "--method", "ori", "--dataset", "sim-av2", "--preset", "smoke", "--set", "preset.val_size=0"],
      "val_size must be at least 1 scene"),
+    (["run", "--method", "ori", "--dataset", "sim-av2", "--preset", "smoke", "--set", "preset.lr=5e-6"],
+     "a smaller lr needs a smaller preset.min_lr too"),
+    (["run", "--method", "ori", "--dataset", "sim-av2", "--preset", "smoke", "--set", "preset.weight_decay=nan"],
+     "weight_decay and grad_clip must be 0 or more"),
     (["run", "--method", "cv", "--dataset", "sim-av2", "--set", "window_steps=0"], "window_steps must be at least 1"),
     (["tables", "--dataset", "nosuch", "--runs-dir", "{tmp}"], "unknown dataset 'nosuch'"),
     (["plot", "--dataset", "nosuch", "--runs-dir", "{tmp}", "--out", "{tmp}/plots"], "unknown dataset 'nosuch'"),
     (["data", "sim", "--out", "{tmp}/sim", "--count", "1", "--split", "a/../../x"], "not a path"),
     (["doubling", "--dataset", "sim-av2", "--base", "a", "--doubled", "b", "--metric", "nosuch", "--runs-dir", "{tmp}"],
      "--metric nosuch: unknown metric"),
-], ids=["negative-lr", "zero-val-size", "cv-window-0", "tables-unknown-dataset",
+], ids=["negative-lr", "zero-val-size", "lr-below-min-lr", "nan-weight-decay", "cv-window-0", "tables-unknown-dataset",
         "plot-unknown-dataset", "sim-split-path", "doubling-unknown-metric"])
 def test_values_that_would_run_wrongly_are_refused(tmp_path, capsys, argv, message) -> None:
     # each of these used to run (nonsense numbers, a training with a negative learning rate, files written
@@ -135,5 +152,5 @@ def test_values_that_would_run_wrongly_are_refused(tmp_path, capsys, argv, messa
     assert main([a.format(tmp=tmp_path) for a in argv]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and message in err and err.count("\n") == 1
-    assert not (tmp_path.parent / "x").exists()
+    assert not (tmp_path / "x").exists()  # where --split a/../../x under {tmp}/sim would land
 

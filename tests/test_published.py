@@ -94,3 +94,12 @@ def test_the_board_scored_on_the_run_s_own_split_is_preferred_and_another_is_fla
     assert str(boards / "bench-u32k" / "compare.csv") in text and "NOTE" not in text
     line = next(line for line in text.splitlines() if line.split()[:2] == ["50", "minFDE_6"])
     assert line.split()[2:4] == ["4.800", "5.000"]
+
+
+def test_a_run_without_sample_counts_cannot_tell_whether_the_scenes_match(tmp_path, monkeypatch) -> None:
+    _board(tmp_path, monkeypatch)
+    record = _record("abc123")
+    for values in record.metrics.values():
+        del values["count"]
+    text = format_beside_published(record)
+    assert "this run on val (samples not recorded): whether they are the same scenes is not recorded" in text

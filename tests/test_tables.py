@@ -692,3 +692,15 @@ def test_skipped_kinds_suggest_a_command_for_the_dataset_preset_and_runs_root_as
     probe = NoRecords("efficiency: none", "lengthbench efficiency --methods it,tapd", "sim-av2", presets=False)
     assert "--preset" not in probe.hint("sim-av1", "bench") and "--dataset sim-av1" in probe.hint("sim-av1", "bench")
     assert str(probe) == "efficiency: none; `lengthbench efficiency --methods it,tapd --dataset sim-av2` writes them"
+
+
+def test_rows_scored_on_other_scenes_get_a_footnote(tmp_path) -> None:
+    store = ResultStore(tmp_path)
+    save(store, "ori", 0.9)
+    cv = save(store, "cv", 1.5, backbone=None)
+    for values in cv.metrics.values():
+        values["count"] = 500.0
+    store.save(cv)
+    (table,) = build_tables(store, ["compare"])
+    note = next(n for n in table.notes if "scored on different scenes" in n)
+    assert "CV (cv) val (500 samples)" in note and "DeMo_Ori (ori) val (100 samples)" in note

@@ -40,22 +40,19 @@ def command(args: argparse.Namespace) -> int:
         on_demo_with_default_lengths,
         setups_in,
     )
-    from lengthbench.reporting.tables.rows import parse_metrics
+    from lengthbench.reporting.tables.rows import parse_metric
     from lengthbench.results import scored_on
 
     load_plugins()
     if args.paper not in CLAIM_SETS:
         raise UserError(f"--paper {args.paper}: no such claim set; known: {', '.join(sorted(CLAIM_SETS)) or 'none'}")
     DATASETS.get(args.dataset)  # an unknown name is the registry's error, naming the known ones
-    metrics = parse_metrics(args.metric)  # an unknown name is a UserError listing the known ones
-    if len(metrics) != 1:
-        raise UserError(f"--metric {args.metric}: the claims are about one metric; name one, e.g. minFDE_6")
-    metric = metrics[0]
+    metric = parse_metric(args.metric, "each claim")
     store = ResultStore(args.runs_dir)
     records = load_records(store, [args.dataset], args.preset, args.budget)
     check_setup_filter(store, records, [args.dataset], args.preset, args.budget)
     if not records:
-        raise UserError(empty_store_message(store, [args.dataset]))
+        raise UserError(empty_store_message(store, [args.dataset], args.preset))
     notes: list[str] = []
     by_setup: dict[str, list] = {}
     for record in records:

@@ -40,7 +40,7 @@ def command(args: argparse.Namespace) -> int:
     from lengthbench.engine.records import ResultStore
     from lengthbench.reporting.doubling import doubling_check, render_doubling
     from lengthbench.reporting.statistics import load_per_sample
-    from lengthbench.reporting.tables.rows import parse_metrics
+    from lengthbench.reporting.tables.rows import parse_metric
 
     def runs(root, hash_: str) -> list:
         store = ResultStore(root)
@@ -56,9 +56,7 @@ def command(args: argparse.Namespace) -> int:
                             f"{store.root}")
         return found
 
-    metrics = parse_metrics(args.metric)  # an unknown name is a UserError listing the known ones
-    if len(metrics) != 1:
-        raise UserError(f"--metric {args.metric}: the doubling check decides on one metric; name one, e.g. minFDE_6")
+    metric = parse_metric(args.metric, "the doubling check")
     base = runs(args.runs_dir, args.base)
     doubled = runs(args.doubled_runs_dir or args.runs_dir, args.doubled)
     if args.lengths:
@@ -70,7 +68,7 @@ def command(args: argparse.Namespace) -> int:
         lengths = sorted(set.intersection(*(set(r.metrics) for r, _ in (*base, *doubled))))
         if not lengths:
             raise UserError("the runs share no scored length; give --lengths")
-    check = doubling_check(base, doubled, lengths, metric=metrics[0], threshold=args.threshold / 100.0,
+    check = doubling_check(base, doubled, lengths, metric=metric, threshold=args.threshold / 100.0,
                            decide_at=args.decide_at)
     text = render_doubling(check)
     if args.out:

@@ -59,7 +59,10 @@ def atomic_write_with(path: PathLike, write: Callable[[Path], object]) -> Path:
 
 def _replace_with(path: Path, write: Callable[[Path], object], synced: bool) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    try:
+        handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    except OSError as error:  # e.g. a read-only folder: name the file asked for, not the temporary one
+        raise OSError(error.errno, error.strerror, str(path)) from error
     os.close(handle)
     tmp = Path(name)
     try:
@@ -67,7 +70,10 @@ def _replace_with(path: Path, write: Callable[[Path], object], synced: bool) -> 
         if not synced:
             _fsync(tmp)
         os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
+        try:
+            os.replace(tmp, path)
+        except OSError as error:  # e.g. a folder where the file should go
+            raise OSError(error.errno, error.strerror, str(path)) from error
     finally:
         tmp.unlink(missing_ok=True)  # gone after a successful replace
     return path

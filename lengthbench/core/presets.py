@@ -107,8 +107,8 @@ class Preset:
             raise UserError(f"preset {self.name}: warmup_epochs must be in 0..epochs")
         if not self.lr > 0 or not 0 <= self.min_lr <= self.lr:
             raise UserError(f"preset {self.name}: lr must be positive and min_lr in 0..lr, got lr={self.lr}, "
-                            f"min_lr={self.min_lr}")
-        if self.weight_decay < 0 or not self.grad_clip >= 0:
+                            f"min_lr={self.min_lr} (a smaller lr needs a smaller preset.min_lr too)")
+        if not self.weight_decay >= 0 or not self.grad_clip >= 0:
             raise UserError(f"preset {self.name}: weight_decay and grad_clip must be 0 or more (grad_clip 0: no "
                             f"clipping), got {self.weight_decay} and {self.grad_clip}")
         for key in ("train_size", "val_size"):

@@ -88,9 +88,10 @@ def _plural(unit: str, count: int = 2) -> str:
 def _mode(stream: TextIO, requested: Optional[str], enabled: bool, bar: bool) -> str:
     if not enabled:
         return "off"
+    from_env = not (requested or _settings["mode"])
     mode = requested or _settings["mode"] or os.environ.get("LENGTHBENCH_PROGRESS", "auto").strip().lower() or "auto"
     if mode not in MODES:
-        if not _settings.get("warned"):  # once per process: a typo in the variable should not pass unseen
+        if from_env and not _settings.get("warned"):  # once per process: a typo in the variable should not pass unseen
             _settings["warned"] = True
             print(f"warning: LENGTHBENCH_PROGRESS={mode}: not one of {', '.join(MODES)}; using auto", file=sys.stderr)
         mode = "auto"

@@ -82,20 +82,25 @@ def format_beside_published(record) -> str:
         same = rows
         setup = (f"config {hashes[0]}, ANOTHER SETUP than this run's {record.config_hash} (preset, budget or "
                  "model differ; the difference is mostly the setup's)")
-    mine = scored_on([record])
+    run_scored = scored_on([record])  # the same function wrote the boards' scored_on column
     files = list(dict.fromkeys(row["_file"] for row in same))
     # a board scored on the run's own split and sample count first: the same config scored on other scenes
     # (the benchmark's test-split board beside a run scored on val) differs by more than its seeds
-    where = next((f for f in files if any(r.get("scored_on") == mine for r in same if r["_file"] == f)), files[0])
+    where = next((f for f in files if any(r.get("scored_on") == run_scored for r in same if r["_file"] == f)),
+                 files[0])
     same = [row for row in same if row["_file"] == where]  # one file's rows: its means and its seeds
     table = {(int(row["obs_len"]), row.get("metric", "")): row for row in same if row.get("obs_len", "").isdigit()}
     seeds = sorted({row.get("n_seeds", "?") for row in same})
     theirs = sorted({row.get("scored_on") or "" for row in same})
     lines = [f"beside the published leaderboard ({where}, {setup}; mean ± std over {'/'.join(seeds)} seed(s)):"]
-    if theirs != [mine]:
+    if theirs != [run_scored]:
         scored = " + ".join(t for t in theirs if t) or "a split the file does not record"
-        lines.append(f"  NOTE: the published rows are scored on {scored}, this run on {mine}: other scenes, so the "
-                     "difference is not the seed's alone")
+        if "" in theirs or "not recorded" in run_scored:
+            lines.append(f"  NOTE: the published rows are scored on {scored}, this run on {run_scored}: whether "
+                         "they are the same scenes is not recorded")
+        else:
+            lines.append(f"  NOTE: the published rows are scored on {scored}, this run on {run_scored}: other "
+                         "scenes, so the difference is not the seed's alone")
     lines.append("  obs_len  metric     this run   published          difference")
     for length in sorted(record.metrics):
         for metric in _METRICS:

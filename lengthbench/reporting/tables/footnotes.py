@@ -55,8 +55,8 @@ def _seeds_text(pairs: Iterable[tuple[str, int]]) -> str:
 
 def add_footnotes(table: Table) -> Table:
     """Append the footnotes (see module docstring): which convention each minADE column uses, why
-    a ``—`` cell has no value, and the caveats of the runs behind each row (``[cN]`` marks on the
-    rows, one note per distinct caveat text)."""
+    a ``—`` cell has no value, which rows are scored on other scenes than the rest, and the caveats
+    of the runs behind each row (``[cN]`` marks on the rows, one note per distinct caveat text)."""
     shown = list(dict.fromkeys(m for c in table.columns for m in c.metrics))
     table.notes += [note for note in map(_convention_note, shown) if note]
     lacking: dict[str, dict[str, list[tuple[str, int]]]] = {}
@@ -71,6 +71,16 @@ def add_footnotes(table: Table) -> Table:
         runs = "; ".join(f"{name}, {_seeds_text(pairs)}" for name, pairs in rows.items())
         table.notes.append(f"{UNAVAILABLE} {metric} unavailable: the record predates {metric}{what}; rerun eval to "
                            f"fill it (no other metric is shown in its place). Records without it: {runs}")
+    scored: dict[str, dict[str, str]] = {}  # dataset -> row -> the split and samples its values come from
+    for row in table.rows:
+        for dataset, text in row.scored_on.items():
+            scored.setdefault(dataset, {})[row_name(row)] = text
+    for dataset, by_row in scored.items():
+        if len(set(by_row.values())) > 1:
+            table.notes.append(f"{dataset}: the rows are scored on different scenes ("
+                               + "; ".join(f"{name} {text}" for name, text in by_row.items())
+                               + "), so their means are not over the same scenes (a lead's test uses the scenes "
+                               "both rows have)")
     texts: dict[str, dict[str, list[tuple[str, int]]]] = {}
     for row in table.rows:
         for caveat in row.caveats:

@@ -203,13 +203,13 @@ def check_setup_filter(store: ResultStore, records: Sequence[RunRecord], dataset
             raise UserError(f"no run records of {wanted} under {store.root}; the training setups there: {there}")
 
 
-def empty_store_message(store: ResultStore, datasets: Optional[Sequence[str]]) -> str:
+def empty_store_message(store: ResultStore, datasets: Optional[Sequence[str]], preset: Optional[str] = None) -> str:
+    """No record at all: the command that writes some where this command reads (its dataset, preset, runs root)."""
     where = f" for dataset {','.join(datasets)}" if datasets else ""
-    example = (datasets or ["sim-av2"])[0]
     missing = "" if store.root.is_dir() else " (no such folder)"
-    return (f"no run records under {store.root}{missing}{where}; "
-            f"`lengthbench compare --methods ori,it,tapd --dataset {example}` (or `lengthbench run`) writes them, "
-            "or point --runs-dir at an existing runs folder")
+    hint = NoRecords(f"no run records under {store.root}{missing}{where}", "lengthbench compare --methods ori,it,tapd",
+                     dataset=(datasets or ["sim-av2"])[0], note="(or `lengthbench run`)")
+    return hint.hint(preset=preset, runs_dir=store.root) + ", or point --runs-dir at an existing runs folder"
 
 
 def setups_in(records: Iterable[RunRecord]) -> list[str]:

@@ -134,7 +134,7 @@ def build_tables(store: ResultStore, kinds: Sequence[str], datasets: Optional[Se
     records = load_records(store, datasets, preset, budget)
     check_setup_filter(store, records, datasets, preset, budget)
     if not records and all(kind.needs_records for kind in chosen):
-        raise UserError(empty_store_message(store, datasets))
+        raise UserError(empty_store_message(store, datasets, preset))
     groups = group_records(records, store)
     with_efficiency = {p.parent.name for p in store.root.glob("*/efficiency")}
     all_datasets = list(datasets or sorted(with_efficiency | {g.dataset for g in groups}))
@@ -147,11 +147,11 @@ def build_tables(store: ResultStore, kinds: Sequence[str], datasets: Optional[Se
             # the suggested command writes what this very table reads: its dataset, preset and runs root
             message = error.hint(datasets[0] if datasets and len(datasets) == 1 else None, preset, store.root)
             if strict:
-                raise UserError(empty_store_message(store, datasets) if not records else message) from None
+                raise UserError(empty_store_message(store, datasets, preset) if not records else message) from None
             reasons.append(message)
             log(f"skipped {message}")
     if not tables:
-        raise UserError(empty_store_message(store, datasets) if not records else "; ".join(reasons))
+        raise UserError(empty_store_message(store, datasets, preset) if not records else "; ".join(reasons))
     return tables
 
 

@@ -48,6 +48,14 @@ def parse_metrics(text: str | Sequence[str], backfill: bool = False) -> tuple[st
     return tuple(names)
 
 
+def parse_metric(text: str, what: str) -> str:
+    """One metric key (``--metric`` of a command that decides on one: ``what`` names it in the error)."""
+    metrics = parse_metrics(text)  # an unknown name is a UserError listing the known ones
+    if len(metrics) != 1:
+        raise UserError(f"--metric {text}: {what} is about one metric; name one, e.g. minFDE_6")
+    return metrics[0]
+
+
 @dataclass
 class RowSpec:
     """One row to build: its ``stub`` cells, the ``method`` behind it and its groups by dataset."""
