@@ -32,9 +32,8 @@ def command(args: argparse.Namespace) -> int:
     from lengthbench.reporting.claims import CLAIM_SETS, ClaimInputs, render_claims
     from lengthbench.reporting.tables.budget import record_setup
     from lengthbench.reporting.tables.groups import (
-        check_setup_filter,
+        check_records_found,
         choose_configs,
-        empty_store_message,
         group_records,
         load_records,
         on_demo_with_default_lengths,
@@ -50,9 +49,7 @@ def command(args: argparse.Namespace) -> int:
     metric = parse_metric(args.metric, "each claim")
     store = ResultStore(args.runs_dir)
     records = load_records(store, [args.dataset], args.preset, args.budget)
-    check_setup_filter(store, records, [args.dataset], args.preset, args.budget)
-    if not records:
-        raise UserError(empty_store_message(store, [args.dataset], args.preset))
+    check_records_found(store, records, [args.dataset], args.preset, args.budget)
     notes: list[str] = []
     by_setup: dict[str, list] = {}
     for record in records:

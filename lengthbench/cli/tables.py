@@ -27,11 +27,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def command(args: argparse.Namespace) -> int:
-    from lengthbench.core.errors import UserError
     from lengthbench.core.registry import DATASETS, load_plugins
     from lengthbench.engine.records import ResultStore
     from lengthbench.reporting.tables.kinds import make_tables, table_kind
-    from lengthbench.reporting.tables.output import check_formats
     from lengthbench.reporting.tables.rows import parse_metrics
 
     datasets = [x.strip() for x in args.dataset.split(",") if x.strip()] if args.dataset else None
@@ -40,10 +38,6 @@ def command(args: argparse.Namespace) -> int:
         DATASETS.get(name)  # an unknown name is the registry's error, naming the known ones
     kinds = None if args.kind == "all" else (table_kind(args.kind) and (args.kind,))
     formats = tuple(dict.fromkeys(x.strip() for x in args.format.split(",") if x.strip()))
-    check_formats(formats)
-    if len(formats) > 1 and args.out is None:
-        raise UserError(f"--format {','.join(formats)}: several formats need --out DIR (printed, they would run "
-                        "into one another)")
     invocation = ["tables"]  # as options, from the parsed arguments, so it is true however it was called
     for key in ("dataset", "kind", "format", "metric", "preset", "budget", "runs_dir", "out"):
         value = ",".join(formats) if key == "format" else getattr(args, key, None)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable
 
@@ -57,25 +58,37 @@ def atomic_write_with(path: PathLike, write: Callable[[Path], object]) -> Path:
     return _replace_with(Path(path), write, synced=False)
 
 
+def _temp_prefix(path: Path) -> str:
+    return f".{path.name}."
+
+
+@contextmanager
+def _naming(path: Path):
+    """An ``OSError`` naming the temporary file (a read-only folder, a folder where the file should go,
+    a full disk while writing it) re-raised naming ``path``, the file the caller asked for; others pass
+    unchanged."""
+    try:
+        yield
+    except OSError as error:
+        if error.filename is None or not Path(str(error.filename)).name.startswith(_temp_prefix(path)):
+            raise  # about something else, or about nothing named: its own message is the better one
+        raise OSError(error.errno, error.strerror, str(path)) from error
+
+
 def _replace_with(path: Path, write: Callable[[Path], object], synced: bool) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    except OSError as error:  # e.g. a read-only folder: name the file asked for, not the temporary one
-        raise OSError(error.errno, error.strerror, str(path)) from error
-    os.close(handle)
-    tmp = Path(name)
-    try:
-        write(tmp)
-        if not synced:
-            _fsync(tmp)
-        os.chmod(tmp, 0o666 & ~_umask())
+    with _naming(path):
+        handle, name = tempfile.mkstemp(prefix=_temp_prefix(path), suffix=f".tmp{path.suffix}", dir=path.parent)
+        os.close(handle)
+        tmp = Path(name)
         try:
+            write(tmp)
+            if not synced:
+                _fsync(tmp)
+            os.chmod(tmp, 0o666 & ~_umask())
             os.replace(tmp, path)
-        except OSError as error:  # e.g. a folder where the file should go
-            raise OSError(error.errno, error.strerror, str(path)) from error
-    finally:
-        tmp.unlink(missing_ok=True)  # gone after a successful replace
+        finally:
+            tmp.unlink(missing_ok=True)  # gone after a successful replace
     return path
 
 

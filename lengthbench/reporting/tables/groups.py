@@ -21,7 +21,7 @@ from lengthbench.reporting.tables.budget import TrainingSetup, record_setup
 from lengthbench.reporting.tables.model import Caveat, SeedRun, Stat
 
 __all__ = ["NoRecords", "RunGroup", "record_caveats", "group_records", "load_records", "select_setup", "setups_in",
-           "require_groups", "check_setup_filter", "empty_store_message",
+           "require_groups", "check_records_found", "empty_store_message",
            "choose_configs", "ordered_datasets", "on_demo_with_default_lengths"]
 
 
@@ -191,16 +191,19 @@ def select_setup(records: Iterable[RunRecord], preset: Optional[str] = None,
     return kept
 
 
-def check_setup_filter(store: ResultStore, records: Sequence[RunRecord], datasets: Optional[Sequence[str]],
-                       preset: Optional[str], budget: Optional[str]) -> None:
-    """A ``UserError`` naming the setups the store holds when a ``--preset`` / ``--budget`` filter
-    matched no trained run (``records``: what ``load_records(store, datasets, preset, budget)`` returned)."""
+def check_records_found(store: ResultStore, records: Sequence[RunRecord], datasets: Optional[Sequence[str]],
+                        preset: Optional[str], budget: Optional[str], need_any: bool = True) -> None:
+    """A ``UserError`` when a ``--preset`` / ``--budget`` filter matched no trained run (naming the
+    setups the store holds), or, with ``need_any``, when there is no record at all (naming the command
+    that writes some); ``records`` is what ``load_records(store, datasets, preset, budget)`` returned."""
     if (preset or budget) and not any(record_setup(r) for r in records):
         everything = load_records(store, datasets)
         if everything:
             wanted = ", ".join(p for p in (preset and f"preset {preset}", budget and f"budget {budget}") if p)
             there = "; ".join(setups_in(everything)) or "none (only methods that train nothing)"
             raise UserError(f"no run records of {wanted} under {store.root}; the training setups there: {there}")
+    if need_any and not records:
+        raise UserError(empty_store_message(store, datasets, preset))
 
 
 def empty_store_message(store: ResultStore, datasets: Optional[Sequence[str]], preset: Optional[str] = None) -> str:

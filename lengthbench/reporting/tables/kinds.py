@@ -44,7 +44,7 @@ from lengthbench.reporting.tables.fixed_length import build_fixed_length
 from lengthbench.reporting.tables.groups import (
     NoRecords,
     RunGroup,
-    check_setup_filter,
+    check_records_found,
     empty_store_message,
     group_records,
     load_records,
@@ -132,9 +132,8 @@ def build_tables(store: ResultStore, kinds: Sequence[str], datasets: Optional[Se
     registry's error, naming the known ones."""
     chosen = [table_kind(kind) for kind in kinds]
     records = load_records(store, datasets, preset, budget)
-    check_setup_filter(store, records, datasets, preset, budget)
-    if not records and all(kind.needs_records for kind in chosen):
-        raise UserError(empty_store_message(store, datasets, preset))
+    check_records_found(store, records, datasets, preset, budget,
+                        need_any=all(kind.needs_records for kind in chosen))
     groups = group_records(records, store)
     with_efficiency = {p.parent.name for p in store.root.glob("*/efficiency")}
     all_datasets = list(datasets or sorted(with_efficiency | {g.dataset for g in groups}))
@@ -165,6 +164,9 @@ def make_tables(store: ResultStore, kinds: Optional[Sequence[str]], datasets: Op
     written paths."""
     formats = (fmt,) if isinstance(fmt, str) else tuple(fmt)
     check_formats(formats)
+    if len(formats) > 1 and out is None:
+        raise UserError(f"--format {','.join(formats)}: several formats need --out DIR (printed, they would run "
+                        "into one another)")
     tables = build_tables(store, kinds or table_kinds(), datasets, metrics, strict=kinds is not None, log=log,
                           preset=preset, budget=budget)
     written = [path for one in formats for path in write_tables(tables, one, out)]
