@@ -10,12 +10,17 @@ trajectories into arbitrary length trajectories"; specs/baselines.md §1).
 
 Choices where the paper is silent ([P] in the spec):
 
-* Teacher = Ori (the backbone trained on ``t_obs`` steps), trained here as stage ``teacher`` with
-  the run's preset, or — ``teacher_record=auto`` — loaded from an existing complete Ori record of
-  the same dataset / backbone / preset / windows / seed, trained on this run's training lengths or
-  the protocol's (asked of the context's ``find_record``, which the runner supplies);
-  ``teacher_record=<path to record.json>`` names one explicitly. Without a match (or without a
-  finder), ``auto`` trains the teacher and says so.
+* Teacher = Ori (the backbone trained on ``t_obs`` steps). It is built first after the run's
+  seeding and trained as stage ``teacher`` exactly as Ori (``baselines.ori.fit_as_ori``: Ori's
+  initialisation, loss and batches), so it is Ori's model of the same seed bit for bit; with
+  ``teacher_record=auto`` (the default) it is taken from a complete Ori record of the same
+  dataset / backbone / preset / windows / seed, trained on this run's training lengths or the
+  protocol's, when the runs folder has one (asked of the context's ``find_record``, which the
+  runner supplies), instead of trained again; ``teacher_record=<path to record.json>`` names one
+  explicitly (any Ori record: then the teacher is that model); ``teacher_record=`` (empty)
+  always trains it. Without a match (or without a finder), ``auto`` trains the teacher and says
+  so. A teacher taken from a record keeps that record's training counts in this one
+  (``adopted_from``).
 * The student's initialisation (option ``init_from_teacher``): ``true`` starts it **from the
   teacher's weights**, so its modes correspond to the teacher's by index from the first step
   (the spec's proposal); ``false`` starts it fresh, and the index-matched output losses teach its
@@ -41,12 +46,12 @@ Choices where the paper is silent ([P] in the spec):
 Budget (``lengthbench.core.budget``): the student is the deployed forecaster (stage ``student``),
 the teacher an auxiliary model (stage ``teacher``). Under ``budget=updates`` each gets its own U
 (quick: teacher 310, student 310); under ``budget=paper`` each its full epochs (the same 310 + 310
-at quick). A teacher loaded from an Ori record is not trained here (no ``teacher`` entry in the
-record's ``training``; the notes name the record). A student started from the teacher's weights
-(``init_from_teacher=true``, the ``auto`` choice under ``budget=paper``) deploys the teacher's
-updates too (the record says so: ``notes["student_init"]``, and the tables' budget footnote); a
-fresh one (``auto`` under ``budget=updates``) deploys exactly its own U. Val curves at ``t_obs``
-for both.
+at quick). A teacher taken from an Ori record is not trained here: its ``teacher`` entry in the
+record's ``training`` holds the Ori record's counts and names it (``adopted_from``), as do the
+notes. A student started from the teacher's weights (``init_from_teacher=true``, the ``auto``
+choice under ``budget=paper``) deploys the teacher's updates too (the record says so:
+``notes["student_init"]``, and the tables' budget footnote); a fresh one (``auto`` under
+``budget=updates``) deploys exactly its own U. Val curves at ``t_obs`` for both.
 """
 
 from __future__ import annotations
@@ -61,13 +66,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from baselines.fln import masked_token_mse, prob_kl
+from baselines.ori import find_ori_record, fit_as_ori
 from lengthbench.backbones.multilength import stack_views
 from lengthbench.core.budget import StagePlan
-from lengthbench.core.errors import DataError, UserError
-from lengthbench.core.method import Choice, Method, Prediction, backbone_prediction, build_backbone, truncated_loss
+from lengthbench.core.method import Choice, Method, Prediction, backbone_prediction, build_backbone
 from lengthbench.core.protocol import truncate_batch
 from lengthbench.core.registry import register_method
-from lengthbench.engine.checkpoint import load_checkpoint
 from lengthbench.engine.trainer_protocol import Trainer, TrainTask
 
 __all__ = ["DTO", "attention_kl", "attention_dropout_off"]
@@ -133,12 +137,12 @@ class DTO(Method):
     name = "dto"
     label = "DTO"
     order = 30
-    default_options = {"lambda_enc": 1.0, "lambda_dec": 1.0, "teacher_record": "",
+    default_options = {"lambda_enc": 1.0, "lambda_dec": 1.0, "teacher_record": "auto",
                        "init_from_teacher": StudentInit.AUTO}
 
     def __init__(self, context) -> None:
         super().__init__(context)
-        self.teacher = build_backbone(context)
+        self.teacher = build_backbone(context)  # first: Ori's initialisation (module docstring)
         self.student = build_backbone(context)
         self.lengths = tuple(sorted(context.train_lengths))
         self.teacher_source = "not trained yet"
@@ -150,65 +154,24 @@ class DTO(Method):
 
     # ------------------------------------------------------------------ teacher
     def teacher_record_path(self) -> Optional[Path]:
-        """The Ori record to take the teacher from: the option's path, or (``auto``) the context's
-        answer for this run's training lengths, then the protocol's; None: train the teacher."""
+        """The Ori record to take the teacher from: the option's path, or (``auto``) a complete Ori
+        record of this run's config (``baselines.ori.find_ori_record``); None: train the teacher."""
         choice = str(self.options["teacher_record"]).strip()
         if not choice:
             return None
-        if choice != "auto":
-            return Path(choice)
-        find = self.context.find_record
-        if find is None:
-            return None
-        for lengths in dict.fromkeys([tuple(self.context.train_lengths), tuple(self.protocol.lengths)]):
-            path = find("ori", train_lengths=lengths)
-            if path is not None:
-                return path
-        return None
-
-    def load_teacher_from_record(self, record_path: Path) -> None:
-        """Load the teacher's weights from an Ori record's checkpoint (``model.pt``)."""
-        from lengthbench.engine.records import ResultStore
-
-        record = ResultStore(record_path.parent).load(record_path)
-        if record.method != "ori" or not record.checkpoint:
-            raise UserError(f"{record_path}: teacher_record must be a complete Ori record with a checkpoint "
-                            f"(this one is {record.method!r}, checkpoint {record.checkpoint!r})")
-        try:
-            checkpoint = record.verified_checkpoint()
-        except DataError as error:
-            raise UserError(str(error)) from None
-        state = load_checkpoint(checkpoint)
-        if state.get("method") != "ori" or state.get("config_hash") != record.config_hash:
-            raise UserError(f"{checkpoint}: not the checkpoint of {record_path}; rerun Ori or give another record")
-        try:
-            self.teacher.load_state_dict(state["modules"]["backbone"])
-        except (KeyError, RuntimeError) as error:
-            first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-            raise UserError(f"{checkpoint}: Ori's backbone does not fit this DTO teacher ({first[:160]}); "
-                            "use a record with the same backbone and size") from None
-        self.teacher_source = f"ori record {record_path}"
+        return find_ori_record(self.context) if choice == "auto" else Path(choice)
 
     def fit_teacher(self, data: Any, trainer: Trainer) -> None:
-        """Load the teacher from its Ori record (``teacher_record_path``), or train it as stage ``teacher``."""
+        """Take the teacher from its Ori record (``teacher_record_path``), or train it as Ori as stage ``teacher``."""
         self._fit_teacher(data, trainer, self.teacher_record_path())
 
     def _fit_teacher(self, data: Any, trainer: Trainer, path: Optional[Path]) -> None:
-        if path is not None:
-            self.load_teacher_from_record(path)
-            trainer.log(f"[teacher] loaded from {path}")
-            return
-        if str(self.options["teacher_record"]).strip() == "auto":
+        if path is None and str(self.options["teacher_record"]).strip() == "auto":
             why = ("no complete Ori record with this config" if self.context.find_record is not None
                    else "no runs folder to look in")
             trainer.log(f"[teacher] teacher_record=auto: {why}; training the teacher")
-        full = self.protocol.t_obs
-        task = TrainTask(modules={"teacher": self.teacher},
-                         loss=lambda batch, epoch, step: truncated_loss(self.teacher, batch, full, self.protocol),
-                         val_predict=lambda batch, obs_len: backbone_prediction(self.teacher, batch, obs_len),
-                         val_length=full)
-        trainer.fit(task, data.train, stage="teacher")
-        self.teacher_source = "trained as stage 'teacher' (Ori's loss at the full length)"
+        source = fit_as_ori("teacher", self.teacher, data, trainer, self.context, path, role="DTO teacher")
+        self.teacher_source = f"ori record {path}" if path is not None else source
 
     # ------------------------------------------------------------------ student
     def distillation_losses(self, batch: dict) -> dict[str, Tensor]:
@@ -247,14 +210,13 @@ class DTO(Method):
                          loss=lambda batch, epoch, step: self.distillation_losses(batch),
                          val_predict=self.predict, val_length=self.protocol.t_obs)
 
-    def training_stages(self, train_teacher: bool = True) -> tuple[StagePlan, ...]:
-        """The auxiliary teacher (when trained here), then the deployed student."""
-        teacher = (StagePlan("teacher", model="teacher", deployed=False),) if train_teacher else ()
-        return teacher + (StagePlan("student", model="student"),)
+    def training_stages(self) -> tuple[StagePlan, ...]:
+        """The auxiliary teacher (trained here or taken from Ori's record), then the deployed student."""
+        return (StagePlan("teacher", model="teacher", deployed=False), StagePlan("student", model="student"))
 
     def fit(self, data: Any, trainer: Trainer) -> None:
         path = self.teacher_record_path()
-        plan = trainer.plan(self.training_stages(train_teacher=path is None), data.train)
+        plan = trainer.plan(self.training_stages(), data.train)
         self._fit_teacher(data, trainer, path)
         self.student_from_teacher = starts_from_teacher(self.options["init_from_teacher"], plan.protocol)
         if self.student_from_teacher:

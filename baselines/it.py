@@ -4,6 +4,14 @@ Each model is trained only on histories truncated to its length (the TaPD paper'
 For a length that was not trained, the model of the nearest trained length serves (ties go to
 the longer one); the run record lists which model served each evaluated length.
 
+The full-length model is Ori's. The paper's IT row equals Ori's at 50 steps (0.658 / 1.278 on
+Argoverse 2): a model trained on full histories only *is* Ori. Here it is built first after the
+run's seeding (Ori's initialisation) and trained as Ori (``baselines.ori.fit_as_ori``: Ori's loss
+and batches), so it is Ori's model of the same seed bit for bit; when the runs folder holds that
+Ori record it is taken from there (its training counts kept in this record, ``adopted_from``)
+instead of trained again: one Ori run less per seed. The other lengths' models are built after it
+and trained on their own batch orders.
+
 Budget: one stage per training length (``len<L>``), each updating its own deployed forecaster
 (``len<L>``): every one gets the full U under ``budget=updates`` (quick: 310 each, 5 × 310 in all)
 and the preset's epochs under ``budget=paper`` (the same 310 at quick). Each model's val curve is
@@ -14,6 +22,7 @@ from __future__ import annotations
 
 from torch import nn
 
+from baselines.ori import find_ori_record, fit_as_ori
 from lengthbench.core.budget import StagePlan
 from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
 from lengthbench.core.registry import register_method
@@ -28,7 +37,11 @@ class IsolatedTraining(Method):
 
     def __init__(self, context) -> None:
         super().__init__(context)
-        self.backbones = nn.ModuleDict({str(length): build_backbone(context) for length in context.train_lengths})
+        full = self.protocol.t_obs
+        # the full-length model first: it gets Ori's initialisation (module docstring)
+        built = {length: build_backbone(context) for length in sorted(context.train_lengths, key=lambda n: n != full)}
+        self.backbones = nn.ModuleDict({str(length): built[length] for length in context.train_lengths})
+        self.full_length_source = "not trained yet"
 
     def modules(self):
         return {f"len{length}": model for length, model in self.backbones.items()}
@@ -44,6 +57,10 @@ class IsolatedTraining(Method):
         trainer.plan(self.training_stages(), data.train)
         for length in self.context.train_lengths:
             model = self.backbones[str(length)]
+            if length == self.protocol.t_obs:
+                self.full_length_source = fit_as_ori(f"len{length}", model, data, trainer, self.context,
+                                                     find_ori_record(self.context), role=f"IT's {length}-step model")
+                continue
             task = TrainTask(modules={f"len{length}": model},
                              loss=lambda batch, epoch, step, m=model, n=length: truncated_loss(m, batch, n,
                                                                                                 self.protocol),
@@ -70,5 +87,8 @@ class IsolatedTraining(Method):
 
     def record_notes(self):
         lengths = range(1, self.protocol.t_obs + 1)
-        return {"trained_lengths": list(self.context.train_lengths),
-                "serving_model_by_length": {str(n): self.serving_length(n) for n in lengths}}
+        notes = {"trained_lengths": list(self.context.train_lengths),
+                 "serving_model_by_length": {str(n): self.serving_length(n) for n in lengths}}
+        if self.protocol.t_obs in self.context.train_lengths:
+            notes["full_length_model"] = self.full_length_source
+        return notes

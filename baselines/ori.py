@@ -8,14 +8,121 @@ by truncating the oldest steps (``protocol.truncate``), exactly as for every oth
 Budget: one stage (``main``) updating the one deployed forecaster (``backbone``): U updates under
 ``budget=updates`` (quick: 310), the preset's epochs under ``budget=paper`` (quick: 5 × 62 = 310);
 Ori is the "plain method" whose epochs × steps per epoch define U. Val curve at ``t_obs``.
+
+**Ori's model inside other methods.** IT's full-length model and DTO's teacher *are* Ori (the
+TaPD paper's IT row equals Ori's at 50 steps): a backbone built first after the run's seeding
+(Ori's initialisation) and trained on ``ori_task`` (Ori's loss, val curve and batches) under the
+same run config is Ori's model bit for bit (``tests/test_ori_reuse.py``). ``fit_as_ori`` therefore
+takes it from a complete Ori record of the same config and seed when the runs folder has one
+(``MethodContext.find_record``; the record's training counts are kept, ``Trainer.adopt``), and
+trains it as Ori otherwise: the same weights either way, one Ori run less per seed for each.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any, Optional
+
+from torch import nn
+
 from lengthbench.core.budget import StagePlan
-from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
+from lengthbench.core.errors import DataError, UserError
+from lengthbench.core.method import (
+    Method,
+    MethodContext,
+    Prediction,
+    backbone_prediction,
+    build_backbone,
+    truncated_loss,
+)
+from lengthbench.core.protocol import TruncationProtocol
 from lengthbench.core.registry import register_method
 from lengthbench.engine.trainer_protocol import Trainer, TrainTask
+
+__all__ = ["Ori", "ORI_STAGE", "ori_task", "find_ori_record", "load_ori_record", "ori_training_counts", "fit_as_ori"]
+
+ORI_STAGE = "main"
+
+
+def ori_task(name: str, model: nn.Module, protocol: TruncationProtocol) -> TrainTask:
+    """Ori's training of ``model`` (saved as ``name``): its loss at ``t_obs``, its val curve at
+    ``t_obs`` and Ori's sample order (``order_key``), whatever the stage is called."""
+    full = protocol.t_obs
+    return TrainTask(modules={name: model},
+                     loss=lambda batch, epoch, step: truncated_loss(model, batch, full, protocol),
+                     val_predict=lambda batch, obs_len: backbone_prediction(model, batch, obs_len),
+                     val_length=full, order_key=ORI_STAGE)
+
+
+def find_ori_record(context: MethodContext) -> Optional[Path]:
+    """A complete Ori record of this run's config and seed (``context.find_record``), trained on
+    the run's training lengths or else the protocol's; None without one (or without a finder)."""
+    if context.find_record is None:
+        return None
+    for lengths in dict.fromkeys([tuple(context.train_lengths), tuple(context.protocol.lengths)]):
+        path = context.find_record("ori", train_lengths=lengths)
+        if path is not None:
+            return path
+    return None
+
+
+def load_ori_record(record_path: Path, model: nn.Module, role: str) -> Any:
+    """Load Ori's backbone from the record's checkpoint into ``model``; returns the record.
+
+    Raises:
+        UserError: naming the file, when it is not a complete Ori record with a verified
+            checkpoint, or its backbone does not fit ``model`` (``role`` says what it was to be).
+    """
+    from lengthbench.engine.checkpoint import load_checkpoint
+    from lengthbench.engine.records import ResultStore
+
+    record = ResultStore(record_path.parent).load(record_path)
+    if record.method != "ori" or not record.checkpoint:
+        raise UserError(f"{record_path}: the {role} must come from a complete Ori record with a checkpoint "
+                        f"(this one is {record.method!r}, checkpoint {record.checkpoint!r})")
+    try:
+        checkpoint = record.verified_checkpoint()
+    except DataError as error:
+        raise UserError(str(error)) from None
+    state = load_checkpoint(checkpoint)
+    if state.get("method") != "ori" or state.get("config_hash") != record.config_hash:
+        raise UserError(f"{checkpoint}: not the checkpoint of {record_path}; rerun Ori or give another record")
+    try:
+        model.load_state_dict(state["modules"]["backbone"])
+    except (KeyError, RuntimeError) as error:
+        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise UserError(f"{checkpoint}: Ori's backbone does not fit the {role} ({first[:160]}); "
+                        "use a record with the same backbone and size") from None
+    return record
+
+
+def ori_training_counts(record: Any) -> dict[str, Any]:
+    """What Ori's record says its training took (``StageProgress.state`` keys: updates, batches,
+    samples, seconds, val seconds, val curve, segments); ``{}`` for a record without them."""
+    model = (record.training or {}).get("models", {}).get("backbone")
+    stages = [s for s in (model or {}).get("stages", []) if s.get("stage") == ORI_STAGE]
+    if not stages:
+        return {}
+    stage = stages[0]
+    curve = [{k: v for k, v in point.items() if k not in ("stage", "model_updates")}
+             for point in model.get("val_curve", []) if point.get("stage") == ORI_STAGE]
+    segments = [{k: v for k, v in segment.items() if k != "to_update"} for segment in stage.get("segments", [])]
+    return {**{k: stage[k] for k in ("updates", "batches", "samples", "seconds", "val_seconds") if k in stage},
+            "val_curve": curve, "segments": segments}
+
+
+def fit_as_ori(stage: str, model: nn.Module, data: Any, trainer: Trainer, context: MethodContext,
+               record_path: Optional[Path] = None, role: str = "model") -> str:
+    """Give ``model`` Ori's training as ``stage`` (a stage of the method's plan): loaded from
+    ``record_path`` (an Ori record; its counts adopted) or, without one, trained on ``ori_task``.
+    ``model`` must have been built first after the run's seeding (Ori's initialisation) for the two
+    to be the same model. Returns where the weights came from, for the record's notes."""
+    if record_path is not None:
+        record = load_ori_record(record_path, model, role)
+        trainer.adopt(stage, ori_training_counts(record), str(record_path))
+        return f"Ori's model, taken from {record_path}"
+    trainer.fit(ori_task(stage, model, context.protocol), data.train, stage=stage)
+    return f"trained here as stage {stage!r} exactly as Ori (its initialisation, batches and loss)"
 
 
 @register_method("ori")
@@ -32,15 +139,11 @@ class Ori(Method):
         return {"backbone": self.backbone}
 
     def training_stages(self) -> tuple[StagePlan, ...]:
-        return (StagePlan("main", model="backbone"),)
+        return (StagePlan(ORI_STAGE, model="backbone"),)
 
     def fit(self, data, trainer: Trainer) -> None:
-        full = self.protocol.t_obs
         trainer.plan(self.training_stages(), data.train)
-        task = TrainTask(modules=self.modules(),
-                         loss=lambda batch, epoch, step: truncated_loss(self.backbone, batch, full, self.protocol),
-                         val_predict=self.predict, val_length=full)
-        trainer.fit(task, data.train, stage="main")
+        trainer.fit(ori_task("backbone", self.backbone, self.protocol), data.train, stage=ORI_STAGE)
 
     def predict(self, batch: dict, obs_len: int) -> Prediction:
         return backbone_prediction(self.backbone, batch, obs_len)

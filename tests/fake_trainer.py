@@ -21,3 +21,6 @@ class QuietTrainer:
 
     def log_rows(self, stage: str) -> list:
         return []
+
+    def adopt(self, stage: str, counts, source: str) -> None:
+        self.adopted = {**getattr(self, "adopted", {}), stage: source}

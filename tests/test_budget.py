@@ -162,7 +162,10 @@ def test_counted_updates_per_model(runs, method: str, budget: str) -> None:
         assert model["seconds"] > 0
         stages = model["stages"]
         assert sum(s["updates"] for s in stages) == model["updates"]
-        assert all(s["updates"] == s["planned_updates"] and not s["loaded"] for s in stages)
+        assert all(s["updates"] == s["planned_updates"] for s in stages)
+        # trained here, or (IT's full-length model, DTO's teacher) taken from the Ori record beside it
+        assert all(not s["loaded"] or s["adopted_from"].endswith("/ori/" + records["ori", budget].config_hash
+                                                                 + "-s0/record.json") for s in stages)
         assert model["samples"] == sum(s["samples"] for s in stages) == 4 * sum(s["batches"] for s in stages)
         if budget == "updates" and model["deployed"]:
             assert model["updates"] == training["target_updates"], f"{method}/{name} is not update-matched"

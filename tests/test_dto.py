@@ -152,9 +152,14 @@ def test_teacher_record_auto_asks_the_context_and_loads_the_record(context, tmp_
                                   find_record=find_record))
     assert dto.teacher_record_path() == path
     assert asked == [("ori", (4, 8), None), ("ori", TINY_PROTOCOL.lengths, None)]  # its lengths, then the protocol's
-    lines = []
-    dto.fit_teacher(TrainData(train=None, val=None), trainer(tmp_path / "dto", log=lines.append))
-    assert lines == [f"[teacher] loaded from {path}"] and dto.teacher_source == f"ori record {path}"
+    lines, train = [], FakeSamples(4, t_obs=8, t_fut=6, lanes=5, points=10)
+    run = trainer(tmp_path / "dto", log=lines.append)
+    run.plan(dto.training_stages(), train)
+    dto.fit_teacher(TrainData(train=train, val=None), run)
+    assert lines == [f"[teacher] taken from {path} (its record holds no training counts; not trained again)"]
+    assert dto.teacher_source == f"ori record {path}" and not run.final_checkpoint("teacher").exists()
+    adopted = run.training_record()["models"]["teacher"]["stages"][0]
+    assert (adopted["adopted_from"], adopted["loaded"], adopted["updates"]) == (str(path), True, 0)
     teacher = zip(ori.backbone.state_dict().values(), dto.teacher.state_dict().values(), strict=True)
     assert all(torch.equal(a, b) for a, b in teacher)
 

@@ -60,6 +60,9 @@ class ProtocolOnly:
     def log_rows(self, stage: str) -> list:
         return self._trainer.log_rows(stage)
 
+    def adopt(self, stage: str, counts, source: str) -> None:
+        self._trainer.adopt(stage, counts, source)
+
 
 def _backbones_in(modules: dict[str, nn.Module]) -> set[type]:
     return {type(m) for module in modules.values() for m in module.modules() if isinstance(m, (DeMo, HiVT))}

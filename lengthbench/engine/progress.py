@@ -30,7 +30,10 @@ class StageProgress:
         val_curve: one point per finished epoch: ``{"epoch", "updates", "samples", "obs_len",
             "minADE_6", "minFDE_6"}``, ``updates``/``samples`` counted within the stage (empty when
             the stage has no val curve).
-        loaded: the stage was found trained (``--resume``), its counts read from its checkpoint.
+        loaded: the stage was found trained (``--resume``), its counts read from its checkpoint, or
+            its model was taken from another run (``adopted_from``).
+        adopted_from: where the model was taken from (``Trainer.adopt``: another run's record that
+            trained it exactly as this stage would); "" for a stage trained in this run.
         segments: one per process that trained the stage (the first start and each resume):
             ``{"from_update", "git_revision"}``, so a run continued across sessions says which code
             took which updates (the record adds each one's ``to_update`` and leaves out a process
@@ -49,6 +52,7 @@ class StageProgress:
     val_seconds: float = 0.0
     val_curve: list[dict[str, Any]] = field(default_factory=list)
     loaded: bool = False
+    adopted_from: str = ""
     segments: list[dict[str, Any]] = field(default_factory=list)
 
     @classmethod
@@ -81,6 +85,8 @@ class StageProgress:
     def stage_entry(self, steps_per_epoch: int) -> dict[str, Any]:
         """The stage's line in the record."""
         entry = {k: v for k, v in asdict(self).items() if k not in ("model", "deployed", "val_curve", "segments")}
+        if not self.adopted_from:
+            del entry["adopted_from"]
         entry["epochs"] = round(self.batches / steps_per_epoch, 6)
         ends = [segment["from_update"] for segment in self.segments[1:]] + [self.updates]
         entry["segments"] = [{**segment, "to_update": end} for segment, end in zip(self.segments, ends)

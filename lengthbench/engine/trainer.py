@@ -31,7 +31,7 @@ import math
 import random
 import time
 from pathlib import Path
-from typing import Any, Callable, ContextManager, Iterator, Optional, Sequence
+from typing import Any, Callable, ContextManager, Iterator, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
@@ -277,7 +277,7 @@ class EpochTrainer:
         seed_everything(self.seed)
         progress = StageProgress.start(budget)
         run = _Stage(self, budget, modules, progress)
-        order = _EpochOrder(len(train_data), self.seed, stage, self.rank, self.world)
+        order = _EpochOrder(len(train_data), self.seed, task.order_key or stage, self.rank, self.world)
         steps_per_epoch = budget.steps_per_epoch
         start_epoch, start_step = 0, 0
         latest = self.checkpoints.latest(stage)
@@ -313,6 +313,17 @@ class EpochTrainer:
         self.timings[f"train_{stage}_s"] = self.timings.get(f"train_{stage}_s", 0.0) + time.perf_counter() - started
         run.save(final, epochs_total, 0)
         self._progress[stage] = progress
+
+    def adopt(self, stage: str, counts: Mapping[str, Any], source: str) -> None:
+        """Count the planned ``stage`` as trained in another run (``source``), whose model the method
+        has loaded; ``counts``: that training's (``StageProgress.state`` keys). Nothing is trained."""
+        if not self._planned or stage not in self._plan:
+            raise ValueError(f"stage {stage!r}: only a stage of the method's training plan can be adopted")
+        progress = StageProgress.start(self._plan[stage], counts)
+        progress.loaded, progress.adopted_from = True, str(source)
+        self._progress[stage] = progress
+        counted = f"{progress.updates} updates there" if "updates" in counts else "its record holds no training counts"
+        self.log(f"[{stage}] taken from {source} ({counted}; not trained again)")
 
     def _train_epoch(self, task: TrainTask, run: _Stage, train_data: Dataset, order: _EpochOrder, epoch: int,
                      first: int, in_epoch: int, latest: Path, shown: Progress) -> None:

@@ -76,6 +76,10 @@ class TrainTask:
         val_predict: the stage's model as a ``ValPredict``, for the val curve (None: the stage has
             none, e.g. TaPD's TBM, which does not forecast).
         val_length: the observation length the val curve is scored at (the model's deployed one).
+        order_key: the name that seeds the stage's sample order (None: the stage's own name). A
+            stage that trains a model exactly as another method's stage does gives that stage's
+            name, so the two see the same batches (IT's full-length model and DTO's teacher train
+            as Ori's ``main``: ``baselines.ori.ori_task``).
     """
 
     modules: dict[str, nn.Module]
@@ -86,6 +90,7 @@ class TrainTask:
     on_epoch_start: Optional[Callable[[int], None]] = None
     val_predict: Optional[ValPredict] = None
     val_length: Optional[int] = None
+    order_key: Optional[str] = None
 
     def __post_init__(self) -> None:
         if (self.loss is None) == (self.custom_step is None):
@@ -109,6 +114,12 @@ class Trainer(Protocol):
     stage without a plan only (a one-stage method that declares none: it is planned as one
     deployed forecaster, with ``epochs`` as its paper epochs; None: ``default_epochs``).
 
+    ``adopt(stage, counts, source)`` counts a planned stage as trained elsewhere: the method has
+    loaded the stage's model from another run (``source``, e.g. the Ori record whose model IT's
+    full-length stage would train bit for bit) and ``counts`` are that training's updates,
+    batches, samples, seconds, val curve and segments (``baselines.ori.ori_training_counts``), kept
+    in this run's record with ``adopted_from``.
+
     ``log(message)`` prints a line for the user; ``log_rows(stage)`` returns the rows of the
     stage's step log (one dict per optimiser step, values as text; ``[]`` when there is none):
     after a resume it holds the steps of the earlier attempt up to its checkpoint and then the
@@ -122,6 +133,8 @@ class Trainer(Protocol):
     def plan(self, stages: Sequence[StagePlan], data: Dataset) -> TrainingPlan: ...
 
     def fit(self, task: TrainTask, data: Dataset, stage: str = "main", epochs: Optional[int] = None) -> None: ...
+
+    def adopt(self, stage: str, counts: Mapping[str, Any], source: str) -> None: ...
 
     def log(self, message: str) -> None: ...
 
