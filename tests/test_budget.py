@@ -398,6 +398,17 @@ def test_a_rows_cost_sums_every_model_of_a_run_and_averages_the_seeds(runs) -> N
                          "row (wall clock of the machines that trained it): DeMo_Ori 16 samples, 3 s")
 
 
+def test_a_row_says_which_model_was_taken_from_oris_record() -> None:
+    from lengthbench.reporting.tables.budget import updates_text
+
+    models = {"len10": {"deployed": True, "updates": 310, "stages": [{"stage": "len10", "updates": 310}]},
+              "len50": {"deployed": True, "updates": 310,
+                        "stages": [{"stage": "len50", "updates": 310, "adopted_from": "runs/ori/x-s0/record.json"}]}}
+    text = updates_text(SimpleNamespace(training={"models": models}, notes={}))
+    assert text == ("2 × 310 (len10, len50) (len50 taken from Ori's record of the same config, its updates "
+                    "counted there too)")
+
+
 def test_a_dto_row_says_its_student_starts_from_the_teacher() -> None:
     from types import SimpleNamespace
 

@@ -105,6 +105,9 @@ def updates_text(record: RunRecord) -> str:
     text = " + ".join(parts)
     if (record.notes or {}).get("student_init") == "from the teacher" and auxiliary:
         text += " (the student starts from the teacher's weights, so it deploys the teacher's updates too)"
+    adopted = [n for n, m in models.items() if any(s.get("adopted_from") for s in m.get("stages") or [])]
+    if adopted:  # IT's full-length model, DTO's teacher: Ori's model, counted where it was trained
+        text += f" ({', '.join(adopted)} taken from Ori's record of the same config, its updates counted there too)"
     return text
 
 
