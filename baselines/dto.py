@@ -10,17 +10,17 @@ trajectories into arbitrary length trajectories"; specs/baselines.md §1).
 
 Choices where the paper is silent ([P] in the spec):
 
-* Teacher = Ori (the backbone trained on ``t_obs`` steps). It is built first after the run's
-  seeding and trained as stage ``teacher`` exactly as Ori (``baselines.ori.fit_as_ori``: Ori's
-  initialisation, loss and batches), so it is Ori's model of the same seed bit for bit; with
+* Teacher = Ori (the backbone trained on ``t_obs`` steps), ``baselines.ori.fit_as_ori``: with
   ``teacher_record=auto`` (the default) it is taken from a complete Ori record of the same
   dataset / backbone / preset / windows / seed, trained on this run's training lengths or the
-  protocol's, when the runs folder has one (asked of the context's ``find_record``, which the
-  runner supplies), instead of trained again; ``teacher_record=<path to record.json>`` names one
-  explicitly (any Ori record: then the teacher is that model); ``teacher_record=`` (empty)
-  always trains it. Without a match (or without a finder), ``auto`` trains the teacher and says
-  so. A teacher taken from a record keeps that record's training counts in this one
-  (``adopted_from``).
+  protocol's, when the runs folder has one whose training is the one the teacher's stage plans
+  (asked of the context's ``find_record``, which the runner supplies);
+  ``teacher_record=<path to record.json>`` names one explicitly (any Ori record: then the
+  teacher is that model); ``teacher_record=`` (empty) always trains it. Trained here, it is built
+  first after the run's seeding and trained as stage ``teacher`` exactly as Ori (Ori's
+  initialisation, loss and batches): what Ori's run would give with the same code (bit for bit on
+  one CPU process, tested). A teacher taken from a record keeps that record's training counts in
+  this one (``adopted_from``).
 * The student's initialisation (option ``init_from_teacher``): ``true`` starts it **from the
   teacher's weights**, so its modes correspond to the teacher's by index from the first step
   (the spec's proposal); ``false`` starts it fresh, and the index-matched output losses teach its
@@ -58,7 +58,6 @@ from __future__ import annotations
 
 import contextlib
 from enum import unique
-from pathlib import Path
 from typing import Any, Iterator, Optional
 
 import torch
@@ -66,9 +65,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from baselines.fln import masked_token_mse, prob_kl
-from baselines.ori import find_ori_record, fit_as_ori
+from baselines.ori import fit_as_ori
 from lengthbench.backbones.multilength import stack_views
-from lengthbench.core.budget import StagePlan
+from lengthbench.core.budget import StagePlan, TrainingPlan
 from lengthbench.core.method import Choice, Method, Prediction, backbone_prediction, build_backbone
 from lengthbench.core.protocol import truncate_batch
 from lengthbench.core.registry import register_method
@@ -137,6 +136,7 @@ class DTO(Method):
     name = "dto"
     label = "DTO"
     order = 30
+    recipe_version = 1  # the teacher trained as Ori (its batches), or taken from Ori's record
     default_options = {"lambda_enc": 1.0, "lambda_dec": 1.0, "teacher_record": "auto",
                        "init_from_teacher": StudentInit.AUTO}
 
@@ -153,25 +153,11 @@ class DTO(Method):
         return {"student": self.student}
 
     # ------------------------------------------------------------------ teacher
-    def teacher_record_path(self) -> Optional[Path]:
-        """The Ori record to take the teacher from: the option's path, or (``auto``) a complete Ori
-        record of this run's config (``baselines.ori.find_ori_record``); None: train the teacher."""
-        choice = str(self.options["teacher_record"]).strip()
-        if not choice:
-            return None
-        return find_ori_record(self.context) if choice == "auto" else Path(choice)
-
-    def fit_teacher(self, data: Any, trainer: Trainer) -> None:
-        """Take the teacher from its Ori record (``teacher_record_path``), or train it as Ori as stage ``teacher``."""
-        self._fit_teacher(data, trainer, self.teacher_record_path())
-
-    def _fit_teacher(self, data: Any, trainer: Trainer, path: Optional[Path]) -> None:
-        if path is None and str(self.options["teacher_record"]).strip() == "auto":
-            why = ("no complete Ori record with this config" if self.context.find_record is not None
-                   else "no runs folder to look in")
-            trainer.log(f"[teacher] teacher_record=auto: {why}; training the teacher")
-        source = fit_as_ori("teacher", self.teacher, data, trainer, self.context, path, role="DTO teacher")
-        self.teacher_source = f"ori record {path}" if path is not None else source
+    def fit_teacher(self, data: Any, trainer: Trainer, plan: TrainingPlan) -> None:
+        """Take the teacher from Ori's record (option ``teacher_record``) or train it as Ori, as the
+        stage ``teacher`` of ``plan`` (``baselines.ori.fit_as_ori``)."""
+        self.teacher_source = fit_as_ori("teacher", self.teacher, data, trainer, self.context, plan,
+                                         self.options["teacher_record"], role="DTO teacher")
 
     # ------------------------------------------------------------------ student
     def distillation_losses(self, batch: dict) -> dict[str, Tensor]:
@@ -215,9 +201,8 @@ class DTO(Method):
         return (StagePlan("teacher", model="teacher", deployed=False), StagePlan("student", model="student"))
 
     def fit(self, data: Any, trainer: Trainer) -> None:
-        path = self.teacher_record_path()
         plan = trainer.plan(self.training_stages(), data.train)
-        self._fit_teacher(data, trainer, path)
+        self.fit_teacher(data, trainer, plan)
         self.student_from_teacher = starts_from_teacher(self.options["init_from_teacher"], plan.protocol)
         if self.student_from_teacher:
             self.student.load_state_dict(self.teacher.state_dict())

@@ -5,12 +5,13 @@ For a length that was not trained, the model of the nearest trained length serve
 the longer one); the run record lists which model served each evaluated length.
 
 The full-length model is Ori's. The paper's IT row equals Ori's at 50 steps (0.658 / 1.278 on
-Argoverse 2): a model trained on full histories only *is* Ori. Here it is built first after the
-run's seeding (Ori's initialisation) and trained as Ori (``baselines.ori.fit_as_ori``: Ori's loss
-and batches), so it is Ori's model of the same seed bit for bit; when the runs folder holds that
-Ori record it is taken from there (its training counts kept in this record, ``adopted_from``)
-instead of trained again: one Ori run less per seed. The other lengths' models are built after it
-and trained on their own batch orders.
+Argoverse 2): a model trained on full histories only *is* Ori. When the runs folder holds a
+complete Ori record of the same config and seed whose training is the one this stage plans, the
+model is taken from it (its training counts kept in this record, ``adopted_from``): one Ori run
+less per seed. Otherwise it is built first after the run's seeding (Ori's initialisation) and
+trained as Ori (``baselines.ori.fit_as_ori``: Ori's loss and batches), which gives what Ori's run
+would with the same code (bit for bit on one CPU process, tested). The other lengths' models are
+built after it and trained on their own batch orders.
 
 Budget: one stage per training length (``len<L>``), each updating its own deployed forecaster
 (``len<L>``): every one gets the full U under ``budget=updates`` (quick: 310 each, 5 × 310 in all)
@@ -22,7 +23,7 @@ from __future__ import annotations
 
 from torch import nn
 
-from baselines.ori import find_ori_record, fit_as_ori
+from baselines.ori import fit_as_ori
 from lengthbench.core.budget import StagePlan
 from lengthbench.core.method import Method, Prediction, backbone_prediction, build_backbone, truncated_loss
 from lengthbench.core.registry import register_method
@@ -34,6 +35,7 @@ class IsolatedTraining(Method):
     name = "it"
     label = "IT"
     order = 20
+    recipe_version = 1  # the full-length model built first and trained as Ori (module docstring)
 
     def __init__(self, context) -> None:
         super().__init__(context)
@@ -54,12 +56,12 @@ class IsolatedTraining(Method):
         return tuple(StagePlan(f"len{length}", model=f"len{length}") for length in self.context.train_lengths)
 
     def fit(self, data, trainer: Trainer) -> None:
-        trainer.plan(self.training_stages(), data.train)
+        plan = trainer.plan(self.training_stages(), data.train)
         for length in self.context.train_lengths:
             model = self.backbones[str(length)]
             if length == self.protocol.t_obs:
-                self.full_length_source = fit_as_ori(f"len{length}", model, data, trainer, self.context,
-                                                     find_ori_record(self.context), role=f"IT's {length}-step model")
+                self.full_length_source = fit_as_ori(f"len{length}", model, data, trainer, self.context, plan,
+                                                     "auto", role=f"IT's {length}-step model")
                 continue
             task = TrainTask(modules={f"len{length}": model},
                              loss=lambda batch, epoch, step, m=model, n=length: truncated_loss(m, batch, n,

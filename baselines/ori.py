@@ -9,13 +9,15 @@ Budget: one stage (``main``) updating the one deployed forecaster (``backbone``)
 ``budget=updates`` (quick: 310), the preset's epochs under ``budget=paper`` (quick: 5 × 62 = 310);
 Ori is the "plain method" whose epochs × steps per epoch define U. Val curve at ``t_obs``.
 
-**Ori's model inside other methods.** IT's full-length model and DTO's teacher *are* Ori (the
-TaPD paper's IT row equals Ori's at 50 steps): a backbone built first after the run's seeding
-(Ori's initialisation) and trained on ``ori_task`` (Ori's loss, val curve and batches) under the
-same run config is Ori's model bit for bit (``tests/test_ori_reuse.py``). ``fit_as_ori`` therefore
-takes it from a complete Ori record of the same config and seed when the runs folder has one
-(``MethodContext.find_record``; the record's training counts are kept, ``Trainer.adopt``), and
-trains it as Ori otherwise: the same weights either way, one Ori run less per seed for each.
+**Ori's model inside other methods.** IT's full-length model and DTO's teacher *are* Ori's model
+(the TaPD paper's IT row equals Ori's at 50 steps). ``fit_as_ori`` takes it from a complete Ori
+record of the same config and seed when the runs folder has one (``MethodContext.find_record``;
+the record's training counts are kept, ``Trainer.adopt``), and otherwise trains it as Ori: a
+backbone built first after the run's seeding (Ori's initialisation) and trained on ``ori_task``
+(Ori's loss, val curve and batches) is what Ori's run would give with the same code, bit for bit
+on one CPU process (``tests/test_ori_reuse.py``; other devices, world sizes or code versions can
+round differently, and an Ori record trained by earlier code is that code's model). Either way
+the method deploys Ori's model, and a sweep saves one Ori run per seed for each.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from typing import Any, Optional
 
 from torch import nn
 
-from lengthbench.core.budget import StagePlan
+from lengthbench.core.budget import StagePlan, TrainingPlan
 from lengthbench.core.errors import DataError, UserError
 from lengthbench.core.method import (
     Method,
@@ -107,20 +109,59 @@ def ori_training_counts(record: Any) -> dict[str, Any]:
     curve = [{k: v for k, v in point.items() if k not in ("stage", "model_updates")}
              for point in model.get("val_curve", []) if point.get("stage") == ORI_STAGE]
     segments = [{k: v for k, v in segment.items() if k != "to_update"} for segment in stage.get("segments", [])]
+    if not segments and stage.get("updates"):  # a record from before segments were kept: its own revision
+        segments = [{"from_update": 0, "git_revision": record.git_revision or "unknown"}]
     return {**{k: stage[k] for k in ("updates", "batches", "samples", "seconds", "val_seconds") if k in stage},
             "val_curve": curve, "segments": segments}
 
 
+def _adoption_mismatch(record: Any, counts: dict[str, Any], plan: TrainingPlan, stage: str) -> Optional[str]:
+    """Why ``record``'s training is not the one ``stage`` of ``plan`` would do (None: it is)."""
+    training = record.training or {}
+    if not counts:
+        return "it holds no training counts"
+    budget = plan[stage]
+    theirs = (training.get("protocol"), training.get("steps_per_epoch"), counts.get("updates"))
+    ours = (plan.protocol.value, plan.steps_per_epoch, budget.updates)
+    if theirs != ours:
+        return (f"it trained {theirs[2]} updates of {theirs[1]} batches per epoch under budget={theirs[0]}, "
+                f"this stage plans {ours[2]} of {ours[1]} under budget={ours[0]}")
+    return None
+
+
 def fit_as_ori(stage: str, model: nn.Module, data: Any, trainer: Trainer, context: MethodContext,
-               record_path: Optional[Path] = None, role: str = "model") -> str:
-    """Give ``model`` Ori's training as ``stage`` (a stage of the method's plan): loaded from
-    ``record_path`` (an Ori record; its counts adopted) or, without one, trained on ``ori_task``.
-    ``model`` must have been built first after the run's seeding (Ori's initialisation) for the two
-    to be the same model. Returns where the weights came from, for the record's notes."""
-    if record_path is not None:
-        record = load_ori_record(record_path, model, role)
-        trainer.adopt(stage, ori_training_counts(record), str(record_path))
-        return f"Ori's model, taken from {record_path}"
+               plan: TrainingPlan, record: str = "auto", role: str = "model") -> str:
+    """Give ``model`` Ori's training as ``stage`` of ``plan``; returns where its weights came from
+    (for the record's notes).
+
+    ``record``: ``"auto"`` takes the model of a complete Ori record of this run's config and seed
+    (``find_ori_record``) when its training is the one this stage plans (else, or when it cannot
+    be read, trains it and says why); ``""`` always trains it; a path takes that Ori record's model
+    whatever it is (``UserError`` when it cannot be used). A taken stage keeps the record's
+    counts (``Trainer.adopt``). ``model`` must be built first after the run's seeding (Ori's
+    initialisation) for a trained one to be Ori's model.
+    """
+    choice = str(record).strip()
+    path = Path(choice) if choice not in ("", "auto") else find_ori_record(context) if choice == "auto" else None
+    if choice == "auto" and path is None:
+        where = "in this runs folder" if context.find_record is not None else "(no runs folder to look in)"
+        trainer.log(f"[{stage}] no complete Ori record of this config and seed {where}; training it as Ori")
+    if path is not None:
+        initial = {key: value.clone() for key, value in model.state_dict().items()}
+        try:
+            taken = load_ori_record(path, model, role)
+            counts = ori_training_counts(taken)
+            why = _adoption_mismatch(taken, counts, plan, stage) if choice == "auto" else None
+        except (UserError, DataError) as error:
+            if choice != "auto":
+                raise
+            why = str(error).splitlines()[0]
+        if why is None:
+            source = "/".join(path.parts[-4:]) if choice == "auto" else str(path)  # <dataset>/ori/<run>/record.json
+            trainer.adopt(stage, counts, source)
+            return f"Ori's model, taken from {source}"
+        model.load_state_dict(initial)  # Ori's initialisation again, whatever a failed load left
+        trainer.log(f"[{stage}] not taking Ori's model from {path}: {why}; training it as Ori")
     trainer.fit(ori_task(stage, model, context.protocol), data.train, stage=stage)
     return f"trained here as stage {stage!r} exactly as Ori (its initialisation, batches and loss)"
 

@@ -175,6 +175,8 @@ def _lock_is_held(run_dir: Path) -> bool:
 
 
 def _training_seconds(record: RunRecord) -> Optional[float]:
+    """Wall time of the record's models, summed (a model taken from an Ori record counts with the
+    time of that run: ``StageProgress.adopted_from``)."""
     models = (record.training or {}).get("models") or {}
     seconds = [float(m["seconds"]) for m in models.values() if m.get("seconds") is not None]
     return sum(seconds) if seconds else None

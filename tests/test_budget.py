@@ -405,8 +405,7 @@ def test_a_row_says_which_model_was_taken_from_oris_record() -> None:
               "len50": {"deployed": True, "updates": 310,
                         "stages": [{"stage": "len50", "updates": 310, "adopted_from": "runs/ori/x-s0/record.json"}]}}
     text = updates_text(SimpleNamespace(training={"models": models}, notes={}))
-    assert text == ("2 × 310 (len10, len50) (len50 taken from Ori's record of the same config, its updates "
-                    "counted there too)")
+    assert text == "2 × 310 (len10, len50) (len50 taken from an Ori record, its updates counted there too)"
 
 
 def test_a_dto_row_says_its_student_starts_from_the_teacher() -> None:

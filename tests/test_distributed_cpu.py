@@ -174,3 +174,26 @@ def test_a_stopped_two_rank_run_resumes_exactly(tmp_path) -> None:
         assert rank["resumed_draws"] == rank["whole_draws"]
         assert torch.equal(rank["resumed"], rank["whole"])
     assert ranks[0]["whole_draws"] != ranks[1]["whole_draws"]
+
+
+def _find_ori_on_two_ranks(rank: int, world: int, store: str, out: str, roots: list) -> None:
+    from lengthbench.core.config import RunConfig
+    from lengthbench.engine.runner import record_finder
+
+    _init(rank, world, store)
+    spec = RunConfig(method="it", dataset="sim-av2", preset="smoke", runs_dir=roots[rank])  # rank 1: an empty folder
+    found = record_finder(spec)("ori", train_lengths=spec.train_lengths or (10, 20, 30, 40, 50))
+    torch.save({"found": None if found is None else str(found)}, f"{out}.{rank}")
+    dist.destroy_process_group()
+
+
+def test_every_rank_takes_rank_0s_answer_to_a_record_lookup(tmp_path) -> None:
+    """IT / DTO look for Ori's record mid-run: the ranks must agree (rank 0 looks, the rest follow),
+    even when another rank would see a different folder (a record completing between lookups)."""
+    from tests.helpers_ori import write_ori_record
+
+    with_ori, empty = tmp_path / "with_ori", tmp_path / "empty"
+    empty.mkdir()
+    expected = str(write_ori_record(with_ori))
+    assert [r["found"] for r in _on_two_ranks(_find_ori_on_two_ranks, tmp_path, [str(with_ori), str(empty)])] == [
+        expected, expected]

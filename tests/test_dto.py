@@ -13,7 +13,9 @@ from fake_samples import FakeSamples
 from helpers_batch import random_batch
 
 from baselines.dto import DTO, attention_kl
+from baselines.ori import find_ori_record
 from lengthbench.backbones.demo import CONFIGS
+from lengthbench.core.errors import DataError, UserError
 from lengthbench.core.method import MethodContext
 from lengthbench.core.presets import PRESETS
 from lengthbench.core.protocol import AV2, TruncationProtocol
@@ -139,9 +141,16 @@ def _ori_record(store: ResultStore, context: MethodContext) -> tuple[object, obj
     return ori, store.record_path("sim-av2", "ori", hash_, 0)
 
 
-def test_teacher_record_auto_asks_the_context_and_loads_the_record(context, tmp_path) -> None:
+def _teacher_run(dto: DTO, path, lines: list):
+    """A trainer with DTO's plan, and the data it plans for."""
+    train = FakeSamples(4, t_obs=8, t_fut=6, lanes=5, points=10)
+    run = trainer(path, log=lines.append)
+    return run, run.plan(dto.training_stages(), train), TrainData(train=train, val=None)
+
+
+def test_teacher_record_auto_asks_the_context_and_takes_only_an_equivalent_record(context, tmp_path) -> None:
     store = ResultStore(tmp_path / "runs")
-    ori, path = _ori_record(store, context)
+    ori, path = _ori_record(store, context)  # a record without training counts: not the teacher's training
     asked = []
 
     def find_record(method, *, train_lengths, windows=None):
@@ -150,32 +159,45 @@ def test_teacher_record_auto_asks_the_context_and_loads_the_record(context, tmp_
 
     dto = DTO(dataclasses.replace(context, options={"teacher_record": "auto"}, train_lengths=(4, 8),
                                   find_record=find_record))
-    assert dto.teacher_record_path() == path
+    assert find_ori_record(dto.context) == path
     assert asked == [("ori", (4, 8), None), ("ori", TINY_PROTOCOL.lengths, None)]  # its lengths, then the protocol's
-    lines, train = [], FakeSamples(4, t_obs=8, t_fut=6, lanes=5, points=10)
-    run = trainer(tmp_path / "dto", log=lines.append)
-    run.plan(dto.training_stages(), train)
-    dto.fit_teacher(TrainData(train=train, val=None), run)
+    lines = []
+    run, plan, data = _teacher_run(dto, tmp_path / "auto", lines)
+    dto.fit_teacher(data, run, plan)
+    assert lines[0] == (f"[teacher] not taking Ori's model from {path}: it holds no training counts; "
+                        "training it as Ori") and run.final_checkpoint("teacher").exists()
+    assert "adopted_from" not in run.training_record()["models"]["teacher"]["stages"][0]
+
+    explicit = DTO(dataclasses.replace(context, options={"teacher_record": str(path)}))  # needs no finder
+    lines = []
+    run, plan, data = _teacher_run(explicit, tmp_path / "explicit", lines)
+    explicit.fit_teacher(data, run, plan)
     assert lines == [f"[teacher] taken from {path} (its record holds no training counts; not trained again)"]
-    assert dto.teacher_source == f"ori record {path}" and not run.final_checkpoint("teacher").exists()
+    assert explicit.teacher_source == f"Ori's model, taken from {path}"
+    assert not run.final_checkpoint("teacher").exists()
     adopted = run.training_record()["models"]["teacher"]["stages"][0]
     assert (adopted["adopted_from"], adopted["loaded"], adopted["updates"]) == (str(path), True, 0)
-    teacher = zip(ori.backbone.state_dict().values(), dto.teacher.state_dict().values(), strict=True)
+    teacher = zip(ori.backbone.state_dict().values(), explicit.teacher.state_dict().values(), strict=True)
     assert all(torch.equal(a, b) for a, b in teacher)
 
-    explicit = DTO(dataclasses.replace(context, options={"teacher_record": str(path)}))
-    assert explicit.teacher_record_path() == path  # a named record needs no finder
+
+def test_a_named_teacher_record_that_cannot_be_used_is_an_error(context, tmp_path) -> None:
+    missing = tmp_path / "sim-av2" / "ori" / "0123456789ab-s0" / "record.json"
+    dto = DTO(dataclasses.replace(context, options={"teacher_record": str(missing)}))
+    run, plan, data = _teacher_run(dto, tmp_path / "run", [])
+    with pytest.raises((UserError, DataError), match=str(missing.parent)):
+        dto.fit_teacher(data, run, plan)
 
 
 @pytest.mark.parametrize("finder", [None, lambda method, **kw: None], ids=["no-finder", "no-match"])
 def test_teacher_record_auto_without_a_record_trains_the_teacher(context, tmp_path, finder) -> None:
     dto = DTO(dataclasses.replace(context, options={"teacher_record": "auto"}, find_record=finder))
-    assert dto.teacher_record_path() is None
+    assert find_ori_record(dto.context) is None
     lines = []
-    run = trainer(tmp_path, log=lines.append)
-    dto.fit_teacher(TrainData(train=FakeSamples(4, t_obs=8, t_fut=6, lanes=5, points=10), val=None), run)
-    assert "training the teacher" in lines[0] and run.final_checkpoint("teacher").exists()
-    assert "stage 'teacher'" in dto.teacher_source
+    run, plan, data = _teacher_run(dto, tmp_path, lines)
+    dto.fit_teacher(data, run, plan)
+    assert "training it as Ori" in lines[0] and run.final_checkpoint("teacher").exists()
+    assert "stage 'teacher' exactly as Ori" in dto.teacher_source
 
 
 def _sim_missing() -> str:

@@ -68,7 +68,7 @@ def test_beside_oris_record_they_are_taken_from_it_with_the_same_result(runs, me
     taken, trained, ori = records[method, "with_ori"], records[method, "alone"], records["ori"]
     assert taken.config_hash == trained.config_hash, "where the model came from is not part of the config"
     assert taken.metrics == trained.metrics
-    ori_path = str(stores["with_ori"].record_path("sim-av2", "ori", ori.config_hash, 0))
+    ori_path = f"sim-av2/ori/{ori.config_hash}-s0/record.json"  # relative to the runs folder
     entry = taken.training["models"][model]
     (adopted,) = [s for s in entry["stages"] if s["stage"] == stage]
     ori_stage = ori.training["models"]["backbone"]["stages"][0]
@@ -88,3 +88,36 @@ def test_only_a_planned_stage_can_be_adopted(tmp_path) -> None:
     trainer = EpochTrainer(PRESETS["smoke"], tmp_path, torch.device("cpu"), log=lambda line: None)
     with pytest.raises(ValueError, match="only a stage of the method's training plan"):
         trainer.adopt("len50", {"updates": 4}, "elsewhere/record.json")
+
+
+def test_a_record_whose_training_differs_from_the_plan_is_not_taken() -> None:
+    from types import SimpleNamespace
+
+    from baselines.ori import _adoption_mismatch
+    from lengthbench.core.budget import StagePlan, plan_budget
+
+    plan = plan_budget([StagePlan("len50", model="len50")], "updates", epochs=2, steps_per_epoch=2, updates=4)
+    record = SimpleNamespace(training={"protocol": "updates", "steps_per_epoch": 2})
+    assert _adoption_mismatch(record, {"updates": 4}, plan, "len50") is None
+    halved = SimpleNamespace(training={"protocol": "updates", "steps_per_epoch": 1})  # e.g. two processes
+    assert "4 updates of 1 batches per epoch" in _adoption_mismatch(halved, {"updates": 4}, plan, "len50")
+    assert _adoption_mismatch(record, {}, plan, "len50") == "it holds no training counts"
+
+
+def test_the_recipe_version_is_in_the_config_of_it_and_dto_only(runs) -> None:
+    _, records = runs
+    assert records["it", "alone"].config["recipe_version"] == records["dto", "alone"].config["recipe_version"] == 1
+    assert "recipe_version" not in records["ori"].config, "Ori's hash (and its committed records) unchanged"
+
+
+@pytest.mark.parametrize("damage", ["model", "record"])
+def test_a_record_that_cannot_be_read_or_verified_is_not_found(tmp_path, damage) -> None:
+    """``auto`` then trains the model as Ori instead of failing the run late (IT looks at its last stage)."""
+    from lengthbench.engine.runner import record_finder
+    from tests.helpers_ori import write_ori_record
+
+    path = write_ori_record(tmp_path)
+    find = record_finder(RunConfig(method="it", dataset="sim-av2", preset="smoke", runs_dir=str(tmp_path)))
+    assert find("ori", train_lengths=(10, 20, 30, 40, 50)) == path
+    (path.parent / "model.pt" if damage == "model" else path).write_bytes(b"not what was written")
+    assert find("ori", train_lengths=(10, 20, 30, 40, 50)) is None

@@ -153,6 +153,10 @@ class Method(abc.ABC):
     # True where ``fit`` reads the run's step log back on resume (``Trainer.log_rows``; LaKD rebuilds
     # its per-epoch history from it): a partial run's step log must then be kept to continue it.
     resumes_from_step_log: ClassVar[bool] = False
+    # Bumped when a change to how the method trains makes its earlier records and checkpoints
+    # stale under the same options (hashed into the run's config when non-zero, so they are
+    # neither reused nor resumed): IT 1 and DTO 1, their full-length model / teacher trained as Ori.
+    recipe_version: ClassVar[int] = 0
     default_options: ClassVar[Mapping[str, Any]] = {}
 
     @classmethod
@@ -171,8 +175,9 @@ class Method(abc.ABC):
 
         ``trainer`` is a ``lengthbench.engine.trainer_protocol.Trainer``: the method calls
         ``trainer.plan(self.training_stages(), data.train)`` (each stage's budget, by the preset's
-        protocol), then ``trainer.fit(task, data.train, stage=...)`` per planned stage, and may use
-        ``trainer.log``, ``trainer.log_rows`` and ``trainer.default_epochs``, nothing else.
+        protocol), then ``trainer.fit(task, data.train, stage=...)`` (or ``trainer.adopt``, for a
+        stage whose model another run trained) per planned stage, and may use ``trainer.log``,
+        ``trainer.log_rows`` and ``trainer.default_epochs``, nothing else.
         """
 
     def training_stages(self) -> tuple[Any, ...]:

@@ -32,8 +32,9 @@ class StageProgress:
             the stage has no val curve).
         loaded: the stage was found trained (``--resume``), its counts read from its checkpoint, or
             its model was taken from another run (``adopted_from``).
-        adopted_from: where the model was taken from (``Trainer.adopt``: another run's record that
-            trained it exactly as this stage would); "" for a stage trained in this run.
+        adopted_from: the record the model was taken from (``Trainer.adopt``: IT's full-length
+            model, DTO's teacher from an Ori record, ``baselines.ori.fit_as_ori``), its counts
+            those of that run; "" for a stage trained in this run.
         segments: one per process that trained the stage (the first start and each resume):
             ``{"from_update", "git_revision"}``, so a run continued across sessions says which code
             took which updates (the record adds each one's ``to_update`` and leaves out a process

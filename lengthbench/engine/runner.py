@@ -116,21 +116,30 @@ def data_identity(spec: RunConfig, preset: Preset, trained: bool) -> dict[str, A
 def record_finder(spec: RunConfig):
     """The ``MethodContext.find_record`` of a run: the ``record.json`` of a complete run of another
     method with its default options on the same dataset, backbone, preset, seed and data, in the
-    same runs folder, trained on ``train_lengths`` with ``windows`` (default: this run's); or None.
-    DTO uses it to find its Ori teacher (``teacher_record=auto``)."""
+    same runs folder, trained on ``train_lengths`` with ``windows`` (default: this run's), whose
+    checkpoint verifies; or None (also for a record that cannot be read: ``lengthbench runs``
+    reports it). IT and DTO use it to find Ori's model (``baselines.ori.find_ori_record``). Rank 0
+    looks and every process gets its answer (a collective: each rank calls ``find`` at the same
+    point), so the ranks of a multi-process run never disagree."""
 
-    def find(method: str, *, train_lengths: Sequence[int], windows: Optional[str] = None) -> Optional[Path]:
+    def look(method: str, train_lengths: Sequence[int], windows: Optional[str]) -> Optional[Path]:
         other = spec.replace(method=method, options={}, train_lengths=tuple(train_lengths),
                              windows=windows or spec.windows, lengths=None)
         try:
             _, _, _, config = build_method(other)
-        except UserError:
-            return None
-        store = ResultStore(spec.runs_dir)
-        record = store.get(method, spec.dataset, config_hash(config), spec.seed)
-        if record is None or record.status != "complete" or not record.checkpoint:
+            store = ResultStore(spec.runs_dir)
+            record = store.get(method, spec.dataset, config_hash(config), spec.seed)
+            if record is None or record.status != "complete" or not record.checkpoint:
+                return None
+            record.verified_checkpoint()
+        except (UserError, DataError):
             return None
         return store.record_path(spec.dataset, method, record.config_hash, spec.seed)
+
+    def find(method: str, *, train_lengths: Sequence[int], windows: Optional[str] = None) -> Optional[Path]:
+        found = look(method, train_lengths, windows) if dist_info()[0] == 0 else None
+        found = broadcast_from_rank0(None if found is None else str(found))
+        return None if found is None else Path(found)
 
     return find
 
@@ -165,6 +174,8 @@ def build_method(spec: RunConfig, data: Optional[dict[str, Any]] = None) -> tupl
         "train_lengths": list(context.train_lengths),
         "windows": spec.windows.value,
     }
+    if method.recipe_version:
+        config["recipe_version"] = method.recipe_version
     if not method.needs_training:  # nothing is trained: only the options (and the data) shape the result
         config = {k: config[k] for k in ("method", "dataset", "options")}
     config["data"] = data if data is not None else data_identity(spec, preset, method.needs_training)

@@ -92,14 +92,15 @@ def _restart_hint() -> Iterator[None]:
 
 
 class _EpochOrder:
-    """The deterministic sample order of one epoch: a permutation seeded by (seed, stage, epoch),
-    sliced per rank, so a resumed run replays exactly the batches it had not seen."""
+    """The deterministic sample order of one epoch: a permutation seeded by (seed, stage's order
+    key, epoch), sliced per rank, so a resumed run replays exactly the batches it had not seen.
+    The key is the stage's name unless its task names another (``TrainTask.order_key``)."""
 
-    def __init__(self, size: int, seed: int, stage: str, rank: int, world: int) -> None:
-        self.size, self.seed, self.stage, self.rank, self.world = size, seed, stage, rank, world
+    def __init__(self, size: int, seed: int, key: str, rank: int, world: int) -> None:
+        self.size, self.seed, self.key, self.rank, self.world = size, seed, key, rank, world
 
     def indices(self, epoch: int) -> list[int]:
-        stage_key = sum(ord(c) * 31**i for i, c in enumerate(self.stage)) % 2**31
+        stage_key = sum(ord(c) * 31**i for i, c in enumerate(self.key)) % 2**31
         generator = torch.Generator().manual_seed(self.seed * 1_000_003 + stage_key * 1009 + epoch)
         order = torch.randperm(self.size, generator=generator).tolist()
         per_rank = len(order) // self.world  # equal shares: every rank takes the same number of steps
@@ -201,7 +202,7 @@ class _StageModel:
 class EpochTrainer:
     """Trains ``TrainTask``s under one preset, writing checkpoints and logs into ``run_dir``.
 
-    Implements the ``Trainer`` protocol (``plan``, ``fit``, ``log``, ``log_rows``,
+    Implements the ``Trainer`` protocol (``plan``, ``fit``, ``adopt``, ``log``, ``log_rows``,
     ``default_epochs``); ``rank``, ``timings``, ``final_checkpoint`` and ``training_record`` are for
     the runner and tests, not for methods.
 

@@ -107,7 +107,7 @@ def updates_text(record: RunRecord) -> str:
         text += " (the student starts from the teacher's weights, so it deploys the teacher's updates too)"
     adopted = [n for n, m in models.items() if any(s.get("adopted_from") for s in m.get("stages") or [])]
     if adopted:  # IT's full-length model, DTO's teacher: Ori's model, counted where it was trained
-        text += f" ({', '.join(adopted)} taken from Ori's record of the same config, its updates counted there too)"
+        text += f" ({', '.join(adopted)} taken from an Ori record, its updates counted there too)"
     return text
 
 
@@ -118,7 +118,9 @@ def _count_text(count: float) -> str:
 
 def cost_text(records: Sequence[RunRecord]) -> str:
     """Training samples and training time of one row's runs (one dataset), per seed: each run's sum
-    over its models (deployed and auxiliary: what the row cost to train), mean over the runs:
+    over its models (deployed and auxiliary: what the row cost to train; a model taken from an Ori
+    record, IT's full-length model or DTO's teacher, counts with that run's samples and time, which
+    Ori's row counts too), mean over the runs:
     ``2.05 M samples, 2.7 h (mean of 3 seeds)``. The time is wall-clock seconds on whatever machines
     trained each run (``record.training["models"][m]["seconds"]``, summed over resumed processes),
     so it compares rows only where they ran on like machines. Empty when no run recorded it."""
