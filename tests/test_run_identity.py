@@ -86,19 +86,15 @@ def test_options_preset_and_seedless_identity() -> None:
 
 
 def test_the_runners_record_finder_finds_the_matching_ori_run(tmp_path) -> None:
-    """DTO's teacher lookup: a complete Ori run of the same data, preset and seed is found; another
-    seed or other training lengths are not."""
-    from lengthbench.engine.records import ResultStore, RunRecord
+    """IT's and DTO's lookup of Ori's model: a complete Ori run of the same data, preset and seed
+    whose checkpoint verifies is found; another seed or other training lengths are not."""
     from lengthbench.engine.runner import record_finder
+    from tests.helpers_ori import write_ori_record
 
-    ori = RunConfig.parse("ori", "sim-av2", preset="smoke", runs_dir=str(tmp_path))
-    _, dataset, _, config = build_method(ori)
-    store = ResultStore(tmp_path)
-    store.save(RunRecord(method="ori", dataset="sim-av2", protocol={}, config=config, seed=0,
-                         metrics={50: {"minFDE_6": 1.0}}, checkpoint="model.pt", checkpoint_sha256="0" * 64))
-    lengths = dataset.protocol.lengths
+    path = write_ori_record(tmp_path)  # sim-av2, --preset smoke, seed 0
+    lengths = DATASETS.get("sim-av2").protocol.lengths
     find = record_finder(RunConfig.parse("dto", "sim-av2", preset="smoke", runs_dir=str(tmp_path)))
-    assert find("ori", train_lengths=lengths) == store.record_path("sim-av2", "ori", config_hash(config), 0)
+    assert find("ori", train_lengths=lengths) == path
     assert find("ori", train_lengths=lengths[-2:]) is None
     other_seed = record_finder(RunConfig.parse("dto", "sim-av2", preset="smoke", seed=1, runs_dir=str(tmp_path)))
     assert other_seed("ori", train_lengths=lengths) is None
