@@ -142,7 +142,10 @@ def fit_as_ori(stage: str, model: nn.Module, data: Any, trainer: Trainer, contex
     initialisation) for a trained one to be Ori's model.
     """
     choice = str(record).strip()
-    path = Path(choice) if choice not in ("", "auto") else find_ori_record(context) if choice == "auto" else None
+    if choice == "auto":
+        path = find_ori_record(context)
+    else:
+        path = Path(choice) if choice else None
     if choice == "auto" and path is None:
         where = "in this runs folder" if context.find_record is not None else "(no runs folder to look in)"
         trainer.log(f"[{stage}] no complete Ori record of this config and seed {where}; training it as Ori")

@@ -20,10 +20,10 @@ from lengthbench.core.method import MethodContext
 from lengthbench.core.presets import PRESETS
 from lengthbench.core.protocol import AV2, TruncationProtocol
 from lengthbench.core.registry import DATASETS, METHODS
-from lengthbench.engine.checkpoint import CHECKPOINT_VERSION, atomic_torch_save
-from lengthbench.engine.records import ResultStore, RunRecord, file_sha256
+from lengthbench.engine.records import ResultStore
 from lengthbench.engine.runner import TrainData
 from lengthbench.engine.trainer import EpochTrainer
+from tests.helpers_ori import save_ori_record
 from tests.tiny_models import TINY_DEMO
 
 TINY_PROTOCOL = TruncationProtocol(name="av2", hz=10, step=2, t_obs=8, t_fut=6, lengths=(2, 4, 6, 8))
@@ -131,14 +131,8 @@ def _ori_record(store: ResultStore, context: MethodContext) -> tuple[object, obj
     """A complete Ori record (with its checkpoint) in ``store``: (the Ori method, the record path)."""
     torch.manual_seed(3)
     ori = METHODS.get("ori")(context)
-    config, hash_ = {"method": "ori", "stands_for": "the config the runner would build"}, "0123456789ab"
-    checkpoint = store.run_dir("sim-av2", "ori", hash_, 0) / "model.pt"
-    atomic_torch_save({"checkpoint_version": CHECKPOINT_VERSION, "method": "ori", "config_hash": hash_,
-                       "modules": ori.state_dict()}, checkpoint)
-    store.save(RunRecord(method="ori", dataset="sim-av2", protocol={}, config=config, seed=0,
-                         metrics={8: {"minADE_6": 1.0}}, config_hash=hash_, checkpoint="model.pt",
-                         checkpoint_sha256=file_sha256(checkpoint)))
-    return ori, store.record_path("sim-av2", "ori", hash_, 0)
+    config = {"method": "ori", "stands_for": "the config the runner would build"}
+    return ori, save_ori_record(store, config, "0123456789ab", ori.state_dict(), 8)
 
 
 def _teacher_run(dto: DTO, path, lines: list):
@@ -179,6 +173,21 @@ def test_teacher_record_auto_asks_the_context_and_takes_only_an_equivalent_recor
     assert (adopted["adopted_from"], adopted["loaded"], adopted["updates"]) == (str(path), True, 0)
     teacher = zip(ori.backbone.state_dict().values(), explicit.teacher.state_dict().values(), strict=True)
     assert all(torch.equal(a, b) for a, b in teacher)
+
+
+def test_a_refused_record_leaves_the_teacher_at_oris_initialisation(context, tmp_path) -> None:
+    """``auto`` loads a record before it can judge it; refused, the teacher trains from its own
+    initialisation, exactly as with ``teacher_record=`` (empty), not from the record's weights."""
+    store = ResultStore(tmp_path / "runs")
+    _, path = _ori_record(store, context)  # no training counts: refused
+    teachers = []
+    for choice, finder in (("auto", lambda method, **kw: path), ("", None)):
+        torch.manual_seed(0)
+        dto = DTO(dataclasses.replace(context, options={"teacher_record": choice}, find_record=finder))
+        run, plan, data = _teacher_run(dto, tmp_path / (choice or "empty"), [])
+        dto.fit_teacher(data, run, plan)
+        teachers.append(dto.teacher.state_dict())
+    assert all(torch.equal(teachers[0][key], teachers[1][key]) for key in teachers[1])
 
 
 def test_a_named_teacher_record_that_cannot_be_used_is_an_error(context, tmp_path) -> None:
