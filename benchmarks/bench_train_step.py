@@ -11,9 +11,9 @@ by side:
   encoding computed once and shared, + PKD;
 - ``naive``: the same 5 prediction losses as 5 separate backbone passes (no PKD), what stacking saves.
 
-Target: tapd / ori ≤ 3.5 per batch (the naive cost is 5 passes). ``LENGTHBENCH_BENCH_PRESET``
-picks the preset (default ``quick``: small DeMo, batch 32) and ``LENGTHBENCH_BENCH_BATCH`` overrides
-its batch size.
+Target: tapd / ori ≤ 3 per batch (issue 15; an earlier issue's was 3.5; the naive cost is 5 passes).
+``LENGTHBENCH_BENCH_PRESET`` picks the preset (default ``quick``: small DeMo, batch 16) and
+``LENGTHBENCH_BENCH_BATCH`` overrides its batch size.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from lengthbench.core.presets import get_preset
 from lengthbench.engine.runner import build_method
 from tapd.schedule import alpha_schedule
 
-TARGET = 3.5
+TARGET = 3.0
 PRESET = os.environ.get("LENGTHBENCH_BENCH_PRESET", "quick")
 BATCH = int(os.environ.get("LENGTHBENCH_BENCH_BATCH", "0")) or get_preset(PRESET).batch_size
 
