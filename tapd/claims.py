@@ -54,67 +54,89 @@ def schedules_compared(groups, with_tbm: str, without: str) -> str:
             f"TaPD-OAF's {forecaster_schedule(groups[without])}, so the difference includes the fine-tuning stage")
 
 
+def protocol_of(inputs: ClaimInputs, methods) -> tuple[tuple[int, ...], int]:
+    """``(lengths, t_obs)`` the claims' methods were evaluated under (any group's where none of them
+    has records); a user error if they differ."""
+    from lengthbench.core.errors import UserError
+
+    seen = {m: (tuple(g.standard_lengths), int(g.t_obs)) for m, g in inputs.groups.items()
+            if m in methods or not any(x in inputs.groups for x in methods)}
+    if len(set(seen.values())) > 1:
+        raise UserError(f"claims on {inputs.dataset}: the methods' records have different protocols ("
+                        + "; ".join(f"{m}: lengths {'/'.join(map(str, p[0]))}, t_obs {p[1]}" for m, p in seen.items())
+                        + "); score them on one protocol (lengthbench eval --lengths ...)")
+    return next(iter(seen.values()))
+
+
+CLAIM_METHODS = ("ori", "it", "tapd-ps", "tapd-oaf", "tapd")
+
+
 @register_claims("tapd")
 def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
-    values = SeedValues(inputs)
-    some = next(iter(inputs.groups.values()), None)
-    if some is None:
+    if not inputs.groups:
         return []
-    lengths = some.standard_lengths
-    short, full = min(lengths), some.t_obs
+    lengths, full = protocol_of(inputs, CLAIM_METHODS)
+    short = min(lengths)
+    everywhere, ends, shortest = (SeedValues(inputs).needing(x) for x in (lengths, (short, full), (short,)))
     m, unit = inputs.metric, metric_unit(inputs.metric)
     results: list[ClaimResult] = []
 
-    def untestable(claim: str, quantity: str, methods) -> bool:
+    def untestable(values: SeedValues, claim: str, quantity: str, methods) -> bool:
         row = values.not_run(claim, quantity, methods)
         if row is not None:
             results.append(row)
         return row is not None
 
-    def welch_claim(claim: str, quantity: str, methods, a, b, detail: str = "Welch over seeds") -> None:
-        if untestable(claim, quantity, methods):
+    def welch_claim(values: SeedValues, claim: str, quantity: str, methods, a, b,
+                    detail: str = "Welch over seeds") -> None:
+        if untestable(values, claim, quantity, methods):
             return
-        estimate, low, high = welch_interval(a(), b())
+        estimate, low, high = welch_interval(a(values), b(values))
+        outcome, repeated = values.judged(verdict(low, high), methods)
         seeds = "/".join(str(values.seeds(x)) for x in methods)
-        results.append(ClaimResult(claim, quantity, estimate, low, high, verdict(low, high),
-                                   f"{detail}, {seeds} seeds{spread_note(low, high)}"))
+        results.append(ClaimResult(claim, quantity, estimate, low, high, outcome,
+                                   f"{detail}, {seeds} seeds{spread_note(low, high)}{repeated}"))
 
-    def over_lengths(method: str) -> np.ndarray:
+    def over_lengths(values: SeedValues, method: str) -> np.ndarray:
         return np.mean([values.at(method, n) for n in lengths], axis=0)
 
     def gap(method: str) -> np.ndarray:
         """``[seeds]`` each model's own short − full difference (its two lengths paired)."""
-        return values.at(method, short) - values.at(method, full)
+        return ends.at(method, short) - ends.at(method, full)
 
     claim, quantity = "Ori degrades as history shortens", f"Ori {m}({short}) − Ori({full}){unit}"
-    if not untestable(claim, quantity, ["ori"]):
+    if not untestable(ends, claim, quantity, ["ori"]):
         est, low, high = paired_interval(gap("ori"))
-        results.append(ClaimResult(claim, quantity, est, low, high, verdict(low, high),
-                                   f"paired over {values.seeds('ori')} seeds (one model, two lengths)"
-                                   f"{spread_note(low, high)}"))
-    welch_claim("IT recovers the short lengths", f"Ori {m}({short}) − IT({short}){unit}", ["ori", "it"],
-                lambda: values.at("ori", short), lambda: values.at("it", short))
-    welch_claim("Parameter sharing beats IT", f"IT − TaPD-PS, {m} averaged over {len(lengths)} lengths{unit}",
-                ["it", "tapd-ps"], lambda: over_lengths("it"), lambda: over_lengths("tapd-ps"))
-    welch_claim("PKD helps", f"TaPD-PS − TaPD-OAF, {m} averaged over {len(lengths)} lengths{unit}",
-                ["tapd-ps", "tapd-oaf"], lambda: over_lengths("tapd-ps"), lambda: over_lengths("tapd-oaf"))
+        outcome, repeated = ends.judged(verdict(low, high), ["ori"])
+        results.append(ClaimResult(claim, quantity, est, low, high, outcome,
+                                   f"paired over {ends.seeds('ori')} seeds (one model, two lengths)"
+                                   f"{spread_note(low, high)}{repeated}"))
+    welch_claim(shortest, "IT recovers the short lengths", f"Ori {m}({short}) − IT({short}){unit}", ["ori", "it"],
+                lambda v: v.at("ori", short), lambda v: v.at("it", short))
+    welch_claim(everywhere, "Parameter sharing beats IT",
+                f"IT − TaPD-PS, {m} averaged over {len(lengths)} lengths{unit}", ["it", "tapd-ps"],
+                lambda v: over_lengths(v, "it"), lambda v: over_lengths(v, "tapd-ps"))
+    welch_claim(everywhere, "PKD helps", f"TaPD-PS − TaPD-OAF, {m} averaged over {len(lengths)} lengths{unit}",
+                ["tapd-ps", "tapd-oaf"], lambda v: over_lengths(v, "tapd-ps"), lambda v: over_lengths(v, "tapd-oaf"))
 
     # Two parts: PKD's gain is larger at the shortest length than at the full one, and it is a gain
     # there at all (a PKD that hurts at the full length and does nothing short would pass the first).
     claim = "PKD helps most at short lengths"
     quantity = f"PKD's gain at {short} minus at {full}: (PS − OAF)({short}) − (PS − OAF)({full}){unit}"
-    if not untestable(claim, quantity, ["tapd-ps", "tapd-oaf"]):
+    pkd = ["tapd-ps", "tapd-oaf"]
+    if not untestable(ends, claim, quantity, pkd):
         estimate, low, high = welch_interval(gap("tapd-ps"), gap("tapd-oaf"))
-        g_est, g_low, g_high = welch_interval(values.at("tapd-ps", short), values.at("tapd-oaf", short))
+        g_est, g_low, g_high = welch_interval(ends.at("tapd-ps", short), ends.at("tapd-oaf", short))
         gain_verdict = verdict(g_low, g_high)
-        seeds = f"{values.seeds('tapd-ps')}/{values.seeds('tapd-oaf')} seeds"
+        outcome, repeated = ends.judged(combined_verdict(verdict(low, high), gain_verdict), pkd)
+        seeds = f"{ends.seeds('tapd-ps')}/{ends.seeds('tapd-oaf')} seeds"
         results.append(ClaimResult(
-            claim, quantity, estimate, low, high, combined_verdict(verdict(low, high), gain_verdict),
+            claim, quantity, estimate, low, high, outcome,
             f"Welch over seeds of each model's own {short} − {full} difference, {seeds}; and the gain at {short}, "
             f"PS − OAF = {g_est:+.3f} [{g_low:+.3f}, {g_high:+.3f}] ({gain_verdict}"
-            f"{spread_note(g_low, g_high)}): both must hold{spread_note(low, high)}"))
-    welch_claim("TBM helps at short lengths", f"TaPD-OAF {m}({short}) − TaPD({short}){unit}", ["tapd-oaf", "tapd"],
-                lambda: values.at("tapd-oaf", short), lambda: values.at("tapd", short),
+            f"{spread_note(g_low, g_high)}): both must hold{spread_note(low, high)}{repeated}"))
+    welch_claim(shortest, "TBM helps at short lengths", f"TaPD-OAF {m}({short}) − TaPD({short}){unit}",
+                ["tapd-oaf", "tapd"], lambda v: v.at("tapd-oaf", short), lambda v: v.at("tapd", short),
                 detail="Welch over seeds; " + schedules_compared(inputs.groups, "tapd", "tapd-oaf"))
 
     # Closing at least 70 % of Ori's gap, 1 − gap_TaPD / gap_Ori ≥ 0.7 with gap_Ori > 0, is
@@ -124,12 +146,12 @@ def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
     claim = f"TaPD closes at least {CLOSED_SHARE:.0%} of Ori's {short}-vs-{full} gap"
     quantity = (f"{1 - CLOSED_SHARE:.1f}·[Ori({short}) − Ori({full})] − [TaPD({short}) − TaPD({full})]{unit} "
                 f"(> 0 iff TaPD's gap is under {1 - CLOSED_SHARE:.0%} of Ori's)")
-    if not untestable(claim, quantity, ["ori", "tapd"]):
+    if not untestable(ends, claim, quantity, ["ori", "tapd"]):
         ori_gap, tapd_gap = gap("ori"), gap("tapd")
         estimate, low, high = welch_interval((1 - CLOSED_SHARE) * ori_gap, tapd_gap)
         _, gap_low, gap_high = paired_interval(ori_gap)
         gap_verdict, share_verdict = verdict(gap_low, gap_high), verdict(low, high)
-        seeds = f"{values.seeds('ori')}/{values.seeds('tapd')} seeds"
+        seeds = f"{ends.seeds('ori')}/{ends.seeds('tapd')} seeds"
         ori_mean, tapd_mean = float(ori_gap.mean()), float(tapd_gap.mean())
         at_means = (f"gap closed at the seed means {1 - tapd_mean / ori_mean:.0%} ({ori_mean:.3f} → {tapd_mean:.3f})"
                     if ori_mean > 0 else f"Ori's gap at the seed means is {ori_mean:+.3f}: nothing to close")
@@ -140,6 +162,7 @@ def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
             outcome, why = NOT_SHOWN, f"Ori is better with the short history, {gap_interval}: no gap to close"
         else:
             outcome, why = NOT_SHOWN, f"Ori's gap is not shown ({gap_interval}), so a share of it is not either"
+        outcome, repeated = ends.judged(outcome, ["ori", "tapd"])
         results.append(ClaimResult(claim, quantity, estimate, low, high, outcome,
-                                   f"Welch over seeds, {seeds}; {at_means}; {why}{spread_note(low, high)}"))
+                                   f"Welch over seeds, {seeds}; {at_means}; {why}{spread_note(low, high)}{repeated}"))
     return results

@@ -173,3 +173,77 @@ def test_the_caption_names_the_split_and_the_samples_scored() -> None:
     assert scored_on([record("test", 5000.0), record("test", 5000.0)]) == "test (5000 samples)"
     assert scored_on([record(None, 500.0), record("test", 5000.0)]) == "test (5000 samples) + val (500 samples)"
     assert scored_on([]) == "no records"
+
+
+def _rows(groups, **inputs) -> dict:
+    return {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", groups, "minFDE_6", **inputs))}
+
+
+def test_a_seed_without_the_metric_at_a_length_is_left_out_of_the_claims_that_read_that_length() -> None:
+    """A record lacking minFDE_6 at 30 steps no longer crashes the claims (KeyError before): the
+    claims averaged over every length leave that seed out and say so; those at 10 and 50 keep it."""
+    groups = {"ori": _group(_sloped(5.0, 0.02)), "it": _group(_flat(4.9)), "tapd-ps": _group(_sloped(4.7, 0.004))}
+    del groups["it"].records[2].metrics[30]
+    rows = _rows(groups)
+    assert rows["Parameter sharing beats IT"].verdict == "confirmed"
+    assert "2/3 seeds" in rows["Parameter sharing beats IT"].detail
+    assert "3/3 seeds" in rows["IT recovers the short lengths"].detail
+    del groups["it"].records[1].metrics[30]
+    row = _rows(groups)["Parameter sharing beats IT"]
+    assert row.verdict == "too few seeds"
+    assert "it (1 seed; seeds 1, 2 lack minFDE_6 at 10/20/30/40/50)" in row.detail, row.detail
+
+
+def test_two_seeds_with_identical_values_show_nothing_even_beside_a_spread_group() -> None:
+    """IT's three seeds identical (a seed that changed nothing) against Ori's spread seeds: Welch
+    alone would confirm IT's recovery; one seed's evidence counted three times shows nothing. Two of
+    three identical (a copied record) likewise."""
+    groups = {"ori": _group({n: [1.33, 1.34, 1.35] for n in LENGTHS}), "it": _group({n: [1.20] * 3 for n in LENGTHS})}
+    row = _rows(groups)["IT recovers the short lengths"]
+    assert row.low > 0 and row.verdict == "not shown"
+    assert "it: two seeds with identical values" in row.detail, row.detail
+    groups["it"] = _group({n: [1.20, 1.20, 1.22] for n in LENGTHS})
+    assert _rows(groups)["IT recovers the short lengths"].verdict == "not shown"
+    groups["it"] = _group({n: [1.19, 1.20, 1.21] for n in LENGTHS})
+    assert _rows(groups)["IT recovers the short lengths"].verdict == "confirmed"
+
+
+def test_methods_scored_on_different_scenes_are_not_compared() -> None:
+    groups = {"ori": _group(_sloped(5.0, 0.02)), "it": _group(_flat(4.9))}
+    rows = _rows(groups, scored_on={"ori": "test (5000 samples)", "it": "val (500 samples)"})
+    row = rows["IT recovers the short lengths"]
+    assert row.verdict == "not comparable" and "ori test (5000 samples); it val (500 samples)" in row.detail
+    assert rows["Ori degrades as history shortens"].verdict == "confirmed"  # one method: nothing to mix
+    mixed = _rows(groups, scored_on={"ori": "test (5000 samples) + val (500 samples)"})
+    assert mixed["Ori degrades as history shortens"].verdict == "not comparable"
+    same = _rows(groups, scored_on={"ori": "test (5000 samples)", "it": "test (5000 samples)"})
+    assert same["IT recovers the short lengths"].verdict == "confirmed"
+
+
+def test_methods_evaluated_under_different_protocols_are_a_user_error() -> None:
+    from lengthbench.core.errors import UserError
+
+    groups = {"ori": _group(_sloped(5.0, 0.02)), "it": _group(_flat(4.9))}
+    groups["it"].standard_lengths = (5, 10, 15, 20)
+    groups["it"].t_obs = 20
+    with pytest.raises(UserError, match="different protocols.*ori: lengths 10/20/30/40/50, t_obs 50.*it: lengths "
+                                        "5/10/15/20, t_obs 20"):
+        tapd_claims(ClaimInputs("sim-av2", groups, "minFDE_6"))
+
+
+def test_the_rendered_claims_state_that_no_multiplicity_correction_is_applied() -> None:
+    results = tapd_claims(ClaimInputs("sim-av2", {"ori": _group(_sloped(5.0, 0.02))}, "minFDE_6"))
+    text = render_claims(results, "md", "caption")
+    assert len(results) == 7
+    assert text.rstrip().endswith("confirmed with at most 2.5% chance, so across these 7 claims up to 16% for "
+                                  "at least one."), text
+
+
+def test_the_caption_names_each_method_s_forecaster_updates() -> None:
+    from lengthbench.cli.claims import forecaster_updates
+
+    group = _group(_flat(4.9))
+    assert forecaster_updates(group) == "no training"
+    for record, updates in zip(group.records, (32000, 32000, 64000)):
+        record.training = {"target_updates": updates}
+    assert forecaster_updates(group) == "U 32000–64000"

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from lengthbench.cli.options import add_setup_filters
 
-__all__ = ["add_parser", "command"]
+__all__ = ["add_parser", "command", "forecaster_updates"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -22,6 +22,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", default=None, help="folder to write claims.<format> into (default: print)")
     add_setup_filters(parser)
     parser.set_defaults(func=command)
+
+
+def forecaster_updates(group) -> str:
+    """``U 32000`` (the updates each seed's deployed forecaster got, ``training.target_updates``;
+    ``U 32000–64000`` where seeds differ, ``no training`` for a method that trains nothing)."""
+    updates = sorted({int(u) for r in group.records
+                      if (u := (getattr(r, "training", None) or {}).get("target_updates")) is not None})
+    if not updates:
+        return "no training"
+    return f"U {updates[0]}" + (f"–{updates[-1]}" if len(updates) > 1 else "")
 
 
 def command(args: argparse.Namespace) -> int:
@@ -64,10 +74,13 @@ def command(args: argparse.Namespace) -> int:
     setups = setups_in(records)
     groups = [g for g in group_records(records, store) if on_demo_with_default_lengths(g)]
     chosen = {g.method: g for g in choose_configs(groups, lambda g: g.method, notes)}
-    results = CLAIM_SETS[args.paper](ClaimInputs(dataset=args.dataset, groups=chosen, metric=metric))
+    scenes = {m: scored_on(g.records) for m, g in chosen.items()}
+    results = CLAIM_SETS[args.paper](ClaimInputs(dataset=args.dataset, groups=chosen, metric=metric,
+                                                 scored_on=scenes))
     caption = (f"{args.paper} claims on {args.dataset}, {metric}, setup {setups[0] if setups else '?'}, "
                f"scored on {scored_on([r for g in chosen.values() for r in g.records])}, records in {store.root} "
-               f"(seeds per method: {', '.join(f'{m} {len(g.records)}' for m, g in sorted(chosen.items()))})")
+               f"(seeds per method, with the updates of its deployed forecaster: "
+               f"{', '.join(f'{m} {len(g.records)} ({forecaster_updates(g)})' for m, g in sorted(chosen.items()))})")
     text = render_claims(results, args.format, caption)
     if notes and args.format == "md":
         text += "\n" + "\n".join(f"- {note}" for note in notes) + "\n"

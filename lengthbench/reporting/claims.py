@@ -9,7 +9,13 @@ and training setup into ``ClaimResult``s: the quantity the claim is about (e.g. 
 - ``not shown``: it contains the threshold (the seeds cannot tell), or it has no width (the seeds
   gave identical values: one seed's worth of evidence, whatever its estimate);
 - ``not run``: a method it needs has no record of this setup; ``too few seeds``: each has one at
-  least, one of them fewer than 2 (named in the detail).
+  least, one of them fewer than 2 (named in the detail); a seed counts for a claim only when its
+  record has the metric at every length the claim reads (the seeds that lack it are named);
+- ``not comparable``: the methods were scored on different splits or scene sets
+  (``ClaimInputs.scored_on``), so their difference is not one of models.
+
+Seeds of one method with identical values at every length the claim reads (a copied record, a seed
+that changed nothing) make the verdict ``not shown``: they are one seed's evidence counted twice.
 
 A claim with two parts (PKD helps *most at short lengths*: a larger gain at the shortest length
 than at the full one, and a gain there at all) is confirmed only when every part is, refuted when
@@ -18,8 +24,9 @@ one part is (``combined_verdict``).
 Intervals: the same model at two lengths is a per-seed paired difference (t interval over the
 seeds); two methods are independent samples of seeds (Welch). A claim about a share ("closes
 70 % of the gap") is tested in its linear form (see ``tapd.claims``), which keeps each model's
-own lengths paired, and only where the gap itself is shown. With 3 seeds and 7 claims, no
-multiplicity correction is applied: each verdict is at its own 95 %.
+own lengths paired, and only where the gap itself is shown. No multiplicity correction is applied:
+each verdict is at its own 95 % (a false ``confirmed`` has at most a 2.5 % chance per claim, so up to
+1 − 0.975^N over N claims, ≈ 16 % for TaPD's 7); the rendered table says so under its rows.
 
 ``lengthbench claims --dataset D [--preset P] [--budget B]`` prints them (Markdown) or writes
 ``claims.md`` / ``claims.csv`` (``--out DIR``), e.g. into ``leaderboards/<dataset>/``.
@@ -30,8 +37,8 @@ from __future__ import annotations
 import csv
 import io
 import math
-from dataclasses import dataclass
-from typing import Callable, Optional, Sequence
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -43,6 +50,7 @@ __all__ = ["ClaimResult", "ClaimInputs", "CLAIM_SETS", "register_claims", "SeedV
 
 LEVEL = 0.95
 CONFIRMED, REFUTED, NOT_SHOWN, NOT_RUN, TOO_FEW = "confirmed", "refuted", "not shown", "not run", "too few seeds"
+NOT_COMPARABLE = "not comparable"
 
 
 @dataclass(frozen=True)
@@ -61,11 +69,14 @@ class ClaimResult:
 
 @dataclass(frozen=True)
 class ClaimInputs:
-    """The run groups of one dataset and setup (one group per method: the one with most seeds)."""
+    """The run groups of one dataset and setup (one group per method: the one with most seeds) and,
+    per method, the split and scene count its records were scored on (``results.scored_on``; a
+    method not in it is not checked)."""
 
     dataset: str
     groups: dict[str, RunGroup]
     metric: str
+    scored_on: Mapping[str, str] = field(default_factory=dict)
 
 
 ClaimSet = Callable[[ClaimInputs], list[ClaimResult]]
@@ -80,32 +91,81 @@ def register_claims(name: str) -> Callable[[ClaimSet], ClaimSet]:
 
 
 class SeedValues:
-    """Per-seed metric values of the methods in a ``ClaimInputs``."""
+    """Per-seed metric values of the methods in a ``ClaimInputs``, restricted to the seeds whose
+    records have the metric at every length in ``lengths`` (the lengths one claim reads;
+    ``needing`` makes that view)."""
 
-    def __init__(self, inputs: ClaimInputs) -> None:
+    def __init__(self, inputs: ClaimInputs, lengths: Sequence[int] = ()) -> None:
         self.inputs = inputs
+        self.lengths = tuple(lengths)
+
+    def needing(self, lengths: Sequence[int]) -> "SeedValues":
+        """The same records, counting only the seeds that have the metric at each of ``lengths``."""
+        return SeedValues(self.inputs, lengths)
+
+    def _has_all(self, record) -> bool:
+        return all(self.inputs.metric in record.metrics.get(n, {}) for n in self.lengths)
+
+    def _records(self, method: str) -> list:
+        group = self.inputs.groups.get(method)
+        return [r for r in group.records if self._has_all(r)] if group else []
+
+    def lacking(self, method: str) -> list:
+        """The seeds of ``method`` whose record lacks the metric at one of the lengths."""
+        group = self.inputs.groups.get(method)
+        return [getattr(r, "seed", i) for i, r in enumerate(group.records) if not self._has_all(r)] if group else []
 
     def seeds(self, method: str) -> int:
-        group = self.inputs.groups.get(method)
-        return len(group.records) if group else 0
+        return len(self._records(method))
 
     def at(self, method: str, length: int) -> np.ndarray:
         """``[seeds]`` the metric of ``method`` at ``length`` (seed order)."""
-        group = self.inputs.groups[method]
-        return np.asarray([r.metrics[length][self.inputs.metric] for r in group.records], dtype=np.float64)
+        return np.asarray([r.metrics[length][self.inputs.metric] for r in self._records(method)], dtype=np.float64)
 
     def missing(self, methods: Sequence[str]) -> Optional[str]:
-        """None when every method has ≥ 2 seeds, else what is missing."""
-        short = [f"{m} ({self.seeds(m)} seed{'s' if self.seeds(m) != 1 else ''})" for m in methods
-                 if self.seeds(m) < 2]
+        """None when every method has ≥ 2 usable seeds, else what is missing."""
+        def one(m: str) -> str:
+            lacking = self.lacking(m)
+            lacks = (f"; seed{'s' if len(lacking) > 1 else ''} {', '.join(map(str, lacking))} "
+                     f"lack{'s' if len(lacking) == 1 else ''} {self.inputs.metric} at "
+                     f"{'/'.join(map(str, self.lengths))}") if lacking else ""
+            return f"{m} ({self.seeds(m)} seed{'s' if self.seeds(m) != 1 else ''}{lacks})"
+        short = [one(m) for m in methods if self.seeds(m) < 2]
         return f"needs ≥ 2 seeds of {', '.join(short)}" if short else None
 
-    def not_run(self, claim: str, quantity: str, methods: Sequence[str]) -> Optional["ClaimResult"]:
-        """The row of a claim its records cannot test (``not run`` / ``too few seeds``), or None."""
-        why = self.missing(methods)
-        if why is None:
+    def scenes_differ(self, methods: Sequence[str]) -> Optional[str]:
+        """None when the methods were scored on one split and scene set, else what each was."""
+        scored = {m: self.inputs.scored_on[m] for m in methods if m in self.inputs.scored_on}
+        if len(set(scored.values())) <= 1 and not any(" + " in v for v in scored.values()):
             return None
-        return not_run(claim, quantity, why, NOT_RUN if any(self.seeds(m) == 0 for m in methods) else TOO_FEW)
+        return ("scored on different scenes: " + "; ".join(f"{m} {v}" for m, v in scored.items())
+                + " (score them on one split: lengthbench eval --runs-dir SRC --split test --into DST)")
+
+    def not_run(self, claim: str, quantity: str, methods: Sequence[str]) -> Optional["ClaimResult"]:
+        """The row of a claim its records cannot test (``not run`` / ``too few seeds`` /
+        ``not comparable``), or None."""
+        why = self.missing(methods)
+        if why is not None:
+            absent = any(m not in self.inputs.groups for m in methods)
+            return not_run(claim, quantity, why, NOT_RUN if absent else TOO_FEW)
+        differ = self.scenes_differ(methods)
+        return not_run(claim, quantity, differ, NOT_COMPARABLE) if differ else None
+
+    def repeated(self, methods: Sequence[str]) -> str:
+        """The note (``""`` when none) naming the methods two of whose seeds have identical values at
+        every length the claim reads: one seed's evidence counted twice, so nothing is shown."""
+        names = []
+        for m in methods:
+            rows = [tuple(r.metrics[n][self.inputs.metric] for n in self.lengths) for r in self._records(m)]
+            if len(set(rows)) < len(rows):
+                names.append(m)
+        return (f"; {', '.join(names)}: two seeds with identical values (a copied record or a seed that changed "
+                f"nothing?), so nothing is shown") if names else ""
+
+    def judged(self, outcome: str, methods: Sequence[str]) -> tuple[str, str]:
+        """``(verdict, note)``: ``outcome`` unless seeds repeat (then ``not shown`` and why)."""
+        note = self.repeated(methods)
+        return (NOT_SHOWN, note) if note else (outcome, "")
 
 
 def paired_interval(diffs: np.ndarray, level: float = LEVEL) -> tuple[float, float, float]:
@@ -174,4 +234,13 @@ def render_claims(results: Sequence[ClaimResult], fmt: str, caption: str) -> str
     for r in results:
         interval = "—" if not math.isfinite(r.low) else f"[{r.low:+.3f}, {r.high:+.3f}]"
         lines.append(f"| {r.claim} | {r.quantity} | {number(r.estimate)} | {interval} | **{r.verdict}** | {r.detail} |")
+    lines += ["", multiplicity_note(len(results))]
     return "\n".join(lines) + "\n"
+
+
+def multiplicity_note(claims: int) -> str:
+    """The line under a claims table: each verdict at its own level, no correction over the claims."""
+    one_sided = (1 - LEVEL) / 2
+    return (f"Each verdict is at its own {LEVEL:.0%} (no multiplicity correction): a claim that does not hold is "
+            f"confirmed with at most {one_sided:.1%} chance, so across these {claims} claims up to "
+            f"{1 - (1 - one_sided) ** claims:.0%} for at least one.")
