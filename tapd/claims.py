@@ -5,6 +5,9 @@ lower is better, so "A beats B" is B − A > 0); ``short`` is the protocol's sho
 on AV2-timed data, 5 on AV1-timed), ``full`` its t_obs. The methods: ``ori`` (trained at the
 full length), ``it`` (one model per length), ``tapd-ps`` (parameter sharing only), ``tapd-oaf``
 (PS + PKD), ``tapd`` (PS + PKD + TBM). Intervals and verdicts: ``lengthbench.reporting.claims``.
+"The short lengths" are read as the shortest one: each claim about them compares errors at
+``short`` (against ``full`` where it is about a gap), not every length below t_obs; the two claims
+averaged over all lengths say so in their quantity.
 
 "TaPD closes at least 70 % of Ori's gap" is the paper's reading (its results section: the minFDE_6
 gap between 10 and 50 steps on Argoverse 2 "is reduced from 0.255 (Ori) to 0.050", i.e. by 80 %;
