@@ -16,10 +16,11 @@ IDS = np.array([f"s{i:03d}" for i in range(200)])
 
 
 def _run(values: dict[int, np.ndarray], seed: int, updates: int, hash_: str, ids: np.ndarray = IDS,
-         split: str = "val-5000", method: str = "ori") -> tuple[RunRecord, PerSample]:
+         split: str = "val-5000", method: str = "ori", lr: float = 4e-3) -> tuple[RunRecord, PerSample]:
     """A scored run: record means and counts from ``values`` ({length: [N]}), its per-sample file."""
     metrics = {n: {"minFDE_6": float(v.mean()), "count": float(v.shape[0])} for n, v in values.items()}
-    record = RunRecord(method=method, dataset="sim-av1", protocol={"name": "av1"}, config={"budget": updates},
+    record = RunRecord(method=method, dataset="sim-av1", protocol={"name": "av1"},
+                       config={"preset": {"epochs": updates // 10, "lr": lr, "eval_batch_size": 64}},
                        seed=seed, metrics=metrics, config_hash=hash_, notes={"eval_split": split},
                        training={"target_updates": updates})
     per_sample = PerSample(ids, {f"{n}/minFDE_6": v for n, v in values.items()}, path=f"{hash_}-s{seed}")
@@ -78,6 +79,12 @@ def test_scenes_are_matched_by_id_not_by_position() -> None:
 @pytest.mark.parametrize("problem, match", [
     ("seeds", "no seed has runs at both budgets"),
     ("updates", "pass the shorter budget as --base"),
+    ("not twice", "4× the base runs' 100: the check compares U with exactly 2U"),
+    ("lr", r"differ in more than the budget \(preset.lr: 0.004 → 0.008\)"),
+    ("two configs on one side", "one budget's runs of different configs"),
+    ("a seed twice", "two doubled runs of seed 0"),
+    ("other scenes", "scored 200 and 200 scenes, 100 of them in common"),
+    ("zero", "relative change is undefined"),
     ("split", "scored split"),
     ("method", "method"),
     ("length", "no minFDE_6 at 5 steps"),
@@ -91,6 +98,20 @@ def test_runs_that_cannot_be_compared_are_refused(problem: str, match: str) -> N
     lengths = [20]
     if problem == "seeds":
         doubled = [_run(values, 1, 200, "bbbbbbbbbbbb")]
+    elif problem == "not twice":
+        doubled = [_run(values, 0, 400, "bbbbbbbbbbbb")]
+    elif problem == "lr":
+        doubled = [_run(values, 0, 200, "bbbbbbbbbbbb", lr=8e-3)]
+    elif problem == "two configs on one side":
+        base.append(_run(values, 1, 100, "cccccccccccc", lr=8e-3))
+        doubled.append(_run(values, 1, 200, "bbbbbbbbbbbb"))
+    elif problem == "a seed twice":
+        doubled.append(_run(values, 0, 200, "dddddddddddd"))
+    elif problem == "other scenes":
+        doubled = [_run(values, 0, 200, "bbbbbbbbbbbb", ids=np.array([f"s{i:03d}" for i in range(100, 300)]))]
+    elif problem == "zero":
+        zeros = {20: np.zeros(200)}
+        base, doubled = [_run(zeros, 0, 100, "aaaaaaaaaaaa")], [_run(zeros, 0, 200, "bbbbbbbbbbbb")]
     elif problem == "updates":
         doubled = [_run(values, 0, 100, "bbbbbbbbbbbb")]
     elif problem == "split":
@@ -123,3 +144,31 @@ def test_command_reads_both_budgets_from_a_runs_root(tmp_path, capsys) -> None:
     assert main(["doubling", "--runs-dir", str(tmp_path / "runs"), "--dataset", "sim-av1", "--base", "cccccccccccc",
                  "--doubled", "bbbbbbbbbbbb"]) == 2
     assert "no complete sim-av1/ori record with config hash cccccccccccc" in capsys.readouterr().err
+
+
+def test_only_the_budget_and_settings_that_do_not_train_may_differ() -> None:
+    """``eval_batch_size`` (and the checkpoint interval) do not change a trained model: allowed."""
+    rng = np.random.default_rng(5)
+    values = {20: rng.uniform(0.3, 1.0, 200)}
+    base, doubled = _run(values, 0, 100, "aaaaaaaaaaaa"), _run(values, 0, 200, "bbbbbbbbbbbb")
+    doubled[0].config["preset"]["eval_batch_size"] = 128
+    assert doubling_check([base], [doubled], lengths=[20]).pairs[0].change == pytest.approx(0.0)
+
+
+def test_a_worse_doubled_run_is_converged_by_the_rule_and_flagged() -> None:
+    rng = np.random.default_rng(6)
+    values = {20: rng.uniform(0.3, 1.0, 200)}
+    base, worse = _run(values, 0, 100, "aaaaaaaaaaaa"), _run({20: values[20] * 1.2}, 0, 200, "bbbbbbbbbbbb")
+    check = doubling_check([base], [worse], lengths=[20])
+    text = render_doubling(check)
+    assert check.converged and "The doubled runs are worse by +20.0 %" in text, text
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--base", "4626*", "--doubled", "bbbbbbbbbbbb"], "--base '4626*': not a config hash"),
+    (["--base", "aaaaaaaaaaaa", "--doubled", "bbbbbbbbbbbb", "--threshold", "-3"], "--threshold -3.0: give a positive"),
+])
+def test_command_refuses_patterns_for_hashes_and_a_threshold_that_is_not_positive(tmp_path, capsys, flags,
+                                                                                 message) -> None:
+    assert main(["doubling", "--runs-dir", str(tmp_path), "--dataset", "sim-av1", *flags]) == 2
+    assert message in capsys.readouterr().err

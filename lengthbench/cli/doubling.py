@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 
 __all__ = ["add_parser", "command"]
@@ -57,6 +58,11 @@ def command(args: argparse.Namespace) -> int:
         return found
 
     metric = parse_metric(args.metric, "the doubling check")
+    for flag, value in (("--base", args.base), ("--doubled", args.doubled)):
+        if not re.fullmatch(r"[0-9a-f]{12}", value):
+            raise UserError(f"{flag} {value!r}: not a config hash (12 hex digits, the folder name before -s<seed>)")
+    if not args.threshold > 0:
+        raise UserError(f"--threshold {args.threshold}: give a positive improvement in %, e.g. 3")
     base = runs(args.runs_dir, args.base)
     doubled = runs(args.doubled_runs_dir or args.runs_dir, args.doubled)
     if args.lengths:

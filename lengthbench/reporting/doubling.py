@@ -2,8 +2,9 @@
 
 A preset counts as converged (issue #17, docs/benchmark.md "The doubling check") when training
 the same method with twice the updates improves its error by less than a threshold (3 %) at the
-decision length (the full history by default), **on the mean over seeds** of each seed's own
-paired change. Each seed's pair is scored on the same scenes, so the change is paired scene by
+decision length (the longest length scored by default: score the full history), **on the mean over
+seeds** of each seed's own paired change (the mean of the per-seed ratios below, not the ratio of
+the seed means). Each seed's pair is scored on the same scenes, so the change is paired scene by
 scene:
 
     change_s = (mean(doubled_s) − mean(base_s)) / mean(base_s)      over the scenes both runs scored
@@ -14,7 +15,10 @@ scene:
 spread of ``change_s`` over seeds shows, so the verdict reads the mean over seeds, never one seed.
 
 Inputs are run records with their per-sample files (``reporting.statistics``), typically the
-copies ``lengthbench eval --split val --size N --into ROOT`` wrote for both budgets.
+copies ``lengthbench eval --split val --size N --into ROOT`` wrote for both budgets. The two budgets'
+configs must be one config but for the budget (``preset.epochs`` / ``preset.updates``, and settings
+that do not change training: ``BUDGET_FREE``), the doubled budget exactly twice the base, each seed
+once per side, and both runs of a seed scored on the same scenes; anything else is refused.
 """
 
 from __future__ import annotations
@@ -33,6 +37,8 @@ from lengthbench.results import record_split
 __all__ = ["DEFAULT_THRESHOLD", "PairChange", "DoublingCheck", "doubling_check", "render_doubling"]
 
 DEFAULT_THRESHOLD = 0.03
+BUDGET_KEYS = ("preset.epochs", "preset.updates")  # what a doubling changes
+BUDGET_FREE = ("preset.checkpoint_every_steps", "preset.eval_batch_size")  # never change a trained model
 
 
 @dataclass(frozen=True)
@@ -101,6 +107,36 @@ def _deployed_updates(record: RunRecord) -> int:
     return int(updates)
 
 
+def _flat(config: dict, prefix: str = "") -> dict[str, object]:
+    out: dict[str, object] = {}
+    for key, value in config.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def config_differences(base: RunRecord, doubled: RunRecord, budget: bool = True) -> list[str]:
+    """``key: base value → doubled value`` for every config setting the two differ in besides the
+    settings that do not change training (``BUDGET_FREE``) and, with ``budget``, the budget
+    (``BUDGET_KEYS``)."""
+    a, b = _flat(base.config or {}), _flat(doubled.config or {})
+    skip = set(BUDGET_FREE) | (set(BUDGET_KEYS) if budget else set())
+    return [f"{key}: {a.get(key, '(absent)')} → {b.get(key, '(absent)')}" for key in sorted(set(a) | set(b))
+            if key not in skip and a.get(key) != b.get(key)]
+
+
+def _by_seed(runs: Sequence[tuple[RunRecord, PerSample]], side: str) -> dict[int, tuple[RunRecord, PerSample]]:
+    found: dict[int, tuple[RunRecord, PerSample]] = {}
+    for record, values in runs:
+        if record.seed in found:
+            raise UserError(f"two {side} runs of seed {record.seed}: {found[record.seed][0].location} and "
+                            f"{record.location}; name one config hash per budget")
+        found[record.seed] = (record, values)
+    return found
+
+
 def _one_value(values: set, what: str, runs: Sequence[RunRecord]) -> object:
     if len(values) != 1:
         where = ", ".join(str(r.location) for r in runs)
@@ -119,10 +155,12 @@ def doubling_check(base: Sequence[tuple[RunRecord, PerSample]], doubled: Sequenc
         lengths: observation lengths to report; ``decide_at`` (default: the longest) must be one.
 
     Raises:
-        UserError: naming the runs, when they are of different datasets, methods or scored splits,
-            when no seed has runs at both budgets (a seed with one is left out and listed in
-            ``unpaired``), when the doubled budget is not larger, or when a per-sample file does not
-            hold (or does not match its record at) a length asked for.
+        UserError: naming the runs, when they are of different datasets, methods, scored splits or
+            configs (besides the budget), when no seed has runs at both budgets (a seed with one is
+            left out and listed in ``unpaired``), when a seed has two runs on one side, when the
+            doubled budget is not twice the base, when a seed's two runs were scored on different
+            scenes, or when a per-sample file does not hold (or does not match its record at) a
+            length asked for.
     """
     if not base or not doubled:
         raise UserError("the doubling check needs runs of both budgets; found "
@@ -137,8 +175,19 @@ def doubling_check(base: Sequence[tuple[RunRecord, PerSample]], doubled: Sequenc
     if doubled_updates <= base_updates:
         raise UserError(f"the doubled runs trained {doubled_updates} updates, the base runs {base_updates}: "
                         "pass the shorter budget as --base")
-    by_seed = {r.seed: (r, p) for r, p in base}
-    partner = {r.seed: (r, p) for r, p in doubled}
+    if doubled_updates != 2 * base_updates:
+        raise UserError(f"the doubled runs trained {doubled_updates} updates, {doubled_updates / base_updates:g}× "
+                        f"the base runs' {base_updates}: the check compares U with exactly 2U")
+    by_seed, partner = _by_seed(base, "base"), _by_seed(doubled, "doubled")
+    differences = config_differences(base[0][0], doubled[0][0])
+    if differences:
+        raise UserError(f"{base[0][0].location} and {doubled[0][0].location} differ in more than the budget ("
+                        + "; ".join(differences) + "): a doubling check changes the budget only")
+    for side in (base, doubled):
+        for record, _ in side[1:]:
+            if config_differences(side[0][0], record, budget=False):
+                raise UserError(f"{side[0][0].location} and {record.location} are one budget's runs of different "
+                                "configs; name one config hash per budget")
     paired = sorted(set(by_seed) & set(partner))
     if not paired:
         raise UserError(f"seeds {sorted(by_seed)} at the base budget but {sorted(partner)} at the doubled one; "
@@ -162,12 +211,16 @@ def doubling_check(base: Sequence[tuple[RunRecord, PerSample]], doubled: Sequenc
                 if reason:
                     raise UserError(f"{values.path or record.location}: {reason}")
                 runs.append(values)
-            _, aligned, _ = align_runs(runs, key)
-            if aligned.shape[1] < 2:
-                raise UserError(f"seed {seed}: its two runs have {aligned.shape[1]} scored scene(s) in common; "
-                                "score both on the same split")
+            common, aligned, counts = align_runs(runs, key)
+            if aligned.shape[1] < 2 or any(count != common.shape[0] for count in counts):
+                raise UserError(f"seed {seed}: its runs scored {counts[0]} and {counts[1]} scenes, {common.shape[0]} "
+                                f"of them in common ({by_seed[seed][0].location}, {partner[seed][0].location}); "
+                                "score both on the same scenes (lengthbench eval --split S --size N --into ROOT)")
             diff = aligned[1] - aligned[0]
             base_mean = float(aligned[0].mean())
+            if base_mean == 0:
+                raise UserError(f"seed {seed}: the base run's mean {metric} at {obs_len} steps is 0, so a relative "
+                                "change is undefined; use a displacement metric")
             se = float(diff.std(ddof=1)) / math.sqrt(diff.shape[0]) / base_mean
             pairs.append(PairChange(seed=seed, obs_len=obs_len, base=base_mean, doubled=float(aligned[1].mean()),
                                     n_scenarios=int(diff.shape[0]), se=se))
@@ -196,6 +249,9 @@ def render_doubling(check: DoublingCheck) -> str:
     verdict = "converged" if check.converged else "not converged"
     lines += ["", f"At {check.decide_at} steps doubling changed the mean over {len(check.seeds)} seed(s) by "
                   f"{_percent(change)}: **{verdict}** (the rule: an improvement below {100.0 * check.threshold:g} %)."]
+    if change > check.threshold:
+        lines.append(f"The doubled runs are worse by {_percent(change)}: converged by the rule, but a longer schedule "
+                     "that ends worse is worth a look (overfitting, or a run that went wrong).")
     if check.unpaired:
         lines.append(f"Left out, a run at one budget only: seed(s) {', '.join(map(str, check.unpaired))}.")
     if len(check.seeds) < 2:
