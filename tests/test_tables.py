@@ -694,6 +694,39 @@ def test_skipped_kinds_suggest_a_command_for_the_dataset_preset_and_runs_root_as
     assert str(probe) == "efficiency: none; `lengthbench efficiency --methods it,tapd --dataset sim-av2` writes them"
 
 
+def test_a_lead_tested_on_fewer_common_scenarios_says_so_in_the_csv(tmp_path) -> None:
+    """The best scored 150 of the second's 200 scenarios: its test's estimate is over those 150, not
+    the difference of the shown means, and the CSV row says so (the md says it in a footnote)."""
+    rng = np.random.default_rng(7)
+    ids = np.array([f"s{i}" for i in range(200)])
+    base = rng.uniform(0.5, 1.5, size=200)
+    store = ResultStore(tmp_path)
+    recs = {m: save(store, m, 0.0) for m in ("it", "tapd")}
+    _per_sample(store, recs["tapd"], {10: base[:150] - 0.2}, ids[:150])
+    _per_sample(store, recs["it"], {10: base + rng.normal(0, 0.05, 200)}, ids)
+    (table,) = build_tables(store, ["compare"], metrics=("minADE_6",))
+    assert "common to all the runs" in render(table, "md")
+    rows = list(csv.DictReader(io.StringIO(render(table, "csv"))))
+    tested = next(r for r in rows if r["p_value"])
+    assert "estimate over the 150 scenarios common to the runs (they scored 150–200)" in tested["notes"]
+
+
+def test_the_intervals_level_follows_alpha(tmp_path, monkeypatch) -> None:
+    """α = 0.1 tests at 90 % intervals, so "adjusted p < α" and "interval below 0" are one criterion."""
+    import lengthbench.reporting.tables.significance as significance
+
+    (table,) = build_tables(_significance_store(tmp_path, lead=0.2), ["compare"], metrics=("minADE_6",))
+    levels = []
+    compare = significance.compare_runs
+    monkeypatch.setattr(significance, "compare_runs",
+                        lambda best, second, key, alpha, level: levels.append(level) or compare(best, second, key,
+                                                                                               alpha, level))
+    table.notes = []
+    significance.attach_tests(table, alpha=0.1)
+    assert levels and levels == pytest.approx([0.9] * len(levels))
+    assert any("90 % confidence interval" in note for note in table.notes)
+
+
 def test_rows_scored_on_other_scenes_get_a_footnote(tmp_path) -> None:
     store = ResultStore(tmp_path)
     save(store, "ori", 0.9)

@@ -286,6 +286,10 @@ def csv_rows(table: Table) -> list[dict[str, str]]:
                 notes = []
                 if entry.lead == UNTESTED:
                     notes.append(f"lead untested: {entry.untested or 'no test was run for this table'}")
+                if test is not None and getattr(test, "scenarios_differ", False):
+                    notes.append(f"estimate over the {test.n_scenarios} scenarios common to the runs (they scored "
+                                 f"{min(test.scenario_counts)}–{max(test.scenario_counts)}), not the difference of "
+                                 "the shown means")
                 if entry.seeds_short:
                     notes.append(f"{entry.stat.n} of {entry.n_runs} seeds (seeds "
                                  f"{', '.join(str(r.seed) for r in entry.runs)} have a value here)")

@@ -22,7 +22,6 @@ from typing import Final, Optional, Union
 
 from lengthbench.reporting.statistics import (
     DEFAULT_ALPHA,
-    DEFAULT_LEVEL,
     PAIRED_T,
     WELCH,
     LeadTest,
@@ -50,9 +49,12 @@ def _worst(results: list[LeadTest]) -> LeadTest:
 
 
 def attach_tests(table: Table, backfill: bool = False, alpha: float = DEFAULT_ALPHA,
-                 level: float = DEFAULT_LEVEL) -> None:
+                 level: Optional[float] = None) -> None:
     """Test every best's lead (rank 1) over the second best(s) where per-sample files allow,
-    Holm-adjust within the table, set ``Entry.test`` / ``Entry.untested``, and add the footnotes."""
+    Holm-adjust within the table, set ``Entry.test`` / ``Entry.untested``, and add the footnotes.
+    ``level`` (the intervals' confidence) defaults to 1 − ``alpha``, so that "the interval lies below
+    0" and "adjusted p < α" are one criterion."""
+    level = 1.0 - alpha if level is None else level
     cache: dict[Path, Optional[PerSample]] = {}
 
     def per_sample(entry: Entry, key: str) -> Union[list[PerSample], str]:
