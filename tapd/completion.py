@@ -18,6 +18,14 @@ Given a batch truncated to τ and the TBM's hypotheses, the completed batch has 
   observed position at ``s``), ``hz`` frames per second. The heading is the direction of that
   velocity, or the observed heading at the junction where the speed is below
   ``HEADING_MIN_SPEED`` (direction undefined when nearly static).
+* **Derived kinematics** (samples with ``kinematics_derived``, AV1: velocities and headings are
+  backward differences of positions, ``lengthbench.core.protocol``): completed steps follow the
+  data's own convention instead, so that a completed input is featurised as a native full one:
+  step ``t`` gets ``(p_t − p_{t−1})·hz`` and its direction (``atan2``, 0 where it is zero), the
+  window's first step the values of the step after it (as ``truncate_batch`` gives a step without
+  a visible predecessor), and the junction step ``s`` — which truncation had given the forward
+  difference, its predecessor being hidden — its backward difference from the completed ``s − 1``.
+  With the true past as the hypothesis, the completed batch then equals the untruncated one.
 """
 
 from __future__ import annotations
@@ -29,7 +37,8 @@ from torch import Tensor
 
 from .tbm import TBMOutput, offsets_to_window
 
-__all__ = ["complete_history", "focal_backfill", "finite_difference_velocity", "HEADING_MIN_SPEED"]
+__all__ = ["complete_history", "focal_backfill", "finite_difference_velocity", "backward_difference_kinematics",
+           "HEADING_MIN_SPEED"]
 
 HEADING_MIN_SPEED: Final = 0.5  # m/s
 
@@ -41,6 +50,16 @@ def finite_difference_velocity(pos: Tensor, hz: float) -> Tensor:
     vel[..., :1, :] = (pos[..., 1:2, :] - pos[..., :1, :]) * hz
     vel[..., -1:, :] = (pos[..., -1:, :] - pos[..., -2:-1, :]) * hz
     return vel
+
+
+def backward_difference_kinematics(pos: Tensor, hz: float) -> tuple[Tensor, Tensor]:
+    """``[..., T, 2]`` → velocities ``[..., T, 2]`` and headings ``[..., T]`` as a derived-kinematics
+    reader gives them (AV1): ``(p_t − p_{t−1})·hz`` and its direction, step 0 taking step 1's."""
+    vel = torch.empty_like(pos)
+    vel[..., 1:, :] = (pos[..., 1:, :] - pos[..., :-1, :]) * hz
+    vel[..., :1, :] = vel[..., 1:2, :]
+    still = (vel == 0).all(dim=-1)  # 0, not atan2's ±π of a signed zero, as the reader gives it
+    return vel, torch.where(still, torch.zeros((), dtype=vel.dtype), torch.atan2(vel[..., 1], vel[..., 0]))
 
 
 def _gather_mode(offsets: Tensor, mode: Tensor) -> Tensor:
@@ -84,10 +103,19 @@ def complete_history(batch: dict, output: TBMOutput, hz: float) -> dict:
     speed = torch.linalg.vector_norm(fd_vel, dim=-1)
     fd_heading = torch.where(speed >= HEADING_MIN_SPEED, torch.atan2(fd_vel[..., 1], fd_vel[..., 0]),
                              junction_heading.expand_as(speed))
+    new_heading = torch.where(fill, fd_heading.to(heading.dtype), heading)
+    derived = batch.get("kinematics_derived")
+    if derived is not None and bool(derived.any()):  # AV1: the data's own backward differences (docstring)
+        bd_vel, bd_heading = backward_difference_kinematics(new_pos, hz)
+        t = torch.arange(steps, device=pos.device).view(1, 1, steps)
+        junction = (t == start.unsqueeze(-1)) & (start.unsqueeze(-1) >= 1) & exists.unsqueeze(-1)
+        refill = (fill | junction) & derived.bool().view(size, 1, 1)  # [B, N, T]
+        new_vel = torch.where(refill.unsqueeze(-1), bd_vel.to(vel.dtype), new_vel)
+        new_heading = torch.where(refill, bd_heading.to(heading.dtype), new_heading)
     out = dict(batch)
     out["agent_hist_pos"] = new_pos
     out["agent_hist_vel"] = new_vel
-    out["agent_hist_heading"] = torch.where(fill, fd_heading.to(heading.dtype), heading)
+    out["agent_hist_heading"] = new_heading
     out["agent_hist_valid"] = valid | fill
     return out
 

@@ -26,9 +26,14 @@ Stages (``Trainer.fit`` stage names; a finished stage is loaded when a stopped r
    with the **prediction loss only**, as the paper's text says (the public code keeps PKD on
    here; we do not). The paper's ``L_FT`` has no sum over τ: each (window, τ) is one training
    instance, so the loss is the mean over the trained lengths. ``finetune_norm``: which
-   length-specific norms normalise a completed input — ``observed`` (default; the paper is
-   silent, the public code keeps the observed length's norms) or ``full`` (the norms of H). The
-   same choice is used at inference.
+   length-specific norms normalise a completed input — ``observed`` (default) or ``full`` (the
+   norms of H). The paper does not say; its notation leans towards ``full`` (the fine-tuning loss
+   is written L̃^H, the completed input "a standardized history of length T_obs", and the
+   encoder's norms are indexed by the input's length), while the public code keeps the observed
+   length's norms (specs: baselines.md). We keep the code's choice as the default because the
+   length-specific norms exist to absorb the statistics of a τ-step observation, which a
+   completed input still has in its observed part; ``full`` is the other reading, one option
+   away. The same choice is used at inference.
 
 Budget (``lengthbench.core.budget``, ``Preset.budget``): the OAF is the deployed forecaster, the
 TBM an auxiliary model (it backfills the OAF's input; it does not forecast).

@@ -201,6 +201,37 @@ def test_true_offsets_reconstruct_the_true_past() -> None:
     assert float(losses["reg"]) == 0.0 and float(losses["focal_reg"]) == 0.0
 
 
+@pytest.mark.parametrize("obs_len", [2, 4, 6])
+def test_on_derived_kinematics_the_true_past_completes_to_the_native_full_input(obs_len: int) -> None:
+    """AV1-style data (velocities and headings backward differences of positions): with the true
+    past as the hypothesis, the completed batch equals the untruncated one as the model sees it at
+    the full length: completed steps by backward differences, the junction step's forward-difference
+    substitute replaced by its backward difference, the window's first step taking the second's."""
+    batch = tiny_batch(2, agents=6, seed=3)
+    real = batch["agent_mask"].bool()
+    batch["agent_hist_valid"] = real.unsqueeze(-1).expand_as(batch["agent_hist_valid"]).clone()
+    pos = batch["agent_hist_pos"]
+    vel = torch.zeros_like(pos)
+    vel[:, :, 1:] = (pos[:, :, 1:] - pos[:, :, :-1]) * 10.0  # the reader: zero where no predecessor
+    heading = torch.where(torch.arange(TINY.t_obs) >= 1, torch.atan2(vel[..., 1], vel[..., 0]), torch.zeros(()))
+    batch["agent_hist_vel"], batch["agent_hist_heading"] = vel * real[..., None, None], heading * real[..., None]
+    batch["kinematics_derived"] = torch.ones(2, dtype=torch.bool)
+    native = truncate_batch(batch, TINY.t_obs, TINY)  # the full-length input (its first step takes the second's)
+    truncated = truncate_batch(batch, obs_len, TINY)
+    probe = _fake_tbm_output(truncated, obs_len)
+    targets, _ = prefix_targets(batch, probe)
+    output = _fake_tbm_output(truncated, obs_len, offsets=targets.unsqueeze(2).repeat(1, 1, 6, 1, 1))
+    completed = complete_history(truncated, output, hz=10.0)
+    for key in ("agent_hist_pos", "agent_hist_vel", "agent_hist_heading"):
+        torch.testing.assert_close(completed[key][real], native[key][real], msg=key)
+    assert torch.equal(completed["agent_hist_valid"], native["agent_hist_valid"])
+    start = TINY.t_obs - obs_len
+    assert not torch.equal(truncated["agent_hist_vel"][:, :, start][real], native["agent_hist_vel"][:, :, start][real])
+    measured = dict(truncated, kinematics_derived=torch.zeros(2, dtype=torch.bool))  # AV2-style: unchanged
+    kept = complete_history(measured, output, hz=10.0)
+    assert torch.equal(kept["agent_hist_vel"][:, :, start:], truncated["agent_hist_vel"][:, :, start:])
+
+
 def test_completed_velocities_are_finite_differences() -> None:
     pos = torch.tensor([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0], [6.0, 0.0]])
     vel = finite_difference_velocity(pos, hz=10.0)
