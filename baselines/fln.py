@@ -15,11 +15,16 @@ Choices where the paper is silent or does not apply ([P] in the spec):
 * Length-specific norms: ``build_backbone(context, norm_lengths=train_lengths)`` (DeMo's encoder
   norms become ``LengthNorm``: ``norm_f``, the scene blocks' ``norm1``/``norm2`` and the final
   ``norm``; the decoder stays shared).
-* Independent PE: DeMo has no positional encoding, so a learned per-length embedding
-  (``nn.Embedding`` over length indices, init N(0, 0.02) like DeMo's type embeddings) is the
-  stand-in. The backbone contract has no hook before the scene transformer, so the embedding is
-  added to the real agents' tokens **after** the scene encoder, before the decoder (the mode
-  queries start from the focal token, so it reaches every head).
+* Independent PE (option ``length_embedding``, default on): on **HiVT**, which has a positional
+  table (its temporal transformer's), every training length gets its own table
+  (``HiVTConfig.length_positions``, routed like the norms), as FLN's FLA does on HiVT; nothing else
+  is added. **DeMo** has no positional encoding, so a learned per-length embedding (``nn.Embedding``
+  over length indices, init N(0, 0.02) like DeMo's type embeddings) is the stand-in. The backbone
+  contract has no hook before the scene transformer, so the embedding is added to the real agents'
+  tokens **after** the scene encoder, before the decoder (the mode queries start from the focal
+  token, so it reaches every head).
+* Norms that stay shared: DeMo's Mamba blocks' own pre-norms (``backbones.demo``) and the decoder's;
+  on HiVT the per-step agent–agent layer, the embeddings and the decoder (``backbones.hivt``).
 * Loss (specs/baselines.md §2, FLC): ``L = Σ_L L_backbone(L) + λ·Σ_{L<L_max} [MSE(H_L, sg H_max)
   + KL(sg π_max ‖ π_L)]``, λ = 1 (option ``lambda_distill``). Both sums run over the training
   lengths, they are **not** averaged: with V lengths the supervised part is V times one length's
@@ -147,8 +152,10 @@ class FLN(Method):
     def __init__(self, context) -> None:
         super().__init__(context)
         self.lengths = tuple(sorted(context.train_lengths))
-        backbone = build_backbone(context, norm_lengths=self.lengths)
-        self.net = LengthEmbeddedBackbone(backbone, self.lengths, use_embedding=bool(self.options["length_embedding"]))
+        positional = bool(self.options["length_embedding"])
+        backbone = build_backbone(context, norm_lengths=self.lengths, length_positions=positional)
+        own_tables = bool(getattr(getattr(backbone, "config", None), "length_positions", False))  # HiVT's
+        self.net = LengthEmbeddedBackbone(backbone, self.lengths, use_embedding=positional and not own_tables)
 
     def modules(self) -> dict[str, nn.Module]:
         return {"net": self.net}

@@ -162,3 +162,29 @@ def test_plugplay_table_from_hivt_and_demo_runs(tmp_path, capsys) -> None:
     assert all(float(r["mean"]) == float(r["mean"]) for r in rows)  # no NaN
     assert main(["tables", "--kind", "compare", "--format", "csv", "--runs-dir", str(tmp_path / "runs")]) == 0
     assert "HiVT" not in capsys.readouterr().out
+
+
+def test_fln_on_hivt_gives_each_length_its_own_positional_table_and_no_stand_in_embedding() -> None:
+    """FLN's independent positional encoding where the backbone has one (HiVT's temporal table): one
+    table per training length, routed like the norms; only the serving length's table acts; no
+    post-encoder embedding. On DeMo (no positional encoding) the embedding stand-in stays."""
+    from helpers_batch import random_batch
+
+    torch.manual_seed(0)
+    method = METHODS.get("fln")(MethodContext(protocol=TINY, dataset="sim-av2", backbone="hivt", backbone_size="tiny"))
+    table = method.net.backbone.local_encoder.temporal_encoder.pos_embed
+    assert method.net.embedding is None and table.shape[0] == len(method.lengths) == 4 and table.dim() == 3
+    assert method.net.backbone.config.length_positions
+    method.train_mode(False)
+    batch = random_batch(2, agents=5, lanes=4, t_hist=TINY.t_obs, t_fut=TINY.t_fut, seed=0)
+    with torch.no_grad():
+        base = method.predict(batch, 3).traj  # served by length 4 = table 1
+        for row, acts in ((0, False), (1, True), (2, False), (3, False)):
+            saved = table[row].clone()
+            table[row] += 0.5
+            assert (not torch.allclose(method.predict(batch, 3).traj, base)) == acts, row
+            table[row] = saved
+    demo = METHODS.get("fln")(MethodContext(protocol=TINY, dataset="sim-av2", backbone="demo", backbone_size="tiny"))
+    assert demo.net.embedding is not None
+    ori = METHODS.get("ori")(MethodContext(protocol=TINY, dataset="sim-av2", backbone="hivt", backbone_size="tiny"))
+    assert ori.modules()["backbone"].local_encoder.temporal_encoder.pos_embed.dim() == 2  # HiVT's own: shared

@@ -142,8 +142,10 @@ class HiVTConfig:
     """Sizes of a HiVT backbone. ``paper`` = HiVT-64, ``paper128`` = HiVT-128.
 
     ``t_hist``: the most history steps the positional table covers. ``norm_lengths``: training
-    lengths that get their own norms (empty or one length = ordinary norms). ``loc_scale``: the
-    decoder's location outputs are in units of ``loc_scale`` metres (HiVT: 1; see the module docstring).
+    lengths that get their own norms (empty or one length = ordinary norms). ``length_positions``:
+    each of those lengths also gets its own positional table in the temporal transformer (FLN's
+    "independent positional encoding"; HiVT and TaPD share one). ``loc_scale``: the decoder's
+    location outputs are in units of ``loc_scale`` metres (HiVT: 1; see the module docstring).
     """
 
     hidden: int = 64
@@ -160,6 +162,7 @@ class HiVTConfig:
     num_lane_types: int = 3
     others_weight: float = 1.0
     norm_lengths: tuple[int, ...] = ()
+    length_positions: bool = False
 
     def __post_init__(self) -> None:
         if self.hidden % self.num_heads:
@@ -364,11 +367,14 @@ class HiVT(Backbone):
 
 @register_backbone("hivt")
 def build_hivt(config: str | HiVTConfig = "paper", t_fut: int | None = None,
-               norm_lengths: Sequence[int] | None = None, t_hist: int | None = None) -> HiVT:
+               norm_lengths: Sequence[int] | None = None, t_hist: int | None = None,
+               length_positions: bool | None = None) -> HiVT:
     """Build HiVT from a named size (``"paper"`` = HiVT-64, ``"paper128"``, ``"small"``) or a ``HiVTConfig``.
 
-    ``t_fut`` (60 for AV2, 30 for AV1), ``norm_lengths`` and ``t_hist`` override the config's when given.
+    ``t_fut`` (60 for AV2, 30 for AV1), ``norm_lengths``, ``t_hist`` and ``length_positions``
+    override the config's when given.
     """
     return HiVT(sized_config(config, CONFIGS, "HiVT", t_fut=None if t_fut is None else int(t_fut),
                              norm_lengths=None if norm_lengths is None else tuple(norm_lengths),
-                             t_hist=None if t_hist is None else int(t_hist)))
+                             t_hist=None if t_hist is None else int(t_hist),
+                             length_positions=None if length_positions is None else bool(length_positions)))

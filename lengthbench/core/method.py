@@ -260,16 +260,22 @@ def resolve_options(method: str, defaults: Mapping[str, Any], overrides: Mapping
     return options
 
 
-def build_backbone(context: MethodContext, norm_lengths: tuple[int, ...] = ()) -> nn.Module:
-    """The context's backbone, sized by its preset, with length-specific norms for ``norm_lengths``;
-    backbones whose size depends on the history length (HiVT's positional table) get the
-    protocol's ``t_obs``, so no parameter is built that no input can reach."""
+def build_backbone(context: MethodContext, norm_lengths: tuple[int, ...] = (),
+                   length_positions: bool = False) -> nn.Module:
+    """The context's backbone, sized by its preset, with length-specific norms for ``norm_lengths``
+    and, with ``length_positions``, a positional table per length where the backbone has one
+    (HiVT; DeMo has none, and ignores it); backbones whose size depends on the history length
+    (HiVT's positional table) get the protocol's ``t_obs``, so no parameter is built that no
+    input can reach."""
     from lengthbench.core.registry import BACKBONES
 
     factory = BACKBONES.get(context.backbone)
+    parameters = inspect.signature(factory).parameters
     sizes = {"t_fut": context.protocol.t_fut, "norm_lengths": tuple(norm_lengths)}
-    if "t_hist" in inspect.signature(factory).parameters:  # a history-sized table (HiVT's positions)
+    if "t_hist" in parameters:  # a history-sized table (HiVT's positions)
         sizes["t_hist"] = context.protocol.t_obs
+    if length_positions and "length_positions" in parameters:
+        sizes["length_positions"] = True
     return factory(context.backbone_size, **sizes)
 
 

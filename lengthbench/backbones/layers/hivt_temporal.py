@@ -69,24 +69,32 @@ class TemporalEncoderLayer(nn.Module):
 
 
 class TemporalEncoder(nn.Module):
-    """``[R, T, D]`` step tokens + ``[R, T]`` validity → ``[R, D]`` [CLS] output (see the module docstring)."""
+    """``[R, T, D]`` step tokens + ``[R, T]`` validity → ``[R, D]`` [CLS] output (see the module docstring).
+
+    ``length_positions`` (with several ``norm_lengths``): one positional table per training length,
+    ``pos_embed`` ``[L, t_hist + 1, D]``, each row taking the table of its nearest trained length
+    (the norms' rule); otherwise one shared table ``[t_hist + 1, D]``."""
 
     def __init__(self, dim: int, num_heads: int, t_hist: int, num_layers: int = 4, dropout: float = 0.1,
-                 norm_lengths: Sequence[int] = ()) -> None:
+                 norm_lengths: Sequence[int] = (), length_positions: bool = False) -> None:
         super().__init__()
         self.num_heads, self.t_hist = num_heads, t_hist
         self.layers = nn.ModuleList(TemporalEncoderLayer(dim, num_heads, dropout, norm_lengths)
                                     for _ in range(num_layers))
         self.norm = LengthNorm(dim, norm_lengths)
         self.cls_token = nn.Parameter(torch.empty(1, 1, dim))
-        self.pos_embed = nn.Parameter(torch.empty(t_hist + 1, dim))
+        tables = len(self.norm.lengths) if length_positions and self.norm.is_length_specific else 0
+        self.pos_embed = nn.Parameter(torch.empty(*((tables,) if tables else ()), t_hist + 1, dim))
 
     def forward(self, x: Tensor, valid: Tensor, obs_len: Tensor | int | None = None) -> Tensor:
         rows, steps, _ = x.shape
         if steps > self.t_hist:
             raise ValueError(f"HiVT's temporal encoder was built for at most {self.t_hist} history steps, got {steps}; "
                              "build the backbone with a larger t_hist")
-        positions = self.pos_embed[self.t_hist - steps:]  # [T + 1, D]: the steps' rows, then [CLS]
+        if self.pos_embed.dim() == 3:  # a table per trained length: [R, T + 1, D]
+            positions = self.pos_embed[self.norm.index(obs_len, rows), self.t_hist - steps:]
+        else:
+            positions = self.pos_embed[self.t_hist - steps:]  # [T + 1, D]: the steps' rows, then [CLS]
         x = torch.cat([x, self.cls_token.expand(rows, -1, -1)], dim=1) + positions
         mask = temporal_attention_mask(valid).repeat_interleave(self.num_heads, dim=0)  # [R·H, T+1, T+1]
         for layer in self.layers:

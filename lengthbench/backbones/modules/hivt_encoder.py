@@ -52,7 +52,8 @@ class LocalEncoder(nn.Module):
         self.bos_token = nn.Parameter(torch.empty(c.t_hist, dim))
         self.aa_layer = GatedGraphAttention(dim, c.num_heads, c.dropout)
         # temporal
-        self.temporal_encoder = TemporalEncoder(dim, c.num_heads, c.t_hist, c.num_temporal_layers, c.dropout, lengths)
+        self.temporal_encoder = TemporalEncoder(dim, c.num_heads, c.t_hist, c.num_temporal_layers, c.dropout, lengths,
+                                                length_positions=c.length_positions)
         # agent–lane (HiVT's ALEncoder)
         self.lane_embed = MultipleInputEmbedding([2, 2], dim)
         self.al_layer = GatedGraphAttention(dim, c.num_heads, c.dropout, norm_lengths=lengths)
