@@ -23,8 +23,11 @@ Stages (``Trainer.fit`` stage names; a finished stage is loaded when a stopped r
    OAF untouched (not optimised, not even run).
 3. ``oaf_finetune`` — TBM frozen; OAF starts from stage 1 and is trained on completed histories
    (``τ < H``: TBM top hypothesis for every backfilled agent; ``τ = H``: the native full history)
-   with the **prediction loss only**, as the paper's text says (the public code keeps PKD on
-   here; we do not). The paper's ``L_FT`` has no sum over τ: each (window, τ) is one training
+   with the **prediction loss only**, as the paper's Stage 3 text says. The public code keeps PKD
+   on here, and the abstract and introduction say the completions "strengthen PKD": option
+   ``finetune_pkd`` (off by default) adds stage 1's PKD term on the OAF's encodings of the
+   completed inputs of adjacent lengths, weighted by the same α schedule restarted at the stage.
+   The paper's ``L_FT`` has no sum over τ: each (window, τ) is one training
    instance, so the loss is the mean over the trained lengths. ``finetune_norm``: which
    length-specific norms normalise a completed input — ``observed`` (default) or ``full`` (the
    norms of H). The paper does not say; its notation leans towards ``full`` (the fine-tuning loss
@@ -217,7 +220,9 @@ class _TaPDBase(Method):
                                     "over lengths",
                             "completion": "top hypothesis per agent; agents observed at the oldest kept step are "
                                           "backfilled; velocity/heading by finite differences"}
-            notes["finetune"] = {"loss": "prediction only (no PKD), mean over trained lengths",
+            notes["finetune"] = {"loss": ("prediction, mean over trained lengths, + α·PKD on the completed inputs"
+                                          if self.options["finetune_pkd"] else
+                                          "prediction only (no PKD), mean over trained lengths"),
                                  "norm": str(self.options["finetune_norm"]),
                                  "inference_norm": str(self.options["finetune_norm"])}
         return notes
@@ -273,16 +278,25 @@ class _TaPDBase(Method):
         lanes = self.oaf.backbone.encode_lanes(batch)
         if self.options["finetune_norm"] == FinetuneNorm.FULL:  # one pass: every block is a full-length input
             stacked = concat_batches(blocks)
-            output, _ = self.oaf(stacked, self.full, lanes=repeat_lanes(lanes, len(blocks)))
+            output, encoding = self.oaf(stacked, self.full, lanes=repeat_lanes(lanes, len(blocks)))
             per_length = [terms["total"] for terms in per_view_losses(self.oaf.loss, stacked, output, len(blocks))]
+            tokens, masks = [encoding.agent_tokens], [encoding.agent_mask]
         else:  # one pass per observed length, each with that length's norms
-            per_length = []
+            per_length, tokens, masks = [], [], []
             for length, block in zip(lengths, blocks, strict=True):
                 norm_len = length if length < self.full else None
-                output, _ = self.oaf(block, self.full, lanes=lanes, norm_len=norm_len)
+                output, encoding = self.oaf(block, self.full, lanes=lanes, norm_len=norm_len)
                 per_length.append(self.oaf.loss(block, output)["total"])
+                tokens.append(encoding.agent_tokens)
+                masks.append(encoding.agent_mask)
         terms = _per_length_terms(lengths, per_length)
-        terms["total"] = torch.stack(per_length).mean()
+        total = torch.stack(per_length).mean()
+        if self.options["finetune_pkd"]:  # the public code's stage 3 (module docstring); lengths ascend
+            alpha = float(self._alpha(epoch))
+            feature_loss = pkd_loss(torch.cat(tokens), torch.cat(masks), len(lengths))
+            total = total + alpha * feature_loss
+            terms["pkd"], terms["alpha"] = feature_loss.detach(), torch.tensor(alpha)
+        terms["total"] = total
         return terms
 
 
@@ -305,7 +319,9 @@ class TaPD(_TaPDBase):
     use_pkd = True
     use_tbm = True
     default_options = {**_COMMON_OPTIONS, **_SPLIT_OPTIONS, "alpha_schedule": AlphaSchedule.PAPER,
-                       "finetune_norm": FinetuneNorm.OBSERVED, "tbm_modes": 6, "tbm_focal_weight": 1.0}
+                       "finetune_norm": FinetuneNorm.OBSERVED, "tbm_modes": 6, "tbm_focal_weight": 1.0,
+                       "finetune_pkd": False}
+    unhashed_defaults = {"finetune_pkd": False}  # added after TaPD's first bench records
 
 
 @register_method("tapd-oaf")

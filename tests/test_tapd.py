@@ -284,6 +284,28 @@ def test_stage3_norm_choice_runs(finetune_norm: str) -> None:
     assert torch.isfinite(method.stage3_loss(tiny_batch(2), 0, 0)["total"])
 
 
+@pytest.mark.parametrize("finetune_norm", ["observed", "full"])
+def test_finetune_pkd_adds_stage_1_s_pkd_on_the_completed_inputs(finetune_norm: str) -> None:
+    """The public code's stage 3 (``finetune_pkd``): mean prediction loss + α·PKD over adjacent
+    lengths' encodings of the completed inputs; off by default (the paper's Stage 3 text) and then
+    left out of the run's config, so the records trained before the option keep their hash."""
+    method = tiny_method("tapd", finetune_norm=finetune_norm, finetune_pkd=True)
+    method._alpha = alpha_schedule("paper", 10)  # set by fit()
+    terms = method.stage3_loss(tiny_batch(2), 5, 0)
+    preds = torch.stack([terms[f"pred_L{n}"] for n in TINY.lengths])
+    assert float(terms["alpha"]) == pytest.approx(0.5) and float(terms["pkd"]) > 0
+    torch.testing.assert_close(terms["total"].detach(), preds.mean() + 0.5 * terms["pkd"])
+    from lengthbench.core.config import RunConfig
+    from lengthbench.engine.runner import build_method
+
+    def options(*set_options):
+        spec = RunConfig.parse(method="tapd", dataset="sim-av2", preset="smoke", set_options=list(set_options))
+        return build_method(spec)[3]["options"]
+
+    assert "finetune_pkd" not in options() and "finetune_pkd" not in options("finetune_pkd=false")
+    assert options("finetune_pkd=true")["finetune_pkd"] is True
+
+
 def test_tapd_ps_has_no_pkd_term_and_no_tbm() -> None:
     method = tiny_method("tapd-ps")
     assert method.tbm is None and set(method.modules()) == {"oaf"}

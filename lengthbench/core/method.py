@@ -158,6 +158,10 @@ class Method(abc.ABC):
     # neither reused nor resumed): IT 1 and DTO 1, their full-length model / teacher trained as Ori.
     recipe_version: ClassVar[int] = 0
     default_options: ClassVar[Mapping[str, Any]] = {}
+    # Options added after records of the method were trained, each with the value those records
+    # trained with: at that value an option is left out of the run's config (so of its hash), and
+    # the records stay the runs they are; any other value is hashed like every option.
+    unhashed_defaults: ClassVar[Mapping[str, Any]] = {}
 
     @classmethod
     def display_name(cls) -> str:

@@ -170,7 +170,8 @@ def build_method(spec: RunConfig, data: Optional[dict[str, Any]] = None) -> tupl
         "backbone_size": preset.backbone_size,
         "models": model_configs(method),
         "preset": preset.to_dict(),
-        "options": dict(method.options),
+        "options": {key: value for key, value in method.options.items()
+                    if not (key in method.unhashed_defaults and value == method.unhashed_defaults[key])},
         "train_lengths": list(context.train_lengths),
         "windows": spec.windows.value,
     }
