@@ -34,7 +34,11 @@ class WindowMode(str, Enum):
     """Which history windows of a scene are training samples.
 
     ``END``: the standard one, ending at the dataset's current time (t_obs). ``ALL_ENDS``: also
-    windows ending earlier, at each protocol length (what TaPD's public code trains on).
+    windows ending earlier, at each protocol length (what TaPD's public code trains on). A window
+    ending at e < t_obs holds t_obs steps whose steps before the recording began are unobserved,
+    so every method that trains several lengths of a window (TaPD, FLN, CLLS, LaKD, DTO's student)
+    sees its lengths above e as the same input under different length labels (the public TaPD
+    code builds only τ ≤ e); the benchmark trains on ``END``.
     """
 
     END = "end"
