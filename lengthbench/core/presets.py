@@ -22,7 +22,7 @@
   is worse (+8.2 %).
   An Ori step costs 0.10–0.13 s on one core at batch 32
   (``quick``'s small DeMo: 0.42–0.46 s at batch 16, same machine), so one seed of the 10 methods is
-  about 32 Ori-runs of U updates (about 70 min each at U = 32,000 on one core beside another run;
+  about 33 Ori-runs of U updates (about 70 min each at U = 32,000 on one core beside another run;
   measured from the finished TaPD rows' wall times, docs/benchmark.md).
 - ``paper``: the TaPD paper's settings (60 epochs, AdamW lr 6e-4, weight decay 0.01, batch 16,
   150 m radius, ``paper``-size DeMo). Warm-up (10 epochs), cosine floor (1e-5) and gradient
