@@ -62,8 +62,8 @@ def protocol_of(inputs: ClaimInputs, methods) -> tuple[tuple[int, ...], int]:
     has records); a user error if they differ."""
     from lengthbench.core.errors import UserError
 
-    seen = {m: (tuple(g.standard_lengths), int(g.t_obs)) for m, g in inputs.groups.items()
-            if m in methods or not any(x in inputs.groups for x in methods)}
+    groups = {m: g for m, g in inputs.groups.items() if m in methods} or inputs.groups
+    seen = {m: (tuple(g.standard_lengths), int(g.t_obs)) for m, g in groups.items()}
     if len(set(seen.values())) > 1:
         raise UserError(f"claims on {inputs.dataset}: the methods' records have different protocols ("
                         + "; ".join(f"{m}: lengths {'/'.join(map(str, p[0]))}, t_obs {p[1]}" for m, p in seen.items())

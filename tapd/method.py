@@ -243,13 +243,19 @@ class _TaPDBase(Method):
         terms["pred"] = pred.detach()
         total = pred
         if self.use_pkd:
-            alpha = float(self._alpha(epoch))
-            feature_loss = pkd_loss(fwd.encoding.agent_tokens, fwd.encoding.agent_mask, len(fwd.lengths))
-            total = total + alpha * feature_loss
-            terms["pkd"] = feature_loss.detach()
-            terms["alpha"] = torch.tensor(alpha)
+            total = total + self._weighted_pkd(terms, fwd.encoding.agent_tokens, fwd.encoding.agent_mask,
+                                               len(fwd.lengths), epoch)
         terms["total"] = total
         return terms
+
+    def _weighted_pkd(self, terms: dict[str, Tensor], tokens: Tensor, mask: Tensor, num_lengths: int,
+                      epoch: int) -> Tensor:
+        """``α(epoch)·L_f`` over length-major ``tokens`` ``[L·B, N, D]`` (lengths ascending); logs
+        ``pkd`` and ``alpha`` into ``terms``."""
+        alpha = float(self._alpha(epoch))
+        feature_loss = pkd_loss(tokens, mask, num_lengths)
+        terms["pkd"], terms["alpha"] = feature_loss.detach(), torch.tensor(alpha)
+        return alpha * feature_loss
 
     def _tbm_on_lengths(self, batch: dict, lengths: Sequence[int]) -> tuple[StackedViews, TBMOutput]:
         """TBM on every short length of every window at once: the stacked views (``views.full``
@@ -292,10 +298,7 @@ class _TaPDBase(Method):
         terms = _per_length_terms(lengths, per_length)
         total = torch.stack(per_length).mean()
         if self.options["finetune_pkd"]:  # the public code's stage 3 (module docstring); lengths ascend
-            alpha = float(self._alpha(epoch))
-            feature_loss = pkd_loss(torch.cat(tokens), torch.cat(masks), len(lengths))
-            total = total + alpha * feature_loss
-            terms["pkd"], terms["alpha"] = feature_loss.detach(), torch.tensor(alpha)
+            total = total + self._weighted_pkd(terms, torch.cat(tokens), torch.cat(masks), len(lengths), epoch)
         terms["total"] = total
         return terms
 

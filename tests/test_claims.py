@@ -240,10 +240,13 @@ def test_the_rendered_claims_state_that_no_multiplicity_correction_is_applied() 
 
 
 def test_the_caption_names_each_method_s_forecaster_updates() -> None:
-    from lengthbench.cli.claims import forecaster_updates
+    """The caption's per-method updates are the tables' own budget text (``target_updates_text``)."""
+    from lengthbench.reporting.tables.budget import target_updates_text
 
     group = _group(_flat(4.9))
-    assert forecaster_updates(group) == "no training"
+    for record in group.records:
+        record.dataset, record.training = "sim-av2", {}
+    assert target_updates_text(group.records) == ""  # the caption then says "no training"
     for record, updates in zip(group.records, (32000, 32000, 64000)):
         record.training = {"target_updates": updates}
-    assert forecaster_updates(group) == "U 32000–64000"
+    assert target_updates_text(group.records) == "sim-av2 U=32000/64000"

@@ -727,6 +727,25 @@ def test_the_intervals_level_follows_alpha(tmp_path, monkeypatch) -> None:
     assert any("90 % confidence interval" in note for note in table.notes)
 
 
+def test_the_claims_command_does_not_compare_methods_scored_on_other_scenes(tmp_path, capsys) -> None:
+    """``lengthbench claims`` hands each method's scored scenes to the claims: Ori scored on 100 val
+    scenes and IT on 500 are "not comparable"; Ori's own gap is still tested. The caption names
+    each method's updates."""
+    store = ResultStore(tmp_path / "runs")
+    for seed, shift in ((0, 0.0), (1, 0.02)):
+        save(store, "ori", 0.9 + shift, seed=seed, training={"target_updates": 310})
+        it = save(store, "it", 0.7 + shift, seed=seed, training={"target_updates": 310})
+        for values in it.metrics.values():
+            values["count"] = 500.0
+        store.save(it)
+    assert main(["claims", "--runs-dir", str(tmp_path / "runs")]) == 0
+    out = capsys.readouterr().out
+    row = next(line for line in out.splitlines() if line.startswith("| IT recovers"))
+    assert "**not comparable**" in row and "ori val (100 samples); it val (500 samples)" in row
+    assert "**not comparable**" not in next(line for line in out.splitlines() if line.startswith("| Ori degrades"))
+    assert "it 2 (sim-av2 U=310), ori 2 (sim-av2 U=310)" in out
+
+
 def test_rows_scored_on_other_scenes_get_a_footnote(tmp_path) -> None:
     store = ResultStore(tmp_path)
     save(store, "ori", 0.9)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from lengthbench.cli.options import add_setup_filters
 
-__all__ = ["add_parser", "command", "forecaster_updates"]
+__all__ = ["add_parser", "command"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -24,23 +24,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=command)
 
 
-def forecaster_updates(group) -> str:
-    """``U 32000`` (the updates each seed's deployed forecaster got, ``training.target_updates``;
-    ``U 32000–64000`` where seeds differ, ``no training`` for a method that trains nothing)."""
-    updates = sorted({int(u) for r in group.records
-                      if (u := (getattr(r, "training", None) or {}).get("target_updates")) is not None})
-    if not updates:
-        return "no training"
-    return f"U {updates[0]}" + (f"–{updates[-1]}" if len(updates) > 1 else "")
-
-
 def command(args: argparse.Namespace) -> int:
     from lengthbench.core.errors import UserError
     from lengthbench.core.io import atomic_write_text
     from lengthbench.core.registry import DATASETS, load_plugins
     from lengthbench.engine.records import ResultStore
     from lengthbench.reporting.claims import CLAIM_SETS, ClaimInputs, render_claims
-    from lengthbench.reporting.tables.budget import record_setup
+    from lengthbench.reporting.tables.budget import record_setup, target_updates_text
     from lengthbench.reporting.tables.groups import (
         check_records_found,
         choose_configs,
@@ -77,10 +67,11 @@ def command(args: argparse.Namespace) -> int:
     scenes = {m: scored_on(g.records) for m, g in chosen.items()}
     results = CLAIM_SETS[args.paper](ClaimInputs(dataset=args.dataset, groups=chosen, metric=metric,
                                                  scored_on=scenes))
+    seeds = ", ".join(f"{m} {len(g.records)} ({target_updates_text(g.records) or 'no training'})"
+                      for m, g in sorted(chosen.items()))
     caption = (f"{args.paper} claims on {args.dataset}, {metric}, setup {setups[0] if setups else '?'}, "
                f"scored on {scored_on([r for g in chosen.values() for r in g.records])}, records in {store.root} "
-               f"(seeds per method, with the updates of its deployed forecaster: "
-               f"{', '.join(f'{m} {len(g.records)} ({forecaster_updates(g)})' for m, g in sorted(chosen.items()))})")
+               f"(seeds per method, with the updates of its deployed forecaster: {seeds})")
     text = render_claims(results, args.format, caption)
     if notes and args.format == "md":
         text += "\n" + "\n".join(f"- {note}" for note in notes) + "\n"

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import argparse
-import re
 from pathlib import Path
 
 __all__ = ["add_parser", "command"]
@@ -38,7 +37,7 @@ def command(args: argparse.Namespace) -> int:
     from lengthbench.core.errors import UserError
     from lengthbench.core.io import atomic_write_text
     from lengthbench.core.protocol import get_protocol, parse_lengths
-    from lengthbench.engine.records import ResultStore
+    from lengthbench.engine.records import ResultStore, is_config_hash
     from lengthbench.reporting.doubling import doubling_check, render_doubling
     from lengthbench.reporting.statistics import load_per_sample
     from lengthbench.reporting.tables.rows import parse_metric
@@ -59,7 +58,7 @@ def command(args: argparse.Namespace) -> int:
 
     metric = parse_metric(args.metric, "the doubling check")
     for flag, value in (("--base", args.base), ("--doubled", args.doubled)):
-        if not re.fullmatch(r"[0-9a-f]{12}", value):
+        if not is_config_hash(value):
             raise UserError(f"{flag} {value!r}: not a config hash (12 hex digits, the folder name before -s<seed>)")
     if not args.threshold > 0:
         raise UserError(f"--threshold {args.threshold}: give a positive improvement in %, e.g. 3")

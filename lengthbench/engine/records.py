@@ -255,6 +255,11 @@ SAFE_NAME: Final = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _HASH: Final = re.compile(r"^[0-9a-f]{12}$")
 
 
+def is_config_hash(text: str) -> bool:
+    """Whether ``text`` is a config hash as run folders and records spell it (12 hex digits)."""
+    return bool(_HASH.match(text))
+
+
 def check_path_name(value: str, what: str) -> str:
     """``value`` if it can be a folder name of the runs layout, else ``ValueError`` saying why."""
     if not isinstance(value, str) or not SAFE_NAME.match(value) or ".." in value:

@@ -19,7 +19,8 @@ from lengthbench.core.presets import PRESETS, get_preset
 from lengthbench.core.progress import duration_words
 from lengthbench.engine.records import RunRecord
 
-__all__ = ["TrainingSetup", "record_setup", "updates_text", "cost_text", "budget_note", "setup_section"]
+__all__ = ["TrainingSetup", "record_setup", "updates_text", "cost_text", "target_updates_text", "budget_note",
+           "setup_section"]
 
 # Preset settings that change no trained weight (how often to checkpoint, evaluation batch, the val curve).
 NOT_SHAPING: Final = frozenset({"name", "eval_batch_size", "checkpoint_every_steps", "val_curve"})
@@ -142,7 +143,7 @@ def cost_text(records: Sequence[RunRecord]) -> str:
     return ", ".join(parts) + (f" (mean of {n} seeds)" if n > 1 else "")
 
 
-def _targets(records: Iterable[RunRecord]) -> str:
+def target_updates_text(records: Iterable[RunRecord]) -> str:
     """``sim-av2 U=310`` per dataset (``U=310/312`` where seeds differ)."""
     by_dataset: dict[str, list[int]] = {}
     for record in records:
@@ -158,7 +159,7 @@ def budget_note(setup: TrainingSetup, rows: Sequence[tuple[str, Sequence[str], s
     row's counted updates per model (``rows``: row name, its runs' ``updates_text`` — every dataset
     and seed; differing counts joined by `` / `` — and its ``cost_text``), then each row's samples
     and training time per seed."""
-    targets = _targets(records)
+    targets = target_updates_text(records)
     head = f"training: {setup.preset_label}; {_PROTOCOL_TEXT.get(setup.budget, 'budget ' + setup.budget)}"
     if targets and setup.budget == "updates":
         head += f"; {targets}"

@@ -286,7 +286,7 @@ def csv_rows(table: Table) -> list[dict[str, str]]:
                 notes = []
                 if entry.lead == UNTESTED:
                     notes.append(f"lead untested: {entry.untested or 'no test was run for this table'}")
-                if test is not None and getattr(test, "scenarios_differ", False):
+                if test is not None and test.scenarios_differ:
                     notes.append(f"estimate over the {test.n_scenarios} scenarios common to the runs (they scored "
                                  f"{min(test.scenario_counts)}–{max(test.scenario_counts)}), not the difference of "
                                  "the shown means")
