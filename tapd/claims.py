@@ -27,7 +27,9 @@ from lengthbench.reporting.claims import (
     ClaimInputs,
     ClaimResult,
     SeedValues,
+    combined_p,
     combined_verdict,
+    decision_p,
     metric_unit,
     paired_interval,
     register_claims,
@@ -94,11 +96,12 @@ def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
                     detail: str = "Welch over seeds") -> None:
         if untestable(values, claim, quantity, methods):
             return
-        estimate, low, high = welch_interval(a(values), b(values))
+        estimate, low, high, p = welch_interval(a(values), b(values))
         outcome, repeated = values.judged(verdict(low, high), methods)
         seeds = "/".join(str(values.seeds(x)) for x in methods)
         results.append(ClaimResult(claim, quantity, estimate, low, high, outcome,
-                                   f"{detail}, {seeds} seeds{spread_note(low, high)}{repeated}"))
+                                   f"{detail}, {seeds} seeds{spread_note(low, high)}{repeated}",
+                                   decision_p(outcome, p)))
 
     def over_lengths(values: SeedValues, method: str) -> np.ndarray:
         return np.mean([values.at(method, n) for n in lengths], axis=0)
@@ -109,11 +112,11 @@ def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
 
     claim, quantity = "Ori degrades as history shortens", f"Ori {m}({short}) − Ori({full}){unit}"
     if not untestable(ends, claim, quantity, ["ori"]):
-        est, low, high = paired_interval(gap("ori"))
+        est, low, high, p = paired_interval(gap("ori"))
         outcome, repeated = ends.judged(verdict(low, high), ["ori"])
         results.append(ClaimResult(claim, quantity, est, low, high, outcome,
                                    f"paired over {ends.seeds('ori')} seeds (one model, two lengths)"
-                                   f"{spread_note(low, high)}{repeated}"))
+                                   f"{spread_note(low, high)}{repeated}", decision_p(outcome, p)))
     welch_claim(shortest, "IT recovers the short lengths", f"Ori {m}({short}) − IT({short}){unit}", ["ori", "it"],
                 lambda v: v.at("ori", short), lambda v: v.at("it", short))
     welch_claim(everywhere, "Parameter sharing beats IT",
@@ -128,16 +131,18 @@ def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
     quantity = f"PKD's gain at {short} minus at {full}: (PS − OAF)({short}) − (PS − OAF)({full}){unit}"
     pkd = ["tapd-ps", "tapd-oaf"]
     if not untestable(ends, claim, quantity, pkd):
-        estimate, low, high = welch_interval(gap("tapd-ps"), gap("tapd-oaf"))
-        g_est, g_low, g_high = welch_interval(ends.at("tapd-ps", short), ends.at("tapd-oaf", short))
+        estimate, low, high, p = welch_interval(gap("tapd-ps"), gap("tapd-oaf"))
+        g_est, g_low, g_high, g_p = welch_interval(ends.at("tapd-ps", short), ends.at("tapd-oaf", short))
         gain_verdict = verdict(g_low, g_high)
         outcome, repeated = ends.judged(combined_verdict(verdict(low, high), gain_verdict), pkd)
+        both_p = combined_p([(verdict(low, high), p), (gain_verdict, g_p)])
         seeds = f"{ends.seeds('tapd-ps')}/{ends.seeds('tapd-oaf')} seeds"
         results.append(ClaimResult(
             claim, quantity, estimate, low, high, outcome,
             f"Welch over seeds of each model's own {short} − {full} difference, {seeds}; and the gain at {short}, "
             f"PS − OAF = {g_est:+.3f} [{g_low:+.3f}, {g_high:+.3f}] ({gain_verdict}"
-            f"{spread_note(g_low, g_high)}): both must hold{spread_note(low, high)}{repeated}"))
+            f"{spread_note(g_low, g_high)}): both must hold{spread_note(low, high)}{repeated}",
+            decision_p(outcome, both_p)))
     welch_claim(shortest, "TBM helps at short lengths", f"TaPD-OAF {m}({short}) − TaPD({short}){unit}",
                 ["tapd-oaf", "tapd"], lambda v: v.at("tapd-oaf", short), lambda v: v.at("tapd", short),
                 detail="Welch over seeds; " + schedules_compared(inputs.groups, "tapd", "tapd-oaf"))
@@ -151,8 +156,8 @@ def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
                 f"(> 0 iff TaPD's gap is under {1 - CLOSED_SHARE:.0%} of Ori's)")
     if not untestable(ends, claim, quantity, ["ori", "tapd"]):
         ori_gap, tapd_gap = gap("ori"), gap("tapd")
-        estimate, low, high = welch_interval((1 - CLOSED_SHARE) * ori_gap, tapd_gap)
-        _, gap_low, gap_high = paired_interval(ori_gap)
+        estimate, low, high, share_p = welch_interval((1 - CLOSED_SHARE) * ori_gap, tapd_gap)
+        _, gap_low, gap_high, gap_p = paired_interval(ori_gap)
         gap_verdict, share_verdict = verdict(gap_low, gap_high), verdict(low, high)
         seeds = f"{ends.seeds('ori')}/{ends.seeds('tapd')} seeds"
         ori_mean, tapd_mean = float(ori_gap.mean()), float(tapd_gap.mean())
@@ -166,6 +171,8 @@ def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
         else:
             outcome, why = NOT_SHOWN, f"Ori's gap is not shown ({gap_interval}), so a share of it is not either"
         outcome, repeated = ends.judged(outcome, ["ori", "tapd"])
+        # Decided only with Ori's gap confirmed, so both tests must reject: the larger p decides.
         results.append(ClaimResult(claim, quantity, estimate, low, high, outcome,
-                                   f"Welch over seeds, {seeds}; {at_means}; {why}{spread_note(low, high)}{repeated}"))
+                                   f"Welch over seeds, {seeds}; {at_means}; {why}{spread_note(low, high)}{repeated}",
+                                   decision_p(outcome, max(gap_p, share_p))))
     return results

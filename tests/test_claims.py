@@ -2,12 +2,24 @@
 
 from __future__ import annotations
 
+import math
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from scipy import stats
 
-from lengthbench.reporting.claims import ClaimInputs, combined_verdict, paired_interval, render_claims, verdict
+from lengthbench.reporting.claims import (
+    ClaimInputs,
+    ClaimResult,
+    combined_p,
+    combined_verdict,
+    decision_p,
+    paired_interval,
+    render_claims,
+    verdict,
+    with_holm,
+)
 from lengthbench.results import scored_on
 from tapd.claims import tapd_claims
 
@@ -28,8 +40,9 @@ def _flat(value: float, spread: float = 0.01) -> dict[int, list[float]]:
 def test_verdicts_follow_the_interval() -> None:
     assert verdict(0.1, 0.5) == "confirmed" and verdict(-0.5, -0.1) == "refuted" and verdict(-0.1, 0.2) == "not shown"
     assert verdict(0.8, 0.9, threshold=0.7) == "confirmed"
-    mean, low, high = paired_interval(np.array([1.0, 2.0, 3.0]))
+    mean, low, high, p = paired_interval(np.array([1.0, 2.0, 3.0]))
     assert mean == 2.0 and low == pytest.approx(2.0 - 4.302653 / np.sqrt(3)) and high > 3.0
+    assert p == pytest.approx(stats.ttest_1samp([1.0, 2.0, 3.0], 0.0).pvalue)
 
 
 def _sloped(at_full: float, per_step: float, seed_slopes=(0.9, 1.0, 1.1), spread: float = 0.01):
@@ -231,12 +244,55 @@ def test_methods_evaluated_under_different_protocols_are_a_user_error() -> None:
         tapd_claims(ClaimInputs("sim-av2", groups, "minFDE_6"))
 
 
-def test_the_rendered_claims_state_that_no_multiplicity_correction_is_applied() -> None:
-    results = tapd_claims(ClaimInputs("sim-av2", {"ori": _group(_sloped(5.0, 0.02))}, "minFDE_6"))
+def test_the_rendered_claims_give_the_per_claim_level_and_holm_over_the_tested_claims() -> None:
+    results = with_holm(tapd_claims(ClaimInputs("sim-av2", {"ori": _group(_sloped(5.0, 0.02))}, "minFDE_6")))
     text = render_claims(results, "md", "caption")
     assert len(results) == 7
-    assert text.rstrip().endswith("confirmed with at most 2.5% chance, so across these 7 claims up to 16% for "
-                                  "at least one."), text
+    ori = results[0]
+    assert ori.verdict == "confirmed" and ori.p_holm == pytest.approx(ori.p_value)  # the only claim tested
+    assert all(math.isnan(r.p_holm) for r in results[1:])  # not run: outside the family
+    assert "confirmed with at most 2.5% chance, so across 7 claims up to 16% for at least one" in text
+    assert text.rstrip().endswith("over the 1 claim tested: 1 of the 1 confirmed or refuted verdicts hold "
+                                  "family-wise (Holm p < 0.05)."), text
+
+
+def _result(verdict_: str, p: float) -> ClaimResult:
+    return ClaimResult("c", "q", 0.0, 0.0, 0.0, verdict_, "", p)
+
+
+def test_holm_steps_down_over_the_tested_claims_only() -> None:
+    results = [_result("confirmed", 0.01), _result("refuted", 0.02), _result("not shown", 0.30),
+               _result("not shown", math.nan), _result("not run", math.nan), _result("too few seeds", math.nan)]
+    adjusted = [r.p_holm for r in with_holm(results)]
+    # Four tested (NaN counts as 1): 4·0.01, max(0.04, 3·0.02), max(0.06, 2·0.30), 1.
+    assert adjusted[:4] == pytest.approx([0.04, 0.06, 0.60, 1.0])
+    assert all(math.isnan(a) for a in adjusted[4:])
+    text = render_claims(with_holm(results), "md", "caption")
+    assert "| **confirmed** | 0.010 (0.040) |" in text and "| **refuted** | 0.020 (0.060) |" in text
+    assert "1 of the 2 confirmed or refuted verdicts hold family-wise" in text
+    assert "p_value,p_holm" in render_claims(with_holm(results), "csv", "")
+
+
+def test_a_claim_of_parts_is_decided_by_its_weakest_part_or_by_any_refuting_one() -> None:
+    assert combined_p([("confirmed", 0.01), ("confirmed", 0.03)]) == 0.03  # both must reject
+    assert combined_p([("confirmed", 0.01), ("not shown", 0.40)]) == 0.40
+    assert combined_p([("not shown", 0.40), ("refuted", 0.01)]) == pytest.approx(0.02)  # either part refutes
+    assert decision_p("not shown", 0.001) != decision_p("not shown", 0.001)  # forced not shown: no p (NaN)
+    assert decision_p("confirmed", 0.001) == 0.001 and decision_p("not shown", 0.2) == 0.2
+
+
+def test_each_claim_s_p_agrees_with_its_verdict() -> None:
+    """The decision p is below 0.05 exactly where the claim was confirmed or refuted."""
+    verdicts = set()
+    for spread in (0.01, 0.1, 0.3):
+        groups = {"ori": _group(_sloped(5.0, 0.02, spread=spread)), "it": _group(_flat(4.9, spread)),
+                  "tapd-ps": _group(_sloped(4.7, 0.004, spread=spread)),
+                  "tapd-oaf": _group(_sloped(4.6, 0.001, spread=spread)),
+                  "tapd": _group(_sloped(4.5, 0.001, spread=spread))}
+        for r in tapd_claims(ClaimInputs("sim-av2", groups, "minFDE_6")):
+            verdicts.add(r.verdict)
+            assert (r.p_value < 0.05) == (r.verdict in ("confirmed", "refuted")), (spread, r)
+    assert {"confirmed", "not shown"} <= verdicts  # both sides of 0.05 were exercised
 
 
 def test_the_caption_names_each_method_s_forecaster_updates() -> None:

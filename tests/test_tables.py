@@ -744,6 +744,7 @@ def test_the_claims_command_does_not_compare_methods_scored_on_other_scenes(tmp_
     assert "**not comparable**" in row and "ori val (100 samples); it val (500 samples)" in row
     assert "**not comparable**" not in next(line for line in out.splitlines() if line.startswith("| Ori degrades"))
     assert "it 2 (sim-av2 U=310), ori 2 (sim-av2 U=310)" in out
+    assert "| **not comparable** | — |" in row and "over the 1 claim tested" in out  # Holm leaves it out
 
 
 def test_rows_scored_on_other_scenes_get_a_footnote(tmp_path) -> None:

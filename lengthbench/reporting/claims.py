@@ -24,9 +24,15 @@ one part is (``combined_verdict``).
 Intervals: the same model at two lengths is a per-seed paired difference (t interval over the
 seeds); two methods are independent samples of seeds (Welch). A claim about a share ("closes
 70 % of the gap") is tested in its linear form (see ``tapd.claims``), which keeps each model's
-own lengths paired, and only where the gap itself is shown. No multiplicity correction is applied:
-each verdict is at its own 95 % (a false ``confirmed`` has at most a 2.5 % chance per claim, so up to
-1 − 0.975^N over N claims, ≈ 16 % for TaPD's 7); the rendered table says so under its rows.
+own lengths paired, and only where the gap itself is shown.
+
+Multiplicity: each verdict is at its own 95 % (a false ``confirmed`` has at most a 2.5 % chance per
+claim, so up to 1 − 0.975^N over N claims, ≈ 16 % for TaPD's 7). ``with_holm`` adds the family-wise
+reading: each tested claim carries the two-sided p of its decision (``ClaimResult.p_value``: the
+verdict is confirmed or refuted at 95 % iff it is below 0.05; a claim of several parts that must all
+hold takes their largest p, one refuted by any one of its k parts k times the smallest refuting p)
+and Holm's step-down over the claims that were tested gives ``p_holm``; a verdict with ``p_holm``
+≥ 0.05 does not hold family-wise. The rendered table shows both and says so under its rows.
 
 ``lengthbench claims --dataset D [--preset P] [--budget B]`` prints them (Markdown) or writes
 ``claims.md`` / ``claims.csv`` (``--out DIR``), e.g. into ``leaderboards/<dataset>/``.
@@ -37,16 +43,17 @@ from __future__ import annotations
 import csv
 import io
 import math
-from dataclasses import dataclass, field
-from typing import Callable, Mapping, Optional, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Callable, Mapping, NamedTuple, Optional, Sequence
 
 import numpy as np
 
-from lengthbench.reporting.statistics import paired_t_test, welch_test
+from lengthbench.reporting.statistics import holm_adjust, paired_t_test, welch_test
 from lengthbench.reporting.tables.groups import RunGroup
 
-__all__ = ["ClaimResult", "ClaimInputs", "CLAIM_SETS", "register_claims", "SeedValues", "paired_interval",
-           "welch_interval", "verdict", "combined_verdict", "metric_unit", "render_claims", "LEVEL"]
+__all__ = ["ClaimResult", "ClaimInputs", "CLAIM_SETS", "register_claims", "SeedValues", "Interval",
+           "paired_interval", "welch_interval", "verdict", "combined_verdict", "combined_p", "decision_p",
+           "with_holm", "metric_unit", "render_claims", "LEVEL"]
 
 LEVEL = 0.95
 CONFIRMED, REFUTED, NOT_SHOWN, NOT_RUN, TOO_FEW = "confirmed", "refuted", "not shown", "not run", "too few seeds"
@@ -56,7 +63,9 @@ NOT_COMPARABLE = "not comparable"
 @dataclass(frozen=True)
 class ClaimResult:
     """One claim checked: ``claim`` (the paper's statement), ``quantity`` (what is estimated, with
-    the side that confirms it), the estimate and its interval, the verdict and how it was tested."""
+    the side that confirms it), the estimate and its interval, the verdict and how it was tested;
+    ``p_value`` the two-sided p of the verdict's decision (NaN where nothing was tested or nothing
+    can be shown), ``p_holm`` its Holm-adjusted value over the claims tested together (``with_holm``)."""
 
     claim: str
     quantity: str
@@ -65,6 +74,8 @@ class ClaimResult:
     high: float
     verdict: str
     detail: str
+    p_value: float = math.nan
+    p_holm: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -168,16 +179,25 @@ class SeedValues:
         return (NOT_SHOWN, note) if note else (outcome, "")
 
 
-def paired_interval(diffs: np.ndarray, level: float = LEVEL) -> tuple[float, float, float]:
+class Interval(NamedTuple):
+    """An estimate, its interval at ``LEVEL`` and the two-sided p of the test against 0."""
+
+    estimate: float
+    low: float
+    high: float
+    p: float
+
+
+def paired_interval(diffs: np.ndarray, level: float = LEVEL) -> Interval:
     """Mean of per-seed differences and its t interval (≥ 2 seeds; ``statistics.paired_t_test``)."""
-    estimate, low, high, _, _ = paired_t_test(diffs, level)
-    return estimate, low, high
+    estimate, low, high, p, _ = paired_t_test(diffs, level)
+    return Interval(estimate, low, high, p)
 
 
-def welch_interval(a: np.ndarray, b: np.ndarray, level: float = LEVEL) -> tuple[float, float, float]:
+def welch_interval(a: np.ndarray, b: np.ndarray, level: float = LEVEL) -> Interval:
     """mean(a) − mean(b) and its Welch interval (≥ 2 seeds each)."""
-    estimate, low, high, _, _ = welch_test(a, b, level)
-    return estimate, low, high
+    estimate, low, high, p, _ = welch_test(a, b, level)
+    return Interval(estimate, low, high, p)
 
 
 def verdict(low: float, high: float, threshold: float = 0.0) -> str:
@@ -200,6 +220,37 @@ def combined_verdict(*verdicts: str) -> str:
     return REFUTED if REFUTED in verdicts else NOT_SHOWN
 
 
+def combined_p(parts: Sequence[tuple[str, float]]) -> float:
+    """The decision p of a claim whose ``(verdict, p)`` parts must all hold (``combined_verdict``):
+    refuted by any one part, k·(smallest refuting p) (Bonferroni over the k parts, as any one of them
+    refutes); otherwise the largest p (confirmed only when every part is: an intersection-union test)."""
+    refuting = [p for v, p in parts if v == REFUTED]
+    if refuting:
+        return min(1.0, len(parts) * min(refuting))
+    return max(p for _, p in parts)
+
+
+def decision_p(outcome: str, p: float) -> float:
+    """``p`` for a claim whose verdict was reached by its test; NaN where the verdict was forced to
+    ``not shown`` (identical seeds, no gap to close) whatever the test said."""
+    return p if outcome in (CONFIRMED, REFUTED) or p >= 1 - LEVEL else math.nan
+
+
+TESTED = (CONFIRMED, REFUTED, NOT_SHOWN)
+
+
+def with_holm(results: Sequence[ClaimResult]) -> list[ClaimResult]:
+    """The results with ``p_holm`` set by Holm's step-down over the claims that were tested (verdict
+    confirmed, refuted or not shown; a NaN decision p counts as 1: tested, nothing shown). Claims not
+    run, with too few seeds or not comparable are not in the family."""
+    tested = [i for i, r in enumerate(results) if r.verdict in TESTED]
+    adjusted = holm_adjust([1.0 if math.isnan(results[i].p_value) else results[i].p_value for i in tested])
+    out = list(results)
+    for i, a in zip(tested, adjusted, strict=True):
+        out[i] = replace(out[i], p_holm=float(a))
+    return out
+
+
 def spread_note(low: float, high: float) -> str:
     """What the detail adds when an interval has no width."""
     return "; no spread over the seeds (identical values), so nothing is shown" if low == high else ""
@@ -219,28 +270,40 @@ def render_claims(results: Sequence[ClaimResult], fmt: str, caption: str) -> str
     if fmt == "csv":
         out = io.StringIO()
         writer = csv.writer(out, lineterminator="\n")
-        writer.writerow(["claim", "quantity", "estimate", "ci_low", "ci_high", "verdict", "detail"])
+        writer.writerow(["claim", "quantity", "estimate", "ci_low", "ci_high", "verdict", "p_value", "p_holm",
+                         "detail"])
         for r in results:
             writer.writerow([r.claim, r.quantity, f"{r.estimate:.6g}", f"{r.low:.6g}", f"{r.high:.6g}", r.verdict,
-                             r.detail])
+                             f"{r.p_value:.6g}", f"{r.p_holm:.6g}", r.detail])
         return out.getvalue()
 
     def number(value: float) -> str:
         return "—" if not math.isfinite(value) else f"{value:+.3f}"
 
+    def p_text(value: float) -> str:
+        return "—" if not math.isfinite(value) else ("< 0.001" if value < 0.001 else f"{value:.3f}")
+
     lines = [f"**{caption}**", "",
-             "| claim | quantity (> threshold confirms) | estimate | 95 % interval | verdict | how |",
-             "|:--|:--|--:|:-:|:-:|:--|"]
+             "| claim | quantity (> threshold confirms) | estimate | 95 % interval | verdict | p (Holm) | how |",
+             "|:--|:--|--:|:-:|:-:|:-:|:--|"]
     for r in results:
         interval = "—" if not math.isfinite(r.low) else f"[{r.low:+.3f}, {r.high:+.3f}]"
-        lines.append(f"| {r.claim} | {r.quantity} | {number(r.estimate)} | {interval} | **{r.verdict}** | {r.detail} |")
-    lines += ["", multiplicity_note(len(results))]
+        p = "—" if not math.isfinite(r.p_holm) else f"{p_text(r.p_value)} ({p_text(r.p_holm)})"
+        lines.append(f"| {r.claim} | {r.quantity} | {number(r.estimate)} | {interval} | **{r.verdict}** | {p} "
+                     f"| {r.detail} |")
+    lines += ["", multiplicity_note(results)]
     return "\n".join(lines) + "\n"
 
 
-def multiplicity_note(claims: int) -> str:
-    """The line under a claims table: each verdict at its own level, no correction over the claims."""
+def multiplicity_note(results: Sequence[ClaimResult]) -> str:
+    """The line under a claims table: each verdict at its own level, and which hold after Holm."""
     one_sided = (1 - LEVEL) / 2
-    return (f"Each verdict is at its own {LEVEL:.0%} (no multiplicity correction): a claim that does not hold is "
-            f"confirmed with at most {one_sided:.1%} chance, so across these {claims} claims up to "
-            f"{1 - (1 - one_sided) ** claims:.0%} for at least one.")
+    tested = [r for r in results if math.isfinite(r.p_holm)]
+    decided = [r for r in tested if r.verdict in (CONFIRMED, REFUTED)]
+    holding = [r for r in decided if r.p_holm < 1 - LEVEL]
+    held = (f"{len(holding)} of the {len(decided)} confirmed or refuted verdicts hold family-wise (Holm p < "
+            f"{1 - LEVEL:.2f})" if decided else "none was confirmed or refuted")
+    return (f"Each verdict is at its own {LEVEL:.0%}: a claim that does not hold is confirmed with at most "
+            f"{one_sided:.1%} chance, so across {len(results)} claims up to {1 - (1 - one_sided) ** len(results):.0%} "
+            f"for at least one. p is the two-sided p of each verdict's decision, (Holm) its step-down adjustment "
+            f"over the {len(tested)} claim{'' if len(tested) == 1 else 's'} tested: {held}.")
