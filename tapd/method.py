@@ -27,6 +27,9 @@ Stages (``Trainer.fit`` stage names; a finished stage is loaded when a stopped r
    on here, and the abstract and introduction say the completions "strengthen PKD": option
    ``finetune_pkd`` (off by default) adds stage 1's PKD term on the OAF's encodings of the
    completed inputs of adjacent lengths, weighted by the same α schedule restarted at the stage.
+   The stage's learning rate restarts at the preset's peak with its own warm-up and cosine decay
+   (the paper gives each stage the same optimiser settings); option ``finetune_lr_scale`` (default
+   1) multiplies that schedule, so a run can measure how much of stage 3's effect is the restart.
    The paper's ``L_FT`` has no sum over τ: each (window, τ) is one training
    instance, so the loss is the mean over the trained lengths. ``finetune_norm``: which
    length-specific norms normalise a completed input — ``observed`` (default) or ``full`` (the
@@ -121,6 +124,9 @@ class _TaPDBase(Method):
         for key in ("stage1_epochs", "stage2_epochs", "stage3_epochs"):
             if key in self.options and int(self.options[key]) < 0:
                 raise UserError(f"--set {key}={self.options[key]}: give 0 (the preset's epochs) or more")
+        if "finetune_lr_scale" in self.options and not float(self.options["finetune_lr_scale"]) > 0:
+            raise UserError(f"--set finetune_lr_scale={self.options['finetune_lr_scale']}: give a positive multiple "
+                            "of the preset's learning rate (1: the preset's)")
         share = float(self.options.get("pretrain_share", 0.0))
         if not 0.0 <= share < 1.0:
             raise UserError(f"--set pretrain_share={share}: give 0 (in proportion to the stages' epochs) or a share "
@@ -139,6 +145,9 @@ class _TaPDBase(Method):
         def epochs(key: str) -> int | None:
             return int(self.options.get(key, 0)) or None
 
+        if "finetune_lr_scale" in self.options and not float(self.options["finetune_lr_scale"]) > 0:
+            raise UserError(f"--set finetune_lr_scale={self.options['finetune_lr_scale']}: give a positive multiple "
+                            "of the preset's learning rate (1: the preset's)")
         share = float(self.options.get("pretrain_share", 0.0)) or None
         pretrain = StagePlan("oaf_pretrain", model="oaf", epochs=epochs("stage1_epochs"), weight=share)
         if self.tbm is None:
@@ -162,7 +171,8 @@ class _TaPDBase(Method):
             return
         trainer.fit(TrainTask(modules={"tbm": self.tbm}, loss=self.stage2_loss), data.train, stage="tbm")
         trainer.fit(TrainTask(modules={"oaf": self.oaf}, loss=self.stage3_loss, frozen={"tbm": self.tbm},
-                              val_predict=self.predict, val_length=full), data.train, stage="oaf_finetune")
+                              val_predict=self.predict, val_length=full,
+                              lr_scale=float(self.options["finetune_lr_scale"])), data.train, stage="oaf_finetune")
 
     def predict(self, batch: dict, obs_len: int) -> Prediction:
         """``obs_len < H`` (full method): TBM → completed history → OAF; else OAF alone."""
@@ -224,7 +234,8 @@ class _TaPDBase(Method):
                                           if self.options["finetune_pkd"] else
                                           "prediction only (no PKD), mean over trained lengths"),
                                  "norm": str(self.options["finetune_norm"]),
-                                 "inference_norm": str(self.options["finetune_norm"])}
+                                 "inference_norm": str(self.options["finetune_norm"]),
+                                 "lr_scale": float(self.options["finetune_lr_scale"])}
         return notes
 
     # ------------------------------------------------------------------ stage losses
@@ -323,8 +334,9 @@ class TaPD(_TaPDBase):
     use_tbm = True
     default_options = {**_COMMON_OPTIONS, **_SPLIT_OPTIONS, "alpha_schedule": AlphaSchedule.PAPER,
                        "finetune_norm": FinetuneNorm.OBSERVED, "tbm_modes": 6, "tbm_focal_weight": 1.0,
-                       "finetune_pkd": False}
-    unhashed_defaults = {"finetune_pkd": False}  # added after TaPD's first bench records
+                       "finetune_pkd": False, "finetune_lr_scale": 1.0}
+    # Options added after TaPD's first bench records: at these values a config keeps its hash.
+    unhashed_defaults = {"finetune_pkd": False, "finetune_lr_scale": 1.0}
 
 
 @register_method("tapd-oaf")

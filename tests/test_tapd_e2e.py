@@ -22,8 +22,8 @@ PRESET = PRESETS["smoke"].with_overrides({"batch_size": "4", "eval_batch_size": 
 SHAPE = dict(agents=4, lanes=6, t_obs=TINY.t_obs, t_fut=TINY.t_fut)
 
 
-def _fit(name: str, run_dir: Path, resume: bool = False):
-    method = tiny_method(name)
+def _fit(name: str, run_dir: Path, resume: bool = False, **options):
+    method = tiny_method(name, **options)
     trainer = EpochTrainer(PRESET, run_dir, torch.device("cpu"), seed=0, resume=resume, protocol_name="av2",
                       identity={"method": name}, log=lambda s: None)
     method.fit(TrainData(train=FakeSamples(4, seed=1, **SHAPE), val=None), trainer)
@@ -50,6 +50,36 @@ def test_fit_evaluate_and_resume(tmp_path, name, stages) -> None:
             for a, b in zip(module.state_dict().values(), again.modules()[part].state_dict().values(), strict=True):
                 assert torch.equal(a, b)
         assert {p.name: p.read_text() for p in (tmp_path / "logs").iterdir()} == logs
+
+
+def _logged_lr(run_dir: Path, stage: str) -> list[float]:
+    import csv
+
+    with open(run_dir / "logs" / f"{stage}.csv", newline="") as f:
+        return [float(row["lr"]) for row in csv.DictReader(f)]
+
+
+def test_finetune_lr_scale_scales_stage_3_s_schedule_only(tmp_path) -> None:
+    """``finetune_lr_scale`` multiplies the fine-tuning stage's learning rate, update by update; the
+    pre-training and TBM stages keep the preset's. 1 (the default) is left out of the config hash."""
+    _fit("tapd", tmp_path / "base")
+    _fit("tapd", tmp_path / "scaled", finetune_lr_scale=0.25)
+    for stage in ("oaf_pretrain", "tbm"):
+        assert _logged_lr(tmp_path / "scaled", stage) == _logged_lr(tmp_path / "base", stage)
+    base, scaled = _logged_lr(tmp_path / "base", "oaf_finetune"), _logged_lr(tmp_path / "scaled", "oaf_finetune")
+    assert base and scaled == pytest.approx([0.25 * v for v in base])
+    from lengthbench.core.config import RunConfig
+    from lengthbench.core.errors import UserError
+    from lengthbench.engine.runner import build_method
+
+    def options(*set_options):
+        spec = RunConfig.parse(method="tapd", dataset="sim-av2", preset="smoke", set_options=list(set_options))
+        return build_method(spec)[3]["options"]
+
+    assert "finetune_lr_scale" not in options() and "finetune_lr_scale" not in options("finetune_lr_scale=1")
+    assert options("finetune_lr_scale=0.1")["finetune_lr_scale"] == 0.1
+    with pytest.raises(UserError, match="finetune_lr_scale=0"):
+        tiny_method("tapd", finetune_lr_scale=0)
 
 
 def _sim_ready() -> bool:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
 from torch import nn
@@ -52,6 +52,12 @@ class LRSchedule:
         fraction of them as the preset's ``warmup_epochs`` of its ``epochs``, then cosine decay."""
         warmup = round(updates * preset.warmup_epochs / preset.epochs)
         return cls(lr=preset.lr, min_lr=preset.min_lr, warmup_updates=min(warmup, updates), updates=updates)
+
+    def scaled(self, factor: float) -> "LRSchedule":
+        """The same schedule with its peak and floor multiplied by ``factor`` (> 0)."""
+        if not factor > 0:
+            raise ValueError(f"LRSchedule.scaled: the factor must be positive, got {factor}")
+        return self if factor == 1.0 else replace(self, lr=self.lr * factor, min_lr=self.min_lr * factor)
 
     def at(self, update: int) -> float:
         """The learning rate of update ``update`` (0-based): ``lr · (u + 1) / warmup`` during the warm-up, then

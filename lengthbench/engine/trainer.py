@@ -111,11 +111,11 @@ class _Stage:
     """The state of one ``fit`` call: its optimiser, schedule, budget and counts (a ``StepControl``)."""
 
     def __init__(self, trainer: "EpochTrainer", budget: StageBudget, modules: dict[str, nn.Module],
-                 progress: StageProgress) -> None:
+                 progress: StageProgress, lr_scale: float = 1.0) -> None:
         preset = trainer.preset
         self.trainer, self.stage, self.modules, self.step = trainer, budget.stage, modules, 0
         self.budget, self.progress = budget, progress
-        self.schedule = LRSchedule.for_stage(preset, budget.updates)
+        self.schedule = LRSchedule.for_stage(preset, budget.updates).scaled(lr_scale)
         self.params = [p for m in modules.values() for p in m.parameters() if p.requires_grad]
         self.optimizer = torch.optim.AdamW(param_groups(modules, preset.weight_decay), lr=preset.lr)
         # AMP is bfloat16 autocast: bf16 has fp32's exponent range, so no loss scaling (and no
@@ -277,7 +277,7 @@ class EpochTrainer:
 
         seed_everything(self.seed)
         progress = StageProgress.start(budget)
-        run = _Stage(self, budget, modules, progress)
+        run = _Stage(self, budget, modules, progress, task.lr_scale)
         order = _EpochOrder(len(train_data), self.seed, task.order_key or stage, self.rank, self.world)
         steps_per_epoch = budget.steps_per_epoch
         start_epoch, start_step = 0, 0

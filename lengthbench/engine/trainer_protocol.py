@@ -80,6 +80,8 @@ class TrainTask:
             stage that trains a model exactly as another method's stage does gives that stage's
             name, so the two see the same batches (IT's full-length model and DTO's teacher train
             as Ori's ``main``: ``baselines.ori.ori_task``).
+        lr_scale: the stage's learning-rate schedule (peak and floor) as a multiple of the preset's
+            (1: the preset's; e.g. a fine-tuning stage that should not restart at the full rate).
     """
 
     modules: dict[str, nn.Module]
@@ -91,6 +93,7 @@ class TrainTask:
     val_predict: Optional[ValPredict] = None
     val_length: Optional[int] = None
     order_key: Optional[str] = None
+    lr_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if (self.loss is None) == (self.custom_step is None):
