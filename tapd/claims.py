@@ -27,8 +27,7 @@ from lengthbench.reporting.claims import (
     ClaimInputs,
     ClaimResult,
     SeedValues,
-    combined_p,
-    combined_verdict,
+    combined_decision,
     decision_p,
     metric_unit,
     paired_interval,
@@ -43,10 +42,17 @@ CLOSED_SHARE = 0.7  # "TaPD closes at least 70 % of Ori's gap"
 
 def forecaster_schedule(group) -> str:
     """``oaf_pretrain 32000 + oaf_finetune 32000 updates``: the stages that trained a TaPD variant's
-    deployed OAF, from its first seed's record ("not recorded" where the record has none)."""
-    training = (getattr(group.records[0], "training", None) or {}) if group is not None and group.records else {}
+    deployed OAF, from its first seed's record ("not recorded" where the record has none), with the
+    fine-tuning's learning-rate scale where it is not the preset's."""
+    record = group.records[0] if group is not None and group.records else None
+    training = (getattr(record, "training", None) or {}) if record is not None else {}
     stages = ((training.get("models") or {}).get("oaf") or {}).get("stages") or []
-    return " + ".join(f"{s.get('stage')} {s.get('updates')}" for s in stages) + " updates" if stages else "not recorded"
+    if not stages:
+        return "not recorded"
+    options = ((getattr(record, "config", None) or {}).get("options") or {})
+    scale = options.get("finetune_lr_scale", 1.0)
+    scaled = f" (fine-tuning at {scale}x the preset's learning rate)" if float(scale) != 1.0 else ""
+    return " + ".join(f"{s.get('stage')} {s.get('updates')}" for s in stages) + " updates" + scaled
 
 
 def schedules_compared(groups, with_tbm: str, without: str) -> str:
@@ -134,14 +140,15 @@ def tapd_claims(inputs: ClaimInputs) -> list[ClaimResult]:
         estimate, low, high, p = welch_interval(gap("tapd-ps"), gap("tapd-oaf"))
         g_est, g_low, g_high, g_p = welch_interval(ends.at("tapd-ps", short), ends.at("tapd-oaf", short))
         gain_verdict = verdict(g_low, g_high)
-        outcome, repeated = ends.judged(combined_verdict(verdict(low, high), gain_verdict), pkd)
-        both_p = combined_p([(verdict(low, high), p), (gain_verdict, g_p)])
+        combined, both_p = combined_decision([(verdict(low, high), p), (gain_verdict, g_p)])
+        outcome, repeated = ends.judged(combined, pkd)
         seeds = f"{ends.seeds('tapd-ps')}/{ends.seeds('tapd-oaf')} seeds"
         results.append(ClaimResult(
             claim, quantity, estimate, low, high, outcome,
             f"Welch over seeds of each model's own {short} − {full} difference, {seeds}; and the gain at {short}, "
             f"PS − OAF = {g_est:+.3f} [{g_low:+.3f}, {g_high:+.3f}] ({gain_verdict}"
-            f"{spread_note(g_low, g_high)}): both must hold{spread_note(low, high)}{repeated}",
+            f"{spread_note(g_low, g_high)}): both must hold; either refutes only with p < 0.025 (Bonferroni over "
+            f"the two){spread_note(low, high)}{repeated}",
             decision_p(outcome, both_p)))
     welch_claim(shortest, "TBM helps at short lengths", f"TaPD-OAF {m}({short}) − TaPD({short}){unit}",
                 ["tapd-oaf", "tapd"], lambda v: v.at("tapd-oaf", short), lambda v: v.at("tapd", short),

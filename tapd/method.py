@@ -66,6 +66,7 @@ code only builds windows with τ ≤ e.
 from __future__ import annotations
 
 import itertools
+import math
 from typing import Any, Sequence
 
 import torch
@@ -124,9 +125,10 @@ class _TaPDBase(Method):
         for key in ("stage1_epochs", "stage2_epochs", "stage3_epochs"):
             if key in self.options and int(self.options[key]) < 0:
                 raise UserError(f"--set {key}={self.options[key]}: give 0 (the preset's epochs) or more")
-        if "finetune_lr_scale" in self.options and not float(self.options["finetune_lr_scale"]) > 0:
-            raise UserError(f"--set finetune_lr_scale={self.options['finetune_lr_scale']}: give a positive multiple "
-                            "of the preset's learning rate (1: the preset's)")
+        scale = float(self.options.get("finetune_lr_scale", 1.0))
+        if not (math.isfinite(scale) and scale > 0):
+            raise UserError(f"--set finetune_lr_scale={self.options['finetune_lr_scale']}: give a positive, finite "
+                            "multiple of the preset's learning rate (1: the preset's)")
         share = float(self.options.get("pretrain_share", 0.0))
         if not 0.0 <= share < 1.0:
             raise UserError(f"--set pretrain_share={share}: give 0 (in proportion to the stages' epochs) or a share "
@@ -145,9 +147,6 @@ class _TaPDBase(Method):
         def epochs(key: str) -> int | None:
             return int(self.options.get(key, 0)) or None
 
-        if "finetune_lr_scale" in self.options and not float(self.options["finetune_lr_scale"]) > 0:
-            raise UserError(f"--set finetune_lr_scale={self.options['finetune_lr_scale']}: give a positive multiple "
-                            "of the preset's learning rate (1: the preset's)")
         share = float(self.options.get("pretrain_share", 0.0)) or None
         pretrain = StagePlan("oaf_pretrain", model="oaf", epochs=epochs("stage1_epochs"), weight=share)
         if self.tbm is None:

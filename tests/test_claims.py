@@ -12,12 +12,12 @@ from scipy import stats
 from lengthbench.reporting.claims import (
     ClaimInputs,
     ClaimResult,
-    combined_p,
-    combined_verdict,
+    combined_decision,
     decision_p,
     paired_interval,
     render_claims,
     verdict,
+    welch_interval,
     with_holm,
 )
 from lengthbench.results import scored_on
@@ -155,12 +155,14 @@ def test_a_claim_without_two_seeds_is_not_run_and_a_flat_ori_has_no_gap_to_close
     assert closed.verdict == "not shown"
 
 
-def test_a_claim_of_two_parts_is_confirmed_only_by_both_and_refuted_by_either() -> None:
-    assert combined_verdict("confirmed", "confirmed") == "confirmed"
-    assert combined_verdict("confirmed", "not shown") == "not shown"
-    assert combined_verdict("not shown", "refuted") == "refuted"
-    assert combined_verdict("confirmed", "refuted") == "refuted"
-    assert combined_verdict() == "not shown"
+def test_a_claim_of_two_parts_is_confirmed_only_by_both_and_refuted_by_either_at_half_the_level() -> None:
+    assert combined_decision([("confirmed", 0.01), ("confirmed", 0.03)]) == ("confirmed", 0.03)  # both must reject
+    assert combined_decision([("confirmed", 0.01), ("not shown", 0.40)]) == ("not shown", 0.40)
+    assert combined_decision([("not shown", 0.40), ("refuted", 0.01)]) == ("refuted", pytest.approx(0.02))
+    assert combined_decision([("confirmed", 0.001), ("refuted", 0.02)]) == ("refuted", pytest.approx(0.04))
+    # a part refuted at 95 % but not at 97.5 %: two chances to refute, so not enough (Bonferroni)
+    assert combined_decision([("not shown", 0.40), ("refuted", 0.03)]) == ("not shown", pytest.approx(0.06))
+    assert combined_decision([])[0] == "not shown"
 
 
 def test_pkd_hurting_at_the_short_length_refutes_most_at_short_lengths() -> None:
@@ -251,9 +253,10 @@ def test_the_rendered_claims_give_the_per_claim_level_and_holm_over_the_tested_c
     ori = results[0]
     assert ori.verdict == "confirmed" and ori.p_holm == pytest.approx(ori.p_value)  # the only claim tested
     assert all(math.isnan(r.p_holm) for r in results[1:])  # not run: outside the family
-    assert "confirmed with at most 2.5% chance, so across 7 claims up to 16% for at least one" in text
+    assert "confirmed with at most 2.5% chance, so across the 1 claim tested at most 2.5% for at least one" in text
     assert text.rstrip().endswith("over the 1 claim tested: 1 of the 1 confirmed or refuted verdicts hold "
                                   "family-wise (Holm p < 0.05)."), text
+    assert render_claims([], "md", "caption").rstrip().endswith("No claim could be tested on these records.")
 
 
 def _result(verdict_: str, p: float) -> ClaimResult:
@@ -268,31 +271,57 @@ def test_holm_steps_down_over_the_tested_claims_only() -> None:
     assert adjusted[:4] == pytest.approx([0.04, 0.06, 0.60, 1.0])
     assert all(math.isnan(a) for a in adjusted[4:])
     text = render_claims(with_holm(results), "md", "caption")
-    assert "| **confirmed** | 0.010 (0.040) |" in text and "| **refuted** | 0.020 (0.060) |" in text
+    assert "| **confirmed** | 0.01 (0.04) |" in text and "| **refuted** | 0.02 (0.06) |" in text
     assert "1 of the 2 confirmed or refuted verdicts hold family-wise" in text
     assert "p_value,p_holm" in render_claims(with_holm(results), "csv", "")
 
 
-def test_a_claim_of_parts_is_decided_by_its_weakest_part_or_by_any_refuting_one() -> None:
-    assert combined_p([("confirmed", 0.01), ("confirmed", 0.03)]) == 0.03  # both must reject
-    assert combined_p([("confirmed", 0.01), ("not shown", 0.40)]) == 0.40
-    assert combined_p([("not shown", 0.40), ("refuted", 0.01)]) == pytest.approx(0.02)  # either part refutes
-    assert decision_p("not shown", 0.001) != decision_p("not shown", 0.001)  # forced not shown: no p (NaN)
+def test_a_verdict_forced_to_not_shown_has_no_p_below_the_level() -> None:
+    assert math.isnan(decision_p("not shown", 0.001))  # e.g. identical seeds: the test alone would have decided
     assert decision_p("confirmed", 0.001) == 0.001 and decision_p("not shown", 0.2) == 0.2
 
 
-def test_each_claim_s_p_agrees_with_its_verdict() -> None:
-    """The decision p is below 0.05 exactly where the claim was confirmed or refuted."""
-    verdicts = set()
-    for spread in (0.01, 0.1, 0.3):
-        groups = {"ori": _group(_sloped(5.0, 0.02, spread=spread)), "it": _group(_flat(4.9, spread)),
-                  "tapd-ps": _group(_sloped(4.7, 0.004, spread=spread)),
-                  "tapd-oaf": _group(_sloped(4.6, 0.001, spread=spread)),
-                  "tapd": _group(_sloped(4.5, 0.001, spread=spread))}
+def test_a_decided_claim_without_its_p_is_a_claim_set_error() -> None:
+    with pytest.raises(ValueError, match="'c' is confirmed with decision p nan"):
+        with_holm([_result("confirmed", math.nan)])
+
+
+def test_a_refuting_part_between_the_levels_leaves_most_at_short_lengths_not_shown() -> None:
+    """The gain-difference part's interval lies below 0 at 95 % (p 0.038), not at 97.5 %: with two
+    parts that could each refute, that is not a refutation."""
+    ps = {10: [5.00, 4.99, 5.03], 50: [4.50, 4.47, 4.52]}
+    oaf = {10: [5.07, 5.05, 4.96], 50: [4.24, 4.27, 4.30]}
+    fill = {n: [4.7, 4.7, 4.7] for n in (20, 30, 40)}
+    groups = {"tapd-ps": _group({**ps, **fill}), "tapd-oaf": _group({**oaf, **fill})}
+    rows = {r.claim: r for r in tapd_claims(ClaimInputs("sim-av2", groups, "minFDE_6"))}
+    row = rows["PKD helps most at short lengths"]
+    assert row.high < 0 and row.verdict == "not shown" and row.p_value == pytest.approx(0.076, abs=0.001)
+
+
+def test_the_share_claim_s_p_is_the_larger_of_its_gap_s_and_its_share_s() -> None:
+    ori, tapd = _sloped(5.0, 0.02, seed_slopes=(0.7, 1.0, 1.3)), _sloped(4.5, -0.005)  # a noisy gap; TaPD none
+    row = _closing_row({"ori": _group(ori), "tapd": _group(tapd)})
+    ori_gap = np.array(ori[10]) - np.array(ori[50])
+    tapd_gap = np.array(tapd[10]) - np.array(tapd[50])
+    gap_p, share_p = paired_interval(ori_gap).p, welch_interval(0.3 * ori_gap, tapd_gap).p
+    assert share_p < gap_p < 0.05  # so taking the smaller (an invalid rule) would differ
+    assert row.verdict == "confirmed" and row.p_value == pytest.approx(gap_p)
+
+
+def test_each_claim_s_p_agrees_with_its_verdict_on_random_records() -> None:
+    """The decision p is below 0.05 exactly where the claim was confirmed or refuted, over random
+    records that reach every verdict (and both sides of the share claim's gap test)."""
+    rng = np.random.default_rng(0)
+    seen: dict[str, set] = {}
+    for _ in range(300):
+        groups = {}
+        for method in ("ori", "it", "tapd-ps", "tapd-oaf", "tapd"):
+            slope, base, noise = rng.normal(0.0, 0.01), rng.normal(5.0, 0.1), rng.uniform(0.001, 0.1)
+            groups[method] = _group({n: list(base + slope * (50 - n) + rng.normal(0.0, noise, 3)) for n in LENGTHS})
         for r in tapd_claims(ClaimInputs("sim-av2", groups, "minFDE_6")):
-            verdicts.add(r.verdict)
-            assert (r.p_value < 0.05) == (r.verdict in ("confirmed", "refuted")), (spread, r)
-    assert {"confirmed", "not shown"} <= verdicts  # both sides of 0.05 were exercised
+            seen.setdefault(r.claim, set()).add(r.verdict)
+            assert (r.p_value < 0.05) == (r.verdict in ("confirmed", "refuted")), r
+    assert all({"confirmed", "refuted", "not shown"} <= verdicts for verdicts in seen.values()), seen
 
 
 def test_the_caption_names_each_method_s_forecaster_updates() -> None:

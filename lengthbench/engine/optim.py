@@ -55,8 +55,8 @@ class LRSchedule:
 
     def scaled(self, factor: float) -> "LRSchedule":
         """The same schedule with its peak and floor multiplied by ``factor`` (> 0)."""
-        if not factor > 0:
-            raise ValueError(f"LRSchedule.scaled: the factor must be positive, got {factor}")
+        if not (math.isfinite(factor) and factor > 0):
+            raise ValueError(f"LRSchedule.scaled: the factor must be positive and finite, got {factor}")
         return self if factor == 1.0 else replace(self, lr=self.lr * factor, min_lr=self.min_lr * factor)
 
     def at(self, update: int) -> float:

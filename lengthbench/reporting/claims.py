@@ -17,9 +17,11 @@ and training setup into ``ClaimResult``s: the quantity the claim is about (e.g. 
 Seeds of one method with identical values at every length the claim reads (a copied record, a seed
 that changed nothing) make the verdict ``not shown``: they are one seed's evidence counted twice.
 
-A claim with two parts (PKD helps *most at short lengths*: a larger gain at the shortest length
-than at the full one, and a gain there at all) is confirmed only when every part is, refuted when
-one part is (``combined_verdict``).
+A claim with k parts (PKD helps *most at short lengths*: a larger gain at the shortest length
+than at the full one, and a gain there at all) is confirmed only when every part is (an
+intersection-union test: its p is the largest part's), refuted when one part is refuted at
+(1 − 95 %)/k (Bonferroni over the parts, any of which can refute: its p is k times the smallest
+refuting part's); ``combined_decision``.
 
 Intervals: the same model at two lengths is a per-seed paired difference (t interval over the
 seeds); two methods are independent samples of seeds (Welch). A claim about a share ("closes
@@ -27,12 +29,15 @@ seeds); two methods are independent samples of seeds (Welch). A claim about a sh
 own lengths paired, and only where the gap itself is shown.
 
 Multiplicity: each verdict is at its own 95 % (a false ``confirmed`` has at most a 2.5 % chance per
-claim, so up to 1 − 0.975^N over N claims, ≈ 16 % for TaPD's 7). ``with_holm`` adds the family-wise
-reading: each tested claim carries the two-sided p of its decision (``ClaimResult.p_value``: the
-verdict is confirmed or refuted at 95 % iff it is below 0.05; a claim of several parts that must all
-hold takes their largest p, one refuted by any one of its k parts k times the smallest refuting p)
-and Holm's step-down over the claims that were tested gives ``p_holm``; a verdict with ``p_holm``
-≥ 0.05 does not hold family-wise. The rendered table shows both and says so under its rows.
+claim, so at most N × 2.5 % over N tested claims, 17.5 % for TaPD's 7, whatever their dependence).
+``with_holm`` adds the family-wise reading: each tested claim carries the p of its decision
+(``ClaimResult.p_value``: the two-sided t or Welch p against 0, or the combination above; the
+verdict is confirmed or refuted iff it is below 0.05) and Holm's step-down over the claims that
+were tested gives ``p_holm``; a verdict with ``p_holm`` ≥ 0.05 does not hold family-wise. Holm on
+two-sided p bounds the chance of any verdict on a claim whose difference is 0; a verdict of the
+wrong sign on a non-zero difference is bounded the same way only under the usual independence
+conditions, and these claims share methods (Ori in three, TaPD-PS and TaPD-OAF in four). The
+rendered table shows both p and says so under its rows.
 
 ``lengthbench claims --dataset D [--preset P] [--budget B]`` prints them (Markdown) or writes
 ``claims.md`` / ``claims.csv`` (``--out DIR``), e.g. into ``leaderboards/<dataset>/``.
@@ -52,7 +57,7 @@ from lengthbench.reporting.statistics import holm_adjust, paired_t_test, welch_t
 from lengthbench.reporting.tables.groups import RunGroup
 
 __all__ = ["ClaimResult", "ClaimInputs", "CLAIM_SETS", "register_claims", "SeedValues", "Interval",
-           "paired_interval", "welch_interval", "verdict", "combined_verdict", "combined_p", "decision_p",
+           "paired_interval", "welch_interval", "verdict", "combined_decision", "decision_p",
            "with_holm", "metric_unit", "render_claims", "LEVEL"]
 
 LEVEL = 0.95
@@ -213,26 +218,23 @@ def verdict(low: float, high: float, threshold: float = 0.0) -> str:
     return NOT_SHOWN
 
 
-def combined_verdict(*verdicts: str) -> str:
-    """A claim of several parts: confirmed when all are, refuted when any is, else not shown."""
-    if verdicts and all(v == CONFIRMED for v in verdicts):
-        return CONFIRMED
-    return REFUTED if REFUTED in verdicts else NOT_SHOWN
-
-
-def combined_p(parts: Sequence[tuple[str, float]]) -> float:
-    """The decision p of a claim whose ``(verdict, p)`` parts must all hold (``combined_verdict``):
-    refuted by any one part, k·(smallest refuting p) (Bonferroni over the k parts, as any one of them
-    refutes); otherwise the largest p (confirmed only when every part is: an intersection-union test)."""
+def combined_decision(parts: Sequence[tuple[str, float]]) -> tuple[str, float]:
+    """``(verdict, decision p)`` of a claim whose ``(verdict, p)`` parts must all hold: confirmed when
+    every part is (p: the largest, an intersection-union test); refuted when k·(smallest refuting p)
+    < 0.05 (Bonferroni over the k parts, as any one of them refutes; that is the p); else not shown."""
+    if not parts:
+        return NOT_SHOWN, math.nan
     refuting = [p for v, p in parts if v == REFUTED]
     if refuting:
-        return min(1.0, len(parts) * min(refuting))
-    return max(p for _, p in parts)
+        p = min(1.0, len(parts) * min(refuting))
+        return (REFUTED if p < 1 - LEVEL else NOT_SHOWN), p
+    return (CONFIRMED if all(v == CONFIRMED for v, _ in parts) else NOT_SHOWN), max(p for _, p in parts)
 
 
 def decision_p(outcome: str, p: float) -> float:
-    """``p`` for a claim whose verdict was reached by its test; NaN where the verdict was forced to
-    ``not shown`` (identical seeds, no gap to close) whatever the test said."""
+    """``p``, unless the verdict was forced to ``not shown`` (identical seeds, an interval without
+    width, no gap to close) where the test alone would have decided (p < 0.05): then NaN, so that a
+    p below 0.05 always means a confirmed or refuted verdict."""
     return p if outcome in (CONFIRMED, REFUTED) or p >= 1 - LEVEL else math.nan
 
 
@@ -244,6 +246,11 @@ def with_holm(results: Sequence[ClaimResult]) -> list[ClaimResult]:
     confirmed, refuted or not shown; a NaN decision p counts as 1: tested, nothing shown). Claims not
     run, with too few seeds or not comparable are not in the family."""
     tested = [i for i, r in enumerate(results) if r.verdict in TESTED]
+    for i in tested:
+        r = results[i]
+        if r.verdict in (CONFIRMED, REFUTED) and not r.p_value < 1 - LEVEL:
+            raise ValueError(f"claim {r.claim!r} is {r.verdict} with decision p {r.p_value}: a claim set must give "
+                             f"each decided claim the p of its decision (below {1 - LEVEL:.2f})")
     adjusted = holm_adjust([1.0 if math.isnan(results[i].p_value) else results[i].p_value for i in tested])
     out = list(results)
     for i, a in zip(tested, adjusted, strict=True):
@@ -281,7 +288,7 @@ def render_claims(results: Sequence[ClaimResult], fmt: str, caption: str) -> str
         return "—" if not math.isfinite(value) else f"{value:+.3f}"
 
     def p_text(value: float) -> str:
-        return "—" if not math.isfinite(value) else ("< 0.001" if value < 0.001 else f"{value:.3f}")
+        return "—" if not math.isfinite(value) else ("< 0.001" if value < 0.001 else f"{value:.3g}")
 
     lines = [f"**{caption}**", "",
              "| claim | quantity (> threshold confirms) | estimate | 95 % interval | verdict | p (Holm) | how |",
@@ -298,12 +305,16 @@ def render_claims(results: Sequence[ClaimResult], fmt: str, caption: str) -> str
 def multiplicity_note(results: Sequence[ClaimResult]) -> str:
     """The line under a claims table: each verdict at its own level, and which hold after Holm."""
     one_sided = (1 - LEVEL) / 2
-    tested = [r for r in results if math.isfinite(r.p_holm)]
+    tested = [r for r in results if r.verdict in TESTED]
     decided = [r for r in tested if r.verdict in (CONFIRMED, REFUTED)]
     holding = [r for r in decided if r.p_holm < 1 - LEVEL]
+    if not tested:
+        return "No claim could be tested on these records."
+    claims = f"{len(tested)} claim{'' if len(tested) == 1 else 's'} tested"
     held = (f"{len(holding)} of the {len(decided)} confirmed or refuted verdicts hold family-wise (Holm p < "
             f"{1 - LEVEL:.2f})" if decided else "none was confirmed or refuted")
     return (f"Each verdict is at its own {LEVEL:.0%}: a claim that does not hold is confirmed with at most "
-            f"{one_sided:.1%} chance, so across {len(results)} claims up to {1 - (1 - one_sided) ** len(results):.0%} "
-            f"for at least one. p is the two-sided p of each verdict's decision, (Holm) its step-down adjustment "
-            f"over the {len(tested)} claim{'' if len(tested) == 1 else 's'} tested: {held}.")
+            f"{one_sided:.1%} chance, so across the {claims} at most {min(1.0, len(tested) * one_sided):.1%} "
+            f"for at least one. p is the p of each verdict's decision (the two-sided test against 0; the "
+            f"combination of its parts for a claim of several), (Holm) its step-down adjustment over the "
+            f"{claims}: {held}.")

@@ -10,7 +10,14 @@ Visibility is a tracker's: agents are seen within the ego's sensor range (80 m) 
 static objects more often), some have short dropouts, some are cut at a random start or end
 (entering or leaving the view). A track lost for 0.5 s or more comes back under a new id, and
 pieces of fewer than 8 steps are never confirmed, so most tracks are fragments, as in AV2 (never
-the ego's or the focal agent's). The scene is then rotated uniformly and translated by
+the ego's or the focal agent's). Which pieces are confirmed is decided over the whole scenario,
+future steps included (the 8 steps, and the track budget dropping the shortest fragments by total
+length), as in a dataset built by offline tracking: an agent that first appears in the last
+observed steps is in the input only if it stays visible afterwards (about 8-11 % of the agents
+visible at the last observed step, measured on 20 scenes of each dataset, December 2026). Every
+observation length sees the same agents, so this does not favour a length; it is a channel from
+the future into which agents exist, and it stays as it is because changing it would change every
+built-in scene and record. The scene is then rotated uniformly and translated by
 ``config.city_offset_m`` into city coordinates, and given dataset-style ids and timestamps.
 """
 
