@@ -335,3 +335,21 @@ def test_the_caption_names_each_method_s_forecaster_updates() -> None:
     for record, updates in zip(group.records, (32000, 32000, 64000)):
         record.training = {"target_updates": updates}
     assert target_updates_text(group.records) == "sim-av2 U=32000/64000"
+
+
+def test_the_tbm_claim_names_both_forecasters_schedules_and_a_fine_tuning_rate_scale() -> None:
+    from tapd.claims import forecaster_schedule, schedules_compared
+
+    def group(stages, options=None):
+        record = SimpleNamespace(training={"models": {"oaf": {"stages": stages}}}, config={"options": options or {}})
+        return SimpleNamespace(records=[record])
+
+    tapd = group([{"stage": "oaf_pretrain", "updates": 16000}, {"stage": "oaf_finetune", "updates": 16000}])
+    oaf = group([{"stage": "oaf_pretrain", "updates": 32000}])
+    text = schedules_compared({"tapd": tapd, "tapd-oaf": oaf}, "tapd", "tapd-oaf")
+    assert ("TaPD's forecaster trained oaf_pretrain 16000 + oaf_finetune 16000 updates, TaPD-OAF's oaf_pretrain "
+            "32000 updates") in text and "learning rate" not in text
+    scaled = group(tapd.records[0].training["models"]["oaf"]["stages"], {"finetune_lr_scale": 0.1})
+    assert forecaster_schedule(scaled).endswith("updates (fine-tuning at 0.1x the preset's learning rate)")
+    assert forecaster_schedule(SimpleNamespace(records=[SimpleNamespace(training={})])) == "not recorded"
+    assert schedules_compared({"tapd": tapd}, "tapd", "tapd-oaf") == "schedules not recorded"
