@@ -29,7 +29,7 @@ def command(args: argparse.Namespace) -> int:
     from lengthbench.core.io import atomic_write_text
     from lengthbench.core.registry import DATASETS, load_plugins
     from lengthbench.engine.records import ResultStore
-    from lengthbench.reporting.claims import CLAIM_SETS, ClaimInputs, render_claims, with_holm
+    from lengthbench.reporting.claims import CLAIM_SETS, ClaimInputs, render_claims
     from lengthbench.reporting.tables.budget import record_setup, target_updates_text
     from lengthbench.reporting.tables.groups import (
         check_records_found,
@@ -66,7 +66,7 @@ def command(args: argparse.Namespace) -> int:
     chosen = {g.method: g for g in choose_configs(groups, lambda g: g.method, notes)}
     scenes = {m: scored_on(g.records) for m, g in chosen.items()}
     inputs = ClaimInputs(dataset=args.dataset, groups=chosen, metric=metric, scored_on=scenes)
-    results = with_holm(CLAIM_SETS[args.paper](inputs))
+    results = CLAIM_SETS[args.paper](inputs)
     seeds = ", ".join(f"{m} {len(g.records)} ({target_updates_text(g.records) or 'no training'})"
                       for m, g in sorted(chosen.items()))
     caption = (f"{args.paper} claims on {args.dataset}, {metric}, setup {setups[0] if setups else '?'}, "

@@ -37,7 +37,9 @@ were tested gives ``p_holm``; a verdict with ``p_holm`` ≥ 0.05 does not hold f
 two-sided p bounds the chance of any verdict on a claim whose difference is 0; a verdict of the
 wrong sign on a non-zero difference is bounded the same way only under the usual independence
 conditions, and these claims share methods (Ori in three, TaPD-PS and TaPD-OAF in four). The
-rendered table shows both p and says so under its rows.
+rendered table (``render_claims``, which applies ``with_holm``) shows both p and counts under its
+rows the verdicts that hold family-wise; the family is the claims of one table, so a claim's Holm p
+rises as more of them become testable.
 
 ``lengthbench claims --dataset D [--preset P] [--budget B]`` prints them (Markdown) or writes
 ``claims.md`` / ``claims.csv`` (``--out DIR``), e.g. into ``leaderboards/<dataset>/``.
@@ -273,7 +275,9 @@ def not_run(claim: str, quantity: str, why: str, verdict: str = NOT_RUN) -> Clai
 
 
 def render_claims(results: Sequence[ClaimResult], fmt: str, caption: str) -> str:
-    """Markdown (a caption, then one row per claim) or CSV."""
+    """Markdown (a caption, then one row per claim) or CSV, with Holm's adjustment over the claims
+    tested (``with_holm``)."""
+    results = with_holm(results)
     if fmt == "csv":
         out = io.StringIO()
         writer = csv.writer(out, lineterminator="\n")
@@ -316,5 +320,6 @@ def multiplicity_note(results: Sequence[ClaimResult]) -> str:
     return (f"Each verdict is at its own {LEVEL:.0%}: a claim that does not hold is confirmed with at most "
             f"{one_sided:.1%} chance, so across the {claims} at most {min(1.0, len(tested) * one_sided):.1%} "
             f"for at least one. p is the p of each verdict's decision (the two-sided test against 0; the "
-            f"combination of its parts for a claim of several), (Holm) its step-down adjustment over the "
+            f"combination of its parts for a claim of several, whose interval is its first part's), (Holm) its "
+            f"step-down adjustment over the "
             f"{claims}: {held}.")
