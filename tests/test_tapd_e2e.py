@@ -59,15 +59,30 @@ def _logged_lr(run_dir: Path, stage: str) -> list[float]:
         return [float(row["lr"]) for row in csv.DictReader(f)]
 
 
-def test_finetune_lr_scale_scales_stage_3_s_schedule_only(tmp_path) -> None:
-    """``finetune_lr_scale`` multiplies the fine-tuning stage's learning rate, update by update; the
-    pre-training and TBM stages keep the preset's. 1 (the default) is left out of the config hash."""
-    _fit("tapd", tmp_path / "base")
-    _fit("tapd", tmp_path / "scaled", finetune_lr_scale=0.25)
+def test_finetune_lr_scale_scales_stage_3_s_schedule_only(tmp_path, monkeypatch) -> None:
+    """``finetune_lr_scale`` multiplies the fine-tuning stage's learning rate, update by update, in
+    the step log and in the rate the optimiser steps with; the pre-training and TBM stages keep the
+    preset's. 1 (the default) is left out of the config hash."""
+    stepped: list[float] = []
+    adamw_step = torch.optim.AdamW.step
+
+    def recording_step(self, *args, **kwargs):
+        stepped.append(float(self.param_groups[0]["lr"]))
+        return adamw_step(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", recording_step)
+    rates = {}
+    for name, options in (("base", {}), ("scaled", {"finetune_lr_scale": 0.25})):
+        stepped.clear()
+        _fit("tapd", tmp_path / name, **options)
+        rates[name] = list(stepped)
     for stage in ("oaf_pretrain", "tbm"):
         assert _logged_lr(tmp_path / "scaled", stage) == _logged_lr(tmp_path / "base", stage)
     base, scaled = _logged_lr(tmp_path / "base", "oaf_finetune"), _logged_lr(tmp_path / "scaled", "oaf_finetune")
     assert base and scaled == pytest.approx([0.25 * v for v in base])
+    tail = len(base)  # stage 3's updates are the last ones the optimiser took
+    assert rates["base"][-tail:] == pytest.approx(base) and rates["scaled"][-tail:] == pytest.approx(scaled)
+    assert rates["scaled"][:-tail] == rates["base"][:-tail]
     from lengthbench.core.config import RunConfig
     from lengthbench.core.errors import UserError
     from lengthbench.engine.runner import build_method

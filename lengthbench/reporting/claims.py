@@ -63,6 +63,7 @@ __all__ = ["ClaimResult", "ClaimInputs", "CLAIM_SETS", "register_claims", "SeedV
            "with_holm", "metric_unit", "render_claims", "LEVEL"]
 
 LEVEL = 0.95
+ALPHA = 1 - LEVEL  # a verdict is decided at p < ALPHA
 CONFIRMED, REFUTED, NOT_SHOWN, NOT_RUN, TOO_FEW = "confirmed", "refuted", "not shown", "not run", "too few seeds"
 NOT_COMPARABLE = "not comparable"
 
@@ -229,7 +230,7 @@ def combined_decision(parts: Sequence[tuple[str, float]]) -> tuple[str, float]:
     refuting = [p for v, p in parts if v == REFUTED]
     if refuting:
         p = min(1.0, len(parts) * min(refuting))
-        return (REFUTED if p < 1 - LEVEL else NOT_SHOWN), p
+        return (REFUTED if p < ALPHA else NOT_SHOWN), p
     return (CONFIRMED if all(v == CONFIRMED for v, _ in parts) else NOT_SHOWN), max(p for _, p in parts)
 
 
@@ -237,10 +238,11 @@ def decision_p(outcome: str, p: float) -> float:
     """``p``, unless the verdict was forced to ``not shown`` (identical seeds, an interval without
     width, no gap to close) where the test alone would have decided (p < 0.05): then NaN, so that a
     p below 0.05 always means a confirmed or refuted verdict."""
-    return p if outcome in (CONFIRMED, REFUTED) or p >= 1 - LEVEL else math.nan
+    return p if outcome in DECIDED or p >= ALPHA else math.nan
 
 
-TESTED = (CONFIRMED, REFUTED, NOT_SHOWN)
+DECIDED = (CONFIRMED, REFUTED)
+TESTED = (*DECIDED, NOT_SHOWN)
 
 
 def with_holm(results: Sequence[ClaimResult]) -> list[ClaimResult]:
@@ -250,9 +252,9 @@ def with_holm(results: Sequence[ClaimResult]) -> list[ClaimResult]:
     tested = [i for i, r in enumerate(results) if r.verdict in TESTED]
     for i in tested:
         r = results[i]
-        if r.verdict in (CONFIRMED, REFUTED) and not r.p_value < 1 - LEVEL:
+        if r.verdict in DECIDED and not r.p_value < ALPHA:
             raise ValueError(f"claim {r.claim!r} is {r.verdict} with decision p {r.p_value}: a claim set must give "
-                             f"each decided claim the p of its decision (below {1 - LEVEL:.2f})")
+                             f"each decided claim the p of its decision (below {ALPHA:.2f})")
     adjusted = holm_adjust([1.0 if math.isnan(results[i].p_value) else results[i].p_value for i in tested])
     out = list(results)
     for i, a in zip(tested, adjusted, strict=True):
@@ -308,18 +310,17 @@ def render_claims(results: Sequence[ClaimResult], fmt: str, caption: str) -> str
 
 def multiplicity_note(results: Sequence[ClaimResult]) -> str:
     """The line under a claims table: each verdict at its own level, and which hold after Holm."""
-    one_sided = (1 - LEVEL) / 2
+    one_sided = ALPHA / 2
     tested = [r for r in results if r.verdict in TESTED]
-    decided = [r for r in tested if r.verdict in (CONFIRMED, REFUTED)]
-    holding = [r for r in decided if r.p_holm < 1 - LEVEL]
+    decided = [r for r in tested if r.verdict in DECIDED]
+    holding = [r for r in decided if r.p_holm < ALPHA]
     if not tested:
         return "No claim could be tested on these records."
     claims = f"{len(tested)} claim{'' if len(tested) == 1 else 's'} tested"
     held = (f"{len(holding)} of the {len(decided)} confirmed or refuted verdicts hold family-wise (Holm p < "
-            f"{1 - LEVEL:.2f})" if decided else "none was confirmed or refuted")
+            f"{ALPHA:.2f})" if decided else "none was confirmed or refuted")
     return (f"Each verdict is at its own {LEVEL:.0%}: a claim that does not hold is confirmed with at most "
             f"{one_sided:.1%} chance, so across the {claims} at most {min(1.0, len(tested) * one_sided):.1%} "
             f"for at least one. p is the p of each verdict's decision (the two-sided test against 0; the "
             f"combination of its parts for a claim of several, whose interval is its first part's), (Holm) its "
-            f"step-down adjustment over the "
-            f"{claims}: {held}.")
+            f"step-down adjustment over the {claims}: {held}.")
